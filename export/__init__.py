@@ -1,0 +1,1 @@
+"""Checkpoint to ONNX export with a fixed number of depth hypotheses, verified against PyTorch."""

@@ -1,0 +1,3 @@
+from m3vsnet.cli import main
+
+raise SystemExit(main())

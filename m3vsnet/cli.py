@@ -1,0 +1,91 @@
+"""The ``m3vsnet`` command.  Each subcommand lives in the room that owns it as a module with
+``add_arguments(parser)`` and ``run(args) -> int``; this file only lists and dispatches them.
+
+Command modules import nothing heavy at module level (torch is imported inside ``run``), so
+``m3vsnet --help`` and every torch-free command work on the base install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from m3vsnet import __version__
+
+#: name -> (module, one-line help).  Order is the order shown by ``--help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "reconstruct": ("m3vsnet.reconstruct", "depth maps and a fused point cloud from scenes or image folders "
+                                           "(no input: the built-in demo)"),
+    "infer": ("m3vsnet.runtime.cli_infer", "depth and confidence maps of a scene with an ONNX model"),
+    "fuse": ("m3vsnet.fusion.cli_fuse", "filter and fuse a reconstruction's depth maps into a PLY point cloud"),
+    "evaluate": ("m3vsnet.fusion.cli_evaluate", "depth-map and point-cloud metrics against ground truth"),
+    "info": ("m3vsnet.runtime.cli_info", "describe a scene and list every problem found in it"),
+    "convert": ("m3vsnet.runtime.cli_convert", "convert a COLMAP project into an MVSNet-layout scene"),
+    "synth": ("m3vsnet.runtime.cli_synth", "render a synthetic scene with exact ground truth"),
+    "train": ("m3vsnet.training.cli_train", "train M3VSNet without ground truth (needs the [train] extra)"),
+    "fetch-weights": ("m3vsnet.training.cli_fetch_weights", "get ImageNet VGG16 weights for the feature loss"),
+    "export": ("m3vsnet.export.cli_export", "export a checkpoint to ONNX with a fixed number of depth hypotheses"),
+}
+
+TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU build) and then "
+              "pip install 'm3vsnet[train]'")
+
+
+def _not_available(name: str):
+    def run(args: argparse.Namespace) -> int:
+        print(f"m3vsnet {name}: not yet available in this version", file=sys.stderr)
+        return 3
+    return run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
+                                     "(M3VSNet): training, ONNX export, torch-free inference and fusion.")
+    parser.add_argument("--version", action="version", version=f"m3vsnet {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        command = sub.add_parser(name, help=help_text, description=help_text)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name != module_name:
+                raise
+            command.set_defaults(func=_not_available(name))
+            continue
+        module.add_arguments(command)
+        command.set_defaults(func=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``m3vsnet`` console script; returns the exit status."""
+    from m3vsnet.runtime.errors import InputError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s: %(message)s" if args.verbose else "%(message)s")
+    logging.getLogger("m3vsnet").setLevel(logging.DEBUG if args.verbose else logging.INFO)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except InputError as err:
+        print(f"m3vsnet {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as err:
+        if err.name == "torch" or (err.name or "").startswith("onnx"):
+            print(f"m3vsnet {args.command}: error: {TORCH_HINT} (missing module {err.name!r})", file=sys.stderr)
+            return 2
+        raise
+    except KeyboardInterrupt:
+        print(f"m3vsnet {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,191 @@
+"""Pinhole cameras and how they change with the image.
+
+Conventions (every module of the project refers to these):
+
+* ``extrinsic`` is the 4x4 **world-to-camera** matrix ``[R | t; 0 0 0 1]``; a world point ``X``
+  is at ``R @ X + t`` in the camera frame, whose z axis looks forward (depth = camera z).
+* ``intrinsic`` is the 3x3 ``K`` of the image the camera belongs to, in pixels.
+* Pixel ``(u, v)`` = (column, row); integer coordinates are pixel **centres**, ``(0, 0)`` is the
+  centre of the top-left pixel.  ``grid_sample`` is always called with ``align_corners=True``,
+  which matches this convention.
+* Resizing an image by ``(sx, sy)`` scales K's first row by ``sx`` and its second by ``sy``
+  (pixel ``u`` moves to ``sx * u``): the MVSNet convention, exact for strided convolutions and the
+  camera of the 1/4 depth map (the depth map's pixel ``u`` is the input's pixel ``4 u``).
+* Cropping at ``(x0, y0)`` subtracts ``x0`` from ``cx`` and ``y0`` from ``cy``.
+* Depth hypotheses come from ``depth_min``, ``depth_interval``, ``depth_num`` and ``depth_max``
+  (the cam file's last line); see :meth:`Camera.depth_hypotheses`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from m3vsnet.runtime.errors import InputError
+
+#: How far (in image sizes) the principal point may lie outside its image before it is an error.
+PRINCIPAL_POINT_TOLERANCE = 0.5
+#: Largest |R R^T - I| entry accepted for a rotation.
+ORTHONORMAL_TOLERANCE = 1e-3
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A calibrated view: extrinsic (4x4 world-to-camera), intrinsic (3x3) and its depth range.
+
+    ``depth_num`` and ``depth_max`` are ``None`` when the cam file did not give them.
+    """
+
+    extrinsic: np.ndarray
+    intrinsic: np.ndarray
+    depth_min: float
+    depth_interval: float
+    depth_num: int | None = None
+    depth_max: float | None = None
+    extras: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "extrinsic", np.asarray(self.extrinsic, dtype=np.float64).reshape(4, 4))
+        object.__setattr__(self, "intrinsic", np.asarray(self.intrinsic, dtype=np.float64).reshape(3, 3))
+
+    # --- geometry -------------------------------------------------------------------------
+    @property
+    def rotation(self) -> np.ndarray:
+        return self.extrinsic[:3, :3]
+
+    @property
+    def translation(self) -> np.ndarray:
+        return self.extrinsic[:3, 3]
+
+    @property
+    def center(self) -> np.ndarray:
+        """Camera centre in world coordinates, ``-R^T t``."""
+        return -self.rotation.T @ self.translation
+
+    @property
+    def projection(self) -> np.ndarray:
+        """4x4 ``[K R | K t; 0 0 0 1]``: world point to ``(u z, v z, z, 1)``."""
+        proj = np.eye(4)
+        proj[:3, :4] = self.intrinsic @ self.extrinsic[:3, :4]
+        return proj
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points ``(..., 3)`` to pixels ``(..., 2)``; also returns their depths ``(...)``."""
+        points = np.asarray(points, dtype=np.float64)
+        cam = points @ self.rotation.T + self.translation
+        depth = cam[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pix = (cam @ self.intrinsic.T)[..., :2] / depth[..., None]
+        return pix, depth
+
+    def unproject(self, pixels: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """World points ``(..., 3)`` of pixels ``(..., 2)`` at the given depths ``(...)``."""
+        pixels = np.asarray(pixels, dtype=np.float64)
+        depth = np.asarray(depth, dtype=np.float64)
+        homog = np.concatenate([pixels, np.ones_like(pixels[..., :1])], axis=-1)
+        cam = (homog @ np.linalg.inv(self.intrinsic).T) * depth[..., None]
+        return (cam - self.translation) @ self.rotation
+
+    # --- depth range ----------------------------------------------------------------------
+    def resolved_depth_max(self, depth_num: int | None = None) -> float:
+        """The far end of the range: ``depth_max`` if given, else ``min + interval * (D - 1)``."""
+        if self.depth_max is not None:
+            return float(self.depth_max)
+        num = depth_num or self.depth_num
+        if num is None:
+            raise InputError("the cam file gives neither DEPTH_NUM nor DEPTH_MAX; pass the number of hypotheses")
+        return float(self.depth_min + self.depth_interval * (num - 1))
+
+    def depth_hypotheses(self, depth_num: int, inverse: bool = False) -> np.ndarray:
+        """``depth_num`` depth hypotheses over this camera's range (float32, increasing).
+
+        A 2-number line (``DEPTH_MIN DEPTH_INTERVAL``) gives ``min + interval * i``; when a
+        ``DEPTH_MAX`` is known the range ``min..max`` is spread over ``depth_num`` planes.
+        ``inverse=True`` samples uniformly in inverse depth (for open scenes).
+        """
+        if depth_num < 2:
+            raise InputError(f"the number of depth hypotheses must be at least 2, not {depth_num}")
+        near = float(self.depth_min)
+        if self.depth_max is None and not inverse:
+            return (near + self.depth_interval * np.arange(depth_num)).astype(np.float32)
+        far = self.resolved_depth_max(depth_num)
+        if inverse:
+            return (1.0 / np.linspace(1.0 / near, 1.0 / far, depth_num)).astype(np.float32)
+        return np.linspace(near, far, depth_num).astype(np.float32)
+
+    # --- checks ---------------------------------------------------------------------------
+    def problems(self, image_size: tuple[int, int] | None = None) -> list[str]:
+        """Everything wrong with this camera, as short sentences (empty when it is valid).
+
+        ``image_size`` is ``(width, height)`` of the image the intrinsics refer to.
+        """
+        found = []
+        if not np.all(np.isfinite(self.extrinsic)) or not np.all(np.isfinite(self.intrinsic)):
+            found.append("the extrinsic or intrinsic matrix has a non-finite number")
+            return found
+        rot = self.rotation
+        err = np.abs(rot @ rot.T - np.eye(3)).max()
+        if err > ORTHONORMAL_TOLERANCE:
+            found.append(f"the extrinsic rotation is not orthonormal (|R R^T - I| = {err:.3g})")
+        elif np.linalg.det(rot) < 0:
+            found.append("the extrinsic rotation is a reflection (det R < 0)")
+        if not np.allclose(self.extrinsic[3], [0, 0, 0, 1]):
+            found.append("the extrinsic's last row is not 0 0 0 1")
+        k = self.intrinsic
+        if k[0, 0] <= 0 or k[1, 1] <= 0:
+            found.append(f"the focal length is not positive (fx={k[0, 0]:g}, fy={k[1, 1]:g})")
+        if not np.allclose(k[2], [0, 0, 1]):
+            found.append("the intrinsic's last row is not 0 0 1")
+        if image_size is not None:
+            width, height = image_size
+            tol = PRINCIPAL_POINT_TOLERANCE
+            if not (-tol * width <= k[0, 2] <= (1 + tol) * width and -tol * height <= k[1, 2] <= (1 + tol) * height):
+                found.append(
+                    f"the principal point ({k[0, 2]:.1f}, {k[1, 2]:.1f}) is far outside the {width}x{height} image"
+                )
+        values = [self.depth_min, self.depth_interval] + [v for v in (self.depth_max,) if v is not None]
+        if not np.all(np.isfinite(values)):
+            found.append("the depth range has a non-finite number")
+        elif self.depth_min <= 0:
+            found.append(f"DEPTH_MIN must be positive, not {self.depth_min:g}")
+        elif self.depth_max is not None and self.depth_min >= self.depth_max:
+            found.append(f"DEPTH_MIN {self.depth_min:g} >= DEPTH_MAX {self.depth_max:g}")
+        elif self.depth_max is None and self.depth_interval <= 0:
+            found.append(f"DEPTH_INTERVAL must be positive, not {self.depth_interval:g}")
+        if self.depth_num is not None and self.depth_num < 2:
+            found.append(f"DEPTH_NUM must be at least 2, not {self.depth_num}")
+        return found
+
+
+# --- camera operations (each returns a new Camera) ------------------------------------------
+def scale_camera(cam: Camera, sx: float, sy: float | None = None) -> Camera:
+    """The camera of the image resized by ``(sx, sy)``: K's first row times ``sx``, second times ``sy``."""
+    sy = sx if sy is None else sy
+    k = cam.intrinsic.copy()
+    k[0] *= sx
+    k[1] *= sy
+    return replace(cam, intrinsic=k)
+
+
+def crop_camera(cam: Camera, x0: float, y0: float) -> Camera:
+    """The camera of the image cropped so that pixel ``(x0, y0)`` becomes ``(0, 0)``."""
+    k = cam.intrinsic.copy()
+    k[0, 2] -= x0
+    k[1, 2] -= y0
+    return replace(cam, intrinsic=k)
+
+
+def depth_map_camera(cam: Camera, factor: int = 4) -> Camera:
+    """The camera of the depth map the network writes, at ``1/factor`` of its input."""
+    return scale_camera(cam, 1.0 / factor)
+
+
+def relative_projections(ref: Camera, sources: list[Camera]) -> np.ndarray:
+    """``(N-1, 4, 4)`` matrices mapping reference ``(u z, v z, z, 1)`` to each source's.
+
+    ``src.projection @ inv(ref.projection)``: computed here in NumPy so that no matrix inverse
+    is needed inside the network (ONNX has none).
+    """
+    ref_inv = np.linalg.inv(ref.projection)
+    return np.stack([src.projection @ ref_inv for src in sources]).astype(np.float32)

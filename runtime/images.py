@@ -1,0 +1,52 @@
+"""Image files: read as 8-bit RGB ``(H, W, 3)`` uint8, whatever the file holds.
+
+Grayscale is promoted to three channels, 16-bit is reduced to 8, alpha is dropped, and EXIF
+orientation is **ignored** (pixels are taken as stored), so that the image always matches the
+camera that was calibrated on the stored pixels.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from m3vsnet.runtime.errors import InputError
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+_READ_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image file as RGB uint8 ``(H, W, 3)``."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("image file is missing", path)
+    data = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(data, _READ_FLAGS) if data.size else None
+    if image is None or image.size == 0:
+        raise InputError("image file is unreadable or corrupt", path)
+    return np.ascontiguousarray(image[..., ::-1])
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """``(width, height)`` of an image file."""
+    height, width = read_image(path).shape[:2]
+    return width, height
+
+
+def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    """Write an RGB (or grayscale) uint8 image atomically; the format follows the suffix."""
+    from m3vsnet.runtime.atomic import atomic_path
+
+    rgb = np.asarray(rgb)
+    bgr = rgb[..., ::-1] if rgb.ndim == 3 else rgb
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(bgr)):
+            raise InputError("could not write image", path)
+
+
+def is_image_file(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES and not path.name.startswith(".")

@@ -1,0 +1,134 @@
+"""Scenes in the MVSNet test layout, and their validation.
+
+::
+
+    SCENE/images/{id:08d}.jpg|png
+    SCENE/cams/{id:08d}_cam.txt
+    SCENE/pair.txt
+
+A scene with a bad part is reported with :class:`InputError` naming the file and the fault.
+``load_scene(..., strict=False)`` collects every problem instead (``m3vsnet info`` shows them all).
+Images of different sizes within a scene are valid: each camera refers to its own image.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from m3vsnet.runtime.camfile import read_cam
+from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.images import IMAGE_SUFFIXES, read_image
+from m3vsnet.runtime.pairfile import Pairs, read_pairs, select_sources
+
+_CAM_NAME = re.compile(r"^(\d+)_cam\.txt$")
+
+
+@dataclass
+class View:
+    """One view: its id, image file, camera and the image's ``(width, height)``."""
+
+    id: int
+    image_path: Path
+    cam: Camera
+    size: tuple[int, int]
+
+
+@dataclass
+class Scene:
+    """A loaded scene.  ``problems`` is filled only by ``load_scene(strict=False)``."""
+
+    root: Path
+    views: dict[int, View]
+    pairs: Pairs
+    problems: list[InputError] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    @property
+    def view_ids(self) -> list[int]:
+        return sorted(self.views)
+
+    def sources(self, ref: int, count: int | None = None) -> list[int]:
+        """The best ``count`` source views of ``ref`` from pair.txt (never ``ref`` itself)."""
+        return select_sources(self.pairs, ref, count, available=set(self.views))
+
+
+def is_mvsnet_scene(path: Path) -> bool:
+    """Whether ``path`` looks like an MVSNet-layout scene (has ``cams/`` and ``images/``)."""
+    return (path / "cams").is_dir() and (path / "images").is_dir()
+
+
+def find_image(images_dir: Path, view_id: int) -> Path | None:
+    """The image of ``view_id`` in ``images_dir`` (``{id:08d}`` with any image suffix)."""
+    for suffix in IMAGE_SUFFIXES + tuple(s.upper() for s in IMAGE_SUFFIXES):
+        candidate = images_dir / f"{view_id:08d}{suffix}"
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool = True,
+               pair_path: str | os.PathLike | None = None) -> Scene:
+    """Load and validate an MVSNet-layout scene.
+
+    ``strict=True`` raises the first problem as :class:`InputError`; ``strict=False`` returns a
+    scene of the valid views with every problem in ``scene.problems``.
+    """
+    root = Path(root)
+    problems: list[InputError] = []
+
+    def fault(err: InputError) -> None:
+        if strict:
+            raise err
+        problems.append(err)
+
+    if not root.is_dir():
+        raise InputError("scene folder does not exist", root)
+    cams_dir, images_dir = root / "cams", root / "images"
+    for folder in (cams_dir, images_dir):
+        if not folder.is_dir():
+            raise InputError(f"not an MVSNet-layout scene: the folder {folder.name}/ is missing", root)
+
+    cam_ids = sorted(int(m.group(1)) for p in cams_dir.iterdir() if (m := _CAM_NAME.match(p.name)))
+    image_ids = sorted(int(p.stem) for p in images_dir.iterdir()
+                       if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit() and not p.name.startswith("."))
+    if not cam_ids and not image_ids:
+        raise InputError("scene has no views (no cams/*_cam.txt and no images/)", root)
+
+    views: dict[int, View] = {}
+    for view_id in sorted(set(cam_ids) | set(image_ids)):
+        cam_path = cams_dir / f"{view_id:08d}_cam.txt"
+        image_path = find_image(images_dir, view_id)
+        try:
+            if image_path is None:
+                raise InputError(f"image of view {view_id} is missing (cam file exists)", images_dir)
+            cam = read_cam(cam_path, depth_line)
+            height, width = read_image(image_path).shape[:2]
+            bad = cam.problems((width, height))
+            if bad:
+                raise InputError("; ".join(bad), cam_path)
+        except InputError as err:
+            fault(err)
+            continue
+        views[view_id] = View(view_id, image_path, cam, (width, height))
+
+    pair_file = Path(pair_path) if pair_path is not None else root / "pair.txt"
+    pairs: Pairs = {}
+    try:
+        pairs = read_pairs(pair_file)
+    except InputError as err:
+        fault(err)
+    known = set(cam_ids) | set(image_ids)
+    for ref, entries in pairs.items():
+        unknown = sorted({src for src, _ in entries if src not in known} | ({ref} - known))
+        if unknown:
+            fault(InputError(f"the entry of view {ref} names views that do not exist: {unknown}", pair_file))
+    if not views and strict:
+        raise InputError("scene has no valid views", root)
+    return Scene(root, views, pairs, problems)
