@@ -1,0 +1,289 @@
+"""Structure from motion for a plain folder of photos, through pycolmap on the CPU.
+
+The stages are COLMAP's own, kept apart: SIFT feature extraction, feature matching (exhaustive or
+sequential), incremental mapping (the largest model is kept), and undistortion to pinhole cameras.
+The result is a COLMAP project (``images/`` + ``sparse/``) that :func:`m3vsnet.runtime.colmap.
+convert_colmap` turns into an MVSNet-layout scene; :func:`images_to_scene` does both.
+
+pycolmap is the optional ``[sfm]`` extra: it is imported inside the functions that need it, so this
+module imports (and :func:`similarity_align` works) without it. Torch is never imported.
+
+Layout of ``work_dir`` after :func:`run_sfm`::
+
+    database.db        features and matches
+    sparse/0/          the largest reconstruction, as mapped (original camera model)
+    dense/images/      undistorted images (pinhole cameras)
+    dense/sparse/      the same reconstruction with PINHOLE cameras  <- the returned project is dense/
+    sfm.json           summary (images found, registered, unregistered names, options, stage times);
+                       written last, so its presence marks a finished run (``resume=True`` reuses it)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.images import IMAGE_SUFFIXES, is_image_file, read_image
+
+#: Fewest images SfM is attempted on, and fewest it must register for a usable scene.
+MIN_IMAGES = 3
+MATCHERS = ("exhaustive", "sequential")
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+SUMMARY_NAME = "sfm.json"
+INSTALL_HINT = "structure from motion needs pycolmap: pip install 'm3vsnet[sfm]'"
+
+
+def _import_pycolmap(path: Path):
+    """pycolmap, or an InputError saying how to install it."""
+    try:
+        import pycolmap  # noqa: PLC0415 (optional extra, imported lazily)
+    except ImportError as err:
+        raise InputError(f"{INSTALL_HINT} ({err})", path) from None
+    return pycolmap
+
+
+def list_images(image_dir: Path) -> list[str]:
+    """Names of the image files directly in ``image_dir`` (sorted; dot-files skipped)."""
+    if not image_dir.is_dir():
+        raise InputError("image folder is missing (or is not a folder)", image_dir)
+    return sorted(p.name for p in image_dir.iterdir() if is_image_file(p))
+
+
+def _readable_images(image_dir: Path, names: list[str]) -> tuple[list[str], dict[str, str], set[tuple[int, int]]]:
+    """Split ``names`` into readable images and unreadable ones (name -> reason); also the sizes seen."""
+    readable: list[str] = []
+    unreadable: dict[str, str] = {}
+    sizes: set[tuple[int, int]] = set()
+    for name in names:
+        try:
+            height, width = read_image(image_dir / name).shape[:2]
+        except InputError as err:
+            unreadable[name] = err.message
+            continue
+        readable.append(name)
+        sizes.add((width, height))
+    return readable, unreadable, sizes
+
+
+@contextlib.contextmanager
+def _colmap_log_level(pycolmap, verbose: bool) -> Iterator[None]:
+    """Keep COLMAP's own (glog) chatter to errors unless ``verbose``; restore the level after."""
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 0 if verbose else 2
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
+def _stage_bar(progress: bool, total: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="sfm", unit="stage", file=sys.stderr, disable=not progress,
+                bar_format="{desc}: {n_fmt}/{total_fmt} stages [{elapsed}] {postfix}")
+
+
+def run_sfm(
+    image_dir: str | os.PathLike,
+    work_dir: str | os.PathLike,
+    *,
+    max_image_size: int = 1600,
+    camera_model: str = "SIMPLE_RADIAL",
+    single_camera: bool = True,
+    matcher: str = "exhaustive",
+    max_num_features: int = 8192,
+    num_threads: int = -1,
+    seed: int = 0,
+    resume: bool = False,
+    progress: bool = True,
+    verbose: bool = False,
+) -> Path:
+    """Run COLMAP's sparse pipeline on the CPU on the photos in ``image_dir``; return the project dir.
+
+    ``max_image_size`` caps the longer side used for features and for the undistorted images.
+    ``single_camera`` shares one camera (intrinsics) between all photos when they are all the same
+    size (else one camera per photo). ``matcher`` is ``"exhaustive"`` (all pairs; a few hundred
+    photos at most) or ``"sequential"`` (video-like order, neighbours by file name).
+    The returned folder (``work_dir/dense``) holds ``images/`` and ``sparse/`` with PINHOLE cameras.
+    Raises :class:`InputError` (naming ``image_dir``) for fewer than 3 readable images, or when fewer
+    than 3 images are registered.
+    """
+    image_dir = Path(image_dir)
+    work_dir = Path(work_dir)
+    if matcher not in MATCHERS:
+        raise InputError(f"unknown matcher {matcher!r}; choose one of {', '.join(MATCHERS)}", image_dir)
+    if camera_model not in CAMERA_MODELS:
+        raise InputError(f"unknown camera model {camera_model!r}; choose one of {', '.join(CAMERA_MODELS)}",
+                         image_dir)
+    project = work_dir / "dense"
+    summary_path = work_dir / SUMMARY_NAME
+    if resume and summary_path.is_file() and (project / "sparse").is_dir():
+        return project
+
+    names = list_images(image_dir)
+    if len(names) < MIN_IMAGES:
+        raise InputError(f"structure from motion needs at least {MIN_IMAGES} images, found {len(names)}"
+                         f" (image files: {' '.join(IMAGE_SUFFIXES)})", image_dir)
+    readable, unreadable, sizes = _readable_images(image_dir, names)
+    if not readable:
+        raise InputError(f"none of the {len(names)} image files could be read", image_dir)
+    if len(readable) < MIN_IMAGES:
+        raise InputError(f"structure from motion needs at least {MIN_IMAGES} readable images, only "
+                         f"{len(readable)} of {len(names)} could be read "
+                         f"(unreadable: {', '.join(sorted(unreadable))})", image_dir)
+    if unreadable:
+        print(f"warning: {image_dir}: skipping {len(unreadable)} unreadable image(s): "
+              f"{', '.join(sorted(unreadable))}", file=sys.stderr)
+    shared_camera = single_camera and len(sizes) == 1
+    if single_camera and not shared_camera:
+        print(f"warning: {image_dir}: the images have {len(sizes)} different sizes; "
+              "using one camera per image instead of one shared camera", file=sys.stderr)
+
+    pycolmap = _import_pycolmap(image_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    database = work_dir / "database.db"
+    mapping_dir = work_dir / ".mapping"
+    sparse_dir = work_dir / "sparse" / "0"
+    summary_path.unlink(missing_ok=True)
+    # A fresh run: features from an earlier, different run must not leak into this one.
+    for stale in (database, mapping_dir, work_dir / "sparse", project):
+        if stale.is_dir():
+            shutil.rmtree(stale)
+        elif stale.exists():
+            stale.unlink()
+
+    cpu = pycolmap.Device.cpu
+    times: dict[str, float] = {}
+    bar = _stage_bar(progress, 4)
+    try:
+        with _colmap_log_level(pycolmap, verbose):
+            pycolmap.set_random_seed(seed)
+
+            start = time.perf_counter()
+            bar.set_postfix_str(f"features ({len(readable)} images)")
+            extraction = pycolmap.FeatureExtractionOptions()
+            extraction.use_gpu = False
+            extraction.max_image_size = max_image_size
+            extraction.num_threads = num_threads
+            extraction.sift.max_num_features = max_num_features
+            reader = pycolmap.ImageReaderOptions()
+            reader.camera_model = camera_model
+            pycolmap.extract_features(
+                database, image_dir, image_names=readable,
+                camera_mode=pycolmap.CameraMode.SINGLE if shared_camera else pycolmap.CameraMode.PER_IMAGE,
+                reader_options=reader, extraction_options=extraction, device=cpu)
+            times["features"] = time.perf_counter() - start
+            bar.update()
+
+            start = time.perf_counter()
+            bar.set_postfix_str(f"matching ({matcher})")
+            matching = pycolmap.FeatureMatchingOptions()
+            matching.use_gpu = False
+            matching.num_threads = num_threads
+            if matcher == "exhaustive":
+                pycolmap.match_exhaustive(database, matching_options=matching, device=cpu)
+            else:
+                pycolmap.match_sequential(database, matching_options=matching, device=cpu)
+            times["matching"] = time.perf_counter() - start
+            bar.update()
+
+            start = time.perf_counter()
+            bar.set_postfix_str("incremental mapping")
+            mapping = pycolmap.IncrementalPipelineOptions()
+            mapping.num_threads = num_threads
+            mapping.random_seed = seed
+            mapping.ba_use_gpu = False
+            # Small sets (a handful of photos) are still worth a model.
+            mapping.min_model_size = MIN_IMAGES
+            mapping_dir.mkdir(parents=True)
+            models = pycolmap.incremental_mapping(database, image_dir, mapping_dir, options=mapping)
+            times["mapping"] = time.perf_counter() - start
+            bar.update()
+
+            best = max(models.values(), key=lambda rec: rec.num_reg_images(), default=None)
+            registered = 0 if best is None else best.num_reg_images()
+            if registered < MIN_IMAGES:
+                raise InputError(
+                    f"structure from motion registered {registered} of {len(readable)} images "
+                    f"(at least {MIN_IMAGES} are needed); the photos need more overlap and texture, "
+                    "or try matcher='exhaustive'", image_dir)
+            sparse_dir.mkdir(parents=True)
+            best.write(sparse_dir)
+            shutil.rmtree(mapping_dir)
+
+            start = time.perf_counter()
+            bar.set_postfix_str("undistortion")
+            undistort = pycolmap.UndistortCameraOptions()
+            undistort.max_image_size = max_image_size
+            pycolmap.undistort_images(project, sparse_dir, image_dir, output_type="COLMAP",
+                                      undistort_options=undistort, num_threads=num_threads)
+            times["undistortion"] = time.perf_counter() - start
+            bar.update()
+    except InputError:
+        raise
+    except (RuntimeError, ValueError) as err:
+        # COLMAP's own failures (a broken database, an image it cannot decode...): one line, no traceback.
+        raise InputError(f"structure from motion failed: {err}", image_dir) from None
+    finally:
+        bar.close()
+
+    registered_names = sorted(img.name for img in best.images.values() if img.has_pose)
+    summary: dict[str, Any] = {
+        "image_dir": str(image_dir.resolve()),
+        "images_found": len(names),
+        "images_readable": len(readable),
+        "unreadable": unreadable,
+        "registered": len(registered_names),
+        "unregistered": sorted(set(readable) - set(registered_names)),
+        "models": len(models),
+        "points3D": best.num_points3D(),
+        "mean_reprojection_error_px": best.compute_mean_reprojection_error(),
+        "options": {"max_image_size": max_image_size, "camera_model": camera_model,
+                    "single_camera": shared_camera, "matcher": matcher,
+                    "max_num_features": max_num_features, "seed": seed},
+        "seconds": times,
+        "pycolmap_version": pycolmap.__version__,
+    }
+    if summary["unregistered"] and progress:
+        print(f"warning: {image_dir}: {len(summary['unregistered'])} image(s) not registered: "
+              f"{', '.join(summary['unregistered'])}", file=sys.stderr)
+    atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
+    return project
+
+
+def similarity_align(src_points: np.ndarray, dst_points: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity ``dst ~ scale * R @ src + t`` (Umeyama 1991); returns ``(scale, R, t)``.
+
+    ``src_points`` and ``dst_points`` are ``(N, 3)`` corresponding points, N >= 3 and not collinear.
+    ``R`` is a proper rotation (det +1), ``scale`` > 0.
+    """
+    src = np.asarray(src_points, dtype=np.float64)
+    dst = np.asarray(dst_points, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or src.shape[0] < 3:
+        raise ValueError(f"similarity_align needs two (N, 3) arrays with N >= 3, got {src.shape} and {dst.shape}")
+    src_mean = src.mean(axis=0)
+    dst_mean = dst.mean(axis=0)
+    src_c = src - src_mean
+    dst_c = dst - dst_mean
+    src_var = (src_c ** 2).sum() / len(src)
+    if src_var <= 0:
+        raise ValueError("similarity_align: the source points all coincide")
+    cov = dst_c.T @ src_c / len(src)
+    u, sing, vt = np.linalg.svd(cov)
+    sign = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        sign[2, 2] = -1.0
+    rotation = u @ sign @ vt
+    scale = float(np.trace(np.diag(sing) @ sign) / src_var)
+    translation = dst_mean - scale * rotation @ src_mean
+    return scale, rotation, translation
