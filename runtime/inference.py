@@ -1,0 +1,362 @@
+"""Depth maps with an exported model: a Python API on arrays and a scene-folder driver.
+
+* :class:`DepthEstimator` runs one reference view with its sources (arrays in memory):
+  ``DepthEstimator(model_path).estimate(images, cams) -> DepthResult``.
+* :func:`infer_scene` runs every view of an MVSNet-layout scene and writes, atomically::
+
+      OUT/images/{id:08d}.png        the reference image as the network saw it
+      OUT/cams/{id:08d}_cam.txt      the camera of the depth map (1/4 of the network input)
+      OUT/depth/{id:08d}.pfm         refined depth (1/4 of the network input)
+      OUT/confidence/{id:08d}.pfm    probability mass around the depth
+      OUT/preview/{id:08d}_depth.png, {id:08d}_confidence.png
+      OUT/pair.txt                   the view selection used
+
+Camera conventions: :mod:`m3vsnet.runtime.cameras`.  Nothing here imports torch.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projections
+from m3vsnet.runtime.camfile import write_cam
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.images import read_image, write_image
+from m3vsnet.runtime.memory import check_memory, estimate_view_memory, memory_budget, peak_rss
+from m3vsnet.runtime.model import DepthModel
+from m3vsnet.runtime.pairfile import format_pairs
+from m3vsnet.runtime.pfm import write_pfm
+from m3vsnet.runtime.preprocess import network_size, prepare_view
+from m3vsnet.runtime.scene import load_scene
+
+log = logging.getLogger("m3vsnet")
+
+#: Number of views (reference included) used with a model whose number of views is dynamic.
+DEFAULT_NUM_VIEWS = 3
+
+
+@dataclass
+class DepthResult:
+    """One reference view's result, at 1/4 of the network input.
+
+    ``camera`` is the depth map's camera (its depth line gives the hypotheses' range);
+    ``image`` is the reference image as the network saw it (uint8 RGB, full network input size).
+    """
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    camera: Camera
+    depth_initial: np.ndarray
+    image: np.ndarray
+    depth_values: np.ndarray
+    seconds: float
+
+
+def normalise_images(images: list[np.ndarray], mean, std) -> np.ndarray:
+    """uint8 RGB ``(H, W, 3)`` images to the network input ``(1, N, 3, H, W)``: ``(x / 255 - mean) / std``."""
+    stack = np.stack(images).astype(np.float32) / 255.0
+    stack = (stack - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+    return np.ascontiguousarray(stack.transpose(0, 3, 1, 2)[None])
+
+
+def network_inputs(images: list[np.ndarray], cams: list[Camera], depth_values: np.ndarray, mean, std,
+                   depth_scale: int = 4) -> dict[str, np.ndarray]:
+    """The four network inputs for prepared views (reference first, all the same size)."""
+    ref_map = depth_map_camera(cams[0], depth_scale)
+    src_maps = [depth_map_camera(cam, depth_scale) for cam in cams[1:]]
+    return {
+        "images": normalise_images(images, mean, std),
+        "proj_matrices": relative_projections(ref_map, src_maps)[None],
+        "depth_values": np.asarray(depth_values, np.float32).reshape(1, -1),
+        "inv_intrinsics": np.linalg.inv(ref_map.intrinsic).astype(np.float32)[None],
+    }
+
+
+def output_camera(cam: Camera, depth_values: np.ndarray, depth_scale: int = 4) -> Camera:
+    """The depth map's camera, its depth line set to the hypotheses actually used."""
+    near, far, num = float(depth_values[0]), float(depth_values[-1]), len(depth_values)
+    return replace(depth_map_camera(cam, depth_scale), depth_min=near, depth_interval=(far - near) / (num - 1),
+                   depth_num=num, depth_max=far)
+
+
+class DepthEstimator:
+    """Depth maps from views in memory with an exported model (one session, reused).
+
+    >>> est = DepthEstimator("model.onnx")                            # doctest: +SKIP
+    >>> result = est.estimate([ref_rgb, src1_rgb, src2_rgb], [ref_cam, cam1, cam2])  # doctest: +SKIP
+    """
+
+    def __init__(self, model: str | os.PathLike | DepthModel | None = None, threads: int | None = None,
+                 inverse_depth: bool = False, max_side: int | None = None, max_memory: float | None = None,
+                 resize_mode: str = "crop"):
+        self.model = model if isinstance(model, DepthModel) else DepthModel(model, threads)
+        self.info = self.model.info
+        self.inverse_depth = inverse_depth
+        self.max_side = max_side
+        self.max_memory = max_memory
+        self.resize_mode = resize_mode
+
+    def input_size(self, width: int, height: int) -> tuple[int, int]:
+        """The network input size for an image of ``width x height`` (``max_side``, multiple of 32)."""
+        return network_size(width, height, self.max_side, self.info.size_multiple)
+
+    def prepare(self, image: np.ndarray, cam: Camera, size: tuple[int, int]) -> tuple[np.ndarray, Camera]:
+        """One view brought to the network input ``size`` (width, height), camera adjusted."""
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise InputError(f"images must be uint8 RGB (H, W, 3) arrays, not {image.dtype} {image.shape}")
+        return prepare_view(image, cam, size[0], size[1], self.resize_mode)
+
+    def check_memory(self, width: int, height: int, num_views: int, path=None) -> None:
+        """:class:`InputError` (saying which size would fit) when the view would not fit in memory."""
+        estimate = estimate_view_memory(width, height, self.info.depth_num, num_views, self.info.depth_scale)
+        check_memory(estimate, memory_budget(self.max_memory), self.info.size_multiple, self.info.depth_scale,
+                     path)
+
+    def depth_values(self, ref_cam: Camera) -> np.ndarray:
+        """The model's D hypotheses over the reference camera's depth range."""
+        return ref_cam.depth_hypotheses(self.info.depth_num, self.inverse_depth)
+
+    def estimate(self, images: list[np.ndarray], cams: list[Camera], depth_values: np.ndarray | None = None,
+                 size: tuple[int, int] | None = None) -> DepthResult:
+        """Depth of ``images[0]`` from it and its sources ``images[1:]`` (uint8 RGB, any sizes).
+
+        Views are brought to ``size`` (default: the reference's size, shrunk to ``max_side`` and floored
+        to a multiple of 32) with their cameras; hypotheses come from the reference camera unless given.
+        """
+        if len(images) != len(cams):
+            raise InputError(f"{len(images)} images but {len(cams)} cameras")
+        self.model.check_request(num_views=len(images))
+        if size is None:
+            height, width = np.asarray(images[0]).shape[:2]
+            size = self.input_size(width, height)
+        prepared = [self.prepare(image, cam, size) for image, cam in zip(images, cams)]
+        return self.estimate_prepared([p[0] for p in prepared], [p[1] for p in prepared], depth_values)
+
+    def estimate_prepared(self, images: list[np.ndarray], cams: list[Camera],
+                          depth_values: np.ndarray | None = None) -> DepthResult:
+        """Like :meth:`estimate` for views already at one network size (multiple of 32)."""
+        height, width = images[0].shape[:2]
+        self.check_memory(width, height, len(images))
+        values = self.depth_values(cams[0]) if depth_values is None else np.asarray(depth_values, np.float32)
+        self.model.check_request(depth_num=len(values))
+        feeds = network_inputs(images, cams, values, self.info.image_mean, self.info.image_std,
+                               self.info.depth_scale)
+        start = time.perf_counter()
+        out = self.model.run(**feeds)
+        seconds = time.perf_counter() - start
+        return DepthResult(depth=out["depth"][0], confidence=out["confidence"][0],
+                           camera=output_camera(cams[0], values, self.info.depth_scale),
+                           depth_initial=out["depth_initial"][0], image=images[0], depth_values=values,
+                           seconds=seconds)
+
+
+# --- scene driver -----------------------------------------------------------------------------
+@dataclass
+class InferOptions:
+    """Options of :func:`infer_scene` (one per ``m3vsnet infer`` flag)."""
+
+    model: str | os.PathLike | None = None
+    num_views: int | None = None        # reference + sources; None = the model's, or 3 when dynamic
+    depth_num: int | None = None        # checked against the model's D when given
+    max_side: int | None = None
+    inverse_depth: bool = False
+    resume: bool = False
+    views: list[int] | None = None      # reference views to run (default: all with sources)
+    threads: int | None = None
+    max_memory: float | None = None     # GiB
+    depth_line: str = "auto"
+    resize_mode: str = "crop"
+    progress: bool = True
+
+
+@dataclass
+class InferSummary:
+    """What :func:`infer_scene` did, with timings in seconds and peak memory in bytes."""
+
+    out_dir: Path
+    views_done: list[int] = field(default_factory=list)
+    views_skipped: list[int] = field(default_factory=list)
+    views_without_sources: list[int] = field(default_factory=list)
+    input_size: tuple[int, int] = (0, 0)
+    depth_num: int = 0
+    num_views: int = 0
+    seconds_total: float = 0.0
+    seconds_network: float = 0.0
+    seconds_read: float = 0.0
+    seconds_write: float = 0.0
+    peak_memory: int = 0
+
+    @property
+    def seconds_per_view(self) -> float:
+        return self.seconds_network / len(self.views_done) if self.views_done else 0.0
+
+    def as_dict(self) -> dict:
+        return {"out_dir": str(self.out_dir), "views_done": self.views_done, "views_skipped": self.views_skipped,
+                "views_without_sources": self.views_without_sources, "input_size": list(self.input_size),
+                "depth_num": self.depth_num, "num_views": self.num_views,
+                "seconds_total": round(self.seconds_total, 3), "seconds_network": round(self.seconds_network, 3),
+                "seconds_read": round(self.seconds_read, 3), "seconds_write": round(self.seconds_write, 3),
+                "seconds_per_view": round(self.seconds_per_view, 3), "peak_memory_bytes": self.peak_memory}
+
+    def format(self) -> str:
+        width, height = self.input_size
+        return (f"{len(self.views_done)} views done, {len(self.views_skipped)} skipped (complete)"
+                + (f", {len(self.views_without_sources)} without sources" if self.views_without_sources else "")
+                + f"; input {width}x{height}, D={self.depth_num}, N={self.num_views}; "
+                f"{self.seconds_per_view:.2f} s/view in the network, total {self.seconds_total:.1f} s "
+                f"(read {self.seconds_read:.1f}, network {self.seconds_network:.1f}, write {self.seconds_write:.1f}); "
+                f"peak memory {self.peak_memory / 1024 ** 3:.2f} GiB -> {self.out_dir}")
+
+
+def view_outputs(out_dir: Path, view_id: int) -> dict[str, Path]:
+    """The files one reference view writes (all of them exist once the view is complete)."""
+    name = f"{view_id:08d}"
+    return {"image": out_dir / "images" / f"{name}.png", "cam": out_dir / "cams" / f"{name}_cam.txt",
+            "confidence": out_dir / "confidence" / f"{name}.pfm",
+            "preview_depth": out_dir / "preview" / f"{name}_depth.png",
+            "preview_confidence": out_dir / "preview" / f"{name}_confidence.png",
+            "depth": out_dir / "depth" / f"{name}.pfm"}
+
+
+def colour_depth(depth: np.ndarray, near: float, far: float) -> np.ndarray:
+    """An RGB picture of a depth map over ``near..far`` (OpenCV's turbo colormap; invalid pixels black)."""
+    scaled = np.clip((depth - near) / max(far - near, 1e-12), 0, 1)
+    picture = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
+    picture[~np.isfinite(depth) | (depth <= 0)] = 0
+    return picture
+
+
+def colour_confidence(confidence: np.ndarray) -> np.ndarray:
+    """An RGB picture of a confidence map in [0, 1] (OpenCV's viridis colormap)."""
+    scaled = (np.clip(np.nan_to_num(confidence), 0, 1) * 255).astype(np.uint8)
+    return cv2.applyColorMap(scaled, cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
+
+
+def write_view(out_dir: Path, view_id: int, result: DepthResult) -> None:
+    """Write one view's outputs atomically, the depth map last (its presence marks a complete view)."""
+    paths = view_outputs(out_dir, view_id)
+    write_image(paths["image"], result.image)
+    write_cam(paths["cam"], result.camera)
+    write_pfm(paths["confidence"], result.confidence.astype(np.float32))
+    write_image(paths["preview_depth"], colour_depth(result.depth, result.camera.depth_min,
+                                                     result.camera.resolved_depth_max()))
+    write_image(paths["preview_confidence"], colour_confidence(result.confidence))
+    write_pfm(paths["depth"], result.depth.astype(np.float32))
+
+
+def _common_size(sizes: list[tuple[int, int]]) -> tuple[int, int]:
+    return collections.Counter(sizes).most_common(1)[0][0]
+
+
+def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, options: InferOptions | None = None,
+                estimator: DepthEstimator | None = None) -> InferSummary:
+    """Depth and confidence maps of every reference view of an MVSNet-layout scene, written to ``out_dir``.
+
+    All views are brought to one network input size (the scene's most common image size, shrunk to
+    ``max_side`` and floored to a multiple of 32).  Returns a summary with timings; ``resume`` skips
+    views whose outputs are complete.
+    """
+    options = options or InferOptions()
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    scene = load_scene(scene_dir, depth_line=options.depth_line)
+    if estimator is None:
+        estimator = DepthEstimator(options.model, options.threads, options.inverse_depth, options.max_side,
+                                   options.max_memory, options.resize_mode)
+    model = estimator.model
+    info = model.info
+    model.check_request(depth_num=options.depth_num, num_views=options.num_views)
+    num_views = options.num_views or info.num_views or DEFAULT_NUM_VIEWS
+    width, height = estimator.input_size(*_common_size([v.size for v in scene.views.values()]))
+    summary = InferSummary(out_dir=out_dir, input_size=(width, height), depth_num=info.depth_num,
+                           num_views=num_views)
+
+    refs = options.views if options.views is not None else scene.view_ids
+    unknown = [ref for ref in refs if ref not in scene.views]
+    if unknown:
+        raise InputError(f"views {unknown} are not in the scene", scene.root)
+    plan: dict[int, list[int]] = {}
+    for ref in refs:
+        sources = scene.sources(ref, num_views - 1)
+        if len(sources) < num_views - 1 and (info.num_views is not None or not sources):
+            log.warning("view %d has %d usable sources in pair.txt, %d needed: skipped", ref, len(sources),
+                        num_views - 1)
+            summary.views_without_sources.append(ref)
+            continue
+        plan[ref] = sources
+    if not plan:
+        raise InputError("no reference view has enough source views in pair.txt", scene.root / "pair.txt")
+    estimator.check_memory(width, height, num_views, scene.root)
+
+    scores = {ref: dict(scene.pairs.get(ref, [])) for ref in plan}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "pair.txt",
+                      format_pairs({ref: [(src, scores[ref].get(src, 0.0)) for src in srcs]
+                                    for ref, srcs in plan.items()}))
+
+    cache: collections.OrderedDict[int, tuple[np.ndarray, Camera]] = collections.OrderedDict()
+
+    def prepared(view_id: int) -> tuple[np.ndarray, Camera]:
+        if view_id in cache:
+            cache.move_to_end(view_id)
+            return cache[view_id]
+        view = scene.views[view_id]
+        item = estimator.prepare(read_image(view.image_path), view.cam, (width, height))
+        cache[view_id] = item
+        if len(cache) > 2 * num_views + 4:
+            cache.popitem(last=False)
+        return item
+
+    todo = [ref for ref in plan
+            if not (options.resume and all(p.is_file() for p in view_outputs(out_dir, ref).values()))]
+    summary.views_skipped = [ref for ref in plan if ref not in todo]
+    progress = _progress(len(todo), options.progress and bool(todo), scene.name)
+    try:
+        for ref in todo:
+            t0 = time.perf_counter()
+            views = [prepared(v) for v in [ref] + plan[ref]]
+            t1 = time.perf_counter()
+            result = estimator.estimate_prepared([v[0] for v in views], [v[1] for v in views])
+            t2 = time.perf_counter()
+            write_view(out_dir, ref, result)
+            t3 = time.perf_counter()
+            summary.seconds_read += t1 - t0
+            summary.seconds_network += t2 - t1
+            summary.seconds_write += t3 - t2
+            summary.views_done.append(ref)
+            progress.update(1)
+    finally:
+        progress.close()
+    summary.seconds_total = time.perf_counter() - start
+    summary.peak_memory = peak_rss()
+    return summary
+
+
+class _NoProgress:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, enabled: bool, name: str):
+    """A tqdm bar on stderr (views done, rate, ETA), or nothing."""
+    if not enabled:
+        return _NoProgress()
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a base dependency
+        return _NoProgress()
+    return tqdm(total=total, desc=f"infer {name}", unit="view", file=sys.stderr, dynamic_ncols=True)

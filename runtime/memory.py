@@ -1,0 +1,124 @@
+"""Memory: what a view will need, what the machine has, and which size would fit.
+
+The estimate is a linear model in the two quantities that dominate the network's memory:
+cost-volume voxels ``D * (H/4) * (W/4)`` (the warped features, the variance volume and the 3D
+U-Net's activations) and input pixels ``N * H * W`` (images and 2D feature maps).  Its
+coefficients were measured with ``bench/bench_runtime.py`` (peak RSS of onnxruntime runs at
+several sizes) and rounded up, so the estimate errs on the safe side.
+"""
+
+from __future__ import annotations
+
+import math
+import resource
+import sys
+from dataclasses import dataclass
+
+from m3vsnet.runtime.errors import InputError
+
+GIB = 1024 ** 3
+
+#: Bytes per cost-volume voxel (D * H/4 * W/4) at peak, for the untiled network.
+BYTES_PER_VOXEL = 330.0
+#: Bytes per input pixel and view (N * H * W): images, 2D features at 1 .. 1/8 scale.
+BYTES_PER_PIXEL_VIEW = 420.0
+#: Fixed cost: onnxruntime, the model's weights, Python, NumPy, OpenCV.
+BASE_BYTES = 350 * 1024 ** 2
+#: Share of the available memory a view may plan to use.
+SAFETY = 0.85
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """Planned peak memory of one view, in bytes."""
+
+    width: int
+    height: int
+    depth_num: int
+    num_views: int
+    bytes: int
+
+    @property
+    def gib(self) -> float:
+        return self.bytes / GIB
+
+
+def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int, depth_scale: int = 4,
+                         tile: tuple[int, int] | None = None) -> MemoryEstimate:
+    """Peak memory of running one ``width x height`` view with ``depth_num`` planes and ``num_views`` views.
+
+    ``tile`` = ``(tile_width, tile_height)`` in input pixels bounds the cost volume to one tile at a time.
+    """
+    cw, ch = tile if tile is not None else (width, height)
+    voxels = depth_num * (ch // depth_scale) * (cw // depth_scale)
+    pixels = num_views * width * height
+    total = BASE_BYTES + BYTES_PER_VOXEL * voxels + BYTES_PER_PIXEL_VIEW * pixels
+    return MemoryEstimate(width, height, depth_num, num_views, int(total))
+
+
+def available_memory() -> int:
+    """Bytes of memory available to a new allocation now (psutil, else /proc/meminfo)."""
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except ImportError:  # pragma: no cover - psutil is a base dependency
+        pass
+    try:
+        with open("/proc/meminfo", encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover
+        pass
+    return 8 * GIB  # pragma: no cover - unknown platform: assume a modest machine
+
+
+def memory_budget(max_memory: float | None = None) -> int:
+    """Bytes a view may use: ``SAFETY`` of what is available, capped by ``max_memory`` (GiB) when given."""
+    budget = int(available_memory() * SAFETY)
+    if max_memory is not None:
+        if max_memory <= 0:
+            raise InputError(f"--max-memory must be positive, not {max_memory:g}")
+        budget = min(budget, int(max_memory * GIB))
+    return budget
+
+
+def peak_rss() -> int:
+    """Peak resident memory of this process so far, in bytes."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak if sys.platform == "darwin" else peak * 1024)
+
+
+def fitting_size(width: int, height: int, depth_num: int, num_views: int, budget: int, multiple: int = 32,
+                 depth_scale: int = 4) -> tuple[int, int] | None:
+    """The largest size with the aspect of ``width x height`` (multiples of ``multiple``) whose estimate
+    fits ``budget``; ``None`` when not even the smallest does."""
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        w = max(multiple, math.floor(width * mid / multiple) * multiple)
+        h = max(multiple, math.floor(height * mid / multiple) * multiple)
+        if estimate_view_memory(w, h, depth_num, num_views, depth_scale).bytes <= budget:
+            lo = mid
+        else:
+            hi = mid
+    w = math.floor(width * lo / multiple) * multiple
+    h = math.floor(height * lo / multiple) * multiple
+    if w < multiple or h < multiple:
+        return None
+    return w, h
+
+
+def check_memory(estimate: MemoryEstimate, budget: int, multiple: int = 32, depth_scale: int = 4,
+                 path=None) -> None:
+    """:class:`InputError` before a view starts when its estimate exceeds ``budget``, saying what would fit."""
+    if estimate.bytes <= budget:
+        return
+    fit = fitting_size(estimate.width, estimate.height, estimate.depth_num, estimate.num_views, budget,
+                       multiple, depth_scale)
+    advice = (f"--max-side {max(fit)} would fit ({fit[0]}x{fit[1]})" if fit is not None
+              else "not even the smallest input fits; free memory or use fewer depth hypotheses")
+    raise InputError(f"a {estimate.width}x{estimate.height} view with D={estimate.depth_num} and "
+                     f"N={estimate.num_views} needs about {estimate.gib:.1f} GiB but only "
+                     f"{budget / GIB:.1f} GiB may be used; {advice}", path)

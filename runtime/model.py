@@ -1,0 +1,184 @@
+"""Loading an exported M3VSNet ONNX model: metadata, threads, one onnxruntime session.
+
+The model contract (written by :mod:`m3vsnet.export`, read here):
+
+* inputs ``images`` (1, N, 3, H, W) float32 normalised, ``proj_matrices`` (1, N-1, 4, 4),
+  ``depth_values`` (1, D), ``inv_intrinsics`` (1, 3, 3); H and W multiples of ``size_multiple``;
+* outputs ``depth``, ``depth_initial``, ``confidence`` (1, H/4, W/4);
+* string metadata: ``m3vsnet_version``, ``depth_num``, ``num_views`` (``"dynamic"`` or an int),
+  ``image_mean`` and ``image_std`` (JSON lists), ``size_multiple``, ``depth_scale``, ``feature``,
+  ``normal_depth``, ``checkpoint`` and the input/output docs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from m3vsnet.runtime.errors import InputError
+
+#: The model bundled with the package (absent until a trained model is shipped).
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "models" / "m3vsnet_d192.onnx"
+
+INPUT_NAMES = ("images", "proj_matrices", "depth_values", "inv_intrinsics")
+OUTPUT_NAMES = ("depth", "depth_initial", "confidence")
+REQUIRED_METADATA = ("m3vsnet_version", "depth_num", "num_views", "image_mean", "image_std",
+                     "size_multiple", "depth_scale")
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the runtime knows about an exported model (from its metadata)."""
+
+    path: Path
+    depth_num: int
+    num_views: int | None  # None = dynamic
+    image_mean: tuple[float, float, float]
+    image_std: tuple[float, float, float]
+    size_multiple: int
+    depth_scale: int
+    feature: str = "unknown"
+    normal_depth: bool = True
+    checkpoint: str = ""
+    version: str = ""
+    tile: str = "none"
+    metadata: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def describe(self) -> str:
+        views = "dynamic" if self.num_views is None else str(self.num_views)
+        return (f"{self.path.name}: D={self.depth_num}, views={views}, feature={self.feature}, "
+                f"normal_depth={self.normal_depth}, from {self.checkpoint or 'unknown checkpoint'}")
+
+
+def physical_cores() -> int:
+    """The number of physical CPU cores (logical cores share one FPU; more threads only contend)."""
+    try:
+        import psutil
+
+        count = psutil.cpu_count(logical=False)
+        if count:
+            return int(count)
+    except ImportError:  # pragma: no cover - psutil is a base dependency
+        pass
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
+    """Check and decode the metadata of a model; :class:`InputError` naming ``path`` if it is not ours."""
+    missing = [key for key in REQUIRED_METADATA if key not in props]
+    if missing:
+        raise InputError(f"not an M3VSNet model exported by m3vsnet: metadata {', '.join(missing)} missing", path)
+    try:
+        depth_num = int(props["depth_num"])
+        views_text = props["num_views"]
+        num_views = None if views_text == "dynamic" else int(views_text)
+        mean = tuple(float(v) for v in json.loads(props["image_mean"]))
+        std = tuple(float(v) for v in json.loads(props["image_std"]))
+        size_multiple = int(props["size_multiple"])
+        depth_scale = int(props["depth_scale"])
+    except (ValueError, TypeError, json.JSONDecodeError) as exc:
+        raise InputError(f"model metadata is malformed ({exc})", path) from None
+    if len(mean) != 3 or len(std) != 3 or min(std) <= 0:
+        raise InputError("model metadata image_mean/image_std must be 3 numbers (std > 0)", path)
+    if depth_num < 2 or size_multiple < 1 or depth_scale < 1 or (num_views is not None and num_views < 2):
+        raise InputError("model metadata has an impossible depth_num, num_views, size_multiple or depth_scale",
+                         path)
+    return ModelInfo(path=path, depth_num=depth_num, num_views=num_views, image_mean=mean, image_std=std,
+                     size_multiple=size_multiple, depth_scale=depth_scale,
+                     feature=props.get("feature", "unknown"),
+                     normal_depth=props.get("normal_depth", "true").lower() == "true",
+                     checkpoint=props.get("checkpoint", ""), version=props.get("m3vsnet_version", ""),
+                     tile=props.get("tile", "none"), metadata=dict(props))
+
+
+def resolve_model_path(path: str | os.PathLike | None) -> Path:
+    """``path``, or the bundled default model; :class:`InputError` when the file is absent."""
+    if path is None:
+        if not DEFAULT_MODEL_PATH.is_file():
+            raise InputError("no bundled model in this install; pass --model MODEL.onnx "
+                             "(make one with `m3vsnet export CHECKPOINT --out MODEL.onnx`)", DEFAULT_MODEL_PATH)
+        return DEFAULT_MODEL_PATH
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("model file is missing", path)
+    return path
+
+
+class DepthModel:
+    """An exported model with one onnxruntime session, created once and reused for every view."""
+
+    def __init__(self, path: str | os.PathLike | None = None, threads: int | None = None):
+        import onnxruntime as ort
+
+        self.path = resolve_model_path(path)
+        self.threads = threads or physical_cores()
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = self.threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=options,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
+            first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+            raise InputError(f"not a loadable ONNX model ({first_line[:200]})", self.path) from None
+        props = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.info = parse_metadata(props, self.path)
+        self._check_signature()
+
+    def _check_signature(self) -> None:
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        outputs = {o.name for o in self.session.get_outputs()}
+        missing = [n for n in INPUT_NAMES if n not in inputs] + [n for n in OUTPUT_NAMES if n not in outputs]
+        if missing:
+            raise InputError(f"model lacks the inputs/outputs {missing} of an M3VSNet model", self.path)
+        depth_dim = inputs["depth_values"].shape[1]
+        if isinstance(depth_dim, int) and depth_dim != self.info.depth_num:
+            raise InputError(f"model metadata says D={self.info.depth_num} but its depth_values input takes "
+                             f"{depth_dim}", self.path)
+        views_dim = inputs["images"].shape[1]
+        if isinstance(views_dim, int) and self.info.num_views not in (None, views_dim):
+            raise InputError(f"model metadata says N={self.info.num_views} but its images input takes {views_dim}",
+                             self.path)
+
+    def check_request(self, depth_num: int | None = None, num_views: int | None = None) -> None:
+        """:class:`InputError` when ``depth_num`` or ``num_views`` differ from what the model was exported for."""
+        info = self.info
+        if depth_num is not None and depth_num != info.depth_num:
+            raise InputError(f"the model was exported with D={info.depth_num} depth hypotheses, but D={depth_num} "
+                             f"was asked; export it again with --depth-num {depth_num}", self.path)
+        if num_views is not None and info.num_views is not None and num_views != info.num_views:
+            raise InputError(f"the model takes exactly {info.num_views} views (reference + {info.num_views - 1} "
+                             f"sources), but {num_views} were asked", self.path)
+        if num_views is not None and num_views < 2:
+            raise InputError(f"at least 2 views (reference + 1 source) are needed, not {num_views}", self.path)
+
+    def run(self, images: np.ndarray, proj_matrices: np.ndarray, depth_values: np.ndarray,
+            inv_intrinsics: np.ndarray) -> dict[str, np.ndarray]:
+        """Run the network on prepared float32 inputs; returns ``{"depth", "depth_initial", "confidence"}``."""
+        feeds = {"images": np.ascontiguousarray(images, dtype=np.float32),
+                 "proj_matrices": np.ascontiguousarray(proj_matrices, dtype=np.float32),
+                 "depth_values": np.ascontiguousarray(depth_values, dtype=np.float32),
+                 "inv_intrinsics": np.ascontiguousarray(inv_intrinsics, dtype=np.float32)}
+        height, width = feeds["images"].shape[-2:]
+        multiple = self.info.size_multiple
+        if height % multiple or width % multiple:
+            raise InputError(f"network input {width}x{height} is not a multiple of {multiple}", self.path)
+        if feeds["depth_values"].shape[-1] != self.info.depth_num:
+            self.check_request(depth_num=feeds["depth_values"].shape[-1])
+        values = self.session.run(list(OUTPUT_NAMES), feeds)
+        return dict(zip(OUTPUT_NAMES, values))
+
+
+def load_model(path: str | os.PathLike | None = None, threads: int | None = None) -> DepthModel:
+    """Load an exported model (the bundled default when ``path`` is None)."""
+    return DepthModel(path, threads)
