@@ -1,0 +1,161 @@
+"""``m3vsnet info SCENE``: describe an MVSNet-layout scene or a COLMAP project, list every problem.
+
+The description goes to stdout as aligned tables; each problem is one line on stderr
+(``m3vsnet info: problem: <file>: <fault>``) and the exit status is 2 when there is any.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter
+from pathlib import Path
+
+#: Source ids shown per view in the table.
+SHOWN_SOURCES = 6
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt) or COLMAP project")
+    parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
+                        help="how to read a 2-number depth line (auto: detect DEPTH_MIN DEPTH_MAX)")
+    parser.add_argument("--pair", type=Path, default=None, help="pair file (default: SCENE/pair.txt)")
+    parser.add_argument("--sources", type=int, default=10, help="source views a run would use per view")
+
+
+def format_table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:
+    """An aligned text table; columns in ``right`` are right-aligned."""
+    widths = [max(len(str(cell)) for cell in column) for column in zip(header, *rows)]
+
+    def line(cells):
+        return "  ".join(f"{c:>{w}}" if i in right else f"{c:<{w}}" for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join(line(r).rstrip() for r in [header, ["-" * w for w in widths], *rows])
+
+
+def format_fields(rows: list[tuple[str, str]]) -> str:
+    width = max(len(key) for key, _ in rows)
+    return "\n".join(f"{key:<{width}}  {value}" for key, value in rows)
+
+
+def _sources_cell(sources: list[int]) -> str:
+    shown = " ".join(str(s) for s in sources[:SHOWN_SOURCES])
+    return f"{len(sources):>2}: {shown}{' ...' if len(sources) > SHOWN_SOURCES else ''}" if sources else " 0"
+
+
+def _sizes(sizes: list[tuple[int, int]]) -> str:
+    counts = Counter(sizes)
+    return ", ".join(f"{w}x{h} ({n})" for (w, h), n in sorted(counts.items()))
+
+
+def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources: int) -> tuple[str, list]:
+    """The description of an MVSNet-layout scene and its problems."""
+    from m3vsnet.runtime.scene import load_scene
+
+    scene = load_scene(root, depth_line=depth_line, strict=False, pair_path=pair)
+    rows = []
+    for view_id in scene.view_ids:
+        view = scene.views[view_id]
+        cam = view.cam
+        far = cam.depth_max if cam.depth_max is not None else (
+            cam.depth_min + cam.depth_interval * (cam.depth_num - 1) if cam.depth_num else None)
+        interval = cam.depth_interval if cam.depth_interval > 0 else (
+            (far - cam.depth_min) / (cam.depth_num - 1) if far is not None and cam.depth_num else None)
+        rows.append([str(view_id), view.image_path.name, f"{view.size[0]}x{view.size[1]}",
+                     f"{cam.depth_min:.4g}", "-" if far is None else f"{far:.4g}",
+                     "-" if cam.depth_num is None else str(cam.depth_num),
+                     "-" if interval is None else f"{interval:.4g}",
+                     _sources_cell(scene.sources(view_id, num_sources))])
+    entries = scene.pairs
+    counts = [len(v) for v in entries.values()]
+    with_self = sum(1 for ref, v in entries.items() if any(src == ref for src, _ in v))
+    no_entry = [v for v in scene.view_ids if v not in entries]
+    few = [v for v in scene.view_ids if len(scene.sources(v, num_sources)) == 0]
+    pair_text = "none"
+    if counts:
+        listed = str(min(counts)) if min(counts) == max(counts) else f"{min(counts)}..{max(counts)}"
+        pair_text = f"{len(entries)} entries, {listed} sources listed per view"
+    if with_self:
+        pair_text += f", {with_self} list the reference itself (skipped)"
+    fields = [("scene", f"{root}  (MVSNet layout)"),
+              ("views", f"{len(scene.views)} valid" + (f", {len(scene.problems)} problems" if scene.problems else "")),
+              ("image sizes", _sizes([v.size for v in scene.views.values()]) or "-"),
+              ("pairs", pair_text)]
+    if scene.views:
+        near = min(v.cam.depth_min for v in scene.views.values())
+        fars = [float(r[4]) for r in rows if r[4] != "-"]
+        fields.append(("depth range", f"{near:.6g} .. {max(fars):.6g}" if fars else f"{near:.6g} .. ?"))
+    if no_entry:
+        fields.append(("no pair entry", " ".join(map(str, no_entry))))
+    if few:
+        fields.append(("no sources", " ".join(map(str, few))))
+    text = format_fields(fields)
+    if rows:
+        text += "\n\n" + format_table(["view", "image", "size", "depth_min", "depth_max", "D", "interval",
+                                       f"sources (best {num_sources})"], rows, right={0, 3, 4, 5, 6})
+    return text, scene.problems
+
+
+def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
+    """The description of a COLMAP project (what ``convert`` would write) and its problems."""
+    from m3vsnet.runtime.colmap import find_images_dir, plan_views, read_model
+    from m3vsnet.runtime.errors import InputError
+
+    model = read_model(root)
+    views = plan_views(model)
+    images_dir = find_images_dir(root, model.path)
+    problems = []
+    if not images_dir.is_dir():
+        problems.append(InputError("images folder of the COLMAP project is missing", images_dir))
+    rows = []
+    for view in views:
+        image_file = images_dir / view.image.name
+        if images_dir.is_dir() and not image_file.is_file():
+            problems.append(InputError("image file named by the COLMAP model is missing", image_file))
+        for message in view.problems:
+            problems.append(InputError(f"image {view.image.image_id} ({view.image.name}) {message}",
+                                       model.path / f"images.{'bin' if model.format == 'binary' else 'txt'}"))
+        near, far = view.depth_range if view.depth_range else (None, None)
+        rows.append([str(view.view_id), view.image.name, f"{view.camera.camera_id} {view.camera.model}",
+                     f"{view.camera.width}x{view.camera.height}", str(view.num_points),
+                     "-" if near is None else f"{near:.4g}", "-" if far is None else f"{far:.4g}",
+                     _sources_cell([s for s, _ in view.sources[:num_sources]])])
+    models = Counter(c.model for c in model.cameras.values())
+    tracks = [len(t) for t in model.points.tracks]
+    fields = [("project", f"{root}  (COLMAP, {model.format} model in {model.path})"),
+              ("cameras", f"{len(model.cameras)}: " + ", ".join(f"{m} ({n})" for m, n in sorted(models.items()))),
+              ("images", f"{len(model.images)} registered, images in {images_dir}"),
+              ("points", f"{len(model.points)}" + (f", mean track length {sum(tracks) / len(tracks):.2f}"
+                                                   if tracks else "")),
+              ("image sizes", _sizes([(v.camera.width, v.camera.height) for v in views]) or "-")]
+    text = format_fields(fields)
+    if rows:
+        text += "\n\n" + format_table(["view", "image", "camera", "size", "points", "depth_min", "depth_max",
+                                       f"sources (best {num_sources})"], rows, right={0, 4, 5, 6})
+    return text, problems
+
+
+def run(args: argparse.Namespace) -> int:
+    from m3vsnet.runtime.colmap import is_colmap_project
+    from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.scene import is_mvsnet_scene
+
+    root: Path = args.scene
+    if not root.is_dir():
+        raise InputError("scene folder does not exist", root)
+    if args.sources < 1:
+        raise InputError(f"--sources must be at least 1, not {args.sources}")
+    if is_mvsnet_scene(root):
+        text, problems = describe_mvsnet(root, args.depth_line, args.pair, args.sources)
+    elif is_colmap_project(root):
+        text, problems = describe_colmap(root, args.sources)
+    else:
+        raise InputError("neither an MVSNet-layout scene (images/, cams/) nor a COLMAP project (sparse/)", root)
+    print(text)
+    if problems:
+        print(f"\n{len(problems)} problem{'s' if len(problems) != 1 else ''} found", file=sys.stdout)
+        sys.stdout.flush()
+        for problem in problems:
+            print(f"m3vsnet info: problem: {problem}", file=sys.stderr)
+        return 2
+    return 0
