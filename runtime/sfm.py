@@ -77,9 +77,12 @@ def _readable_images(image_dir: Path, names: list[str]) -> tuple[list[str], dict
 
 @contextlib.contextmanager
 def _colmap_log_level(pycolmap, verbose: bool) -> Iterator[None]:
-    """Keep COLMAP's own (glog) chatter to errors unless ``verbose``; restore the level after."""
+    """Silence COLMAP's own (glog) log unless ``verbose``; restore the level after.
+
+    Its failures still arrive, as exceptions or empty results, and become InputErrors here.
+    """
     previous = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = 0 if verbose else 2
+    pycolmap.logging.minloglevel = 0 if verbose else 3
     try:
         yield
     finally:
@@ -213,10 +216,11 @@ def run_sfm(
             best = max(models.values(), key=lambda rec: rec.num_reg_images(), default=None)
             registered = 0 if best is None else best.num_reg_images()
             if registered < MIN_IMAGES:
+                hint = " (or use the exhaustive matcher)" if matcher == "sequential" else ""
                 raise InputError(
                     f"structure from motion registered {registered} of {len(readable)} images "
-                    f"(at least {MIN_IMAGES} are needed); the photos need more overlap and texture, "
-                    "or try matcher='exhaustive'", image_dir)
+                    f"(at least {MIN_IMAGES} are needed); the photos need more overlap and texture{hint}",
+                    image_dir)
             sparse_dir.mkdir(parents=True)
             best.write(sparse_dir)
             shutil.rmtree(mapping_dir)
@@ -287,3 +291,49 @@ def similarity_align(src_points: np.ndarray, dst_points: np.ndarray) -> tuple[fl
     scale = float(np.trace(np.diag(sing) @ sign) / src_var)
     translation = dst_mean - scale * rotation @ src_mean
     return scale, rotation, translation
+
+
+def images_to_scene(
+    image_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    work_dir: str | os.PathLike | None = None,
+    max_image_size: int = 1600,
+    camera_model: str = "SIMPLE_RADIAL",
+    single_camera: bool = True,
+    matcher: str = "exhaustive",
+    num_threads: int = -1,
+    seed: int = 0,
+    max_sources: int = 10,
+    depth_num: int = 192,
+    margin: float = 0.25,
+    image_format: str = "jpg",
+    resume: bool = False,
+    progress: bool = True,
+) -> Path:
+    """A plain folder of photos to an MVSNet-layout scene at ``out_dir``: :func:`run_sfm`, then
+    :func:`m3vsnet.runtime.colmap.convert_colmap` (depth ranges from the sparse points, view selection).
+
+    The SfM workspace goes to ``work_dir`` (default ``out_dir/sfm``; scene loaders ignore it).
+    The scene is scale-free: its units are those of the SfM reconstruction.
+    ``resume=True`` reuses a finished SfM run and a finished conversion (``image_names.txt``,
+    written last by the converter).
+    """
+    from m3vsnet.runtime.colmap import convert_colmap
+
+    out = Path(out_dir)
+    work = Path(work_dir) if work_dir is not None else out / "sfm"
+    sfm_done = (work / SUMMARY_NAME).is_file()
+    if resume and sfm_done and (out / "image_names.txt").is_file() and (out / "pair.txt").is_file():
+        return out
+    project = run_sfm(image_dir, work, max_image_size=max_image_size, camera_model=camera_model,
+                      single_camera=single_camera, matcher=matcher, num_threads=num_threads, seed=seed,
+                      resume=resume, progress=progress)
+    # A fresh SfM run has new poses and view numbering: nothing converted earlier may survive.
+    for stale in ("images", "cams"):
+        if (out / stale).is_dir():
+            shutil.rmtree(out / stale)
+    for stale in ("pair.txt", "image_names.txt"):
+        (out / stale).unlink(missing_ok=True)
+    return convert_colmap(project, out, max_sources=max_sources, depth_num=depth_num, margin=margin,
+                          image_format=image_format, progress=progress)
