@@ -1,0 +1,356 @@
+"""Fusion of a reconstruction's depth maps into one coloured point cloud with normals.
+
+Works on any folder laid out as DESIGN.md "Outputs of a reconstruction"::
+
+    RUN/images/{id:08d}.png|jpg   images (any size; colours are sampled there)
+    RUN/cams/{id:08d}_cam.txt     cameras of the depth maps
+    RUN/pair.txt                  view selection (sources of each reference)
+    RUN/depth/{id:08d}.pfm        depth maps
+    RUN/confidence/{id:08d}.pfm   optional (depth maps from elsewhere may have none)
+
+Each depth map is filtered by :func:`m3vsnet.fusion.consistency.filter_depth_map` against its
+sources from pair.txt, kept pixels are lifted to world points at their fused depth, coloured from
+the image (the image's pixel is the depth map's ``(u, v)`` times the ratio of the sizes, 4 for the
+network's outputs) and given normals from the depth map.  Optional voxel thinning and statistical
+outlier removal follow.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from m3vsnet.fusion.consistency import filter_depth_map, valid_depth_mask
+from m3vsnet.fusion.ply import PointCloud
+from m3vsnet.runtime.camfile import read_cam
+from m3vsnet.runtime.cameras import Camera, scale_camera
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.images import read_image
+from m3vsnet.runtime.pairfile import read_pairs, select_sources
+from m3vsnet.runtime.pfm import read_pfm
+from m3vsnet.runtime.scene import find_image
+
+log = logging.getLogger("m3vsnet")
+
+#: Largest relative depth step between neighbours that still counts as one surface for normals.
+NORMAL_DEPTH_STEP = 0.05
+
+
+@dataclass
+class FusionOptions:
+    """Thresholds and switches of fusion.  Defaults are the field's DTU settings (REFERENCE.md)."""
+
+    photometric: float = 0.8     #: keep pixels whose confidence is strictly above this
+    geo_pixel: float = 1.0       #: reprojection error limit, pixels of the depth map
+    geo_depth: float = 0.01      #: relative depth error limit
+    geo_views: int = 3           #: sources that must agree
+    num_sources: int = 10        #: sources per reference taken from pair.txt (best first)
+    voxel_size: float | None = None  #: thin the cloud to one point per voxel of this size (scene units)
+    outlier_neighbors: int = 0   #: statistical outlier removal over this many neighbours (0 = off)
+    outlier_std: float = 2.0     #: ... dropping points whose mean neighbour distance exceeds mean + this * std
+    normals: bool = True         #: estimate normals from the depth maps
+    skip_bad_views: bool = False  #: warn and skip a view with a missing/corrupt/empty depth map (batch use)
+
+    def validate(self) -> "FusionOptions":
+        """Raise :class:`InputError` for thresholds that make no sense; return self."""
+        if not 0 <= self.photometric < 1:
+            raise InputError(f"photometric threshold must be in [0, 1), not {self.photometric:g}")
+        if self.geo_pixel <= 0 or self.geo_depth <= 0:
+            raise InputError("geo_pixel and geo_depth must be positive")
+        if self.geo_views < 0 or self.num_sources < 0:
+            raise InputError("geo_views and num_sources must not be negative")
+        if self.geo_views > self.num_sources:
+            raise InputError(f"geo_views ({self.geo_views}) cannot exceed num_sources ({self.num_sources})")
+        if self.voxel_size is not None and self.voxel_size <= 0:
+            raise InputError("voxel size must be positive")
+        if self.outlier_neighbors < 0 or self.outlier_std <= 0:
+            raise InputError("outlier removal needs neighbours >= 0 and a positive std ratio")
+        return self
+
+
+#: Published settings per kind of scene (REFERENCE.md): DTU 0.8 / >= 3 (MVSNet-pytorch, M3VSNet);
+#: Tanks and Temples 0.6 (the paper's threshold; its view count is not given, DTU's 3 is kept);
+#: ETH3D 0.6 / >= 2 and generic 0.5 / >= 5 (PatchmatchNet).
+PRESETS: dict[str, dict] = {
+    "dtu": dict(photometric=0.8, geo_pixel=1.0, geo_depth=0.01, geo_views=3),
+    "tanks": dict(photometric=0.6, geo_pixel=1.0, geo_depth=0.01, geo_views=3),
+    "eth3d": dict(photometric=0.6, geo_pixel=1.0, geo_depth=0.01, geo_views=2),
+    "generic": dict(photometric=0.5, geo_pixel=1.0, geo_depth=0.01, geo_views=5),
+}
+
+
+def preset_options(name: str, **overrides) -> FusionOptions:
+    """The options of a preset, with the given fields replaced (``None`` values are ignored)."""
+    if name not in PRESETS:
+        raise InputError(f"unknown fusion preset {name!r}; choose one of {', '.join(PRESETS)}")
+    known = {f.name for f in fields(FusionOptions)}
+    chosen = {k: v for k, v in overrides.items() if v is not None and k in known}
+    return replace(FusionOptions(**PRESETS[name]), **chosen)
+
+
+@dataclass
+class FusedCloud(PointCloud):
+    """A fused cloud: points, normals, colours, the view each point came from, and statistics."""
+
+    view_ids: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class DepthView:
+    """One view's inputs to fusion."""
+
+    id: int
+    depth: np.ndarray
+    camera: Camera
+    confidence: np.ndarray | None
+    image_path: Path | None
+
+
+# --- loading ------------------------------------------------------------------------------------
+def read_depth_map(path: Path) -> np.ndarray:
+    """A depth map from a PFM file; :class:`InputError` when it is corrupt, not 2-D, or has no valid pixel."""
+    depth = read_pfm(path)
+    if depth.ndim != 2:
+        raise InputError(f"a depth map has one channel, this PFM has shape {depth.shape}", path)
+    if not valid_depth_mask(depth).any():
+        raise InputError("depth map is empty (no finite positive depth)", path)
+    return depth
+
+
+def depth_camera_for(cam: Camera, depth_shape: tuple[int, int], image_shape: tuple[int, int] | None,
+                     cam_path: Path) -> Camera:
+    """The camera of the depth map: ``cam`` itself, or ``cam`` rescaled when it evidently belongs to the image.
+
+    A run folder's cams/ hold the depth maps' cameras.  Folders written by other tools sometimes hold
+    the images' cameras instead; that shows as a principal point far outside the depth map but inside
+    the image, and is corrected here with a warning.
+    """
+    height, width = depth_shape
+    if not cam.problems((width, height)) or image_shape is None:
+        return cam
+    image_height, image_width = image_shape
+    if (image_width, image_height) != (width, height) and not cam.problems((image_width, image_height)):
+        log.warning("%s: the camera fits the %dx%d image, not the %dx%d depth map; scaling it to the depth map",
+                    cam_path, image_width, image_height, width, height)
+        return scale_camera(cam, width / image_width, height / image_height)
+    raise InputError("; ".join(cam.problems((width, height))) + f" (for the {width}x{height} depth map)", cam_path)
+
+
+def _image_shape(path: Path | None) -> tuple[int, int] | None:
+    return None if path is None else read_image(path).shape[:2]
+
+
+def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, DepthView], dict]:
+    """Load every view of a run folder that has a depth map; returns the views and the pairs."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise InputError("run folder does not exist", run_dir)
+    depth_dir = run_dir / "depth"
+    if not depth_dir.is_dir():
+        raise InputError("not a reconstruction output folder: depth/ is missing", run_dir)
+    pairs = read_pairs(run_dir / "pair.txt")
+    ids = sorted(int(p.stem) for p in depth_dir.glob("*.pfm") if p.stem.isdigit() and not p.name.startswith("."))
+    if not ids:
+        raise InputError("depth/ holds no depth maps ({id:08d}.pfm)", depth_dir)
+    confidence_dir = run_dir / "confidence"
+    views: dict[int, DepthView] = {}
+    for view_id in ids:
+        depth_path = depth_dir / f"{view_id:08d}.pfm"
+        cam_path = run_dir / "cams" / f"{view_id:08d}_cam.txt"
+        try:
+            depth = read_depth_map(depth_path)
+            image_path = find_image(run_dir / "images", view_id) if (run_dir / "images").is_dir() else None
+            cam = read_cam(cam_path)
+            cam_problems = cam.problems(None)
+            if cam_problems:
+                raise InputError("; ".join(cam_problems), cam_path)
+            if cam.problems((depth.shape[1], depth.shape[0])):
+                cam = depth_camera_for(cam, depth.shape, _image_shape(image_path), cam_path)
+            confidence = None
+            confidence_path = confidence_dir / f"{view_id:08d}.pfm"
+            if confidence_path.is_file():
+                confidence = read_pfm(confidence_path)
+                if confidence.shape != depth.shape:
+                    raise InputError(f"confidence map is {confidence.shape[1]}x{confidence.shape[0]}, its depth map "
+                                     f"{depth.shape[1]}x{depth.shape[0]}", confidence_path)
+            elif confidence_dir.is_dir() and options.photometric > 0:
+                log.warning("%s: no confidence map; the photometric filter is skipped for this view", confidence_path)
+        except InputError as err:
+            if not options.skip_bad_views:
+                raise
+            log.warning("skipping view %d: %s", view_id, err)
+            continue
+        views[view_id] = DepthView(view_id, depth, cam, confidence, image_path)
+    if not views:
+        raise InputError("no usable depth map", depth_dir)
+    return views, pairs
+
+
+# --- per-view products --------------------------------------------------------------------------
+def camera_points(depth: np.ndarray, cam: Camera) -> np.ndarray:
+    """Camera-frame points ``(H, W, 3)`` of every pixel of a depth map."""
+    height, width = depth.shape
+    inv_k = np.linalg.inv(cam.intrinsic).astype(np.float32)
+    u = np.arange(width, dtype=np.float32)
+    v = np.arange(height, dtype=np.float32)
+    x = (inv_k[0, 0] * u[None, :] + inv_k[0, 1] * v[:, None] + inv_k[0, 2]) * depth
+    y = (inv_k[1, 1] * v[:, None] + inv_k[1, 2]) * depth
+    return np.stack([x, y, depth.astype(np.float32)], axis=-1)
+
+
+def depth_normals(depth: np.ndarray, cam: Camera) -> np.ndarray:
+    """World-frame unit normals ``(H, W, 3)`` from a depth map, oriented toward the camera.
+
+    Tangents are the differences to the left/right and upper/lower neighbours on the same surface
+    (valid depth, relative step under :data:`NORMAL_DEPTH_STEP`): central where both exist, one-sided
+    otherwise; the normal is their cross product.  Where no tangent exists the normal points at
+    the camera along the viewing ray.
+    """
+    points = camera_points(depth, cam)
+    valid = valid_depth_mask(depth)
+
+    def tangent(pts: np.ndarray, dep: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Forward plus backward difference along the columns (axis 1), zero across surface breaks."""
+        diff = pts[:, 1:] - pts[:, :-1]
+        with np.errstate(invalid="ignore"):
+            same = np.abs(dep[:, 1:] - dep[:, :-1]) < NORMAL_DEPTH_STEP * np.minimum(dep[:, 1:], dep[:, :-1])
+        same &= ok[:, 1:] & ok[:, :-1]
+        diff *= same[..., None]
+        total = np.zeros_like(pts)
+        total[:, :-1] += diff
+        total[:, 1:] += diff
+        return total
+
+    along_u = tangent(points, depth, valid)
+    along_v = tangent(points.transpose(1, 0, 2), depth.T, valid.T).transpose(1, 0, 2)
+    normals = np.cross(along_u, along_v)
+    length = np.linalg.norm(normals, axis=-1, keepdims=True)
+    ray = -points / np.maximum(np.linalg.norm(points, axis=-1, keepdims=True), 1e-12)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normals = np.where(length > 0, normals / length, ray)
+    facing_away = np.einsum("...i,...i->...", normals, ray) < 0
+    normals[facing_away] *= -1.0
+    return (normals @ cam.rotation).astype(np.float32)  # camera to world: R^T n
+
+
+def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray, scale_x: float,
+                  scale_y: float) -> np.ndarray:
+    """Bilinear colours ``(N, 3)`` uint8 of depth-map pixels in an image ``scale_x, scale_y`` times larger."""
+    count = pixels_u.size
+    if count == 0:
+        return np.zeros((0, 3), np.uint8)
+    cols = 1024
+    rows = -(-count // cols)
+    maps = np.zeros((rows * cols, 2), np.float32)
+    maps[:count, 0] = np.clip(pixels_u * scale_x, 0, image.shape[1] - 1)
+    maps[:count, 1] = np.clip(pixels_v * scale_y, 0, image.shape[0] - 1)
+    sampled = cv2.remap(image, maps.reshape(rows, cols, 2), None, interpolation=cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+    return sampled.reshape(-1, 3)[:count]
+
+
+# --- whole-cloud operations ---------------------------------------------------------------------
+def voxel_thin(cloud: PointCloud, voxel_size: float) -> PointCloud:
+    """One point per occupied voxel: the mean position, colour and (renormalised) normal of its points."""
+    if len(cloud) == 0:
+        return cloud
+    cells = np.floor(cloud.points / voxel_size).astype(np.int64)
+    cells -= cells.min(axis=0)
+    extent = cells.max(axis=0) + 1
+    keys = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(inverse, weights=values[:, i]) for i in range(values.shape[1])], -1) / counts[:, None]
+
+    normals = None
+    if cloud.normals is not None:
+        normals = mean(cloud.normals)
+        normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
+    colors = None if cloud.colors is None else mean(cloud.colors.astype(np.float64))
+    thinned = PointCloud(mean(cloud.points.astype(np.float64)), normals, colors)
+    if isinstance(cloud, FusedCloud) and cloud.view_ids is not None:
+        first = np.zeros(len(counts), dtype=np.int64)
+        first[inverse[::-1]] = np.arange(len(inverse))[::-1]
+        return FusedCloud(thinned.points, thinned.normals, thinned.colors, cloud.view_ids[first], dict(cloud.stats))
+    return thinned
+
+
+def statistical_outliers(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
+    """Bool mask of inliers: mean distance to the ``neighbors`` nearest points at most mean + ratio * std.
+
+    The same rule as open3d's ``remove_statistical_outlier``.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(points) <= neighbors:
+        return np.ones(len(points), dtype=bool)
+    distances, _ = cKDTree(points).query(points, k=neighbors + 1)
+    mean_distance = distances[:, 1:].mean(axis=1)
+    return mean_distance <= mean_distance.mean() + std_ratio * mean_distance.std()
+
+
+# --- the whole run ------------------------------------------------------------------------------
+def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
+               progress: bool = True) -> FusedCloud:
+    """Filter and fuse already loaded views (see :func:`fuse_run`)."""
+    from tqdm import tqdm
+
+    options.validate()
+    available = set(views)
+    chunks_points, chunks_normals, chunks_colors, chunks_views = [], [], [], []
+    per_view = {}
+    started = time.perf_counter()
+    for ref_id in tqdm(sorted(views), desc="fusing", unit="view", disable=not progress, file=sys.stderr):
+        ref = views[ref_id]
+        source_ids = select_sources(pairs, ref_id, options.num_sources, available)
+        if not source_ids:
+            log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
+        result = filter_depth_map(ref.depth, ref.camera, [(views[s].depth, views[s].camera) for s in source_ids],
+                                  ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
+                                  options.geo_views)
+        rows, cols = np.nonzero(result.mask)
+        depth = result.fused_depth[rows, cols]
+        pixels = np.stack([cols, rows], axis=-1).astype(np.float64)
+        chunks_points.append(ref.camera.unproject(pixels, depth).astype(np.float32))
+        if options.normals:
+            chunks_normals.append(depth_normals(ref.depth, ref.camera)[rows, cols])
+        if ref.image_path is not None:
+            image = read_image(ref.image_path)
+            scale_x = image.shape[1] / ref.depth.shape[1]
+            scale_y = image.shape[0] / ref.depth.shape[0]
+            chunks_colors.append(sample_colors(image, cols.astype(np.float32), rows.astype(np.float32),
+                                               scale_x, scale_y))
+        else:
+            chunks_colors.append(np.full((rows.size, 3), 255, np.uint8))
+        chunks_views.append(np.full(rows.size, ref_id, np.int32))
+        per_view[ref_id] = {"sources": source_ids, "valid": int(valid_depth_mask(ref.depth).sum()),
+                            "photometric": int(result.photometric_mask.sum()), "kept": int(rows.size)}
+    cloud = FusedCloud(np.concatenate(chunks_points),
+                       np.concatenate(chunks_normals) if options.normals else None,
+                       np.concatenate(chunks_colors), np.concatenate(chunks_views))
+    fused_count = len(cloud)
+    if options.voxel_size:
+        cloud = voxel_thin(cloud, options.voxel_size)
+    after_voxel = len(cloud)
+    if options.outlier_neighbors:
+        keep = statistical_outliers(cloud.points, options.outlier_neighbors, options.outlier_std)
+        cloud = FusedCloud(cloud.points[keep], None if cloud.normals is None else cloud.normals[keep],
+                           cloud.colors[keep], cloud.view_ids[keep])
+    cloud.stats = {"views": len(views), "points_fused": fused_count, "points_after_voxel": after_voxel,
+                   "points": len(cloud), "seconds": round(time.perf_counter() - started, 3), "per_view": per_view}
+    return cloud
+
+
+def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress: bool = True) -> FusedCloud:
+    """Fuse the depth maps of a reconstruction's output folder into one cloud."""
+    options = (options or FusionOptions()).validate()
+    views, pairs = load_run(run_dir, options)
+    return fuse_views(views, pairs, options, progress)
