@@ -107,7 +107,8 @@ def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
         image_path = find_image(images_dir, view_id)
         try:
             if image_path is None:
-                raise InputError(f"image of view {view_id} is missing (cam file exists)", images_dir)
+                raise InputError(f"no image {view_id:08d}.jpg/.png/... for view {view_id} "
+                                 f"(its cam file exists)", images_dir)
             cam = read_cam(cam_path, depth_line)
             height, width = read_image(image_path).shape[:2]
             bad = cam.problems((width, height))
