@@ -8,9 +8,13 @@ Conventions (every module of the project refers to these):
 * Pixel ``(u, v)`` = (column, row); integer coordinates are pixel **centres**, ``(0, 0)`` is the
   centre of the top-left pixel.  ``grid_sample`` is always called with ``align_corners=True``,
   which matches this convention.
-* Resizing an image by ``(sx, sy)`` scales K's first row by ``sx`` and its second by ``sy``
-  (pixel ``u`` moves to ``sx * u``): the MVSNet convention, exact for strided convolutions and the
-  camera of the 1/4 depth map (the depth map's pixel ``u`` is the input's pixel ``4 u``).
+* Scaling a camera by ``(sx, sy)`` (:func:`scale_camera`) scales K's first row by ``sx`` and its
+  second by ``sy`` (pixel ``u`` moves to ``sx * u``): the MVSNet convention, exact for strided
+  convolutions and the camera of the 1/4 depth map (the depth map's pixel ``u`` is the input's
+  pixel ``4 u``, as in ``image[::4, ::4]``).
+* *Resampling* an image with OpenCV (``cv2.resize``, area or linear) aligns pixel areas instead:
+  pixel ``u`` moves to ``sx * (u + 0.5) - 0.5``; :func:`resize_camera` is that camera, and the
+  preprocessing uses it, so a world point stays on the same image content after a resize.
 * Cropping at ``(x0, y0)`` subtracts ``x0`` from ``cx`` and ``y0`` from ``cy``.
 * Depth hypotheses come from ``depth_min``, ``depth_interval``, ``depth_num`` and ``depth_max``
   (the cam file's last line); see :meth:`Camera.depth_hypotheses`.
@@ -165,6 +169,16 @@ def scale_camera(cam: Camera, sx: float, sy: float | None = None) -> Camera:
     k = cam.intrinsic.copy()
     k[0] *= sx
     k[1] *= sy
+    return replace(cam, intrinsic=k)
+
+
+def resize_camera(cam: Camera, sx: float, sy: float | None = None) -> Camera:
+    """The camera of the image resampled by ``(sx, sy)`` with ``cv2.resize`` (pixel areas aligned):
+    like :func:`scale_camera`, with the principal point at ``s * (c + 0.5) - 0.5``."""
+    sy = sx if sy is None else sy
+    k = scale_camera(cam, sx, sy).intrinsic.copy()
+    k[0, 2] += 0.5 * (sx - 1.0)
+    k[1, 2] += 0.5 * (sy - 1.0)
     return replace(cam, intrinsic=k)
 
 

@@ -9,14 +9,15 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera, crop_camera, scale_camera
+from m3vsnet.runtime.cameras import Camera, crop_camera, resize_camera
 
 #: The network input must be a multiple of this on each side (1/4 features halved three times).
 SIZE_MULTIPLE = 32
 
 
 def resize_view(image: np.ndarray, cam: Camera, width: int, height: int) -> tuple[np.ndarray, Camera]:
-    """Resize to ``width x height`` (area filter when shrinking, linear when growing)."""
+    """Resize to ``width x height`` (area filter when shrinking, linear when growing); the camera
+    follows the pixel-area alignment of ``cv2.resize`` (:func:`cameras.resize_camera`)."""
     h, w = image.shape[:2]
     if (w, h) == (width, height):
         return image, cam
@@ -24,7 +25,7 @@ def resize_view(image: np.ndarray, cam: Camera, width: int, height: int) -> tupl
     resized = cv2.resize(image, (width, height), interpolation=interp)
     if image.ndim == 3 and resized.ndim == 2:
         resized = resized[..., None]
-    return resized, scale_camera(cam, width / w, height / h)
+    return resized, resize_camera(cam, width / w, height / h)
 
 
 def crop_view(image: np.ndarray, cam: Camera, x0: int, y0: int, width: int, height: int) -> tuple[np.ndarray, Camera]:
