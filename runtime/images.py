@@ -23,9 +23,16 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image file as RGB uint8 ``(H, W, 3)``."""
     path = Path(path)
     if not path.is_file():
-        raise InputError("image file is missing", path)
-    data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, _READ_FLAGS) if data.size else None
+        raise InputError("image file is missing" if not path.exists() else "image path is not a file", path)
+    try:
+        data = np.fromfile(str(path), dtype=np.uint8)
+    except OSError as exc:
+        raise InputError(f"image file is unreadable ({exc.__class__.__name__})", path) from None
+    try:
+        image = cv2.imdecode(data, _READ_FLAGS) if data.size else None
+    except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV accepts
+        reason = str(exc).split("error:", 1)[-1].strip() or "decoder error"
+        raise InputError(f"image file is unreadable or corrupt ({reason[:120]})", path) from None
     if image is None or image.size == 0:
         raise InputError("image file is unreadable or corrupt", path)
     return np.ascontiguousarray(image[..., ::-1])
@@ -44,7 +51,11 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     rgb = np.asarray(rgb)
     bgr = rgb[..., ::-1] if rgb.ndim == 3 else rgb
     with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), np.ascontiguousarray(bgr)):
+        try:
+            written = cv2.imwrite(str(tmp), np.ascontiguousarray(bgr))
+        except cv2.error:
+            written = False
+        if not written:
             raise InputError("could not write image", path)
 
 

@@ -231,3 +231,12 @@ def test_depth_min_depth_max_line_is_detected_and_said(caplog):
         parse_cam(cam_text("425 2.5"), "y_cam.txt", depth_line="minmax")
     plain = parse_cam(cam_text("425 2.5"))  # a true interval is not mistaken for a maximum
     assert (plain.depth_interval, plain.depth_max) == (2.5, None)
+
+
+def test_info_reads_the_real_dtu_scan(dtu_scan37_640, capsys):
+    assert cli_main(["info", str(dtu_scan37_640)]) == 0
+    out = capsys.readouterr().out
+    assert "49 valid" in out and "640x512 (49)" in out and "depth range  425 .. 902.5" in out
+    assert "49 entries, 10 sources listed per view" in out
+    rows = [ln.split() for ln in out.splitlines() if ln.strip().split(" ")[0].isdigit()]
+    assert len(rows) == 49 and rows[0][:7] == ["0", "00000000.jpg", "640x512", "425", "902.5", "192", "2.5"]
