@@ -1,0 +1,235 @@
+"""Training configuration: the paper's schedule as defaults, JSON in and out, CLI overrides.
+
+Defaults follow section 4.1.1 of the paper (``../shared/docs/REFERENCE.md``): 640x512 input,
+D = 192, three views (reference + 2 sources), Adam with lr 1e-3 halved every two epochs,
+10 epochs, batch 4 (the paper's total over four GPUs; with ``torchrun`` each process takes
+``batch_size / world_size`` samples).  Every field can be overridden from the command line
+(:func:`add_config_arguments` / :func:`config_from_args`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import typing
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from m3vsnet.runtime.errors import InputError
+
+DATA_KINDS = ("auto", "dtu", "mvsnet", "synthetic")
+FEATURES = ("pyramid", "plain")
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run (saved beside the checkpoints as ``config.json``)."""
+
+    # data
+    data: str = ""                       #: DTU layout, an MVSNet-layout scene, or a folder of scenes
+    data_kind: str = "auto"              #: auto | dtu | mvsnet | synthetic
+    val_data: str = ""                   #: validation data (same kinds); "" = see train.py
+    width: int = 640                     #: network input width (multiple of 32)
+    height: int = 512                    #: network input height (multiple of 32)
+    num_views: int = 3                   #: reference + N-1 sources
+    depth_num: int = 192                 #: D, the number of depth hypotheses
+    depth_min: float = 0.0               #: > 0: override the near end of every view's range
+    depth_max: float = 0.0               #: > 0: override the far end (DTU default: the paper's 425..935)
+    lightings: list[int] = field(default_factory=lambda: list(range(7)))  #: DTU lightings used
+    scans: list[int] = field(default_factory=list)       #: DTU scans (empty: MVSNet's train split present)
+    val_scans: list[int] = field(default_factory=list)   #: DTU validation scans (empty: MVSNet's val split present)
+    val_max_samples: int = 32            #: cap on validation samples per epoch (0 = all)
+    synthesize: int = 0                  #: synthetic kind: generate this many scenes into --data if it is empty
+    synth_size: list[int] = field(default_factory=lambda: [640, 512])  #: size of generated synthetic scenes
+    synth_views: int = 10                #: views per generated synthetic scene
+
+    # model (stored in the checkpoint's model_config)
+    feature: str = "pyramid"             #: pyramid (paper) | plain (MVSNet's 8-layer extractor)
+    normal_depth: bool = True            #: normal-depth consistency (section 3.2)
+    alpha1: float = 0.1                  #: image-gradient weight of the normal-depth refinement
+
+    # loss (the paper's weights; each term can be switched off)
+    photometric_loss: bool = True
+    gradient_loss: bool = True
+    ssim_loss: bool = True
+    smooth_loss: bool = True
+    feature_loss: bool = True
+    loss_weights: dict = field(default_factory=dict)    #: LossConfig field -> value (e.g. {"lambda1": 0.8})
+    vgg_weights: str = ""                #: VGG16 weights file ("" = training.vgg.default_vgg16_path())
+
+    # optimisation
+    epochs: int = 10
+    batch_size: int = 4
+    lr: float = 1e-3
+    lr_decay: float = 0.5                #: multiply the learning rate by this ...
+    lr_decay_epochs: int = 2             #: ... every this many epochs
+    weight_decay: float = 0.0
+    max_steps: int = 0                   #: > 0: stop after this many steps in total
+    steps_per_epoch: int = 0             #: > 0: cap the steps of an epoch (small machines)
+
+    # bookkeeping
+    seed: int = 0
+    workers: int = 2
+    checkpoint_every: int = 500          #: write last.pt every this many steps (and at every epoch end)
+    log_every: int = 1                   #: CSV row every this many steps
+    validate: bool = True
+    deterministic: bool = False          #: torch.use_deterministic_algorithms (slower on GPU)
+    device: str = "auto"                 #: auto | cpu | cuda
+    threads: int = 0                     #: > 0: torch.set_num_threads
+
+    def validate_values(self) -> None:
+        """Raise :class:`InputError` for values that cannot work."""
+        problems = []
+        if self.data_kind not in DATA_KINDS:
+            problems.append(f"data_kind must be one of {DATA_KINDS}, not {self.data_kind!r}")
+        if self.feature not in FEATURES:
+            problems.append(f"feature must be one of {FEATURES}, not {self.feature!r}")
+        if self.width % 32 or self.height % 32 or self.width <= 0 or self.height <= 0:
+            problems.append(f"the input size must be positive multiples of 32, not {self.width}x{self.height}")
+        if self.num_views < 2:
+            problems.append(f"num_views must be at least 2 (a reference and a source), not {self.num_views}")
+        if self.depth_num < 2:
+            problems.append(f"depth_num must be at least 2, not {self.depth_num}")
+        if self.depth_min > 0 and self.depth_max > 0 and self.depth_min >= self.depth_max:
+            problems.append(f"depth_min {self.depth_min} must be below depth_max {self.depth_max}")
+        if self.batch_size < 1 or self.epochs < 1 or self.lr <= 0:
+            problems.append("batch_size and epochs must be at least 1 and lr positive")
+        if self.lr_decay_epochs < 1 or not 0 < self.lr_decay <= 1:
+            problems.append("lr_decay_epochs must be >= 1 and lr_decay in (0, 1]")
+        if any(light not in range(7) for light in self.lightings) or not self.lightings:
+            problems.append(f"lightings must be DTU lights 0..6, not {self.lightings}")
+        if not any((self.photometric_loss, self.gradient_loss, self.ssim_loss, self.smooth_loss, self.feature_loss)):
+            problems.append("every loss term is switched off")
+        if self.checkpoint_every < 1 or self.log_every < 1:
+            problems.append("checkpoint_every and log_every must be at least 1")
+        if problems:
+            raise InputError("; ".join(problems))
+
+    # --- JSON ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict, source: str | os.PathLike | None = None) -> "TrainConfig":
+        """A config from a dict; unknown keys are an :class:`InputError` (a typo must not pass silently)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise InputError(f"unknown training option(s) {unknown}", source)
+        config = cls()
+        hints = typing.get_type_hints(cls)
+        for key, value in values.items():
+            try:
+                setattr(config, key, _coerce(hints[key], value))
+            except (TypeError, ValueError) as exc:
+                raise InputError(f"option {key}: {exc}", source) from None
+        return config
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TrainConfig":
+        """Read a JSON config file."""
+        try:
+            values = json.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise InputError("config file is missing", path) from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputError(f"config file is not valid JSON ({exc})", path) from None
+        if not isinstance(values, dict):
+            raise InputError("config file must hold a JSON object", path)
+        return cls.from_dict(values, path)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the config as JSON, atomically."""
+        from m3vsnet.runtime.atomic import atomic_write_text
+
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+
+def _coerce(hint, value):
+    """Check/convert a JSON value to the field's type."""
+    origin = typing.get_origin(hint) or hint
+    if origin is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+            return value.lower() in ("true", "1", "yes", "on")
+        raise TypeError(f"expected true/false, not {value!r}")
+    if origin is int:
+        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+            raise TypeError(f"expected an integer, not {value!r}")
+        return int(value)
+    if origin is float:
+        if isinstance(value, bool):
+            raise TypeError(f"expected a number, not {value!r}")
+        return float(value)
+    if origin is str:
+        if not isinstance(value, str):
+            raise TypeError(f"expected a string, not {value!r}")
+        return value
+    if origin is list:
+        if isinstance(value, str):
+            value = [v for v in value.replace("x", ",").split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"expected a list, not {value!r}")
+        (item,) = typing.get_args(hint) or (int,)
+        return [_coerce(item, v) for v in value]
+    if origin is dict:
+        if isinstance(value, str):
+            value = json.loads(value)
+        if not isinstance(value, dict):
+            raise TypeError(f"expected a JSON object, not {value!r}")
+        return dict(value)
+    return value
+
+
+# --- command line ---------------------------------------------------------------------------
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """One ``--option`` per TrainConfig field (default None = keep the config's value).
+
+    Booleans get ``--name/--no-name``, lists take ``1,2,3``, dicts a JSON object; ``--resolution
+    WxH`` sets width and height at once.
+    """
+    group = parser.add_argument_group("training options (override the config file and the paper's defaults)")
+    hints = typing.get_type_hints(TrainConfig)
+    defaults = TrainConfig()
+    for f in fields(TrainConfig):
+        if f.name in ("data", "data_kind", "val_data"):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        hint = typing.get_origin(hints[f.name]) or hints[f.name]
+        default = getattr(defaults, f.name)
+        if hint is bool:
+            group.add_argument(flag, dest=f"cfg_{f.name}", action=argparse.BooleanOptionalAction, default=None,
+                               help=f"(default {default})")
+        else:
+            group.add_argument(flag, dest=f"cfg_{f.name}", default=None, metavar=f.name.upper(),
+                               help=f"(default {json.dumps(default)})")
+    group.add_argument("--resolution", dest="cfg_resolution", default=None, metavar="WxH",
+                       help="input size, e.g. 640x512 (sets --width and --height)")
+
+
+def config_overrides(args: argparse.Namespace) -> dict:
+    """The TrainConfig values given on the command line (as strings, coerced by from_dict)."""
+    values = {}
+    for key, value in vars(args).items():
+        if not key.startswith("cfg_") or value is None:
+            continue
+        name = key[4:]
+        if name == "resolution":
+            try:
+                width, height = (int(v) for v in value.lower().split("x"))
+            except ValueError:
+                raise InputError(f"--resolution must look like 640x512, not {value!r}") from None
+            values["width"], values["height"] = width, height
+        else:
+            values[name] = value
+    return values
+
+
+def merge_config(base: TrainConfig, overrides: dict) -> TrainConfig:
+    """``base`` with ``overrides`` applied (coerced and checked like a JSON file)."""
+    merged = base.to_dict()
+    merged.update(overrides)
+    return TrainConfig.from_dict(merged)

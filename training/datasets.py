@@ -1,0 +1,259 @@
+"""Training datasets: the DTU training layout, MVSNet-layout scenes and the project's synthetic scenes.
+
+Every dataset yields the contract dict (``../shared/docs`` contracts, :mod:`m3vsnet.training.checkpoint`):
+
+* ``images`` ``(N, 3, H, W)`` float32 RGB in [0, 1], view 0 is the reference;
+* ``intrinsics`` ``(N, 3, 3)`` of the ``H x W`` input images; ``extrinsics`` ``(N, 4, 4)`` world-to-camera;
+* ``depth_values`` ``(D,)`` the reference's depth hypotheses;
+* ``depth_gt`` ``(H/4, W/4)`` only where ground truth exists (0 = invalid).  It is for validation
+  metrics only: the training loss never sees it.
+
+Images are brought to the training size with :func:`m3vsnet.runtime.preprocess.prepare_view`
+(scale to cover, centre crop; the camera changes with the pixels).  Ground truth follows the
+same change exactly: each pixel of the new 1/4 grid takes the nearest pixel of the old one
+(:func:`resample_depth`), so invalid zeros never blend into valid depths.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from m3vsnet.runtime.cameras import Camera, depth_map_camera
+from m3vsnet.runtime.dtu import DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTUTrainingLayout, is_dtu_training_layout, \
+    load_dtu_training
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.pfm import read_pfm
+from m3vsnet.runtime.preprocess import prepare_view
+from m3vsnet.runtime.scene import Scene, is_mvsnet_scene, load_scene
+
+log = logging.getLogger("m3vsnet")
+
+#: Depth-map scale of the network (the contract's H/4, W/4).
+DEPTH_SCALE = 4
+#: Plane count a 2-number cam line (``DEPTH_MIN DEPTH_INTERVAL``) refers to when it gives none
+#: (MVSNet's D): the range it describes is ``min .. min + interval * (192 - 1)``.
+REFERENCE_DEPTH_NUM = 192
+
+
+def depth_hypotheses(cam: Camera, depth_num: int, depth_min: float = 0.0, depth_max: float = 0.0) -> np.ndarray:
+    """``depth_num`` hypotheses over the camera's range (:meth:`Camera.depth_hypotheses`).
+
+    ``depth_min`` / ``depth_max`` > 0 override the cam file's ends.  A cam file with only
+    ``DEPTH_MIN DEPTH_INTERVAL`` describes the range of its own plane count (``DEPTH_NUM`` or
+    MVSNet's 192); that range is spread over ``depth_num`` planes, so a small D still covers the scene.
+    """
+    if cam.depth_max is None:
+        cam = replace(cam, depth_max=cam.resolved_depth_max(cam.depth_num or REFERENCE_DEPTH_NUM))
+    if depth_min > 0:
+        cam = replace(cam, depth_min=float(depth_min))
+    if depth_max > 0:
+        cam = replace(cam, depth_max=float(depth_max))
+    if cam.depth_max <= cam.depth_min:
+        raise InputError(f"depth range {cam.depth_min:g}..{cam.depth_max:g} is empty")
+    return cam.depth_hypotheses(depth_num)
+
+
+def resample_depth(depth: np.ndarray, cam_from: Camera, cam_to: Camera, size_to: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resampling of a depth map between two cameras that differ only in K.
+
+    ``depth`` lives on ``cam_from``'s pixel grid; the result ``(height, width)`` of ``size_to``
+    on ``cam_to``'s (both are cameras *of the depth maps*).  Pixels that map outside are 0.
+    """
+    width, height = size_to
+    k_from, k_to = cam_from.intrinsic, cam_to.intrinsic
+    u = np.arange(width, dtype=np.float64)
+    v = np.arange(height, dtype=np.float64)
+    # x = (u - cx') / fx' is the same normalised ray in both cameras.
+    map_u = (u - k_to[0, 2]) / k_to[0, 0] * k_from[0, 0] + k_from[0, 2]
+    map_v = (v - k_to[1, 2]) / k_to[1, 1] * k_from[1, 1] + k_from[1, 2]
+    grid_u, grid_v = np.meshgrid(map_u.astype(np.float32), map_v.astype(np.float32))
+    return cv2.remap(depth.astype(np.float32), grid_u, grid_v, interpolation=cv2.INTER_NEAREST,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+
+def make_sample(images: list[np.ndarray], cams: list[Camera], width: int, height: int, depth_num: int,
+                depth_min: float = 0.0, depth_max: float = 0.0,
+                depth_gt: tuple[np.ndarray, Camera] | None = None) -> dict[str, torch.Tensor]:
+    """The contract dict of one sample from RGB uint8 images and their cameras (reference first).
+
+    ``depth_gt`` = (depth map, the camera of that depth map) of the reference, if known.
+    """
+    prepared = [prepare_view(image, cam, width, height) for image, cam in zip(images, cams)]
+    stack = np.stack([image for image, _ in prepared]).astype(np.float32) / 255.0
+    sample = {
+        "images": torch.from_numpy(np.ascontiguousarray(stack.transpose(0, 3, 1, 2))),
+        "intrinsics": torch.from_numpy(np.stack([cam.intrinsic for _, cam in prepared]).astype(np.float32)),
+        "extrinsics": torch.from_numpy(np.stack([cam.extrinsic for _, cam in prepared]).astype(np.float32)),
+        "depth_values": torch.from_numpy(depth_hypotheses(prepared[0][1], depth_num, depth_min, depth_max)),
+    }
+    if depth_gt is not None:
+        depth, depth_cam = depth_gt
+        target = depth_map_camera(prepared[0][1], DEPTH_SCALE)
+        sample["depth_gt"] = torch.from_numpy(
+            resample_depth(depth, depth_cam, target, (width // DEPTH_SCALE, height // DEPTH_SCALE)))
+    return sample
+
+
+class DTUTrainingDataset(Dataset):
+    """The DTU training layout: one sample per (scan, reference view, lighting).
+
+    Every lighting is its own sample (7 per view by default); the sources are the reference's best
+    ``num_views - 1`` views from ``Cameras/pair.txt`` under the same lighting.  The depth range
+    defaults to the paper's 425..935 mm.
+    """
+
+    def __init__(self, root: str | os.PathLike, num_views: int = 3, depth_num: int = 192, width: int = 640,
+                 height: int = 512, scans: list[int] | None = None, lightings: list[int] | tuple[int, ...] = range(7),
+                 depth_min: float = 0.0, depth_max: float = 0.0, layout: DTUTrainingLayout | None = None):
+        self.layout = layout or load_dtu_training(root, scans, tuple(lightings))
+        self.num_views, self.depth_num, self.width, self.height = num_views, depth_num, width, height
+        self.depth_min = depth_min if depth_min > 0 else DTU_DEPTH_RANGE[0]
+        self.depth_max = depth_max if depth_max > 0 else DTU_DEPTH_RANGE[1]
+        self.samples: list[tuple[int, int, int, list[int]]] = []
+        for scan in self.layout.scans:
+            for ref in self.layout.views:
+                sources = self.layout.sources(ref, num_views - 1)
+                if len(sources) < num_views - 1:
+                    continue
+                for light in self.layout.lightings:
+                    self.samples.append((scan, ref, light, sources))
+        if not self.samples:
+            raise InputError(f"no view of the DTU layout has {num_views - 1} sources in pair.txt",
+                             self.layout.root / "Cameras" / "pair.txt")
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def describe(self, index: int) -> str:
+        scan, ref, light, sources = self.samples[index]
+        return f"scan{scan} view {ref} light {light} sources {sources}"
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        scan, ref, light, sources = self.samples[index]
+        views = [ref] + sources
+        images = [self.layout.read_image(scan, view, light) for view in views]
+        cams = [self.layout.cameras[view] for view in views]
+        depth = self.layout.read_depth(scan, ref)
+        gt = None if depth is None else (depth, depth_map_camera(cams[0], DEPTH_SCALE))
+        return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt)
+
+
+def find_scenes(path: str | os.PathLike) -> list[Path]:
+    """``path`` itself if it is an MVSNet-layout scene, else its sub-folders that are (sorted)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError("data folder does not exist", path)
+    if is_mvsnet_scene(path):
+        return [path]
+    scenes = sorted(p for p in path.iterdir() if p.is_dir() and not p.name.startswith(".") and is_mvsnet_scene(p))
+    if not scenes:
+        raise InputError("neither an MVSNet-layout scene (cams/, images/) nor a folder of them", path)
+    return scenes
+
+
+class MVSNetScenesDataset(Dataset):
+    """MVSNet-layout scenes (one, or a folder of them): one sample per reference view with enough sources.
+
+    Views are brought to ``width x height`` (cameras adjusted); the hypotheses come from the
+    reference's cam file (:func:`depth_hypotheses`).  Ground truth is read where a scene has
+    ``gt/depth_4/{id:08d}.pfm`` (the project's synthetic scenes: the depth at
+    ``depth_map_camera`` of the scene's camera); it is for validation metrics only.
+    """
+
+    def __init__(self, path: str | os.PathLike, num_views: int = 3, depth_num: int = 192, width: int = 640,
+                 height: int = 512, depth_min: float = 0.0, depth_max: float = 0.0, require_gt: bool = False):
+        self.num_views, self.depth_num, self.width, self.height = num_views, depth_num, width, height
+        self.depth_min, self.depth_max = depth_min, depth_max
+        self.scenes: list[Scene] = [load_scene(root) for root in find_scenes(path)]
+        self.samples: list[tuple[int, int, list[int]]] = []
+        skipped = 0
+        for index, scene in enumerate(self.scenes):
+            if require_gt and not (scene.root / "gt" / "depth_4").is_dir():
+                raise InputError("synthetic scene has no gt/depth_4/ folder (make it with m3vsnet synth)", scene.root)
+            for ref in scene.view_ids:
+                sources = scene.sources(ref, num_views - 1)
+                if len(sources) < num_views - 1:
+                    skipped += 1
+                    continue
+                self.samples.append((index, ref, sources))
+        if skipped:
+            log.warning("%s: %d reference view(s) have fewer than %d sources in pair.txt and are not used",
+                        path, skipped, num_views - 1)
+        if not self.samples:
+            raise InputError(f"no view has {num_views - 1} sources in pair.txt", path)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def describe(self, index: int) -> str:
+        scene, ref, sources = self.samples[index]
+        return f"{self.scenes[scene].name} view {ref} sources {sources}"
+
+    def gt_path(self, scene: Scene, view: int) -> Path:
+        return scene.root / "gt" / "depth_4" / f"{view:08d}.pfm"
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        from m3vsnet.runtime.images import read_image
+
+        scene_index, ref, sources = self.samples[index]
+        scene = self.scenes[scene_index]
+        views = [scene.views[v] for v in [ref] + sources]
+        images = [read_image(view.image_path) for view in views]
+        cams = [view.cam for view in views]
+        gt = None
+        gt_file = self.gt_path(scene, ref)
+        if gt_file.is_file():
+            depth = read_pfm(gt_file)
+            width, height = views[0].size
+            expected = (height // DEPTH_SCALE, width // DEPTH_SCALE)
+            if depth.shape != expected:
+                raise InputError(f"ground-truth depth must be {expected[1]}x{expected[0]} (1/4 of the image), "
+                                 f"not {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]}", gt_file)
+            depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+            gt = (depth, depth_map_camera(cams[0], DEPTH_SCALE))
+        return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt)
+
+
+def detect_data_kind(path: str | os.PathLike) -> str:
+    """``dtu`` for the DTU training layout, ``synthetic`` when the scenes carry ``gt/``, else ``mvsnet``."""
+    path = Path(path)
+    if is_dtu_training_layout(path):
+        return "dtu"
+    scenes = find_scenes(path)
+    if all((scene / "gt" / "depth_4").is_dir() for scene in scenes):
+        return "synthetic"
+    return "mvsnet"
+
+
+def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool = False) -> Dataset:
+    """The dataset of ``path`` for a :class:`~m3vsnet.training.config.TrainConfig`.
+
+    For the DTU layout, ``validation`` picks ``config.val_scans`` (else MVSNet's val split present)
+    instead of ``config.scans`` (else MVSNet's train split present; all scans when none of them is).
+    """
+    from m3vsnet.runtime.dtu import DTU_VAL_SCANS, find_scans
+
+    if kind == "auto":
+        kind = detect_data_kind(path)
+    common = dict(num_views=config.num_views, depth_num=config.depth_num, width=config.width,
+                  height=config.height, depth_min=config.depth_min, depth_max=config.depth_max)
+    if kind == "dtu":
+        present = find_scans(path)
+        if validation:
+            scans = list(config.val_scans) or [s for s in present if s in DTU_VAL_SCANS]
+            if not scans:
+                raise InputError("no DTU validation scans (MVSNet's val split) in this layout", path)
+        else:
+            scans = list(config.scans) or [s for s in present if s in DTU_TRAIN_SCANS] or present
+        return DTUTrainingDataset(path, scans=scans, lightings=config.lightings, **common)
+    if kind in ("mvsnet", "synthetic"):
+        return MVSNetScenesDataset(path, require_gt=kind == "synthetic", **common)
+    raise InputError(f"unknown data kind {kind!r}", path)

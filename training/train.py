@@ -1,0 +1,539 @@
+"""The unsupervised training loop of M3VSNet (section 4.1.1 of the paper).
+
+One process or many (``torchrun``: DistributedDataParallel, env:// initialisation when
+``WORLD_SIZE`` is set, NCCL on GPUs, Gloo on CPUs).  Rank 0 alone writes the log, the
+checkpoints and the validation results.  A run directory holds::
+
+    RUN/config.json          the TrainConfig of the run
+    RUN/last.pt              the newest checkpoint (every ``checkpoint_every`` steps and each epoch end)
+    RUN/epoch_{e:03d}.pt     the checkpoint at the end of epoch e (1-based), kept
+    RUN/train_log.csv        every loss term of every ``log_every``-th step
+    RUN/validation.csv       depth metrics (where ground truth exists) and losses per validation
+    RUN/tensorboard/         the same scalars, only when the tensorboard package is installed
+
+``resume=True`` continues from ``RUN/last.pt`` at exactly the step it holds: model, optimiser,
+scheduler, random states and the position in the epoch's (seeded) data order.  The ground truth
+of a dataset is never given to the loss; it only feeds the validation metrics.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import logging
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, Sampler, Subset
+
+from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.training.checkpoint import load_checkpoint, load_model_state, save_checkpoint, unwrap_model
+from m3vsnet.training.config import TrainConfig
+from m3vsnet.training.geometry import network_inputs, normalise_images
+
+log = logging.getLogger("m3vsnet")
+
+#: Thresholds (in depth units, mm on DTU) of the "share of pixels within" metrics (table 3 of the paper).
+DEPTH_THRESHOLDS = (2.0, 4.0, 8.0)
+#: Model fields of TrainConfig: a resumed run must not change them.
+MODEL_FIELDS = ("feature", "normal_depth", "alpha1")
+
+
+# --- distributed --------------------------------------------------------------------------------
+@dataclass
+class Distributed:
+    """Where this process stands: rank, world size, its device, whether it set up the process group."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    initialised: bool = False
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def active(self) -> bool:
+        return self.world_size > 1
+
+
+def setup_distributed(device: str = "auto") -> Distributed:
+    """Join the process group when started by ``torchrun`` (``WORLD_SIZE`` > 1), pick the device."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = torch.cuda.is_available() if device == "auto" else device.startswith("cuda")
+    if use_cuda and not torch.cuda.is_available():
+        raise InputError("--device cuda was asked for but no CUDA device is available")
+    if use_cuda:
+        torch.cuda.set_device(local_rank % torch.cuda.device_count())
+        chosen = torch.device("cuda", local_rank % torch.cuda.device_count())
+    else:
+        chosen = torch.device("cpu")
+    initialised = False
+    if world_size > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo", init_method="env://")
+        initialised = True
+    return Distributed(rank, world_size, local_rank, chosen, initialised)
+
+
+def _all_mean(values: torch.Tensor, info: Distributed) -> torch.Tensor:
+    if info.active:
+        values = values.clone()
+        dist.all_reduce(values)
+        values /= info.world_size
+    return values
+
+
+# --- data order ---------------------------------------------------------------------------------
+class ResumableSampler(Sampler[int]):
+    """Seeded epoch order, split over ranks, that can start part-way through an epoch.
+
+    The order of epoch ``e`` is ``randperm(len, seed + e)``; rank ``r`` of ``w`` takes every
+    ``w``-th index from ``r``.  Only whole batches are kept (like ``drop_last``).
+    """
+
+    def __init__(self, length: int, batch_size: int, rank: int = 0, world_size: int = 1, seed: int = 0,
+                 shuffle: bool = True):
+        self.length, self.batch_size, self.rank, self.world_size = length, batch_size, rank, world_size
+        self.seed, self.shuffle = seed, shuffle
+        self.batches_per_epoch = (length // world_size) // batch_size
+        self.epoch, self.start_batch, self.num_batches = 0, 0, self.batches_per_epoch
+
+    def set_epoch(self, epoch: int, start_batch: int = 0, num_batches: int | None = None) -> None:
+        self.epoch, self.start_batch = epoch, start_batch
+        self.num_batches = self.batches_per_epoch if num_batches is None else min(num_batches, self.batches_per_epoch)
+
+    def indices(self) -> list[int]:
+        if self.shuffle:
+            order = torch.randperm(self.length, generator=torch.Generator().manual_seed(self.seed + self.epoch))
+        else:
+            order = torch.arange(self.length)
+        mine = order[: (self.length // self.world_size) * self.world_size][self.rank::self.world_size].tolist()
+        return mine[self.start_batch * self.batch_size: self.num_batches * self.batch_size]
+
+    def __iter__(self):
+        return iter(self.indices())
+
+    def __len__(self) -> int:
+        return max(0, (self.num_batches - self.start_batch) * self.batch_size)
+
+
+# --- the run's parts ----------------------------------------------------------------------------
+def build_loss(config: TrainConfig, device: torch.device):
+    """The MultiMetricLoss of the config (VGG16 with real ImageNet weights when the feature loss is on)."""
+    from m3vsnet.training.loss import MultiMetricLoss
+
+    loss_config = loss_config_from(config)
+    vgg = load_feature_vgg(config) if config.feature_loss else None
+    return MultiMetricLoss(loss_config, vgg).to(device)
+
+
+def loss_config_from(config: TrainConfig):
+    """The LossConfig: the paper's weights, the config's on/off switches and ``loss_weights`` overrides."""
+    from m3vsnet.training.loss import LossConfig
+
+    values = LossConfig().to_dict()
+    bad = sorted(set(config.loss_weights) - set(values))
+    if bad:
+        raise InputError(f"loss_weights names unknown loss option(s) {bad}; known: {sorted(values)}")
+    values.update(config.loss_weights)
+    values.update(photometric=config.photometric_loss, gradient=config.gradient_loss, ssim=config.ssim_loss,
+                  smooth=config.smooth_loss, feature=config.feature_loss)
+    try:
+        return LossConfig.from_dict(values)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"loss_weights: {exc}") from None
+
+
+def load_feature_vgg(config: TrainConfig):
+    """VGG16 features with ImageNet weights, or an :class:`InputError` telling how to get them (never random)."""
+    from m3vsnet.training import vgg as vgg_module
+
+    path = Path(config.vgg_weights) if config.vgg_weights else Path(vgg_module.default_vgg16_path())
+    if not path.is_file():
+        raise InputError("the feature-wise loss needs ImageNet VGG16 weights and there are none here: "
+                         "run `m3vsnet fetch-weights vgg16` (or pass --vgg-weights FILE; "
+                         "--no-feature-loss trains without the feature-wise loss)", path)
+    return vgg_module.VGG16Features.from_file(path)
+
+
+def build_model(config: TrainConfig):
+    from m3vsnet.training.network import M3VSNet
+
+    return M3VSNet(feature=config.feature, normal_depth=config.normal_depth, alpha1=config.alpha1)
+
+
+def validation_dataset(config: TrainConfig, train_set: Dataset, kind: str) -> Dataset:
+    """``val_data`` if given; on DTU the validation scans present; else a spread subset of ``train_set``.
+
+    Evaluating on training scenes is sound here: the training never saw their ground truth.
+    """
+    from m3vsnet.training.datasets import build_dataset
+
+    if config.val_data:
+        dataset = build_dataset(config.val_data, "auto", config, validation=True)
+    else:
+        dataset = train_set
+        if kind == "dtu":
+            try:
+                dataset = build_dataset(config.data, "dtu", config, validation=True)
+            except InputError:
+                dataset = train_set
+    if config.val_max_samples and len(dataset) > config.val_max_samples:
+        picks = np.linspace(0, len(dataset) - 1, config.val_max_samples).round().astype(int)
+        dataset = Subset(dataset, sorted(set(picks.tolist())))
+    return dataset
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict:
+    """Random states of Python, NumPy and torch (CPU and CUDA) as checkpoint-safe values."""
+    np_state = np.random.get_state()
+    state = {"python": random.getstate(), "torch": torch.get_rng_state(),
+             "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]),
+                       int(np_state[3]), float(np_state[4])]}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(_as_tuple(state["python"]))
+    torch.set_rng_state(state["torch"])
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _as_tuple(value):
+    return tuple(_as_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {key: value.to(device, non_blocking=True) for key, value in batch.items()}
+
+
+def forward_and_loss(model, loss_fn, batch: dict) -> tuple[torch.Tensor, dict, dict]:
+    """Run the network on a batch and the unsupervised loss on its refined depth (no ground truth)."""
+    images01 = batch["images"]
+    proj, inv_k = network_inputs(batch["intrinsics"], batch["extrinsics"])
+    outputs = model(normalise_images(images01), proj, batch["depth_values"], inv_k)
+    total, terms = loss_fn(images01, batch["intrinsics"], batch["extrinsics"], outputs["depth"])
+    return total, terms, outputs
+
+
+def depth_error_counts(depth: torch.Tensor, depth_gt: torch.Tensor) -> dict[str, float]:
+    """Sums over the valid ground-truth pixels: count, |error|, and counts within each threshold."""
+    valid = depth_gt > 0
+    error = (depth - depth_gt).abs()[valid]
+    counts = {"valid_pixels": float(valid.sum()), "abs_error_sum": float(error.sum())}
+    for threshold in DEPTH_THRESHOLDS:
+        counts[f"within_{threshold:g}"] = float((error < threshold).sum())
+    return counts
+
+
+@torch.no_grad()
+def validate(model, loss_fn, dataset: Dataset, batch_size: int, device: torch.device, workers: int = 0) -> dict:
+    """Mean losses over ``dataset`` and, where it has ground truth, the depth metrics:
+    ``mae`` (mean absolute error) and ``within_2/4/8`` (share of valid pixels under each threshold)."""
+    bare = unwrap_model(model)
+    was_training = bare.training
+    bare.eval()
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers)
+    sums: dict[str, float] = {}
+    batches = 0
+    counts = {"valid_pixels": 0.0, "abs_error_sum": 0.0, **{f"within_{t:g}": 0.0 for t in DEPTH_THRESHOLDS}}
+    for batch in loader:
+        batch = to_device(batch, device)
+        total, terms, outputs = forward_and_loss(bare, loss_fn, batch)
+        batches += 1
+        sums["loss"] = sums.get("loss", 0.0) + float(total)
+        for key, value in terms.items():
+            sums[f"loss_{key}"] = sums.get(f"loss_{key}", 0.0) + float(value)
+        if "depth_gt" in batch:
+            for key, value in depth_error_counts(outputs["depth"], batch["depth_gt"]).items():
+                counts[key] += value
+    bare.train(was_training)
+    result = {key: value / max(batches, 1) for key, value in sums.items()}
+    result["samples"] = len(dataset)
+    if counts["valid_pixels"] > 0:
+        result["mae"] = counts["abs_error_sum"] / counts["valid_pixels"]
+        for threshold in DEPTH_THRESHOLDS:
+            result[f"within_{threshold:g}"] = counts[f"within_{threshold:g}"] / counts["valid_pixels"]
+        result["valid_pixels"] = counts["valid_pixels"]
+    return result
+
+
+# --- logs ---------------------------------------------------------------------------------------
+class CsvLog:
+    """Append-only CSV with a header fixed by the first row; on resume, rows after the resumed step are dropped."""
+
+    def __init__(self, path: Path, resume_step: int | None = None):
+        self.path = path
+        self.columns: list[str] | None = None
+        if resume_step is not None and path.is_file():
+            rows = list(csv.DictReader(path.open(newline="")))
+            kept = [row for row in rows if row.get("step") and int(float(row["step"])) <= resume_step]
+            if rows:
+                self.columns = list(rows[0].keys())
+                buffer = io.StringIO()
+                writer = csv.DictWriter(buffer, self.columns)
+                writer.writeheader()
+                writer.writerows(kept)
+                atomic_write_text(path, buffer.getvalue())
+        elif path.exists():
+            path.unlink()
+
+    def write(self, row: dict) -> None:
+        if self.columns is None:
+            self.columns = list(row.keys())
+            with self.path.open("w", newline="") as handle:
+                csv.DictWriter(handle, self.columns).writeheader()
+        with self.path.open("a", newline="") as handle:
+            csv.DictWriter(handle, self.columns, extrasaction="ignore").writerow(
+                {key: _fmt(row.get(key, "")) for key in self.columns})
+
+
+def _fmt(value):
+    return f"{value:.6g}" if isinstance(value, float) else value
+
+
+def _tensorboard(out_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # tensorboard is optional
+        return None
+    return SummaryWriter(str(out_dir / "tensorboard"))
+
+
+# --- the loop -----------------------------------------------------------------------------------
+@dataclass
+class TrainResult:
+    """What a run did: its final step, the last checkpoint, the logged steps and validations (rank 0)."""
+
+    step: int
+    epoch: int
+    checkpoint: Path | None
+    history: list[dict]
+    validations: list[dict]
+
+
+def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train M3VSNet without ground truth; see the module docstring for what the run directory holds."""
+    from tqdm import tqdm
+
+    from m3vsnet.training.datasets import build_dataset, detect_data_kind
+
+    config.validate_values()
+    out_dir = Path(out_dir)
+    if not config.data:
+        raise InputError("no training data given (--data PATH)")
+    info = setup_distributed(config.device)
+    try:
+        if config.threads > 0:
+            torch.set_num_threads(config.threads)
+        if config.batch_size % info.world_size:
+            raise InputError(f"batch_size {config.batch_size} must be divisible by the {info.world_size} processes")
+        batch_per_rank = config.batch_size // info.world_size
+        if config.deterministic:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+            torch.backends.cudnn.benchmark = False
+        seed_everything(config.seed + info.rank)
+
+        kind = config.data_kind if config.data_kind != "auto" else detect_data_kind(config.data)
+        if kind == "synthetic" and config.synthesize > 0:
+            ensure_synthetic_scenes(config, info)
+        train_set = build_dataset(config.data, kind, config)
+        sampler = ResumableSampler(len(train_set), batch_per_rank, info.rank, info.world_size, config.seed)
+        if sampler.batches_per_epoch == 0:
+            raise InputError(f"{len(train_set)} samples do not make one batch of {batch_per_rank} "
+                             f"on each of {info.world_size} processes", config.data)
+        steps_per_epoch = sampler.batches_per_epoch
+        if config.steps_per_epoch > 0:
+            steps_per_epoch = min(steps_per_epoch, config.steps_per_epoch)
+        total_steps = steps_per_epoch * config.epochs
+        if config.max_steps > 0:
+            total_steps = min(total_steps, config.max_steps)
+
+        model = build_model(config).to(info.device)
+        loss_fn = build_loss(config, info.device)
+        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_epochs, gamma=config.lr_decay)
+
+        step, epoch, epoch_step = 0, 0, 0
+        last_path = out_dir / "last.pt"
+        if resume:
+            if not last_path.is_file():
+                raise InputError("nothing to resume: the run folder has no last.pt", out_dir)
+            state = load_checkpoint(last_path, map_location=info.device)
+            saved = state.get("train_config") or {}
+            changed = [key for key in MODEL_FIELDS if key in saved and saved[key] != getattr(config, key)]
+            if changed:
+                raise InputError(f"cannot resume with another model ({', '.join(changed)} differ from the checkpoint)",
+                                 last_path)
+            load_model_state(model, state, last_path)
+            optimizer.load_state_dict(state["optimizer_state"])
+            scheduler.load_state_dict(state["scheduler_state"])
+            step, epoch, epoch_step = int(state["step"]), int(state["epoch"]), int(state.get("epoch_step", 0))
+            if "rng" in state and info.is_main:
+                set_rng_state(state["rng"])
+            else:
+                seed_everything(config.seed + info.rank + 7919 * step)
+        if info.active:
+            from torch.nn.parallel import DistributedDataParallel
+
+            model = DistributedDataParallel(model, device_ids=[info.device.index] if info.device.type == "cuda" else None)
+        model.train()
+
+        val_set = None
+        train_log = val_log = board = None
+        if info.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            config.save(out_dir / "config.json")
+            train_log = CsvLog(out_dir / "train_log.csv", step if resume else None)
+            val_log = CsvLog(out_dir / "validation.csv", step if resume else None)
+            board = _tensorboard(out_dir)
+            if config.validate:
+                val_set = validation_dataset(config, train_set, kind)
+            log.info("training on %d samples (%s), %d steps per epoch, %d steps in all; run folder %s",
+                     len(train_set), kind, steps_per_epoch, total_steps, out_dir)
+
+        history: list[dict] = []
+        validations: list[dict] = []
+
+        def run_validation(at_epoch: float) -> None:
+            if val_set is None:
+                return
+            result = {"step": step, "epoch": at_epoch,
+                      **validate(model, loss_fn, val_set, batch_per_rank, info.device)}
+            validations.append(result)
+            val_log.write(result)
+            if board is not None:
+                for key, value in result.items():
+                    if key not in ("step", "epoch", "samples"):
+                        board.add_scalar(f"val/{key}", value, step)
+            metrics = "".join(f", {k} {result[k]:.4g}" for k in ("mae", "within_2", "within_4", "within_8") if k in result)
+            log.info("validation at step %d: loss %.4f%s", step, result.get("loss", float("nan")), metrics)
+
+        def checkpoint(path: Path) -> None:
+            save_checkpoint(path, model, optimizer, scheduler, step, epoch, config,
+                            extra={"epoch_step": epoch_step, "rng": rng_state(), "steps_per_epoch": steps_per_epoch})
+
+        if info.is_main and not resume:
+            run_validation(0.0)
+        if info.active:
+            dist.barrier()
+
+        bar = tqdm(total=total_steps, initial=step, file=sys.stderr, disable=not (progress and info.is_main),
+                   dynamic_ncols=True, desc="train", unit="step")
+        finished = step >= total_steps
+        while not finished and epoch < config.epochs:
+            sampler.set_epoch(epoch, epoch_step, steps_per_epoch)
+            loader = DataLoader(train_set, batch_size=batch_per_rank, sampler=sampler, num_workers=config.workers,
+                                pin_memory=info.device.type == "cuda", drop_last=True,
+                                worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(config.seed + epoch))
+            started = time.perf_counter()
+            for batch in loader:
+                batch = to_device(batch, info.device)
+                depth_gt = batch.pop("depth_gt", None)  # ground truth never reaches the loss
+                total, terms, outputs = forward_and_loss(model, loss_fn, batch)
+                if not torch.isfinite(total):
+                    raise FloatingPointError(f"the loss is {float(total)} at step {step + 1}")
+                optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                optimizer.step()
+                step += 1
+                epoch_step += 1
+                names = list(terms)
+                if depth_gt is not None:  # a metric of the training batch, for the log only
+                    counts = depth_error_counts(outputs["depth"].detach(), depth_gt)
+                    terms = {**terms, "depth_mae": outputs["depth"].new_tensor(
+                        counts["abs_error_sum"] / max(counts["valid_pixels"], 1.0))}
+                    names.append("depth_mae")
+                values = _all_mean(torch.stack([total.detach()] + [terms[n].detach().reshape(()) for n in names]), info)
+                seconds = time.perf_counter() - started
+                started = time.perf_counter()
+                row = {"step": step, "epoch": epoch + epoch_step / steps_per_epoch,
+                       "lr": optimizer.param_groups[0]["lr"], "loss": float(values[0]),
+                       **{(n if n == "depth_mae" else f"loss_{n}"): float(v) for n, v in zip(names, values[1:])},
+                       "seconds": seconds}
+                if info.is_main:
+                    history.append(row)
+                    if step % config.log_every == 0:
+                        train_log.write(row)
+                        if board is not None:
+                            for key, value in row.items():
+                                if key.startswith("loss") or key == "lr":
+                                    board.add_scalar(f"train/{key}", value, step)
+                    bar.set_postfix_str(f"ep {epoch + 1} loss {row['loss']:.4f} " + " ".join(
+                        f"{n} {float(v):.3f}" for n, v in zip(names, values[1:])), refresh=False)
+                    bar.update(1)
+                    if step % config.checkpoint_every == 0:
+                        checkpoint(last_path)
+                if step >= total_steps:
+                    finished = True
+                    break
+            if epoch_step >= steps_per_epoch:  # the epoch is complete
+                epoch += 1
+                epoch_step = 0
+                scheduler.step()
+                if info.is_main:
+                    checkpoint(last_path)
+                    checkpoint(out_dir / f"epoch_{epoch:03d}.pt")
+                    if config.validate:
+                        run_validation(float(epoch))
+            elif finished and info.is_main:
+                checkpoint(last_path)
+                if config.validate:
+                    run_validation(epoch + epoch_step / steps_per_epoch)
+            if info.active:
+                dist.barrier()
+        bar.close()
+        if board is not None:
+            board.close()
+        return TrainResult(step, epoch, last_path if info.is_main and last_path.exists() else None,
+                           history, validations)
+    finally:
+        if info.initialised:
+            dist.destroy_process_group()
+
+
+def _seed_worker(worker_id: int) -> None:
+    seed = torch.initial_seed() % 2 ** 32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def ensure_synthetic_scenes(config: TrainConfig, info: Distributed) -> None:
+    """Generate ``config.synthesize`` synthetic scenes into ``config.data`` when it holds none (rank 0)."""
+    root = Path(config.data)
+    if info.is_main:
+        existing = [p for p in root.iterdir() if p.is_dir() and (p / "cams").is_dir()] if root.is_dir() else []
+        if not existing:
+            from m3vsnet.runtime.synthetic import make_synthetic_scene
+
+            width, height = (config.synth_size + [512])[:2] if len(config.synth_size) == 1 else config.synth_size[:2]
+            for index in range(config.synthesize):
+                make_synthetic_scene(root / f"synthetic_{index:03d}", seed=config.seed + index, width=width,
+                                     height=height, num_views=config.synth_views)
+            log.info("generated %d synthetic scenes in %s", config.synthesize, root)
+    if info.active:
+        dist.barrier()
