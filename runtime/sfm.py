@@ -105,6 +105,7 @@ def run_sfm(
     single_camera: bool = True,
     matcher: str = "exhaustive",
     max_num_features: int = 8192,
+    refine_principal_point: bool = False,
     num_threads: int = -1,
     seed: int = 0,
     resume: bool = False,
@@ -117,6 +118,9 @@ def run_sfm(
     ``single_camera`` shares one camera (intrinsics) between all photos when they are all the same
     size (else one camera per photo). ``matcher`` is ``"exhaustive"`` (all pairs; a few hundred
     photos at most) or ``"sequential"`` (video-like order, neighbours by file name).
+    ``refine_principal_point`` lets bundle adjustment move the principal point off the image centre
+    (COLMAP keeps it fixed by default: it is poorly constrained for ordinary photos; refine it for
+    crops or rectified images whose principal points differ from view to view).
     The returned folder (``work_dir/dense``) holds ``images/`` and ``sparse/`` with PINHOLE cameras.
     Raises :class:`InputError` (naming ``image_dir``) for fewer than 3 readable images, or when fewer
     than 3 images are registered.
@@ -206,6 +210,7 @@ def run_sfm(
             mapping.num_threads = num_threads
             mapping.random_seed = seed
             mapping.ba_use_gpu = False
+            mapping.ba_refine_principal_point = refine_principal_point
             # Small sets (a handful of photos) are still worth a model.
             mapping.min_model_size = MIN_IMAGES
             mapping_dir.mkdir(parents=True)
@@ -254,7 +259,8 @@ def run_sfm(
         "mean_reprojection_error_px": best.compute_mean_reprojection_error(),
         "options": {"max_image_size": max_image_size, "camera_model": camera_model,
                     "single_camera": shared_camera, "matcher": matcher,
-                    "max_num_features": max_num_features, "seed": seed},
+                    "max_num_features": max_num_features, "refine_principal_point": refine_principal_point,
+                    "seed": seed},
         "seconds": times,
         "pycolmap_version": pycolmap.__version__,
     }

@@ -1,13 +1,22 @@
 """Structure from motion on a plain folder of images (runtime/sfm.py), checked against ground truth.
 
-The scene is rendered here analytically (a textured ground plane with textured spheres, a half ring
-of pinhole cameras), so true cameras, surfaces and depth maps are exact. SfM sees only the images;
-its result is scale-free, so it is compared after a similarity alignment of the camera centres.
+Two scenes, SfM seeing only their images (cameras withheld); its result is scale-free, so it is
+compared after a similarity alignment of the camera centres:
+
+* one rendered here (a textured ground plane with spheres, a half ring of views sharing one
+  pinhole camera with a centred principal point: what one camera taking photos gives), on which
+  COLMAP's model fits exactly and the tolerances are tight;
+* the project's synthetic scene (runtime/synthetic.py), whose views each have their own focal
+  length and off-centre principal point (like DTU's rectified images) over a narrow ring: SfM
+  cannot recover per-view intrinsics from 10 such photos, so its tolerances are looser.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -20,7 +29,8 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.scene import load_scene
 from m3vsnet.runtime.sfm import images_to_scene, run_sfm, similarity_align
 
-pycolmap = pytest.importorskip("pycolmap")
+needs_pycolmap = pytest.mark.skipif(importlib.util.find_spec("pycolmap") is None,
+                                    reason="needs pycolmap (the [sfm] extra)")
 
 WIDTH, HEIGHT, NUM_VIEWS = 320, 256, 10
 FOCAL = 0.9 * WIDTH
@@ -124,6 +134,7 @@ def _write_views(scene: Scene, folder: Path) -> list[np.ndarray]:
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
     """The rendered scene, its image folder (cameras withheld), true depths, and one SfM run on it."""
+    pytest.importorskip("pycolmap")
     root = tmp_path_factory.mktemp("sfm")
     scene = Scene(seed=3)
     images = root / "images"
@@ -137,6 +148,8 @@ def synthetic(tmp_path_factory):
 
 def _aligned_reconstruction(synthetic):
     """The SfM reconstruction and the similarity that maps it onto the true world (fit on centres)."""
+    import pycolmap
+
     rec = pycolmap.Reconstruction(str(synthetic["project"] / "sparse"))
     by_name = {img.name: img for img in rec.images.values() if img.has_pose}
     ids = [i for i in range(NUM_VIEWS) if f"{i:08d}.png" in by_name]
@@ -286,11 +299,23 @@ def test_images_to_scene_gives_cameras_and_depth_ranges_of_the_true_scene(synthe
         scores = [score for _, score in scene.pairs[view_id]]
         assert scores and scores == sorted(scores, reverse=True)
 
+    # A finished conversion is reused on resume, not redone.
+    stamp = (scene_dir / "pair.txt").stat().st_mtime_ns
+    assert images_to_scene(synthetic["images"], scene_dir, work_dir=synthetic["work"], resume=True,
+                           progress=False) == scene_dir
+    assert (scene_dir / "pair.txt").stat().st_mtime_ns == stamp
+
 
 # --- bad input --------------------------------------------------------------------------------
-def test_too_few_images_is_an_input_error(synthetic, tmp_path):
-    for path in sorted(synthetic["images"].iterdir())[:2]:
-        (tmp_path / path.name).write_bytes(path.read_bytes())
+def _write_noise_images(folder: Path, count: int, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    for i in range(count):  # independent noise: features, but nothing in common between the images
+        cv2.imwrite(str(folder / f"{i}.png"), (rng.random((128, 160, 3)) * 255).astype(np.uint8))
+
+
+def test_too_few_images_is_an_input_error(tmp_path):
+    _write_noise_images(tmp_path, 2)
+    (tmp_path / ".00000003.png").write_bytes((tmp_path / "0.png").read_bytes())  # a hidden temp file
     with pytest.raises(InputError, match="at least 3 images, found 2") as err:
         run_sfm(tmp_path, tmp_path / "work", progress=False)
     assert err.value.path == str(tmp_path)
@@ -316,9 +341,59 @@ def test_missing_folder_and_unknown_options_are_input_errors(tmp_path):
         run_sfm(tmp_path, tmp_path / "work", camera_model="FISHEYE", progress=False)
 
 
+def test_missing_pycolmap_says_which_extra_to_install(tmp_path, monkeypatch):
+    _write_noise_images(tmp_path, 3)
+    monkeypatch.setitem(sys.modules, "pycolmap", None)  # import pycolmap now raises ImportError
+    with pytest.raises(InputError, match=r"pip install 'm3vsnet\[sfm\]'"):
+        run_sfm(tmp_path, tmp_path / "work", progress=False)
+
+
+@needs_pycolmap
 def test_unrelated_images_register_too_few(tmp_path):
-    rng = np.random.default_rng(0)
-    for i in range(4):  # independent noise: features, but nothing in common between the images
-        cv2.imwrite(str(tmp_path / f"{i}.png"), (rng.random((128, 160, 3)) * 255).astype(np.uint8))
+    _write_noise_images(tmp_path, 4)
     with pytest.raises(InputError, match="registered 0 of 4 images"):
         run_sfm(tmp_path, tmp_path / "work", num_threads=2, progress=False)
+
+
+# --- the project's synthetic scene ------------------------------------------------------------
+@needs_pycolmap
+def test_sfm_on_the_project_synthetic_scene(tmp_path):
+    synthetic_module = pytest.importorskip("m3vsnet.runtime.synthetic")
+    from m3vsnet.runtime.camfile import read_cam
+    from m3vsnet.runtime.colmap import read_model
+    from m3vsnet.runtime.pfm import read_pfm
+    from plyfile import PlyData
+    from scipy.spatial import cKDTree
+
+    truth = synthetic_module.make_synthetic_scene(tmp_path / "truth", seed=1, kind="object", width=320,
+                                                  height=256, num_views=NUM_VIEWS)
+    photos = tmp_path / "photos"
+    shutil.copytree(truth / "images", photos)  # the images alone: cameras withheld
+    scene_dir = images_to_scene(photos, tmp_path / "scene", num_threads=2, depth_num=48, progress=False)
+    summary = json.loads((scene_dir / "sfm" / "sfm.json").read_text())
+    assert summary["registered"] == NUM_VIEWS
+
+    scene = load_scene(scene_dir)
+    names = dict(line.split() for line in (scene_dir / "image_names.txt").read_text().splitlines())
+    ids = sorted(scene.views)
+    stems = [Path(names[f"{i:08d}"]).stem for i in ids]
+    true_cams = [read_cam(truth / "cams" / f"{stem}_cam.txt") for stem in stems]
+    estimated = np.array([scene.views[i].cam.center for i in ids])
+    true_centres = np.array([cam.center for cam in true_cams])
+    scale, rot, trans = similarity_align(estimated, true_centres)
+    baseline = np.linalg.norm(np.diff(true_centres, axis=0), axis=1).mean()
+    assert np.linalg.norm(scale * estimated @ rot.T + trans - true_centres, axis=1).max() < 0.1 * baseline
+
+    # Shape: the sparse cloud, aligned, lies on the ground-truth surface samples (1 mm apart) to a
+    # few percent of the viewing distance (~700 mm).
+    vertex = PlyData.read(str(truth / "gt" / "points.ply"))["vertex"]
+    gt_points = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1).astype(np.float64)
+    sparse = read_model(scene_dir / "sfm" / "dense").points.xyz
+    distance, _ = cKDTree(gt_points).query(scale * sparse @ rot.T + trans)
+    assert len(sparse) > 500 and np.median(distance) < 35.0, np.median(distance)
+
+    for view_id, stem in zip(ids, stems):
+        true_depth = read_pfm(truth / "gt" / "depth" / f"{stem}.pfm")
+        seen = true_depth[true_depth > 0]
+        cam = scene.views[view_id].cam
+        assert scale * cam.depth_min < seen.min() and scale * cam.resolved_depth_max() > seen.max(), view_id
