@@ -14,8 +14,8 @@ the cameras here are the cameras *of the depth maps* (the 1/4 cameras of a run f
 How it is computed: only candidate pixels (valid depth, confident) are processed, as one flat
 array per view pair.  A pixel ``(u, v)`` with depth ``d`` is the homogeneous 3-D point
 ``d * (u, v, 1, 1/d)``, so the map from reference ``(u, v, 1/d)`` to source ``(u_s, v_s, 1/d_s)``
-is a single 4x4 projective transform (``cv2.perspectiveTransform``, double precision inside);
-the source depth is sampled with ``cv2.remap`` (bilinear, zero outside the image).
+is a single 4x4 projective transform, evaluated on planar float32 arrays; the source depth is
+sampled with ``cv2.remap`` (bilinear, zero outside the image).
 """
 
 from __future__ import annotations
@@ -46,6 +46,15 @@ def valid_depth_mask(depth: np.ndarray) -> np.ndarray:
     return np.isfinite(depth) & (depth > 0)
 
 
+def clean_depth(depth: np.ndarray) -> np.ndarray:
+    """Depth as contiguous float32 with 0 wherever it is not a finite positive number (no copy if already so)."""
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    valid = valid_depth_mask(depth)
+    if valid.all() or not (~valid & (depth != 0)).any():
+        return depth
+    return np.where(valid, depth, np.float32(0))
+
+
 def photometric_mask(depth: np.ndarray, confidence: np.ndarray | None, threshold: float) -> np.ndarray:
     """Valid depth and (when a confidence map is given) confidence strictly above ``threshold``."""
     mask = valid_depth_mask(depth)
@@ -66,44 +75,59 @@ def inverse_depth_transform(from_cam: Camera, to_cam: Camera) -> np.ndarray:
     return relative[np.ix_(order, order)]
 
 
-def _as_remap_rows(values: np.ndarray, count: int) -> np.ndarray:
-    """Pad a flat ``(count, C)`` float32 array to ``(rows, _REMAP_ROW, C)`` for OpenCV."""
+def _padded(values: np.ndarray, count: int) -> np.ndarray:
+    """A flat float32 array padded to ``(rows, _REMAP_ROW)`` (cv2.remap wants fewer than 32767 rows)."""
     rows = -(-count // _REMAP_ROW)
-    padded = np.zeros((rows * _REMAP_ROW,) + values.shape[1:], dtype=np.float32)
+    padded = np.empty(rows * _REMAP_ROW, dtype=np.float32)
     padded[:count] = values
-    return padded.reshape((rows, _REMAP_ROW) + values.shape[1:])
+    padded[count:] = values[0]  # a copy of a real pixel, so the padding computes nothing undefined
+    return padded.reshape(rows, _REMAP_ROW)
 
 
-def reproject_pixels(ref_points: np.ndarray, ref_cam: Camera, src_depth: np.ndarray,
-                     src_cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Round trip of reference pixels through one source depth map.
+def _apply(transform: np.ndarray, u: np.ndarray, v: np.ndarray, w: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``transform`` (from :func:`inverse_depth_transform`) applied to planar float32 ``(u, v, 1/d)``.
 
-    ``ref_points`` is ``(rows, _REMAP_ROW, 3)`` float32 of ``(u, v, 1/d)``.  Returns the
-    reprojected reference pixels ``(rows, cols, 2)``, the reprojected inverse depth
-    ``(rows, cols)`` and a bool ``(rows, cols)`` that is False where the round trip is undefined
-    (behind a camera, outside the source image, no source depth).
+    Its third row is ``(0, 0, 1, 0)`` (a projection keeps the homogeneous 1), so the new inverse
+    depth is ``w / denominator``.
     """
-    forward = cv2.perspectiveTransform(ref_points, inverse_depth_transform(ref_cam, src_cam))
-    in_front = forward[..., 2] > 0
-    src_pixels = np.ascontiguousarray(forward[..., :2])
-    sampled = cv2.remap(src_depth, src_pixels, None, interpolation=cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    defined = in_front & (sampled > 0)
+    (a0, a1, a2, a3), (b0, b1, b2, b3), _, (c0, c1, c2, c3) = [[float(x) for x in row] for row in transform]
     with np.errstate(divide="ignore", invalid="ignore"):
-        forward[..., 2] = np.where(defined, 1.0 / sampled, 0.0)
-    back = cv2.perspectiveTransform(forward, inverse_depth_transform(src_cam, ref_cam))
-    defined &= back[..., 2] > 0
-    return back[..., :2], back[..., 2], defined
+        scale = np.float32(1.0) / (c0 * u + c1 * v + c2 * w + c3)
+        return (a0 * u + a1 * v + a2 * w + a3) * scale, (b0 * u + b1 * v + b2 * w + b3) * scale, w * scale
+
+
+def reproject_pixels(u: np.ndarray, v: np.ndarray, w: np.ndarray, ref_cam: Camera, src_depth: np.ndarray,
+                     src_cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Round trip of reference pixels ``(u, v)`` with inverse depths ``w`` through one source depth map.
+
+    Inputs are float32 ``(rows, cols)`` planes; ``src_depth`` is float32 with 0 where there is no
+    depth.  Returns the reprojected reference pixels ``u', v'``, the reprojected depth ``d'`` and a
+    bool that is False where the round trip is undefined (behind a camera, outside the source
+    image, no source depth).
+    """
+    src_u, src_v, src_w = _apply(inverse_depth_transform(ref_cam, src_cam), u, v, w)
+    sampled = cv2.remap(src_depth, src_u, src_v, interpolation=cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    defined = (src_w > 0) & (sampled > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        back_u, back_v, back_w = _apply(inverse_depth_transform(src_cam, ref_cam), src_u, src_v,
+                                        np.float32(1.0) / sampled)
+        defined &= back_w > 0
+        return back_u, back_v, np.float32(1.0) / back_w, defined
 
 
 def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple[np.ndarray, Camera]],
                      confidence: np.ndarray | None = None, photometric: float = 0.8, geo_pixel: float = 1.0,
-                     geo_depth: float = 0.01, geo_views: int = 3) -> ConsistencyResult:
+                     geo_depth: float = 0.01, geo_views: int = 3, inputs_clean: bool = False) -> ConsistencyResult:
     """Photometric and geometric filter of one reference depth map against its source depth maps.
 
-    ``sources`` is a list of ``(depth (H_s, W_s) float32, camera of that depth map)``.
+    ``sources`` is a list of ``(depth (H_s, W_s), camera of that depth map)``.  ``inputs_clean=True``
+    promises that every depth map already went through :func:`clean_depth` (saves a pass per pair).
     """
-    ref_depth = np.ascontiguousarray(ref_depth, dtype=np.float32)
+    if not inputs_clean:
+        ref_depth = clean_depth(ref_depth)
+        sources = [(clean_depth(depth), cam) for depth, cam in sources]
     height, width = ref_depth.shape
     photo = photometric_mask(ref_depth, confidence, photometric)
     flat_index = np.flatnonzero(photo)
@@ -113,22 +137,20 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple
     if count:
         depths = ref_depth.ravel()[flat_index]
         rows, cols = np.divmod(flat_index, width)
-        ref_flat = np.stack([cols.astype(np.float32), rows.astype(np.float32),
-                             (1.0 / depths).astype(np.float32)], axis=-1)
-        ref_points = _as_remap_rows(ref_flat, count)
-        depths_grid = _as_remap_rows(depths[:, None], count)[..., 0]
+        u, v = _padded(cols, count), _padded(rows, count)
+        d = _padded(depths, count)
+        with np.errstate(divide="ignore"):
+            w = np.float32(1.0) / d
+        depth_limit = np.float32(geo_depth) * d
         pixel_limit = np.float32(geo_pixel) ** 2
         for src_depth, src_cam in sources:
-            src_depth = np.ascontiguousarray(np.nan_to_num(src_depth, nan=0.0, posinf=0.0, neginf=0.0),
-                                             dtype=np.float32)
-            pixels, inv_depth, defined = reproject_pixels(ref_points, ref_cam, src_depth, src_cam)
-            error2 = (pixels[..., 0] - ref_points[..., 0]) ** 2 + (pixels[..., 1] - ref_points[..., 1]) ** 2
-            with np.errstate(divide="ignore", invalid="ignore"):
-                reprojected = np.where(defined, 1.0 / inv_depth, 0.0).astype(np.float32)
-                relative = np.abs(reprojected - depths_grid) / depths_grid
-            agree = (defined & (error2 < pixel_limit) & (relative < geo_depth)).ravel()[:count]
+            back_u, back_v, back_d, defined = reproject_pixels(u, v, w, ref_cam, src_depth, src_cam)
+            with np.errstate(invalid="ignore"):
+                agree = defined & ((back_u - u) ** 2 + (back_v - v) ** 2 < pixel_limit)
+                agree &= np.abs(back_d - d) < depth_limit
+            agree = agree.ravel()[:count]
             consistent += agree
-            depth_sum += np.where(agree, reprojected.ravel()[:count], 0.0)
+            depth_sum += np.where(agree, back_d.ravel()[:count], 0.0)
         keep = consistent >= geo_views
         fused = ((depth_sum + depths) / (consistent + 1.0)).astype(np.float32)
     else:

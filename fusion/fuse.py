@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.fusion.consistency import filter_depth_map, valid_depth_mask
+from m3vsnet.fusion.consistency import clean_depth, filter_depth_map, valid_depth_mask
 from m3vsnet.fusion.ply import PointCloud
 from m3vsnet.runtime.camfile import read_cam
 from m3vsnet.runtime.cameras import Camera, scale_camera
@@ -119,9 +119,9 @@ def read_depth_map(path: Path) -> np.ndarray:
     depth = read_pfm(path)
     if depth.ndim != 2:
         raise InputError(f"a depth map has one channel, this PFM has shape {depth.shape}", path)
-    if not valid_depth_mask(depth).any():
+    if depth.size == 0 or not valid_depth_mask(depth).any():
         raise InputError("depth map is empty (no finite positive depth)", path)
-    return depth
+    return clean_depth(depth)
 
 
 def depth_camera_for(cam: Camera, depth_shape: tuple[int, int], image_shape: tuple[int, int] | None,
@@ -144,7 +144,7 @@ def depth_camera_for(cam: Camera, depth_shape: tuple[int, int], image_shape: tup
 
 
 def _image_shape(path: Path | None) -> tuple[int, int] | None:
-    return None if path is None else read_image(path).shape[:2]
+    return None if path is None else _full_size(path)
 
 
 def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, DepthView], dict]:
@@ -194,50 +194,74 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
 
 
 # --- per-view products --------------------------------------------------------------------------
-def camera_points(depth: np.ndarray, cam: Camera) -> np.ndarray:
-    """Camera-frame points ``(H, W, 3)`` of every pixel of a depth map."""
-    height, width = depth.shape
-    inv_k = np.linalg.inv(cam.intrinsic).astype(np.float32)
-    u = np.arange(width, dtype=np.float32)
-    v = np.arange(height, dtype=np.float32)
-    x = (inv_k[0, 0] * u[None, :] + inv_k[0, 1] * v[:, None] + inv_k[0, 2]) * depth
-    y = (inv_k[1, 1] * v[:, None] + inv_k[1, 2]) * depth
-    return np.stack([x, y, depth.astype(np.float32)], axis=-1)
+def pixel_rays(cam: Camera, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame rays ``K^-1 (u, v, 1)`` (z = 1) of pixels, as float32 x, y planes and the z of 1."""
+    inv_k = np.linalg.inv(cam.intrinsic)
+    u, v = cols.astype(np.float32), rows.astype(np.float32)
+    x = np.float32(inv_k[0, 0]) * u + np.float32(inv_k[0, 1]) * v + np.float32(inv_k[0, 2])
+    y = np.float32(inv_k[1, 1]) * v + np.float32(inv_k[1, 2])
+    return x, y, np.ones_like(x)
 
 
-def depth_normals(depth: np.ndarray, cam: Camera) -> np.ndarray:
-    """World-frame unit normals ``(H, W, 3)`` from a depth map, oriented toward the camera.
+def lift_pixels(cam: Camera, rows: np.ndarray, cols: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """World points ``(N, 3)`` float32 of pixels at the given depths (float32 arithmetic, planar)."""
+    x, y, _ = pixel_rays(cam, rows, cols)
+    depth = depth.astype(np.float32)
+    cam_x, cam_y = x * depth, y * depth
+    rotation = cam.rotation.astype(np.float32)
+    shifted = [cam_x - np.float32(cam.translation[0]), cam_y - np.float32(cam.translation[1]),
+               depth - np.float32(cam.translation[2])]
+    world = np.empty((depth.size, 3), np.float32)
+    for axis in range(3):  # X = R^T (x_cam - t)
+        world[:, axis] = rotation[0, axis] * shifted[0] + rotation[1, axis] * shifted[1] + rotation[2, axis] * shifted[2]
+    return world
+
+
+def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None,
+                  cols: np.ndarray | None = None) -> np.ndarray:
+    """World-frame unit normals ``(N, 3)`` of pixels ``(rows, cols)`` of a depth map (all pixels when
+    not given, in row-major order), oriented toward the camera.
 
     Tangents are the differences to the left/right and upper/lower neighbours on the same surface
-    (valid depth, relative step under :data:`NORMAL_DEPTH_STEP`): central where both exist, one-sided
-    otherwise; the normal is their cross product.  Where no tangent exists the normal points at
-    the camera along the viewing ray.
+    (valid depth, relative step under :data:`NORMAL_DEPTH_STEP`): central where both exist,
+    one-sided otherwise; the normal is their cross product.  Where no tangent exists the normal
+    points at the camera along the viewing ray.
     """
-    points = camera_points(depth, cam)
-    valid = valid_depth_mask(depth)
+    height, width = depth.shape
+    if rows is None or cols is None:
+        rows, cols = np.divmod(np.arange(height * width), width)
+    # Camera-frame point of pixel (r, c): ((col_x[c] + row_x[r]) d, row_y[r] d, d), from K^-1.
+    inv_k = np.linalg.inv(cam.intrinsic)
+    col_x = (np.float32(inv_k[0, 0]) * np.arange(width, dtype=np.float32) + np.float32(inv_k[0, 2]))
+    row_x = np.float32(inv_k[0, 1]) * np.arange(height, dtype=np.float32)
+    row_y = np.float32(inv_k[1, 1]) * np.arange(height, dtype=np.float32) + np.float32(inv_k[1, 2])
+    center_d = depth[rows, cols]
 
-    def tangent(pts: np.ndarray, dep: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """Forward plus backward difference along the columns (axis 1), zero across surface breaks."""
-        diff = pts[:, 1:] - pts[:, :-1]
-        with np.errstate(invalid="ignore"):
-            same = np.abs(dep[:, 1:] - dep[:, :-1]) < NORMAL_DEPTH_STEP * np.minimum(dep[:, 1:], dep[:, :-1])
-        same &= ok[:, 1:] & ok[:, :-1]
-        diff *= same[..., None]
-        total = np.zeros_like(pts)
-        total[:, :-1] += diff
-        total[:, 1:] += diff
+    def point(r: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return np.stack([(col_x[c] + row_x[r]) * d, row_y[r] * d, d], axis=-1)
+
+    center = point(rows, cols, center_d)
+
+    def tangent(dr: int, dc: int) -> np.ndarray:
+        total = np.zeros_like(center)
+        for sign in (1, -1):
+            r = np.clip(rows + sign * dr, 0, height - 1)
+            c = np.clip(cols + sign * dc, 0, width - 1)
+            d = depth[r, c]
+            inside = (rows + sign * dr >= 0) & (rows + sign * dr < height) & (cols + sign * dc >= 0) & \
+                     (cols + sign * dc < width)
+            same = inside & (d > 0) & (np.abs(d - center_d) < NORMAL_DEPTH_STEP * np.minimum(d, center_d))
+            total += sign * (point(r, c, d) - center) * same[:, None]
         return total
 
-    along_u = tangent(points, depth, valid)
-    along_v = tangent(points.transpose(1, 0, 2), depth.T, valid.T).transpose(1, 0, 2)
-    normals = np.cross(along_u, along_v)
+    normals = np.cross(tangent(0, 1), tangent(1, 0))
     length = np.linalg.norm(normals, axis=-1, keepdims=True)
-    ray = -points / np.maximum(np.linalg.norm(points, axis=-1, keepdims=True), 1e-12)
+    ray = -center / np.maximum(np.linalg.norm(center, axis=-1, keepdims=True), 1e-12)
     with np.errstate(divide="ignore", invalid="ignore"):
         normals = np.where(length > 0, normals / length, ray)
-    facing_away = np.einsum("...i,...i->...", normals, ray) < 0
+    facing_away = np.einsum("ij,ij->i", normals, ray) < 0
     normals[facing_away] *= -1.0
-    return (normals @ cam.rotation).astype(np.float32)  # camera to world: R^T n
+    return (normals @ cam.rotation.astype(np.float32)).astype(np.float32)  # camera to world: R^T n
 
 
 def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray, scale_x: float,
@@ -254,6 +278,59 @@ def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray,
     sampled = cv2.remap(image, maps.reshape(rows, cols, 2), None, interpolation=cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
     return sampled.reshape(-1, 3)[:count]
+
+
+def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
+    """An RGB image decoded at 1/f of its size, f the largest of 1, 2, 4, 8 not above ``ratio``.
+
+    JPEG decoders scale in the DCT for free, so a 1600x1184 image whose colours are wanted at the
+    400x296 depth map decodes about 3x faster at f = 4 (and each colour is the 4x4 area average
+    the depth pixel covers, rather than one aliased sample).  Other formats decode at full size.
+    """
+    factor = 1
+    if path.suffix.lower() in (".jpg", ".jpeg"):
+        for candidate in (8, 4, 2):
+            if ratio >= candidate:
+                factor = candidate
+                break
+    if factor == 1:
+        return read_image(path), 1
+    flag = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[factor]
+    bgr = cv2.imdecode(np.fromfile(str(path), np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
+    if bgr is None:
+        return read_image(path), 1  # read_image raises the InputError naming the file
+    return np.ascontiguousarray(bgr[..., ::-1]), factor
+
+
+def _full_size(path: Path) -> tuple[int, int]:
+    """``(height, width)`` of an image from its JPEG or PNG header, else by decoding it."""
+    with open(path, "rb") as handle:
+        head = handle.read(64 * 1024)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    if head[:2] == b"\xff\xd8":
+        at = 2
+        while at + 9 < len(head) and head[at] == 0xFF:
+            marker, length = head[at + 1], int.from_bytes(head[at + 2:at + 4], "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                return int.from_bytes(head[at + 5:at + 7], "big"), int.from_bytes(head[at + 7:at + 9], "big")
+            at += 2 + length
+    return read_image(path).shape[:2]
+
+
+def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Colours ``(N, 3)`` of depth-map pixels from the view's image of any size.
+
+    The image's pixel is the depth map's ``(u, v)`` times the size ratio (runtime/cameras.py); a
+    reduced decode at 1/f puts full-size ``x`` at ``(x - (f - 1) / 2) / f``.
+    """
+    full_height, full_width = _full_size(image_path)
+    ratio_x, ratio_y = full_width / depth_shape[1], full_height / depth_shape[0]
+    image, factor = read_image_reduced(image_path, min(ratio_x, ratio_y))
+    offset = (factor - 1) / 2.0
+    u = (cols.astype(np.float32) * ratio_x - offset) / factor
+    v = (rows.astype(np.float32) * ratio_y - offset) / factor
+    return sample_colors(image, u, v, 1.0, 1.0)
 
 
 # --- whole-cloud operations ---------------------------------------------------------------------
@@ -315,19 +392,13 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
             log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
         result = filter_depth_map(ref.depth, ref.camera, [(views[s].depth, views[s].camera) for s in source_ids],
                                   ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
-                                  options.geo_views)
+                                  options.geo_views, inputs_clean=True)
         rows, cols = np.nonzero(result.mask)
-        depth = result.fused_depth[rows, cols]
-        pixels = np.stack([cols, rows], axis=-1).astype(np.float64)
-        chunks_points.append(ref.camera.unproject(pixels, depth).astype(np.float32))
+        chunks_points.append(lift_pixels(ref.camera, rows, cols, result.fused_depth[rows, cols]))
         if options.normals:
-            chunks_normals.append(depth_normals(ref.depth, ref.camera)[rows, cols])
+            chunks_normals.append(depth_normals(ref.depth, ref.camera, rows, cols))
         if ref.image_path is not None:
-            image = read_image(ref.image_path)
-            scale_x = image.shape[1] / ref.depth.shape[1]
-            scale_y = image.shape[0] / ref.depth.shape[0]
-            chunks_colors.append(sample_colors(image, cols.astype(np.float32), rows.astype(np.float32),
-                                               scale_x, scale_y))
+            chunks_colors.append(view_colors(ref.image_path, ref.depth.shape, rows, cols))
         else:
             chunks_colors.append(np.full((rows.size, 3), 255, np.uint8))
         chunks_views.append(np.full(rows.size, ref_id, np.int32))

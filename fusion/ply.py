@@ -63,14 +63,15 @@ def cloud_to_vertex_array(cloud: PointCloud) -> np.ndarray:
     if cloud.colors is not None:
         fields += _COLOR_FIELDS
     vertex = np.empty(len(cloud), dtype=fields)
-    for axis, name in enumerate("xyz"):
-        vertex[name] = cloud.points[:, axis]
+    # Fill the packed records through a byte view: three block copies instead of nine strided ones.
+    raw = vertex.view(np.uint8).reshape(len(cloud), vertex.dtype.itemsize)
+    raw[:, 0:12] = cloud.points.astype("<f4", copy=False).view(np.uint8).reshape(-1, 12)
+    at = 12
     if cloud.normals is not None:
-        for axis, name in enumerate(("nx", "ny", "nz")):
-            vertex[name] = cloud.normals[:, axis]
+        raw[:, at:at + 12] = cloud.normals.astype("<f4", copy=False).view(np.uint8).reshape(-1, 12)
+        at += 12
     if cloud.colors is not None:
-        for axis, name in enumerate(("red", "green", "blue")):
-            vertex[name] = cloud.colors[:, axis]
+        raw[:, at:at + 3] = cloud.colors
     return vertex
 
 

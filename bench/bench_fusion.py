@@ -1,0 +1,109 @@
+"""Fusion speed: m3vsnet's vectorised fusion against a plain per-view-loop fusion (bench/reference_fusion.py).
+
+Data: the analytic sphere-on-plane scene of tests/conftest_fusion.py with 49 views, depth maps of
+400x296 ray-cast at the depth maps' cameras, images of 1600x1184 (JPEG, like the DTU test set),
+depth noise (0.3 mm), 2 % outliers and low-confidence patches; 10 sources per view.
+
+Both sides do the same job end to end on the same run folder: read cameras, pair.txt, depth,
+confidence and images, filter (photometric 0.8, 1 px, 0.01, 3 views), fuse, colour, write a PLY.
+m3vsnet additionally estimates normals.  The masks of both are compared at equal thresholds.
+
+    OMP_NUM_THREADS=1 python bench/bench_fusion.py [--data DIR] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "bench"))
+
+from conftest_fusion import write_analytic_run  # noqa: E402
+from reference_fusion import reference_fusion  # noqa: E402
+
+from m3vsnet.fusion.consistency import filter_depth_map  # noqa: E402
+from m3vsnet.fusion.fuse import FusionOptions, fuse_run, load_run  # noqa: E402
+from m3vsnet.fusion.ply import write_ply  # noqa: E402
+from m3vsnet.runtime.pairfile import select_sources  # noqa: E402
+
+
+def ensure_scene(data: Path) -> Path:
+    if (data / "pair.txt").is_file() and len(list((data / "depth").glob("*.pfm"))) == 49:
+        return data
+    print(f"writing the 49-view scene to {data} (once) ...", file=sys.stderr)
+    write_analytic_run(data, num_views=49, depth_size=(400, 296), image_scale=4, focal_ratio=1.8, num_sources=10,
+                       noise_std=0.3, outlier_fraction=0.02, low_confidence=True, seed=7, image_suffix=".jpg",
+                       gt_points=False)
+    return data
+
+
+def fast_fusion(run_dir: Path, out_ply: Path, options: FusionOptions) -> int:
+    cloud = fuse_run(run_dir, options, progress=False)
+    write_ply(out_ply, cloud)
+    return len(cloud)
+
+
+def fast_masks(run_dir: Path, options: FusionOptions) -> dict[int, np.ndarray]:
+    views, pairs = load_run(run_dir, options)
+    masks = {}
+    for ref_id, ref in views.items():
+        sources = select_sources(pairs, ref_id, options.num_sources, set(views))
+        masks[ref_id] = filter_depth_map(ref.depth, ref.camera, [(views[s].depth, views[s].camera) for s in sources],
+                                         ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
+                                         options.geo_views).mask
+    return masks
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "m3vsnet-bench-fusion-49")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of the fast fusion (best is reported)")
+    args = parser.parse_args()
+    run_dir = ensure_scene(args.data)
+    options = FusionOptions(photometric=0.8, geo_pixel=1.0, geo_depth=0.01, geo_views=3, num_sources=10)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        started = time.perf_counter()
+        reference = reference_fusion(run_dir, tmp / "reference.ply", options.photometric, options.geo_pixel,
+                                     options.geo_depth, options.geo_views, options.num_sources)
+        reference_seconds = time.perf_counter() - started
+        fast_times, count = [], 0
+        for _ in range(args.repeat):
+            started = time.perf_counter()
+            count = fast_fusion(run_dir, tmp / "fast.ply", options)
+            fast_times.append(time.perf_counter() - started)
+        fast_seconds = min(fast_times)
+    ours = fast_masks(run_dir, options)
+    pixels = sum(m.size for m in reference.values())
+    identical = sum(int((reference[v] == ours[v]).sum()) for v in reference) / pixels
+    union = sum(int((reference[v] | ours[v]).sum()) for v in reference)
+    common = sum(int((reference[v] & ours[v]).sum()) for v in reference)
+    worst_view = min(float((reference[v] == ours[v]).mean()) for v in reference)
+    ref_points = sum(int(m.sum()) for m in reference.values())
+    threads = os.environ.get("OMP_NUM_THREADS", "unset")
+    print(f"fusion of 49 views, depth 400x296, images 1600x1184, 10 sources each (OMP_NUM_THREADS={threads}, "
+          f"{os.cpu_count()} cores)")
+    print()
+    print("| implementation | seconds | points | speed-up |")
+    print("|---|---|---|---|")
+    print(f"| per-view loop (bench/reference_fusion.py) | {reference_seconds:.2f} | {ref_points} | 1.0x |")
+    print(f"| m3vsnet fuse_run + write_ply (best of {args.repeat}) | {fast_seconds:.2f} | {count} | "
+          f"{reference_seconds / fast_seconds:.1f}x |")
+    print()
+    print(f"masks: {100 * identical:.3f}% of pixels identical (worst view {100 * worst_view:.3f}%), "
+          f"kept pixels in common / in either: {100 * common / max(union, 1):.3f}%")
+    target_ok = reference_seconds / fast_seconds >= 10 and identical >= 0.99
+    print(f"target (>= 10x, >= 99% identical): {'met' if target_ok else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

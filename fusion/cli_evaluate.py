@@ -1,0 +1,130 @@
+"""``m3vsnet evaluate``: depth-map metrics against ground-truth PFMs, point-cloud metrics against a
+ground-truth cloud (DTU and Tanks and Temples ways), JSON output, a short table and an
+error-coloured rendering."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+from pathlib import Path
+
+log = logging.getLogger("m3vsnet")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    depth = parser.add_argument_group("depth maps")
+    depth.add_argument("--depth-dir", type=Path, help="folder of predicted depth maps {id:08d}.pfm")
+    depth.add_argument("--gt-dir", type=Path, help="folder of ground-truth depth maps (same names; 0 = no ground truth)")
+    depth.add_argument("--thresholds", type=float, nargs="+", default=[2.0, 4.0, 8.0],
+                       help="absolute depth errors to count under (default 2 4 8, DTU millimetres)")
+    cloud = parser.add_argument_group("point clouds")
+    cloud.add_argument("--cloud", type=Path, help="reconstructed point cloud (PLY)")
+    cloud.add_argument("--gt-cloud", type=Path, help="ground-truth point cloud (PLY)")
+    cloud.add_argument("--spacing", type=float, default=0.2, help="thin both clouds to this spacing (DTU: 0.2 mm; 0 = off)")
+    cloud.add_argument("--max-dist", type=float, default=20.0, help="drop distances above this (DTU: 20 mm)")
+    cloud.add_argument("--threshold", type=float, help="Tanks and Temples distance threshold for precision/recall/F")
+    cloud.add_argument("--plane", type=float, nargs=4, metavar=("A", "B", "C", "D"),
+                       help="keep ground-truth points with A x + B y + C z + D > 0 for completeness")
+    cloud.add_argument("--obs-mask", type=Path, help=".npy bool array, one per reconstructed point: evaluated for accuracy")
+    cloud.add_argument("--seed", type=int, default=0, help="random order of the thinning")
+    render = parser.add_argument_group("rendering")
+    render.add_argument("--render", type=Path, help="PNG of the reconstruction coloured by its error to the ground truth")
+    render.add_argument("--camera", type=Path, help="cam file to render from (needed with --render)")
+    render.add_argument("--render-size", type=int, nargs=2, metavar=("W", "H"), help="image size (default from the camera)")
+    render.add_argument("--max-error", type=float, help="error shown red (default: --threshold, else a tenth of --max-dist)")
+    parser.add_argument("--json", type=Path, help="write all metrics to this JSON file")
+
+
+def _fmt(value: float) -> str:
+    return "nan" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.4g}"
+
+
+def evaluate_depth_dirs(depth_dir: Path, gt_dir: Path, thresholds: list[float]) -> dict:
+    """Metrics of every ground-truth depth map in ``gt_dir`` against the same-named prediction."""
+    from m3vsnet.fusion.metrics import depth_map_counts, pool_depth_counts
+    from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.pfm import read_pfm
+
+    for folder in (depth_dir, gt_dir):
+        if not folder.is_dir():
+            raise InputError("depth folder does not exist", folder)
+    gt_files = sorted(p for p in gt_dir.glob("*.pfm") if not p.name.startswith("."))
+    if not gt_files:
+        raise InputError("no ground-truth depth maps (*.pfm)", gt_dir)
+    counts, per_view = [], {}
+    for gt_path in gt_files:
+        pred_path = depth_dir / gt_path.name
+        if not pred_path.is_file():
+            raise InputError(f"no prediction for the ground truth {gt_path.name}", pred_path)
+        gt, pred = read_pfm(gt_path), read_pfm(pred_path)
+        if pred.shape != gt.shape:
+            raise InputError(f"depth map is {pred.shape[::-1]} (WxH), its ground truth {gt.shape[::-1]}", pred_path)
+        view_counts = depth_map_counts(pred, gt, tuple(thresholds))
+        counts.append(view_counts)
+        per_view[gt_path.stem] = view_counts.summary()
+    return {"pooled": pool_depth_counts(counts).summary(), "per_view": per_view}
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from m3vsnet.fusion.metrics import dtu_metrics, point_errors, tanks_metrics
+    from m3vsnet.fusion.ply import read_ply
+    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.errors import InputError
+
+    depth_mode = args.depth_dir is not None or args.gt_dir is not None
+    cloud_mode = args.cloud is not None or args.gt_cloud is not None
+    if not depth_mode and not cloud_mode:
+        raise InputError("nothing to evaluate: give --depth-dir and --gt-dir, or --cloud and --gt-cloud")
+    if depth_mode and (args.depth_dir is None or args.gt_dir is None):
+        raise InputError("depth-map evaluation needs both --depth-dir and --gt-dir")
+    if cloud_mode and (args.cloud is None or args.gt_cloud is None):
+        raise InputError("point-cloud evaluation needs both --cloud and --gt-cloud")
+    if args.render is not None and (not cloud_mode or args.camera is None):
+        raise InputError("--render needs --cloud, --gt-cloud and --camera")
+    results: dict = {}
+    if depth_mode:
+        depth = evaluate_depth_dirs(args.depth_dir, args.gt_dir, args.thresholds)
+        results["depth"] = depth
+        pooled = depth["pooled"]
+        print(f"depth maps: {len(depth['per_view'])} views, {pooled['gt_pixels']} ground-truth pixels")
+        print("  " + "  ".join(f"<{t}: {100 * share:.1f}%" for t, share in pooled["within"].items())
+              + f"  coverage {100 * pooled['coverage']:.1f}%  mean {_fmt(pooled['mean_abs_error'])}"
+              f"  median {_fmt(pooled['median_abs_error'])}")
+    if cloud_mode:
+        recon, gt = read_ply(args.cloud), read_ply(args.gt_cloud)
+        observability = None
+        if args.obs_mask is not None:
+            try:
+                observability = np.load(args.obs_mask, allow_pickle=False).astype(bool).reshape(-1)
+            except (OSError, ValueError) as exc:
+                raise InputError(f"observability mask is unreadable ({exc.__class__.__name__})", args.obs_mask) from None
+            if observability.size != len(recon):
+                raise InputError(f"observability mask has {observability.size} entries for {len(recon)} points",
+                                 args.obs_mask)
+        dtu = dtu_metrics(recon.points, gt.points, args.spacing, args.max_dist, observability, args.plane, args.seed)
+        results["dtu"] = dtu.as_dict()
+        print(f"cloud: {len(recon)} points vs {len(gt)} ground truth (spacing {args.spacing:g}, max {args.max_dist:g})")
+        print(f"  {'accuracy':>12} {'completeness':>12} {'overall':>12}")
+        print(f"  {_fmt(dtu.accuracy):>12} {_fmt(dtu.completeness):>12} {_fmt(dtu.overall):>12}")
+        if args.threshold is not None:
+            tanks = tanks_metrics(recon.points, gt.points, args.threshold)
+            results["tanks"] = tanks.as_dict()
+            print(f"  at {args.threshold:g}: precision {100 * tanks.precision:.2f}%  recall {100 * tanks.recall:.2f}%"
+                  f"  F-score {100 * tanks.fscore:.2f}%")
+        if args.render is not None:
+            from m3vsnet.fusion.render import error_colors, write_render
+            from m3vsnet.runtime.camfile import read_cam
+
+            errors = point_errors(recon.points, gt.points)
+            max_error = args.max_error or args.threshold or args.max_dist / 10.0
+            size = tuple(args.render_size) if args.render_size else None
+            write_render(args.render, recon.points, error_colors(errors, max_error), read_cam(args.camera), size)
+            results["render"] = {"path": str(args.render), "max_error": max_error}
+            print(f"  error rendering (red = {max_error:g}) -> {args.render}")
+    if args.json is not None:
+        atomic_write_text(args.json, json.dumps(results, indent=2, allow_nan=True) + "\n")
+    return 0

@@ -1,0 +1,67 @@
+"""``m3vsnet fuse RUN_DIR``: filter and fuse a reconstruction's depth maps into a PLY point cloud."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger("m3vsnet")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.fusion.fuse import PRESETS, FusionOptions
+
+    defaults = FusionOptions()
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                        help="a reconstruction's output folder (images/, cams/, pair.txt, depth/, [confidence/])")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="dtu",
+                        help="thresholds of a kind of scene (default dtu); the flags below override it")
+    parser.add_argument("--photometric", type=float, help=f"confidence threshold (dtu: {defaults.photometric})")
+    parser.add_argument("--geo-pixel", type=float, help=f"reprojection error limit in pixels (dtu: {defaults.geo_pixel})")
+    parser.add_argument("--geo-depth", type=float, help=f"relative depth error limit (dtu: {defaults.geo_depth})")
+    parser.add_argument("--geo-views", type=int, help=f"sources that must agree (dtu: {defaults.geo_views})")
+    parser.add_argument("--num-sources", type=int, help=f"sources per view from pair.txt (default {defaults.num_sources})")
+    parser.add_argument("--voxel", type=float, metavar="S", dest="voxel_size",
+                        help="thin the cloud to one point per voxel of size S (scene units)")
+    parser.add_argument("--outlier", type=int, metavar="K", dest="outlier_neighbors",
+                        help="statistical outlier removal over K neighbours (off by default)")
+    parser.add_argument("--outlier-std", type=float, help=f"std ratio of the outlier removal (default {defaults.outlier_std})")
+    parser.add_argument("--no-normals", action="store_true", help="do not estimate normals")
+    parser.add_argument("--skip-bad-views", action="store_true",
+                        help="warn and skip views with a missing, corrupt or empty depth map instead of stopping")
+    parser.add_argument("--out", type=Path, help="output PLY (default RUN_DIR/points.ply)")
+    parser.add_argument("--preview", type=Path,
+                        help="PNG rendering of the cloud from the first view (default RUN_DIR/preview/points.png)")
+    parser.add_argument("--no-preview", action="store_true", help="write no preview rendering")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from m3vsnet.fusion.fuse import fuse_views, load_run, preset_options
+    from m3vsnet.fusion.ply import write_ply
+    from m3vsnet.fusion.render import write_render
+    from m3vsnet.runtime.cameras import scale_camera
+
+    options = preset_options(args.preset, photometric=args.photometric, geo_pixel=args.geo_pixel,
+                             geo_depth=args.geo_depth, geo_views=args.geo_views, num_sources=args.num_sources,
+                             voxel_size=args.voxel_size, outlier_neighbors=args.outlier_neighbors,
+                             outlier_std=args.outlier_std, normals=not args.no_normals,
+                             skip_bad_views=args.skip_bad_views)
+    options.validate()
+    views, pairs = load_run(args.run_dir, options)
+    cloud = fuse_views(views, pairs, options, progress=not args.quiet)
+    out = args.out or args.run_dir / "points.ply"
+    write_ply(out, cloud, comments=[f"m3vsnet fuse preset={args.preset} photometric={options.photometric:g} "
+                                    f"geo_pixel={options.geo_pixel:g} geo_depth={options.geo_depth:g} "
+                                    f"geo_views={options.geo_views}"])
+    stats = cloud.stats
+    print(f"{stats['points']} points from {stats['views']} views ({stats['points_fused']} fused) "
+          f"in {stats['seconds']:.2f} s -> {out}")
+    if not args.no_preview and len(cloud):
+        first = views[min(views)]
+        height, width = first.depth.shape
+        preview = args.preview or args.run_dir / "preview" / "points.png"
+        write_render(preview, cloud.points, cloud.colors, scale_camera(first.camera, 2.0), (2 * width, 2 * height))
+        print(f"preview -> {preview}")
+    return 0
