@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import shutil
 import sys
@@ -35,8 +36,12 @@ from m3vsnet.runtime.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import IMAGE_SUFFIXES, is_image_file, read_image
 
+log = logging.getLogger("m3vsnet")
+
 #: Fewest images SfM is attempted on, and fewest it must register for a usable scene.
 MIN_IMAGES = 3
+#: Smallest longer side accepted for ``max_image_size`` (SIFT needs a few octaves).
+MIN_IMAGE_SIZE = 64
 MATCHERS = ("exhaustive", "sequential")
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
 SUMMARY_NAME = "sfm.json"
@@ -132,6 +137,9 @@ def run_sfm(
     if camera_model not in CAMERA_MODELS:
         raise InputError(f"unknown camera model {camera_model!r}; choose one of {', '.join(CAMERA_MODELS)}",
                          image_dir)
+    if max_image_size < MIN_IMAGE_SIZE:
+        raise InputError(f"max_image_size must be at least {MIN_IMAGE_SIZE} pixels, not {max_image_size}",
+                         image_dir)
     project = work_dir / "dense"
     summary_path = work_dir / SUMMARY_NAME
     if resume and summary_path.is_file() and (project / "sparse").is_dir():
@@ -149,12 +157,12 @@ def run_sfm(
                          f"{len(readable)} of {len(names)} could be read "
                          f"(unreadable: {', '.join(sorted(unreadable))})", image_dir)
     if unreadable:
-        print(f"warning: {image_dir}: skipping {len(unreadable)} unreadable image(s): "
-              f"{', '.join(sorted(unreadable))}", file=sys.stderr)
+        log.warning("%s: skipping %d unreadable image(s): %s", image_dir, len(unreadable),
+                    ", ".join(sorted(unreadable)))
     shared_camera = single_camera and len(sizes) == 1
     if single_camera and not shared_camera:
-        print(f"warning: {image_dir}: the images have {len(sizes)} different sizes; "
-              "using one camera per image instead of one shared camera", file=sys.stderr)
+        log.warning("%s: the images have %d different sizes; using one camera per image instead of "
+                    "one shared camera", image_dir, len(sizes))
 
     pycolmap = _import_pycolmap(image_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -264,9 +272,9 @@ def run_sfm(
         "seconds": times,
         "pycolmap_version": pycolmap.__version__,
     }
-    if summary["unregistered"] and progress:
-        print(f"warning: {image_dir}: {len(summary['unregistered'])} image(s) not registered: "
-              f"{', '.join(summary['unregistered'])}", file=sys.stderr)
+    if summary["unregistered"]:
+        log.warning("%s: %d image(s) not registered: %s", image_dir, len(summary["unregistered"]),
+                    ", ".join(summary["unregistered"]))
     atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
     return project
 

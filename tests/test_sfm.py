@@ -244,7 +244,7 @@ def test_sfm_resume_reuses_a_finished_run(synthetic):
     assert time.perf_counter() - start < 1.0
 
 
-def test_sfm_reports_views_it_could_not_register(synthetic, tmp_path):
+def test_sfm_reports_views_it_could_not_register(synthetic, tmp_path, caplog):
     images = tmp_path / "images"
     images.mkdir()
     for path in sorted(synthetic["images"].iterdir())[:6]:
@@ -258,6 +258,17 @@ def test_sfm_reports_views_it_could_not_register(synthetic, tmp_path):
     assert list(summary["unreadable"]) == ["zz_broken.jpg"]
     assert summary["registered"] == 6
     assert summary["unregistered"] == ["zz_blank.png"]
+    assert "not registered: zz_blank.png" in caplog.text and "zz_broken.jpg" in caplog.text
+
+
+def test_sequential_matching_and_a_smaller_image_size(synthetic, tmp_path):
+    # The views are in capture order around the half ring, as the sequential matcher assumes.
+    project = run_sfm(synthetic["images"], tmp_path / "work", matcher="sequential", max_image_size=200,
+                      num_threads=2, progress=False)
+    summary = json.loads((tmp_path / "work" / "sfm.json").read_text())
+    assert summary["registered"] == NUM_VIEWS and summary["options"]["matcher"] == "sequential"
+    sizes = {cv2.imread(str(path)).shape[:2] for path in (project / "images").iterdir()}
+    assert sizes and all(max(size) <= 200 for size in sizes)
 
 
 # --- photos to an MVSNet-layout scene -----------------------------------------------------------
@@ -339,6 +350,8 @@ def test_missing_folder_and_unknown_options_are_input_errors(tmp_path):
         run_sfm(tmp_path, tmp_path / "work", matcher="vocabtree", progress=False)
     with pytest.raises(InputError, match="unknown camera model"):
         run_sfm(tmp_path, tmp_path / "work", camera_model="FISHEYE", progress=False)
+    with pytest.raises(InputError, match="max_image_size must be at least 64"):
+        run_sfm(tmp_path, tmp_path / "work", max_image_size=10, progress=False)
 
 
 def test_missing_pycolmap_says_which_extra_to_install(tmp_path, monkeypatch):
