@@ -229,6 +229,7 @@ def run_sfm(
             best = max(models.values(), key=lambda rec: rec.num_reg_images(), default=None)
             registered = 0 if best is None else best.num_reg_images()
             if registered < MIN_IMAGES:
+                shutil.rmtree(mapping_dir, ignore_errors=True)
                 hint = " (or use the exhaustive matcher)" if matcher == "sequential" else ""
                 raise InputError(
                     f"structure from motion registered {registered} of {len(readable)} images "
