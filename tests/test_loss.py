@@ -13,7 +13,7 @@ from m3vsnet.runtime.camfile import read_cam
 from m3vsnet.runtime.images import read_image
 from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.training.geometry import downsample_to_depth_grid
-from m3vsnet.training.loss import LossConfig, MultiMetricLoss, smoothness_term, ssim_map
+from m3vsnet.training.loss import TERM_NAMES, LossConfig, MultiMetricLoss, smoothness_term, ssim_map
 from m3vsnet.training.vgg import VGG16Features, default_vgg16_path
 
 PIXEL_ONLY = LossConfig(feature=False)
@@ -107,7 +107,8 @@ def test_switched_off_terms_are_zero_and_feature_loss_needs_vgg():
     depth = torch.full((1, 16, 16), 600.0)
     config = LossConfig(gradient=False, ssim=False, smooth=False, feature=False)
     total, terms = MultiMetricLoss(config)(images, intr, extr, depth)
-    assert terms["gradient"] == terms["ssim"] == terms["smooth"] == terms["feature"] == 0.0
+    assert terms["gradient"] == terms["ssim"] == terms["smooth"] == terms["feature"] == terms["feature_15"] == 0.0
+    assert set(terms) == set(TERM_NAMES) | {"pixel", "total", "valid_fraction"}
     assert terms["photo"] > 0
     torch.testing.assert_close(total, 0.8 * terms["photo"])
     with pytest.raises(ValueError, match="fetch-weights"):

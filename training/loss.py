@@ -37,6 +37,8 @@ from m3vsnet.training.geometry import (downsample_to_depth_grid, relative_projec
                                        scale_intrinsics, warp_by_depth)
 from m3vsnet.training.vgg import FEATURE_FACTORS, FEATURE_LAYERS, VGG16Features
 
+#: Every term reported by MultiMetricLoss (plus "pixel", "total" and "valid_fraction"); switched-off terms are 0.
+TERM_NAMES = ("photo", "gradient", "ssim", "smooth", "feature") + tuple(f"feature_{layer}" for layer in FEATURE_LAYERS)
 SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
 
@@ -199,7 +201,7 @@ class MultiMetricLoss(nn.Module):
         small = small.view(batch, views, 3, depth_h, depth_w)
         k_small = scale_intrinsics(intrinsics, float(factor))
         zero = depth.new_zeros(())
-        terms = {name: zero for name in ("photo", "gradient", "ssim", "smooth", "feature")}
+        terms = {name: zero for name in TERM_NAMES}
         valid_fraction = zero
 
         for src in range(1, views):
