@@ -72,7 +72,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         started = time.perf_counter()
-        reference = reference_fusion(run_dir, tmp / "reference.ply", options.photometric, options.geo_pixel,
+        reference, _ = reference_fusion(run_dir, tmp / "reference.ply", options.photometric, options.geo_pixel,
                                      options.geo_depth, options.geo_views, options.num_sources)
         reference_seconds = time.perf_counter() - started
         fast_times, count = [], 0

@@ -72,12 +72,13 @@ def check_geometric_consistency(depth_ref, intrinsics_ref, extrinsics_ref, depth
 
 def reference_fusion(run_dir, out_ply, photometric=0.8, geo_pixel=1.0, geo_depth=0.01, geo_views=3,
                      num_sources=10):
-    """Fuse a run folder the per-view-loop way; writes ``out_ply`` and returns ``{view: final mask}``."""
+    """Fuse a run folder the per-view-loop way; writes ``out_ply`` and returns ``({view: final mask},
+    {view: averaged depth})``."""
     from plyfile import PlyData, PlyElement
 
     run_dir = Path(run_dir)
     pairs = read_pairs(run_dir / "pair.txt")
-    vertexs, vertex_colors, masks = [], [], {}
+    vertexs, vertex_colors, masks, depths = [], [], {}, {}
     for ref_view, entries in pairs.items():
         src_views = [src for src, _ in entries if src != ref_view][:num_sources]
         ref_cam = read_cam(run_dir / "cams" / f"{ref_view:08d}_cam.txt")
@@ -99,6 +100,7 @@ def reference_fusion(run_dir, out_ply, photometric=0.8, geo_pixel=1.0, geo_depth
         geo_mask = geo_mask_sum >= geo_views
         final_mask = photo_mask & geo_mask & (ref_depth > 0)
         masks[ref_view] = final_mask
+        depths[ref_view] = np.where(final_mask, depth_averaged, 0).astype(np.float32)
         height, width = ref_depth.shape
         x, y = np.meshgrid(np.arange(width), np.arange(height))
         x, y, depth = x[final_mask], y[final_mask], depth_averaged[final_mask]
@@ -121,4 +123,4 @@ def reference_fusion(run_dir, out_ply, photometric=0.8, geo_pixel=1.0, geo_depth
     for prop in vertex_colors.dtype.names:
         vertex_all[prop] = vertex_colors[prop]
     PlyData([PlyElement.describe(vertex_all, "vertex")]).write(str(out_ply))
-    return masks
+    return masks, depths

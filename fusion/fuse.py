@@ -230,31 +230,37 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     height, width = depth.shape
     if rows is None or cols is None:
         rows, cols = np.divmod(np.arange(height * width), width)
-    # Camera-frame point of pixel (r, c): ((col_x[c] + row_x[r]) d, row_y[r] d, d), from K^-1.
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    valid = depth > 0
+    # Camera-frame point planes: ((col_x[c] + row_x[r]) d, row_y[r] d, d), from K^-1.
     inv_k = np.linalg.inv(cam.intrinsic)
-    col_x = (np.float32(inv_k[0, 0]) * np.arange(width, dtype=np.float32) + np.float32(inv_k[0, 2]))
+    col_x = np.float32(inv_k[0, 0]) * np.arange(width, dtype=np.float32) + np.float32(inv_k[0, 2])
     row_x = np.float32(inv_k[0, 1]) * np.arange(height, dtype=np.float32)
     row_y = np.float32(inv_k[1, 1]) * np.arange(height, dtype=np.float32) + np.float32(inv_k[1, 2])
-    center_d = depth[rows, cols]
+    planes = [(col_x[None, :] + row_x[:, None]) * depth, row_y[:, None] * depth, depth]
 
-    def point(r: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
-        return np.stack([(col_x[c] + row_x[r]) * d, row_y[r] * d, d], axis=-1)
+    def tangent(transpose: bool) -> list[np.ndarray]:
+        """Forward plus backward differences along rows (or columns), zero across surface breaks."""
+        dep = depth.T if transpose else depth
+        ok = valid.T if transpose else valid
+        with np.errstate(invalid="ignore"):
+            same = np.abs(dep[:, 1:] - dep[:, :-1]) < NORMAL_DEPTH_STEP * np.minimum(dep[:, 1:], dep[:, :-1])
+        same &= ok[:, 1:] & ok[:, :-1]
+        out = []
+        for plane in planes:
+            plane = plane.T if transpose else plane
+            diff = (plane[:, 1:] - plane[:, :-1]) * same
+            total = np.zeros_like(plane)
+            total[:, :-1] += diff
+            total[:, 1:] += diff
+            out.append(total.T if transpose else total)
+        return out
 
-    center = point(rows, cols, center_d)
-
-    def tangent(dr: int, dc: int) -> np.ndarray:
-        total = np.zeros_like(center)
-        for sign in (1, -1):
-            r = np.clip(rows + sign * dr, 0, height - 1)
-            c = np.clip(cols + sign * dc, 0, width - 1)
-            d = depth[r, c]
-            inside = (rows + sign * dr >= 0) & (rows + sign * dr < height) & (cols + sign * dc >= 0) & \
-                     (cols + sign * dc < width)
-            same = inside & (d > 0) & (np.abs(d - center_d) < NORMAL_DEPTH_STEP * np.minimum(d, center_d))
-            total += sign * (point(r, c, d) - center) * same[:, None]
-        return total
-
-    normals = np.cross(tangent(0, 1), tangent(1, 0))
+    (ux, uy, uz), (vx, vy, vz) = tangent(False), tangent(True)
+    flat = rows * width + cols
+    ux, uy, uz, vx, vy, vz = (a.ravel().take(flat) for a in (ux, uy, uz, vx, vy, vz))
+    normals = np.stack([uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx], axis=-1)
+    center = np.stack([plane.ravel().take(flat) for plane in planes], axis=-1)
     length = np.linalg.norm(normals, axis=-1, keepdims=True)
     ray = -center / np.maximum(np.linalg.norm(center, axis=-1, keepdims=True), 1e-12)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -266,7 +272,7 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
 
 def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray, scale_x: float,
                   scale_y: float) -> np.ndarray:
-    """Bilinear colours ``(N, 3)`` uint8 of depth-map pixels in an image ``scale_x, scale_y`` times larger."""
+    """Bilinear colours ``(N, 3)`` uint8 at image pixels ``(u * scale_x, v * scale_y)`` (clamped to the image)."""
     count = pixels_u.size
     if count == 0:
         return np.zeros((0, 3), np.uint8)
