@@ -246,7 +246,8 @@ def test_short_training_lowers_loss_and_depth_error(plane_scene, tmp_path):
     weights are installed.  Smoothness is off: from a random start its mm-scale depth gradients
     dominate a 30-step run (it flattens the map before the photometric terms can place it)."""
     config = small_config(plane_scene, epochs=10, smooth_loss=False, feature_loss=_vgg_available(),
-                          validate=True, val_max_samples=3)
+                          validate=True, val_max_samples=3, val_every_epochs=5,
+                          lr_decay_epochs=5)
     result = train(config, tmp_path / "run", progress=False)
     assert result.step == 30 and len(result.history) == 30
     losses = [row["loss"] for row in result.history]
@@ -263,7 +264,7 @@ def test_short_training_lowers_loss_and_depth_error(plane_scene, tmp_path):
     assert len((run / "train_log.csv").read_text().splitlines()) == 31
     assert "within_2" in (run / "validation.csv").read_text().splitlines()[0]
     lrs = [row["lr"] for row in result.history]
-    assert lrs[0] == 1e-3 and lrs[6] == 5e-4 and lrs[-1] == 1e-3 * 0.5 ** 4  # halved every 2 epochs
+    assert lrs[0] == 1e-3 and lrs[14] == 1e-3 and lrs[15] == 5e-4 and lrs[-1] == 5e-4  # halved after epoch 5
 
 
 def test_resume_continues_at_the_same_step_with_the_same_losses(plane_scene, tmp_path):

@@ -75,6 +75,7 @@ class TrainConfig:
     checkpoint_every: int = 500          #: write last.pt every this many steps (and at every epoch end)
     log_every: int = 1                   #: CSV row every this many steps
     validate: bool = True
+    val_every_epochs: int = 1            #: validate after every this many epochs (and at the end)
     deterministic: bool = False          #: torch.use_deterministic_algorithms (slower on GPU)
     device: str = "auto"                 #: auto | cpu | cuda
     threads: int = 0                     #: > 0: torch.set_num_threads
@@ -102,8 +103,8 @@ class TrainConfig:
             problems.append(f"lightings must be DTU lights 0..6, not {self.lightings}")
         if not any((self.photometric_loss, self.gradient_loss, self.ssim_loss, self.smooth_loss, self.feature_loss)):
             problems.append("every loss term is switched off")
-        if self.checkpoint_every < 1 or self.log_every < 1:
-            problems.append("checkpoint_every and log_every must be at least 1")
+        if self.checkpoint_every < 1 or self.log_every < 1 or self.val_every_epochs < 1:
+            problems.append("checkpoint_every, log_every and val_every_epochs must be at least 1")
         if problems:
             raise InputError("; ".join(problems))
 

@@ -498,7 +498,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
                 if info.is_main:
                     checkpoint(last_path)
                     checkpoint(out_dir / f"epoch_{epoch:03d}.pt")
-                    if config.validate:
+                    if config.validate and (epoch % config.val_every_epochs == 0 or epoch == config.epochs
+                                            or step >= total_steps):
                         run_validation(float(epoch))
             elif finished and info.is_main:
                 checkpoint(last_path)
