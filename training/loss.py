@@ -27,7 +27,7 @@ Where each term is computed (a design decision, applied consistently):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
