@@ -63,8 +63,9 @@ def error_colors(errors: np.ndarray, max_error: float) -> np.ndarray:
 
 
 def camera_image_size(camera: Camera) -> tuple[int, int]:
-    """A plausible ``(width, height)`` for a camera whose image size is unknown: twice its principal point."""
-    return int(round(2 * camera.intrinsic[0, 2] + 1)), int(round(2 * camera.intrinsic[1, 2] + 1))
+    """A plausible ``(width, height)`` for a camera whose image size is unknown: twice its principal point plus one, rounded down
+    (exact for centred principal points at full size and for their 1/4 depth-map cameras)."""
+    return int(np.floor(2 * camera.intrinsic[0, 2] + 1)), int(np.floor(2 * camera.intrinsic[1, 2] + 1))
 
 
 def write_render(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray, camera: Camera,
