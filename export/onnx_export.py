@@ -169,7 +169,9 @@ def verify_onnx(onnx_path: str | os.PathLike, model: torch.nn.Module, depth_num:
         views = views if dynamic_views else fixed_views
         images, cams = synthetic_views(width, height, views)
         feeds = network_feeds(images, cams, depth_num, IMAGE_MEAN, IMAGE_STD)
-        onnx_out = dict(zip(OUTPUT_NAMES, session.run(list(OUTPUT_NAMES), feeds)))
+        known = {i.name for i in session.get_inputs()}  # inv_intrinsics is absent without the refinement
+        onnx_out = dict(zip(OUTPUT_NAMES, session.run(list(OUTPUT_NAMES),
+                                                      {k: v for k, v in feeds.items() if k in known})))
         with torch.inference_mode():
             torch_out = model(*(torch.from_numpy(feeds[name]) for name in INPUT_NAMES))
         results.append({

@@ -25,6 +25,8 @@ from m3vsnet.runtime.errors import InputError
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "models" / "m3vsnet_d192.onnx"
 
 INPUT_NAMES = ("images", "proj_matrices", "depth_values", "inv_intrinsics")
+#: ``inv_intrinsics`` feeds only the normal-depth refinement: a model without it has no such input.
+REQUIRED_INPUTS = INPUT_NAMES[:3]
 OUTPUT_NAMES = ("depth", "depth_initial", "confidence")
 REQUIRED_METADATA = ("m3vsnet_version", "depth_num", "num_views", "image_mean", "image_std",
                      "size_multiple", "depth_scale")
@@ -138,7 +140,8 @@ class DepthModel:
     def _check_signature(self) -> None:
         inputs = {i.name: i for i in self.session.get_inputs()}
         outputs = {o.name for o in self.session.get_outputs()}
-        missing = [n for n in INPUT_NAMES if n not in inputs] + [n for n in OUTPUT_NAMES if n not in outputs]
+        self.input_names = [n for n in INPUT_NAMES if n in inputs]
+        missing = [n for n in REQUIRED_INPUTS if n not in inputs] + [n for n in OUTPUT_NAMES if n not in outputs]
         if missing:
             raise InputError(f"model lacks the inputs/outputs {missing} of an M3VSNet model", self.path)
         depth_dim = inputs["depth_values"].shape[1]
@@ -175,7 +178,7 @@ class DepthModel:
             raise InputError(f"network input {width}x{height} is not a multiple of {multiple}", self.path)
         if feeds["depth_values"].shape[-1] != self.info.depth_num:
             self.check_request(depth_num=feeds["depth_values"].shape[-1])
-        values = self.session.run(list(OUTPUT_NAMES), feeds)
+        values = self.session.run(list(OUTPUT_NAMES), {name: feeds[name] for name in self.input_names})
         return dict(zip(OUTPUT_NAMES, values))
 
 
