@@ -366,3 +366,37 @@ def test_fusion_never_imports_torch(clean_run, tmp_path):
         "assert len(cloud) > 0 and 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+# --- the team's synthetic scenes (runtime/synthetic.py) --------------------------------------------
+@pytest.mark.parametrize("kind", ["object", "heightfield"])
+def test_fusing_a_synthetic_scenes_ground_truth_depth(kind, tmp_path):
+    synthetic = pytest.importorskip("m3vsnet.runtime.synthetic")
+    from m3vsnet.runtime.camfile import read_cam
+    from m3vsnet.runtime.cameras import depth_map_camera
+
+    scene_dir = synthetic.make_synthetic_scene(tmp_path / "scene", seed=1, kind=kind, width=384, height=288,
+                                               num_views=8)
+    # A run folder as the runtime writes it: the images, 1/4 cameras, pair.txt, and (here) exact depth.
+    run = tmp_path / "run"
+    shutil.copytree(scene_dir / "images", run / "images")
+    shutil.copytree(scene_dir / "gt" / "depth_4", run / "depth")
+    shutil.copy(scene_dir / "pair.txt", run / "pair.txt")
+    cams = {}
+    for cam_path in sorted((scene_dir / "cams").glob("*_cam.txt")):
+        cams[cam_path.name] = read_cam(cam_path)
+        write_cam(run / "cams" / cam_path.name, depth_map_camera(cams[cam_path.name]))
+    interval = next(iter(cams.values())).depth_interval
+    cloud = fuse_run(run, FusionOptions(num_sources=7, geo_views=2), progress=False)
+    scene = synthetic.SyntheticScene.from_seed(1, kind, 8, aspect=288 / 384)
+    distance = scene.distance(cloud.points.astype(np.float64))
+    assert np.median(distance) < 0.01 * interval
+    # The tail is at silhouettes, where bilinear samples of the sources mix two surfaces (within 1 %).
+    assert np.percentile(distance, 95) < 0.15 * interval
+    metrics = dtu_metrics(cloud.points, read_ply(scene_dir / "gt" / "points.ply").points, spacing=0, max_dist=20)
+    # Against the ground-truth cloud accuracy is bounded by that cloud's own spacing (0.45-0.65 mm).
+    assert metrics.accuracy < 0.15 * interval
+    # Completeness is bounded by the depth maps' sampling (about 3 mm between pixels of 96x72 maps)
+    # and by surfaces that fewer than three views see.
+    assert metrics.completeness < 0.75 * interval
+    assert metrics.completeness_median < 0.5 * interval
