@@ -175,8 +175,8 @@ class Box(Surface):
         with np.errstate(divide="ignore", invalid="ignore"):
             t1 = (-self.half - o) / d
             t2 = (self.half - o) / d
-        t_near = np.nanmax(np.minimum(t1, t2), axis=1)
-        t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+        t_near = np.fmax.reduce(np.fmin(t1, t2), axis=1)  # fmin/fmax skip the NaN of 0/0
+        t_far = np.fmin.reduce(np.fmax(t1, t2), axis=1)
         hit = (t_near <= t_far) & (t_near > t_min)
         return np.where(hit, t_near, np.inf)
 
@@ -643,8 +643,9 @@ class SyntheticScene:
             which[closer] = index
         hit = np.isfinite(best)
         depth = np.where(hit, best, 0.0)
-        points = np.full((len(dirs), 3), np.nan)
-        points[hit] = origin + best[hit, None] * dirs[hit]
+        with np.errstate(invalid="ignore"):
+            points = origin + best[:, None] * dirs
+        points[~hit] = np.nan
         normals = np.zeros((len(dirs), 3))
         for index, surface in enumerate(self.surfaces):
             rows = which == index
@@ -879,8 +880,8 @@ def _draw_texture(rng: np.random.Generator, count: int) -> Texture:
 
 
 def _draw_light(rng: np.random.Generator, kind: str) -> np.ndarray:
-    if kind == "relief":  # from in front of the wall, above
-        light = np.array([rng.uniform(-0.6, 0.6), -1.0, rng.uniform(0.3, 0.9)])
+    if kind == "relief":  # from in front of the wall, obliquely (so that the relief shows)
+        light = np.array([rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 1.0), -0.7, rng.uniform(0.4, 1.0)])
     else:
         azimuth, elevation = rng.uniform(0.0, 2 * np.pi), rng.uniform(np.radians(35.0), np.radians(70.0))
         light = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
