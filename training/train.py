@@ -46,6 +46,8 @@ log = logging.getLogger("m3vsnet")
 DEPTH_THRESHOLDS = (2.0, 4.0, 8.0)
 #: Model fields of TrainConfig: a resumed run must not change them.
 MODEL_FIELDS = ("feature", "normal_depth", "alpha1")
+#: Terms shown on the progress bar (the CSV log has all of them).
+PROGRESS_TERMS = ("photo", "gradient", "ssim", "smooth", "feature", "depth_mae")
 
 
 # --- distributed --------------------------------------------------------------------------------
@@ -484,7 +486,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
                                 if key.startswith("loss") or key == "lr":
                                     board.add_scalar(f"train/{key}", value, step)
                     bar.set_postfix_str(f"ep {epoch + 1} loss {row['loss']:.4f} " + " ".join(
-                        f"{n} {float(v):.3f}" for n, v in zip(names, values[1:])), refresh=False)
+                        f"{n} {float(v):.3f}" for n, v in zip(names, values[1:]) if n in PROGRESS_TERMS),
+                        refresh=False)
                     bar.update(1)
                     if step % config.checkpoint_every == 0:
                         checkpoint(last_path)
