@@ -14,8 +14,9 @@ the cameras here are the cameras *of the depth maps* (the 1/4 cameras of a run f
 How it is computed: only candidate pixels (valid depth, confident) are processed, as one flat
 array per view pair.  A pixel ``(u, v)`` with depth ``d`` is the homogeneous 3-D point
 ``d * (u, v, 1, 1/d)``, so the map from reference ``(u, v, 1/d)`` to source ``(u_s, v_s, 1/d_s)``
-is a single 4x4 projective transform, evaluated on planar float32 arrays; the source depth is
-sampled with ``cv2.remap`` (bilinear, zero outside the image).
+is a single 4x4 projective transform, applied as one float32 matrix product to the ``(4, N)``
+matrix of homogeneous pixels; the source depth is sampled with ``cv2.remap`` (bilinear, zero
+outside the image).
 """
 
 from __future__ import annotations
@@ -75,46 +76,60 @@ def inverse_depth_transform(from_cam: Camera, to_cam: Camera) -> np.ndarray:
     return relative[np.ix_(order, order)]
 
 
-def _padded(values: np.ndarray, count: int) -> np.ndarray:
-    """A flat float32 array padded to ``(rows, _REMAP_ROW)`` (cv2.remap wants fewer than 32767 rows)."""
-    rows = -(-count // _REMAP_ROW)
-    padded = np.empty(rows * _REMAP_ROW, dtype=np.float32)
-    padded[:count] = values
-    padded[count:] = values[0]  # a copy of a real pixel, so the padding computes nothing undefined
-    return padded.reshape(rows, _REMAP_ROW)
+def _padded_length(count: int) -> int:
+    """Length of flat pixel lists laid out as ``(rows, _REMAP_ROW)`` for cv2.remap (fewer than 32767 rows)."""
+    return -(-count // _REMAP_ROW) * _REMAP_ROW
 
 
-def _apply(transform: np.ndarray, u: np.ndarray, v: np.ndarray, w: np.ndarray
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``transform`` (from :func:`inverse_depth_transform`) applied to planar float32 ``(u, v, 1/d)``.
+class _PairGeometry:
+    """Buffers for the round trips of one reference view's candidate pixels through its sources.
 
-    Its third row is ``(0, 0, 1, 0)`` (a projection keeps the homogeneous 1), so the new inverse
-    depth is ``w / denominator``.
+    ``ref`` holds the homogeneous reference pixels ``(u, v, 1/d, 1)`` as a ``(4, P)`` float32 matrix,
+    so each projective map is one small matrix product; ``src`` is reused for every source.
     """
-    (a0, a1, a2, a3), (b0, b1, b2, b3), _, (c0, c1, c2, c3) = [[float(x) for x in row] for row in transform]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.float32(1.0) / (c0 * u + c1 * v + c2 * w + c3)
-        return (a0 * u + a1 * v + a2 * w + a3) * scale, (b0 * u + b1 * v + b2 * w + b3) * scale, w * scale
 
+    def __init__(self, cols: np.ndarray, rows: np.ndarray, depths: np.ndarray):
+        count = depths.size
+        length = _padded_length(count)
+        self.count, self.shape = count, (length // _REMAP_ROW, _REMAP_ROW)
+        self.ref = np.empty((4, length), np.float32)
+        for row, values in enumerate((cols, rows, 1.0 / depths.astype(np.float64))):
+            self.ref[row, :count] = values
+            self.ref[row, count:] = values[0]  # padding copies a real pixel: nothing undefined is computed
+        self.ref[3] = 1.0
+        self.depth = np.empty(length, np.float32)
+        self.depth[:count] = depths
+        self.depth[count:] = depths[0]
+        self.forward = np.empty((4, length), np.float32)
+        self.src = np.empty((4, length), np.float32)
+        self.src[3] = 1.0
+        self.back = np.empty((4, length), np.float32)
 
-def reproject_pixels(u: np.ndarray, v: np.ndarray, w: np.ndarray, ref_cam: Camera, src_depth: np.ndarray,
-                     src_cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Round trip of reference pixels ``(u, v)`` with inverse depths ``w`` through one source depth map.
+    def round_trip(self, ref_cam: Camera, src_depth: np.ndarray,
+                   src_cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Reference pixels -> source (sample its depth) -> reference.
 
-    Inputs are float32 ``(rows, cols)`` planes; ``src_depth`` is float32 with 0 where there is no
-    depth.  Returns the reprojected reference pixels ``u', v'``, the reprojected depth ``d'`` and a
-    bool that is False where the round trip is undefined (behind a camera, outside the source
-    image, no source depth).
-    """
-    src_u, src_v, src_w = _apply(inverse_depth_transform(ref_cam, src_cam), u, v, w)
-    sampled = cv2.remap(src_depth, src_u, src_v, interpolation=cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    defined = (src_w > 0) & (sampled > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        back_u, back_v, back_w = _apply(inverse_depth_transform(src_cam, ref_cam), src_u, src_v,
-                                        np.float32(1.0) / sampled)
-        defined &= back_w > 0
-        return back_u, back_v, np.float32(1.0) / back_w, defined
+        Returns flat ``(P,)`` arrays: reprojected ``u'``, ``v'``, depth ``d'`` and a bool that is
+        False where the round trip is undefined (behind a camera, outside the source image, no
+        source depth).
+        """
+        np.matmul(inverse_depth_transform(ref_cam, src_cam).astype(np.float32), self.ref, out=self.forward)
+        numerator_u, numerator_v, _, denominator = self.forward
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.float32(1.0) / denominator
+            np.multiply(numerator_u, scale, out=self.src[0])
+            np.multiply(numerator_v, scale, out=self.src[1])
+            sampled = cv2.remap(src_depth, self.src[0].reshape(self.shape), self.src[1].reshape(self.shape),
+                                interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=0).reshape(-1)
+            np.divide(np.float32(1.0), sampled, out=self.src[2])
+            np.matmul(inverse_depth_transform(src_cam, ref_cam).astype(np.float32), self.src, out=self.back)
+            back_u, back_v, _, back_denominator = self.back
+            back_scale = np.float32(1.0) / back_denominator
+            # The third row of the back map is exactly 1/sampled, so d' = denominator * sampled.
+            back_depth = back_denominator * sampled
+            defined = (denominator > 0) & (sampled > 0) & (back_denominator > 0)
+            return back_u * back_scale, back_v * back_scale, back_depth, defined
 
 
 def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple[np.ndarray, Camera]],
@@ -133,24 +148,24 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple
     flat_index = np.flatnonzero(photo)
     count = flat_index.size
     consistent = np.zeros(count, dtype=np.int16)
-    depth_sum = np.zeros(count, dtype=np.float64)
+    depth_sum = np.zeros(count, dtype=np.float32)
     if count:
         depths = ref_depth.ravel()[flat_index]
         rows, cols = np.divmod(flat_index, width)
-        u, v = _padded(cols, count), _padded(rows, count)
-        d = _padded(depths, count)
-        with np.errstate(divide="ignore"):
-            w = np.float32(1.0) / d
+        pairs = _PairGeometry(cols, rows, depths)
+        u, v, d = pairs.ref[0], pairs.ref[1], pairs.depth
         depth_limit = np.float32(geo_depth) * d
         pixel_limit = np.float32(geo_pixel) ** 2
         for src_depth, src_cam in sources:
-            back_u, back_v, back_d, defined = reproject_pixels(u, v, w, ref_cam, src_depth, src_cam)
+            back_u, back_v, back_d, defined = pairs.round_trip(ref_cam, src_depth, src_cam)
             with np.errstate(invalid="ignore"):
-                agree = defined & ((back_u - u) ** 2 + (back_v - v) ** 2 < pixel_limit)
+                back_u -= u
+                back_v -= v
+                agree = defined & (back_u * back_u + back_v * back_v < pixel_limit)
                 agree &= np.abs(back_d - d) < depth_limit
-            agree = agree.ravel()[:count]
+            agree = agree[:count]
             consistent += agree
-            depth_sum += np.where(agree, back_d.ravel()[:count], 0.0)
+            depth_sum += np.where(agree, back_d[:count], np.float32(0))
         keep = consistent >= geo_views
         fused = ((depth_sum + depths) / (consistent + 1.0)).astype(np.float32)
     else:

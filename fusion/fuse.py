@@ -230,39 +230,39 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     height, width = depth.shape
     if rows is None or cols is None:
         rows, cols = np.divmod(np.arange(height * width), width)
-    depth = np.ascontiguousarray(depth, dtype=np.float32)
-    valid = depth > 0
-    # Camera-frame point planes: ((col_x[c] + row_x[r]) d, row_y[r] d, d), from K^-1.
-    inv_k = np.linalg.inv(cam.intrinsic)
-    col_x = np.float32(inv_k[0, 0]) * np.arange(width, dtype=np.float32) + np.float32(inv_k[0, 2])
-    row_x = np.float32(inv_k[0, 1]) * np.arange(height, dtype=np.float32)
-    row_y = np.float32(inv_k[1, 1]) * np.arange(height, dtype=np.float32) + np.float32(inv_k[1, 2])
-    planes = [(col_x[None, :] + row_x[:, None]) * depth, row_y[:, None] * depth, depth]
+    flat_depth = np.ascontiguousarray(depth, dtype=np.float32).reshape(-1)
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = np.asarray(cols, dtype=np.int64)
+    index = rows * width + cols
+    inv_k = np.linalg.inv(cam.intrinsic).astype(np.float32)
+    # Camera-frame point of pixel (u, v) at depth d: d * K^-1 (u, v, 1), as planar float32.
+    u, v = cols.astype(np.float32), rows.astype(np.float32)
+    center_d = flat_depth[index]
+    ray_x = inv_k[0, 0] * u + inv_k[0, 1] * v + inv_k[0, 2]
+    ray_y = inv_k[1, 1] * v + inv_k[1, 2]
+    center = (ray_x * center_d, ray_y * center_d, center_d)
 
-    def tangent(transpose: bool) -> list[np.ndarray]:
-        """Forward plus backward differences along rows (or columns), zero across surface breaks."""
-        dep = depth.T if transpose else depth
-        ok = valid.T if transpose else valid
-        with np.errstate(invalid="ignore"):
-            same = np.abs(dep[:, 1:] - dep[:, :-1]) < NORMAL_DEPTH_STEP * np.minimum(dep[:, 1:], dep[:, :-1])
-        same &= ok[:, 1:] & ok[:, :-1]
-        out = []
-        for plane in planes:
-            plane = plane.T if transpose else plane
-            diff = (plane[:, 1:] - plane[:, :-1]) * same
-            total = np.zeros_like(plane)
-            total[:, :-1] += diff
-            total[:, 1:] += diff
-            out.append(total.T if transpose else total)
-        return out
+    def tangent(step_u: int, step_v: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Forward plus backward difference toward the neighbours on the same surface (zero across breaks)."""
+        total = [np.zeros_like(center_d) for _ in range(3)]
+        for sign in (1, -1):
+            nu, nv = cols + sign * step_u, rows + sign * step_v
+            inside = (nu >= 0) & (nu < width) & (nv >= 0) & (nv < height)
+            d = flat_depth[np.where(inside, index + sign * (step_v * width + step_u), index)]
+            with np.errstate(invalid="ignore"):
+                same = inside & (d > 0) & (np.abs(d - center_d) < NORMAL_DEPTH_STEP * np.minimum(d, center_d))
+            weight = np.float32(sign) * same
+            du, dv = sign * step_u, sign * step_v
+            neighbour = ((ray_x + inv_k[0, 0] * du + inv_k[0, 1] * dv) * d, (ray_y + inv_k[1, 1] * dv) * d, d)
+            for axis in range(3):
+                total[axis] += (neighbour[axis] - center[axis]) * weight
+        return total
 
-    (ux, uy, uz), (vx, vy, vz) = tangent(False), tangent(True)
-    flat = rows * width + cols
-    ux, uy, uz, vx, vy, vz = (a.ravel().take(flat) for a in (ux, uy, uz, vx, vy, vz))
-    normals = np.stack([uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx], axis=-1)
-    center = np.stack([plane.ravel().take(flat) for plane in planes], axis=-1)
+    (ax, ay, az), (bx, by, bz) = tangent(1, 0), tangent(0, 1)
+    normals = np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+    points = np.stack(center, axis=-1)
     length = np.linalg.norm(normals, axis=-1, keepdims=True)
-    ray = -center / np.maximum(np.linalg.norm(center, axis=-1, keepdims=True), 1e-12)
+    ray = -points / np.maximum(np.linalg.norm(points, axis=-1, keepdims=True), 1e-12)
     with np.errstate(divide="ignore", invalid="ignore"):
         normals = np.where(length > 0, normals / length, ray)
     facing_away = np.einsum("ij,ij->i", normals, ray) < 0
