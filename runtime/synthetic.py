@@ -5,8 +5,8 @@ A scene is analytic, textured geometry at DTU scale (millimetres, visible depths
 
 * ``"object"``: spheres, boxes and cylinders standing on a round, textured table top (the
   ground plane ``z = 0`` within a radius); rays that miss everything are background (depth 0).
-* ``"heightfield"``: a smooth terrain ``z = f(x, y)`` (Gaussian bumps and sinusoids) that fills
-  every view.
+* ``"heightfield"``: a smooth terrain ``z = f(x, y)`` (anisotropic Gaussian hills, hollows and
+  ridges) that fills every view.
 * ``"relief"``: a vertical wall facing the cameras with smooth relief along its normal.
 
 Rendering is exact: every pixel casts the ray through its centre (the conventions of
@@ -16,7 +16,9 @@ cylinders) or by safeguarded Newton iteration to ``1e-9`` mm (height fields; the
 below the grazing angle of every camera ray, so each ray meets the surface exactly once and the
 root is bracketed).  Colour is a function of the 3-D surface point only (procedural value noise,
 stripes and Lambertian shading under a fixed light), so every view sees the same colour at the
-same point: the images are photo-consistent up to 8-bit quantisation.
+same point: the images are photo-consistent up to 8-bit quantisation.  The texture is
+band-limited to the image size (detail under ~3 pixels at the rig's nominal depth fades out, the
+same for all views of a scene), so that small renderings are not aliased.
 
 :func:`make_synthetic_scene` writes a scene in MVSNet layout plus ground truth::
 
@@ -42,6 +44,7 @@ from typing import NamedTuple
 import numpy as np
 
 from m3vsnet.runtime.cameras import Camera, depth_map_camera
+from m3vsnet.runtime.colmap import SIGMA1_DEG, SIGMA2_DEG, THETA0_DEG  # MVSNet's view-selection score
 from m3vsnet.runtime.errors import InputError
 
 KINDS = ("object", "heightfield", "relief")
@@ -50,8 +53,6 @@ DEPTH_MIN, DEPTH_MAX, DEPTH_NUM = 425.0, 935.0, 192
 DEPTH_INTERVAL = (DEPTH_MAX - DEPTH_MIN) / (DEPTH_NUM - 1)
 #: Visible depths keep at least this far (mm) inside ``DEPTH_MIN..DEPTH_MAX``.
 DEPTH_MARGIN = 12.0
-#: MVSNet's view-selection score: ``exp(-(theta - theta0)^2 / (2 sigma^2))``, sigma1 below theta0.
-THETA0_DEG, SIGMA1_DEG, SIGMA2_DEG = 5.0, 1.0, 10.0
 #: Size limits of a scene's images (pixels; renderings may be smaller) and of the camera rig.
 MIN_SIZE, MAX_SIZE = 32, 8192
 MIN_VIEWS, MAX_VIEWS = 2, 64
@@ -763,14 +764,25 @@ def _check_size(width: int, height: int, smallest: int = 1) -> None:
 
 
 # --- drawing the parameters -----------------------------------------------------------------------
+#: Up to this many views the rig keeps its full spacing; larger rigs are packed closer together.
+_DENSE_RIG = 14
+
+
 def _row_counts(num_views: int) -> list[int]:
-    rows = 1 if num_views < 6 else max(2, math.ceil(num_views / 7))
+    """Cameras per row: one row below 6 views, rows of up to 7 up to ``_DENSE_RIG`` views, then
+    about ``sqrt(2 n)`` per row (wider than tall, like DTU's rig)."""
+    if num_views < 6:
+        rows = 1
+    elif num_views <= _DENSE_RIG:
+        rows = max(2, math.ceil(num_views / 7))
+    else:
+        rows = math.ceil(num_views / math.ceil(math.sqrt(2 * num_views)))
     return [num_views // rows + (1 if r < num_views % rows else 0) for r in range(rows)]
 
 
 def _draw_rig(rng: np.random.Generator, kind: str, num_views: int) -> list[RigCamera]:
     """Cameras in rows on a sphere around the scene, like the DTU rig: neighbours about 10-13 degrees
-    apart, all looking at (a jittered) scene centre."""
+    apart (closer in rigs of more than ``_DENSE_RIG`` views), all looking at (a jittered) scene centre."""
     if kind == "relief":
         base_azimuth, elevation0 = 0.0, rng.uniform(6.0, 14.0)
         step, row_step, distances = rng.uniform(9.0, 11.0), 6.0, (540.0, 600.0)
@@ -781,6 +793,9 @@ def _draw_rig(rng: np.random.Generator, kind: str, num_views: int) -> list[RigCa
         target0 = np.array([0.0, 0.0, rng.uniform(10.0, 40.0) if kind == "object" else rng.uniform(0.0, 20.0)])
     focal = rng.uniform(1.1, 1.3)
     counts = _row_counts(num_views)
+    if num_views > _DENSE_RIG:  # keep the rig within the cone where every depth stays in range
+        packing = math.sqrt(_DENSE_RIG / num_views)
+        step, row_step = step * packing, row_step * packing
     rig = []
     for row, count in enumerate(counts):
         elevation = elevation0 + (row - (len(counts) - 1) / 2) * row_step

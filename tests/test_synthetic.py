@@ -318,6 +318,20 @@ def test_depths_stay_in_range_for_many_seeds():
             assert seen.min() >= DEPTH_MIN and seen.max() <= DEPTH_MAX, (seed, seen.min(), seen.max())
 
 
+@pytest.mark.parametrize("num_views", [3, 20, 49])
+def test_rigs_of_any_size_stay_in_range_with_close_neighbours(num_views):
+    for seed in range(3):
+        scene = SyntheticScene.from_seed(seed, None, num_views, aspect=0.75)
+        cams = scene.cameras(32, 24)
+        assert len(cams) == num_views
+        for cam in cams:
+            depth = scene.render(cam, 32, 24, colour=False).depth
+            assert DEPTH_MIN <= depth[depth > 0].min() and depth.max() <= DEPTH_MAX
+        axes = np.array([cam.rotation[2] for cam in cams])
+        angles = np.degrees(np.arccos(np.clip(axes @ axes.T, -1, 1))) + 180 * np.eye(num_views)
+        assert np.all(angles.min(axis=1) < 14.0) and angles.min() > 1.0  # no two cameras coincide
+
+
 def test_same_seed_same_files_other_seed_other_scene(tmp_path):
     def files(root: Path) -> dict[str, bytes]:
         return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
