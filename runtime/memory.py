@@ -4,7 +4,7 @@ The estimate is a linear model in the two quantities that dominate the network's
 cost-volume voxels ``D * (H/4) * (W/4)`` (the warped features, the variance volume and the 3D
 U-Net's activations) and input pixels ``N * H * W`` (images and 2D feature maps).  Its
 coefficients were measured with ``bench/bench_runtime.py`` (peak RSS of onnxruntime runs at
-several sizes) and rounded up, so the estimate errs on the safe side.
+320x256 and 640x512, D=192, N=3: 1.1 and 4.2 GB) and rounded up, so the estimate errs on the safe side.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from m3vsnet.runtime.errors import InputError
 GIB = 1024 ** 3
 
 #: Bytes per cost-volume voxel (D * H/4 * W/4) at peak, for the untiled network.
-BYTES_PER_VOXEL = 330.0
+BYTES_PER_VOXEL = 1000.0
 #: Bytes per input pixel and view (N * H * W): images, 2D features at 1 .. 1/8 scale.
 BYTES_PER_PIXEL_VIEW = 420.0
 #: Fixed cost: onnxruntime, the model's weights, Python, NumPy, OpenCV.

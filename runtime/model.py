@@ -127,6 +127,9 @@ class DepthModel:
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
+        # The arena keeps freed cost-volume buffers and fragments: measured at 640x512 D=192 it doubled
+        # the peak on the second view (8.5 GB vs 4.2 GB) and was slower.  Plain malloc/free bounds it.
+        options.enable_cpu_mem_arena = False
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=options,
                                                 providers=["CPUExecutionProvider"])
