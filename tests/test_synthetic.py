@@ -166,19 +166,24 @@ def test_depth_of_one_view_reprojects_exactly_into_the_others(scenes, kind):
         assert occluded_total > 0  # objects do hide parts of the ground from some views
 
 
-def test_integer_pixels_agree_with_the_other_view_depth_map(scenes):
-    """Without the renderer: B's stored depth at the pixel nearest to the reprojection differs from
-    the reprojected depth only by the surface slope over a fraction of a pixel."""
-    root = scenes["heightfield"]
+@pytest.mark.parametrize("kind", ["heightfield", "relief"])
+def test_stored_depth_maps_agree_across_views_without_the_renderer(scenes, kind):
+    """From the files alone: view A's points, projected into B, have the depth that B's stored map
+    gives there by bilinear interpolation (only the surface's curvature within a pixel differs);
+    half a pixel of misregistration would be an order of magnitude worse."""
+    root = scenes[kind]
     scene = load_scene(root)
-    cam_a, cam_b = scene.views[0].cam, scene.views[scene.sources(0, 1)[0]].cam
+    cam_a = scene.views[0].cam
     _, points = surface_points(cam_a, gt_depth(root, 0))
-    pixels, depth = cam_b.project(points)
-    seen = inside(pixels, WIDTH, HEIGHT)
-    nearest = np.rint(pixels[seen]).astype(int)
-    stored = gt_depth(root, scene.sources(0, 1)[0])[nearest[:, 1], nearest[:, 0]]
-    relative = np.abs(stored - depth[seen]) / depth[seen]
-    assert np.median(relative) < 2e-3 and np.percentile(relative, 99) < 1e-2
+    for src in scene.sources(0, 2):
+        cam_b = scene.views[src].cam
+        pixels, depth = cam_b.project(points)
+        seen = inside(pixels, WIDTH, HEIGHT) & (pixels[:, 1] <= HEIGHT - 1.5)  # room for the shifted control
+        depth_b = gt_depth(root, src)[..., None]
+        relative = np.abs(bilinear(depth_b, pixels[seen])[:, 0] - depth[seen]) / depth[seen]
+        assert np.median(relative) < 1e-5 and np.percentile(relative, 99) < 2e-4 and relative.max() < 2e-3
+        shifted = np.abs(bilinear(depth_b, pixels[seen] + [0.0, 0.5])[:, 0] - depth[seen]) / depth[seen]
+        assert np.median(shifted) > 10 * np.median(relative)
 
 
 # --- (2) photo-consistency -------------------------------------------------------------------------
