@@ -7,6 +7,8 @@ depth noise (0.3 mm), 2 % outliers and low-confidence patches; 10 sources per vi
 Both sides do the same job end to end on the same run folder: read cameras, pair.txt, depth,
 confidence and images, filter (photometric 0.8, 1 px, 0.01, 3 views), fuse, colour, write a PLY.
 m3vsnet additionally estimates normals.  The masks of both are compared at equal thresholds.
+Both run on one thread (OpenCV's and BLAS's pools set to 1).  Wall-clock and CPU seconds are
+both reported: on a shared machine the CPU time is the steadier measure of the work done.
 
     OMP_NUM_THREADS=1 python bench/bench_fusion.py [--data DIR] [--repeat 3]
 """
@@ -20,6 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,20 +70,29 @@ def main() -> int:
     parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "m3vsnet-bench-fusion-49")
     parser.add_argument("--repeat", type=int, default=3, help="runs of the fast fusion (best is reported)")
     args = parser.parse_args()
+    cv2.setNumThreads(1)
     run_dir = ensure_scene(args.data)
     options = FusionOptions(photometric=0.8, geo_pixel=1.0, geo_depth=0.01, geo_views=3, num_sources=10)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        started = time.perf_counter()
-        reference, _ = reference_fusion(run_dir, tmp / "reference.ply", options.photometric, options.geo_pixel,
-                                     options.geo_depth, options.geo_views, options.num_sources)
-        reference_seconds = time.perf_counter() - started
-        fast_times, count = [], 0
-        for _ in range(args.repeat):
-            started = time.perf_counter()
-            count = fast_fusion(run_dir, tmp / "fast.ply", options)
+        fast_times, fast_cpu, count = [], [], 0
+
+        def time_fast() -> int:
+            started, started_cpu = time.perf_counter(), time.process_time()
+            points = fast_fusion(run_dir, tmp / "fast.ply", options)
             fast_times.append(time.perf_counter() - started)
-        fast_seconds = min(fast_times)
+            fast_cpu.append(time.process_time() - started_cpu)
+            return points
+
+        time_fast()  # runs before and after the reference, so both see the machine's load of the moment
+        started, started_cpu = time.perf_counter(), time.process_time()
+        reference, _ = reference_fusion(run_dir, tmp / "reference.ply", options.photometric, options.geo_pixel,
+                                        options.geo_depth, options.geo_views, options.num_sources)
+        reference_seconds = time.perf_counter() - started
+        reference_cpu = time.process_time() - started_cpu
+        for _ in range(max(args.repeat - 1, 1)):
+            count = time_fast()
+        fast_seconds, fast_cpu_seconds = min(fast_times), min(fast_cpu)
     ours = fast_masks(run_dir, options)
     pixels = sum(m.size for m in reference.values())
     identical = sum(int((reference[v] == ours[v]).sum()) for v in reference) / pixels
@@ -92,16 +104,17 @@ def main() -> int:
     print(f"fusion of 49 views, depth 400x296, images 1600x1184, 10 sources each (OMP_NUM_THREADS={threads}, "
           f"{os.cpu_count()} cores)")
     print()
-    print("| implementation | seconds | points | speed-up |")
-    print("|---|---|---|---|")
-    print(f"| per-view loop (bench/reference_fusion.py) | {reference_seconds:.2f} | {ref_points} | 1.0x |")
-    print(f"| m3vsnet fuse_run + write_ply (best of {args.repeat}) | {fast_seconds:.2f} | {count} | "
-          f"{reference_seconds / fast_seconds:.1f}x |")
+    print("| implementation | wall s | CPU s | points | speed-up (wall / CPU) |")
+    print("|---|---|---|---|---|")
+    print(f"| per-view loop (bench/reference_fusion.py) | {reference_seconds:.2f} | {reference_cpu:.2f} | {ref_points} "
+          f"| 1.0x / 1.0x |")
+    print(f"| m3vsnet fuse_run + write_ply (best of {len(fast_times)}) | {fast_seconds:.2f} | {fast_cpu_seconds:.2f} "
+          f"| {count} | {reference_seconds / fast_seconds:.1f}x / {reference_cpu / fast_cpu_seconds:.1f}x |")
     print()
     print(f"masks: {100 * identical:.3f}% of pixels identical (worst view {100 * worst_view:.3f}%), "
           f"kept pixels in common / in either: {100 * common / max(union, 1):.3f}%")
-    target_ok = reference_seconds / fast_seconds >= 10 and identical >= 0.99
-    print(f"target (>= 10x, >= 99% identical): {'met' if target_ok else 'NOT met'}")
+    target_ok = min(reference_seconds / fast_seconds, reference_cpu / fast_cpu_seconds) >= 10 and identical >= 0.99
+    print(f"target (>= 10x in wall and CPU time, >= 99% identical): {'met' if target_ok else 'NOT met'}")
     return 0
 
 

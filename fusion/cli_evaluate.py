@@ -32,7 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     render = parser.add_argument_group("rendering")
     render.add_argument("--render", type=Path, help="PNG of the reconstruction coloured by its error to the ground truth")
     render.add_argument("--camera", type=Path, help="cam file to render from (needed with --render)")
-    render.add_argument("--render-size", type=int, nargs=2, metavar=("W", "H"), help="image size (default from the camera)")
+    render.add_argument("--render-scale", type=float, default=2.0,
+                        help="render at this multiple of the camera's image size (default 2: a 1/4 depth-map camera "
+                             "gives half the input size)")
     render.add_argument("--max-error", type=float, help="error shown red (default: --threshold, else a tenth of --max-dist)")
     parser.add_argument("--json", type=Path, help="write all metrics to this JSON file")
 
@@ -116,13 +118,19 @@ def run(args: argparse.Namespace) -> int:
             print(f"  at {args.threshold:g}: precision {100 * tanks.precision:.2f}%  recall {100 * tanks.recall:.2f}%"
                   f"  F-score {100 * tanks.fscore:.2f}%")
         if args.render is not None:
-            from m3vsnet.fusion.render import error_colors, write_render
+            from m3vsnet.fusion.render import camera_image_size, error_colors, write_render
             from m3vsnet.runtime.camfile import read_cam
+            from m3vsnet.runtime.cameras import scale_camera
 
             errors = point_errors(recon.points, gt.points)
             max_error = args.max_error or args.threshold or args.max_dist / 10.0
-            size = tuple(args.render_size) if args.render_size else None
-            write_render(args.render, recon.points, error_colors(errors, max_error), read_cam(args.camera), size)
+            if args.render_scale <= 0:
+                raise InputError(f"--render-scale must be positive, not {args.render_scale:g}")
+            camera = read_cam(args.camera)
+            width, height = camera_image_size(camera)
+            size = (max(1, round(width * args.render_scale)), max(1, round(height * args.render_scale)))
+            write_render(args.render, recon.points, error_colors(errors, max_error),
+                         scale_camera(camera, size[0] / width, size[1] / height), size)
             results["render"] = {"path": str(args.render), "max_error": max_error}
             print(f"  error rendering (red = {max_error:g}) -> {args.render}")
     if args.json is not None:

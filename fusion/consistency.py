@@ -28,6 +28,8 @@ import numpy as np
 
 from m3vsnet.runtime.cameras import Camera
 
+#: Rows of an inverse-depth transform that carry information (row 2 is ``(0, 0, 1, 0)``).
+_ROWS_UVD = [0, 1, 3]
 #: cv2.remap takes maps of fewer than 32767 rows; flat pixel lists are laid out in rows this long.
 _REMAP_ROW = 1024
 
@@ -100,10 +102,11 @@ class _PairGeometry:
         self.depth = np.empty(length, np.float32)
         self.depth[:count] = depths
         self.depth[count:] = depths[0]
-        self.forward = np.empty((4, length), np.float32)
+        # Only rows 0, 1 and 3 of each map are computed: row 2 just copies the inverse depth.
+        self.forward = np.empty((3, length), np.float32)
         self.src = np.empty((4, length), np.float32)
         self.src[3] = 1.0
-        self.back = np.empty((4, length), np.float32)
+        self.back = np.empty((3, length), np.float32)
 
     def round_trip(self, ref_cam: Camera, src_depth: np.ndarray,
                    src_cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -113,8 +116,8 @@ class _PairGeometry:
         False where the round trip is undefined (behind a camera, outside the source image, no
         source depth).
         """
-        np.matmul(inverse_depth_transform(ref_cam, src_cam).astype(np.float32), self.ref, out=self.forward)
-        numerator_u, numerator_v, _, denominator = self.forward
+        np.matmul(inverse_depth_transform(ref_cam, src_cam)[_ROWS_UVD].astype(np.float32), self.ref, out=self.forward)
+        numerator_u, numerator_v, denominator = self.forward
         with np.errstate(divide="ignore", invalid="ignore"):
             scale = np.float32(1.0) / denominator
             np.multiply(numerator_u, scale, out=self.src[0])
@@ -123,8 +126,8 @@ class _PairGeometry:
                                 interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=0).reshape(-1)
             np.divide(np.float32(1.0), sampled, out=self.src[2])
-            np.matmul(inverse_depth_transform(src_cam, ref_cam).astype(np.float32), self.src, out=self.back)
-            back_u, back_v, _, back_denominator = self.back
+            np.matmul(inverse_depth_transform(src_cam, ref_cam)[_ROWS_UVD].astype(np.float32), self.src, out=self.back)
+            back_u, back_v, back_denominator = self.back
             back_scale = np.float32(1.0) / back_denominator
             # The third row of the back map is exactly 1/sampled, so d' = denominator * sampled.
             back_depth = back_denominator * sampled

@@ -222,10 +222,14 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     """World-frame unit normals ``(N, 3)`` of pixels ``(rows, cols)`` of a depth map (all pixels when
     not given, in row-major order), oriented toward the camera.
 
-    Tangents are the differences to the left/right and upper/lower neighbours on the same surface
-    (valid depth, relative step under :data:`NORMAL_DEPTH_STEP`): central where both exist,
-    one-sided otherwise; the normal is their cross product.  Where no tangent exists the normal
-    points at the camera along the viewing ray.
+    The normal is the cross product of the back-projected surface's tangents ``dP/du x dP/dv`` with
+    ``P(u, v) = d(u, v) K^-1 (u, v, 1)``.  In closed form, with ``r_u, r_v, r_0`` the columns of
+    ``K^-1``: ``dP/du x dP/dv = d (d_u A + d_v B + (u d_u + v d_v + d) C)``, ``A = r_0 x r_v``,
+    ``B = r_u x r_0``, ``C = r_u x r_v``, and its dot product with the viewing ray is ``d^2 det K^-1 > 0``,
+    so its negative faces the camera.  The depth derivatives ``d_u, d_v`` are differences to the
+    neighbours on the same surface (valid depth, relative step under :data:`NORMAL_DEPTH_STEP`):
+    central where both exist, one-sided otherwise, zero where neither does (a pixel with no
+    neighbours gets the normal facing the camera's optical axis).
     """
     height, width = depth.shape
     if rows is None or cols is None:
@@ -234,40 +238,33 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     rows = np.asarray(rows, dtype=np.int64)
     cols = np.asarray(cols, dtype=np.int64)
     index = rows * width + cols
-    inv_k = np.linalg.inv(cam.intrinsic).astype(np.float32)
-    # Camera-frame point of pixel (u, v) at depth d: d * K^-1 (u, v, 1), as planar float32.
-    u, v = cols.astype(np.float32), rows.astype(np.float32)
-    center_d = flat_depth[index]
-    ray_x = inv_k[0, 0] * u + inv_k[0, 1] * v + inv_k[0, 2]
-    ray_y = inv_k[1, 1] * v + inv_k[1, 2]
-    center = (ray_x * center_d, ray_y * center_d, center_d)
+    center = flat_depth[index]
 
-    def tangent(step_u: int, step_v: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Forward plus backward difference toward the neighbours on the same surface (zero across breaks)."""
-        total = [np.zeros_like(center_d) for _ in range(3)]
+    def derivative(step_u: int, step_v: int, count_limit: int) -> np.ndarray:
+        total = np.zeros_like(center)
+        used = np.zeros_like(center)
         for sign in (1, -1):
             nu, nv = cols + sign * step_u, rows + sign * step_v
-            inside = (nu >= 0) & (nu < width) & (nv >= 0) & (nv < height)
-            d = flat_depth[np.where(inside, index + sign * (step_v * width + step_u), index)]
+            inside = (nu >= 0) & (nu < count_limit) if step_u else (nv >= 0) & (nv < count_limit)
+            neighbour = flat_depth[np.where(inside, index + sign * (step_v * width + step_u), index)]
             with np.errstate(invalid="ignore"):
-                same = inside & (d > 0) & (np.abs(d - center_d) < NORMAL_DEPTH_STEP * np.minimum(d, center_d))
-            weight = np.float32(sign) * same
-            du, dv = sign * step_u, sign * step_v
-            neighbour = ((ray_x + inv_k[0, 0] * du + inv_k[0, 1] * dv) * d, (ray_y + inv_k[1, 1] * dv) * d, d)
-            for axis in range(3):
-                total[axis] += (neighbour[axis] - center[axis]) * weight
-        return total
+                same = inside & (neighbour > 0) & \
+                    (np.abs(neighbour - center) < NORMAL_DEPTH_STEP * np.minimum(neighbour, center))
+            total += np.float32(sign) * (neighbour - center) * same
+            used += same
+        return total / np.maximum(used, np.float32(1))
 
-    (ax, ay, az), (bx, by, bz) = tangent(1, 0), tangent(0, 1)
-    normals = np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
-    points = np.stack(center, axis=-1)
-    length = np.linalg.norm(normals, axis=-1, keepdims=True)
-    ray = -points / np.maximum(np.linalg.norm(points, axis=-1, keepdims=True), 1e-12)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        normals = np.where(length > 0, normals / length, ray)
-    facing_away = np.einsum("ij,ij->i", normals, ray) < 0
-    normals[facing_away] *= -1.0
-    return (normals @ cam.rotation.astype(np.float32)).astype(np.float32)  # camera to world: R^T n
+    d_u, d_v = derivative(1, 0, width), derivative(0, 1, height)
+    inv_k = np.linalg.inv(cam.intrinsic)
+    r_u, r_v, r_0 = inv_k[:, 0], inv_k[:, 1], inv_k[:, 2]
+    # Constant vectors, turned to the world frame once (n_world = R^T n_camera).
+    a, b, c = (cam.rotation.T @ np.cross(*pair) for pair in ((r_0, r_v), (r_u, r_0), (r_u, r_v)))
+    s = cols.astype(np.float32) * d_u + rows.astype(np.float32) * d_v + center
+    normals = np.empty((center.size, 3), np.float32)
+    for axis in range(3):
+        normals[:, axis] = -(np.float32(a[axis]) * d_u + np.float32(b[axis]) * d_v + np.float32(c[axis]) * s)
+    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), np.float32(1e-30))
+    return normals
 
 
 def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray, scale_x: float,

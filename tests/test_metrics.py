@@ -173,7 +173,7 @@ def test_evaluate_clouds_with_render(run, tmp_path, capsys):
     assert result["dtu"]["accuracy"] < 0.5 * DEPTH_INTERVAL  # 1.5 mm noise, averaged over views
     assert 0.5 < result["tanks"]["precision"] <= 1.0
     image = read_image(picture)
-    assert image.shape == (48, 64, 3) and (image != 255).any()
+    assert image.shape == (96, 128, 3) and (image != 255).any()  # twice the 64x48 depth map
     assert "accuracy" in capsys.readouterr().out
 
 
