@@ -112,9 +112,9 @@ class _PairGeometry:
                    src_cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Reference pixels -> source (sample its depth) -> reference.
 
-        Returns flat ``(P,)`` arrays: reprojected ``u'``, ``v'``, depth ``d'`` and a bool that is
-        False where the round trip is undefined (behind a camera, outside the source image, no
-        source depth).
+        Returns flat ``(P,)`` arrays: reprojected ``u'``, ``v'``, depth ``d'`` (NaN where nothing was
+        sampled: outside the source image or no source depth) and a bool that is False where the
+        pixel is behind the source camera.
         """
         np.matmul(inverse_depth_transform(ref_cam, src_cam)[_ROWS_UVD].astype(np.float32), self.ref, out=self.forward)
         numerator_u, numerator_v, denominator = self.forward
@@ -129,10 +129,11 @@ class _PairGeometry:
             np.matmul(inverse_depth_transform(src_cam, ref_cam)[_ROWS_UVD].astype(np.float32), self.src, out=self.back)
             back_u, back_v, back_denominator = self.back
             back_scale = np.float32(1.0) / back_denominator
-            # The third row of the back map is exactly 1/sampled, so d' = denominator * sampled.
+            # The third row of the back map is exactly 1/sampled, so d' = denominator * sampled.  Where
+            # nothing was sampled (0: outside the image or no source depth) 1/sampled is inf and d'
+            # is NaN, which fails every later comparison; only "in front of the source" needs a test.
             back_depth = back_denominator * sampled
-            defined = (denominator > 0) & (sampled > 0) & (back_denominator > 0)
-            return back_u * back_scale, back_v * back_scale, back_depth, defined
+            return back_u * back_scale, back_v * back_scale, back_depth, denominator > 0
 
 
 def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple[np.ndarray, Camera]],
