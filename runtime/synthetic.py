@@ -66,7 +66,9 @@ BACKGROUND = (0.06, 0.06, 0.07)
 POINT_SPACING = 1.0
 
 _NOISE_SIDE = 64  # lattice of the value noise, periodic with this many cells
-_CHUNK = 65536  # rays cast together (small enough for the CPU caches)
+#: Rays cast together: small enough for the CPU caches, and for OpenBLAS to keep the thin (N, 3) x (3, 3)
+#: products on one thread (its threads cost far more than they save there, above all on a busy machine).
+_CHUNK = 16384
 
 
 # --- surfaces -------------------------------------------------------------------------------------
@@ -661,10 +663,11 @@ class SyntheticScene:
         the work, not the result.
         """
         pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-        homog = np.concatenate([pixels, np.ones((len(pixels), 1))], axis=1)
-        dirs = homog @ (np.linalg.inv(cam.intrinsic).T @ cam.rotation)  # camera z = 1, in world axes
-        parts = [self._cast_world(cam.extrinsic, dirs[i:i + _CHUNK], None if guess is None else guess[i:i + _CHUNK])
-                 for i in range(0, len(dirs), _CHUNK)]
+        to_world = np.linalg.inv(cam.intrinsic).T @ cam.rotation  # pixel (u, v, 1) to a world ray with camera z = 1
+        parts = []
+        for i in range(0, len(pixels), _CHUNK):
+            dirs = pixels[i:i + _CHUNK] @ to_world[:2] + to_world[2]
+            parts.append(self._cast_world(cam.extrinsic, dirs, None if guess is None else guess[i:i + _CHUNK]))
         if len(parts) == 1:
             return parts[0]
         return RayHits(*(np.concatenate(field) for field in zip(*parts)))
@@ -955,7 +958,9 @@ def surface_points(cams: list[Camera], renderings: list[Rendering], spacing: flo
         stride = max(1, round(rendering.depth.shape[1] / 320))
         depth = rendering.depth[::stride, ::stride]
         v, u = np.nonzero(depth > 0)
-        all_points.append(cam.unproject(np.stack([u, v], axis=1) * float(stride), depth[v, u]))
+        pixels = np.stack([u, v], axis=1) * float(stride)
+        all_points.extend(cam.unproject(pixels[i:i + _CHUNK], depth[v[i:i + _CHUNK], u[i:i + _CHUNK]])
+                          for i in range(0, len(pixels), _CHUNK))
         all_normals.append(rendering.normals[::stride, ::stride][v, u])
         all_colours.append(rendering.rgb[::stride, ::stride][v, u])
     points = np.concatenate(all_points)
