@@ -5,8 +5,9 @@ Data: the analytic sphere-on-plane scene of tests/conftest_fusion.py with 49 vie
 depth noise (0.3 mm), 2 % outliers and low-confidence patches; 10 sources per view.
 
 Both sides do the same job end to end on the same run folder: read cameras, pair.txt, depth,
-confidence and images, filter (photometric 0.8, 1 px, 0.01, 3 views), fuse, colour, write a PLY.
-m3vsnet additionally estimates normals.  The masks of both are compared at equal thresholds.
+confidence and images, filter (photometric 0.8, 1 px, 0.01, 3 views), fuse, colour, write a PLY
+of x y z red green blue.  m3vsnet is timed twice: doing exactly that, and with its default
+output, which adds normals (estimated from the depth maps and written as nx ny nz).  The masks of both are compared at equal thresholds.
 Both run on one thread (OpenCV's and BLAS's pools set to 1).  Wall-clock and CPU seconds are
 both reported: on a shared machine the CPU time is the steadier measure of the work done.
 
@@ -20,6 +21,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -76,12 +78,18 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         fast_times, fast_cpu, count = [], [], 0
+        plain_times, plain_cpu = [], []
+        plain_options = replace(options, normals=False)
 
         def time_fast() -> int:
             started, started_cpu = time.perf_counter(), time.process_time()
             points = fast_fusion(run_dir, tmp / "fast.ply", options)
             fast_times.append(time.perf_counter() - started)
             fast_cpu.append(time.process_time() - started_cpu)
+            started, started_cpu = time.perf_counter(), time.process_time()
+            fast_fusion(run_dir, tmp / "plain.ply", plain_options)
+            plain_times.append(time.perf_counter() - started)
+            plain_cpu.append(time.process_time() - started_cpu)
             return points
 
         time_fast()  # runs before and after the reference, so both see the machine's load of the moment
@@ -93,6 +101,7 @@ def main() -> int:
         for _ in range(max(args.repeat - 1, 1)):
             count = time_fast()
         fast_seconds, fast_cpu_seconds = min(fast_times), min(fast_cpu)
+        plain_seconds, plain_cpu_seconds = min(plain_times), min(plain_cpu)
     ours = fast_masks(run_dir, options)
     pixels = sum(m.size for m in reference.values())
     identical = sum(int((reference[v] == ours[v]).sum()) for v in reference) / pixels
@@ -108,13 +117,18 @@ def main() -> int:
     print("|---|---|---|---|---|")
     print(f"| per-view loop (bench/reference_fusion.py) | {reference_seconds:.2f} | {reference_cpu:.2f} | {ref_points} "
           f"| 1.0x / 1.0x |")
-    print(f"| m3vsnet fuse_run + write_ply (best of {len(fast_times)}) | {fast_seconds:.2f} | {fast_cpu_seconds:.2f} "
+    print(f"| m3vsnet, x y z r g b like the reference (best of {len(plain_times)}) | {plain_seconds:.2f} | "
+          f"{plain_cpu_seconds:.2f} | {count} | {reference_seconds / plain_seconds:.1f}x / "
+          f"{reference_cpu / plain_cpu_seconds:.1f}x |")
+    print(f"| m3vsnet, with normals (best of {len(fast_times)}) | {fast_seconds:.2f} | {fast_cpu_seconds:.2f} "
           f"| {count} | {reference_seconds / fast_seconds:.1f}x / {reference_cpu / fast_cpu_seconds:.1f}x |")
     print()
     print(f"masks: {100 * identical:.3f}% of pixels identical (worst view {100 * worst_view:.3f}%), "
           f"kept pixels in common / in either: {100 * common / max(union, 1):.3f}%")
-    target_ok = min(reference_seconds / fast_seconds, reference_cpu / fast_cpu_seconds) >= 10 and identical >= 0.99
-    print(f"target (>= 10x in wall and CPU time, >= 99% identical): {'met' if target_ok else 'NOT met'}")
+    for name, wall, cpu in (("like the reference", plain_seconds, plain_cpu_seconds),
+                            ("with normals", fast_seconds, fast_cpu_seconds)):
+        met = min(reference_seconds / wall, reference_cpu / cpu) >= 10 and identical >= 0.99
+        print(f"target (>= 10x in wall and CPU time, >= 99% identical masks), {name}: {'met' if met else 'NOT met'}")
     return 0
 
 

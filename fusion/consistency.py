@@ -159,17 +159,18 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple
         pairs = _PairGeometry(cols, rows, depths)
         u, v, d = pairs.ref[0], pairs.ref[1], pairs.depth
         depth_limit = np.float32(geo_depth) * d
-        pixel_limit = np.float32(geo_pixel) ** 2
+        grid = pairs.shape
         for src_depth, src_cam in sources:
             back_u, back_v, back_d, defined = pairs.round_trip(ref_cam, src_depth, src_cam)
             with np.errstate(invalid="ignore"):
                 back_u -= u
                 back_v -= v
-                agree = defined & (back_u * back_u + back_v * back_v < pixel_limit)
-                agree &= np.abs(back_d - d) < depth_limit
+                # 2-D views: OpenCV would read a 1-D array of up to 4 numbers as a scalar.
+                agree = defined & (cv2.magnitude(back_u.reshape(grid), back_v.reshape(grid)).reshape(-1) < geo_pixel)
+                agree &= cv2.absdiff(back_d.reshape(grid), d.reshape(grid)).reshape(-1) < depth_limit
             agree = agree[:count]
             consistent += agree
-            depth_sum += np.where(agree, back_d[:count], np.float32(0))
+            np.add(depth_sum, back_d[:count], out=depth_sum, where=agree)
         keep = consistent >= geo_views
         fused = ((depth_sum + depths) / (consistent + 1.0)).astype(np.float32)
     else:

@@ -239,31 +239,37 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     cols = np.asarray(cols, dtype=np.int64)
     index = rows * width + cols
     center = flat_depth[index]
+    valid = flat_depth > 0
 
-    def derivative(step_u: int, step_v: int, count_limit: int) -> np.ndarray:
-        total = np.zeros_like(center)
-        used = np.zeros_like(center)
-        for sign in (1, -1):
-            nu, nv = cols + sign * step_u, rows + sign * step_v
-            inside = (nu >= 0) & (nu < count_limit) if step_u else (nv >= 0) & (nv < count_limit)
-            neighbour = flat_depth[np.where(inside, index + sign * (step_v * width + step_u), index)]
-            with np.errstate(invalid="ignore"):
-                same = inside & (neighbour > 0) & \
-                    (np.abs(neighbour - center) < NORMAL_DEPTH_STEP * np.minimum(neighbour, center))
-            total += np.float32(sign) * (neighbour - center) * same
-            used += same
-        return total / np.maximum(used, np.float32(1))
+    def derivative(step: int) -> np.ndarray:
+        """Depth derivative along a flat-index step (1: columns, width: rows) at the chosen pixels."""
+        first, second = flat_depth[:-step], flat_depth[step:]
+        with np.errstate(invalid="ignore"):
+            same = np.abs(second - first) < NORMAL_DEPTH_STEP * np.minimum(first, second)
+        same &= valid[:-step] & valid[step:]
+        if step == 1:
+            same[width - 1::width] = False  # the last pixel of a row and the first of the next
+        difference = (second - first) * same
+        total = np.zeros(flat_depth.size, np.float32)
+        used = np.zeros(flat_depth.size, np.float32)
+        total[:-step] += difference   # forward difference of pixel i: pair (i, i + step)
+        total[step:] += difference    # backward difference of pixel i: pair (i - step, i)
+        used[:-step] += same
+        used[step:] += same
+        return (total / np.maximum(used, np.float32(1)))[index]
 
-    d_u, d_v = derivative(1, 0, width), derivative(0, 1, height)
+    d_u, d_v = derivative(1), derivative(width)
     inv_k = np.linalg.inv(cam.intrinsic)
     r_u, r_v, r_0 = inv_k[:, 0], inv_k[:, 1], inv_k[:, 2]
     # Constant vectors, turned to the world frame once (n_world = R^T n_camera).
     a, b, c = (cam.rotation.T @ np.cross(*pair) for pair in ((r_0, r_v), (r_u, r_0), (r_u, r_v)))
     s = cols.astype(np.float32) * d_u + rows.astype(np.float32) * d_v + center
+    planes = [-(np.float32(a[axis]) * d_u + np.float32(b[axis]) * d_v + np.float32(c[axis]) * s) for axis in range(3)]
+    inverse_length = np.float32(1.0) / np.maximum(np.sqrt(planes[0] * planes[0] + planes[1] * planes[1]
+                                                          + planes[2] * planes[2]), np.float32(1e-30))
     normals = np.empty((center.size, 3), np.float32)
     for axis in range(3):
-        normals[:, axis] = -(np.float32(a[axis]) * d_u + np.float32(b[axis]) * d_v + np.float32(c[axis]) * s)
-    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), np.float32(1e-30))
+        np.multiply(planes[axis], inverse_length, out=normals[:, axis])
     return normals
 
 
