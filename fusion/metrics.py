@@ -94,11 +94,17 @@ def thin_to_spacing(points: np.ndarray, spacing: float, seed: int = 0) -> np.nda
     tree = cKDTree(points)
     removed = np.zeros(len(points), dtype=bool)
     kept = []
-    for index in order:
-        if removed[index]:
-            continue
-        kept.append(index)
-        removed[tree.query_ball_point(points[index], spacing, return_sorted=False)] = True
+    chunk = 65536
+    for start in range(0, len(order), chunk):
+        block = order[start:start + chunk]
+        block = block[~removed[block]]
+        # Neighbour lists of a whole block in one call (they do not change as points are removed).
+        neighbours = tree.query_ball_point(points[block], spacing, return_sorted=False)
+        for index, near in zip(block.tolist(), neighbours):
+            if removed[index]:
+                continue
+            kept.append(index)
+            removed[near] = True
     return np.sort(np.asarray(kept, dtype=np.int64))
 
 
