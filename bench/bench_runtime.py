@@ -137,7 +137,9 @@ def main() -> None:
                    "--checkpoint", args.checkpoint, "--model", args.model, "--depth-out", str(depth_out)]
             proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(args.threads)})
             if proc.returncode != 0:
-                result[backend] = {"error": (proc.stderr.strip().splitlines() or ["killed"])[-1][:120]}
+                last = (proc.stderr.strip().splitlines() or ["killed"])[-1]
+                result[backend] = {"error": ("refused by the memory estimate" if "needs about" in last
+                                             else last.split(": ", 1)[-1][:60])}
             else:
                 result[backend] = json.loads(proc.stdout.strip().splitlines()[-1])
                 result[backend]["depth"] = np.load(depth_out)
@@ -153,7 +155,7 @@ def main() -> None:
         eager, rt = result["eager"], result["runtime"]
 
         def cell(r, key, scale=1.0, fmt="{:.2f}"):
-            return fmt.format(r[key] / scale) if key in r else r.get("error", "-")
+            return fmt.format(r[key] / scale) if key in r else (r.get("error", "-") if key == "seconds" else "-")
         speed = f"{eager['seconds'] / rt['seconds']:.2f}x" if "seconds" in eager and "seconds" in rt else "-"
         diff = (f"{float(np.max(np.abs(rt['depth'] - eager['depth']) / np.abs(eager['depth']))):.1e}"
                 if "depth" in eager and "depth" in rt else "-")

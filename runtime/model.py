@@ -3,7 +3,8 @@
 The model contract (written by :mod:`m3vsnet.export`, read here):
 
 * inputs ``images`` (1, N, 3, H, W) float32 normalised, ``proj_matrices`` (1, N-1, 4, 4),
-  ``depth_values`` (1, D), ``inv_intrinsics`` (1, 3, 3); H and W multiples of ``size_multiple``;
+  ``depth_values`` (1, D), ``inv_intrinsics`` (1, 3, 3) (absent from a model without the normal-depth
+  refinement, its only user); H and W multiples of ``size_multiple``;
 * outputs ``depth``, ``depth_initial``, ``confidence`` (1, H/4, W/4);
 * string metadata: ``m3vsnet_version``, ``depth_num``, ``num_views`` (``"dynamic"`` or an int),
   ``image_mean`` and ``image_std`` (JSON lists), ``size_multiple``, ``depth_scale``, ``feature``,
