@@ -1,4 +1,8 @@
-"""``m3vsnet infer SCENE --model M --out OUT``: depth and confidence maps of a scene (torch-free)."""
+"""``m3vsnet infer SCENE --model M --out OUT``: depth and confidence maps of a scene (torch-free).
+
+``--method planesweep`` uses the classical baseline (:mod:`m3vsnet.runtime.planesweep`) instead of a
+model: same outputs, same view selection, same grid.
+"""
 
 from __future__ import annotations
 
@@ -17,12 +21,16 @@ def _view_list(text: str) -> list[int]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scene", help="MVSNet-layout scene folder (images/, cams/, pair.txt)")
     parser.add_argument("--model", default=None, help="exported ONNX model (default: the bundled model)")
+    parser.add_argument("--method", choices=("model", "planesweep"), default="model",
+                        help="depth from the learned model (default) or from the classical plane-sweep "
+                             "baseline (NCC, winner-take-all; needs no model)")
     parser.add_argument("--out", required=True, help="output folder (depth/, confidence/, cams/, images/, "
                                                      "preview/, pair.txt are written into it)")
     parser.add_argument("--views", type=int, default=None, metavar="N",
                         help="views per depth map, reference included (default: the model's, or 3)")
     parser.add_argument("--depth-num", type=int, default=None, metavar="D",
-                        help="expected number of depth hypotheses (an error if the model has another)")
+                        help="expected number of depth hypotheses (an error if the model has another); "
+                             "with --method planesweep: the number of planes (default 192)")
     parser.add_argument("--max-side", type=int, default=None, metavar="S",
                         help="shrink images so that their longer side is at most S pixels")
     parser.add_argument("--inverse-depth", action="store_true",
@@ -37,10 +45,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: physical cores)")
     parser.add_argument("--max-memory", type=float, default=None, metavar="GIB",
                         help="memory budget of a view in GiB (default: what is available)")
+    parser.add_argument("--window", type=int, default=None, metavar="W",
+                        help="--method planesweep: side of the NCC window in depth-map pixels (odd, default 7)")
+    parser.add_argument("--best-k", type=int, default=None, metavar="K",
+                        help="--method planesweep: average the best K sources' NCC (default: all sources)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
+    from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.inference import InferOptions, infer_scene
 
     options = InferOptions(model=args.model, num_views=args.views, depth_num=args.depth_num,
@@ -48,7 +61,19 @@ def run(args: argparse.Namespace) -> int:
                            views=args.only, threads=args.threads, max_memory=args.max_memory,
                            depth_line=args.depth_line, resize_mode="resize" if args.resize else "crop",
                            progress=not args.no_progress)
-    summary = infer_scene(args.scene, args.out, options)
+    estimator = None
+    if args.method == "planesweep":
+        from m3vsnet.runtime.planesweep import DEFAULT_WINDOW, PlaneSweepEstimator
+
+        if args.model is not None:
+            raise InputError("--model is not used by --method planesweep", args.model)
+        estimator = PlaneSweepEstimator(depth_num=args.depth_num or 192, window=args.window or DEFAULT_WINDOW,
+                                        best_k=args.best_k, inverse_depth=args.inverse_depth,
+                                        max_side=args.max_side, max_memory=args.max_memory,
+                                        resize_mode=options.resize_mode)
+    elif args.window is not None or args.best_k is not None:
+        raise InputError("--window and --best-k belong to --method planesweep")
+    summary = infer_scene(args.scene, args.out, options, estimator=estimator)
     print(summary.format(), file=sys.stderr)
     print(json.dumps(summary.as_dict()))
     return 0

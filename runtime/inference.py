@@ -106,6 +106,10 @@ class DepthEstimator:
         self.max_memory = max_memory
         self.resize_mode = resize_mode
 
+    def check_request(self, depth_num: int | None = None, num_views: int | None = None) -> None:
+        """:class:`InputError` when ``depth_num`` or ``num_views`` do not suit the model."""
+        self.model.check_request(depth_num=depth_num, num_views=num_views)
+
     def input_size(self, width: int, height: int) -> tuple[int, int]:
         """The network input size for an image of ``width x height`` (``max_side``, multiple of 32)."""
         return network_size(width, height, self.max_side, self.info.size_multiple)
@@ -136,7 +140,7 @@ class DepthEstimator:
         """
         if len(images) != len(cams):
             raise InputError(f"{len(images)} images but {len(cams)} cameras")
-        self.model.check_request(num_views=len(images))
+        self.check_request(num_views=len(images))
         if size is None:
             height, width = np.asarray(images[0]).shape[:2]
             size = self.input_size(width, height)
@@ -263,6 +267,9 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
                 estimator: DepthEstimator | None = None) -> InferSummary:
     """Depth and confidence maps of every reference view of an MVSNet-layout scene, written to ``out_dir``.
 
+    ``estimator`` (default: a :class:`DepthEstimator` of ``options.model``) may be any estimator with
+    its interface, e.g. :class:`m3vsnet.runtime.planesweep.PlaneSweepEstimator` (the classical baseline).
+
     All views are brought to one network input size (the scene's most common image size, shrunk to
     ``max_side`` and floored to a multiple of 32).  Returns a summary with timings; ``resume`` skips
     views whose outputs are complete.
@@ -274,9 +281,8 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     if estimator is None:
         estimator = DepthEstimator(options.model, options.threads, options.inverse_depth, options.max_side,
                                    options.max_memory, options.resize_mode)
-    model = estimator.model
-    info = model.info
-    model.check_request(depth_num=options.depth_num, num_views=options.num_views)
+    info = estimator.info
+    estimator.check_request(depth_num=options.depth_num, num_views=options.num_views)
     num_views = options.num_views or info.num_views or DEFAULT_NUM_VIEWS
     width, height = estimator.input_size(*_common_size([v.size for v in scene.views.values()]))
     summary = InferSummary(out_dir=out_dir, input_size=(width, height), depth_num=info.depth_num,
