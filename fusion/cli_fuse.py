@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
-
-log = logging.getLogger("m3vsnet")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,30 +35,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.fusion.fuse import fuse_views, load_run, preset_options
-    from m3vsnet.fusion.ply import write_ply
-    from m3vsnet.fusion.render import write_render
-    from m3vsnet.runtime.cameras import scale_camera
+    from m3vsnet.fusion.fuse import fuse_and_write, preset_options
 
     options = preset_options(args.preset, photometric=args.photometric, geo_pixel=args.geo_pixel,
                              geo_depth=args.geo_depth, geo_views=args.geo_views, num_sources=args.num_sources,
                              voxel_size=args.voxel_size, outlier_neighbors=args.outlier_neighbors,
                              outlier_std=args.outlier_std, normals=not args.no_normals,
                              skip_bad_views=args.skip_bad_views)
-    options.validate()
-    views, pairs = load_run(args.run_dir, options)
-    cloud = fuse_views(views, pairs, options, progress=not args.quiet)
-    out = args.out or args.run_dir / "points.ply"
-    write_ply(out, cloud, comments=[f"m3vsnet fuse preset={args.preset} photometric={options.photometric:g} "
-                                    f"geo_pixel={options.geo_pixel:g} geo_depth={options.geo_depth:g} "
-                                    f"geo_views={options.geo_views}"])
-    stats = cloud.stats
+    preview = False if args.no_preview else (args.preview or True)
+    cloud, stats = fuse_and_write(args.run_dir, options, out=args.out, preview=preview, progress=not args.quiet,
+                                  comment=f"preset={args.preset}")
     print(f"{stats['points']} points from {stats['views']} views ({stats['points_fused']} fused) "
-          f"in {stats['seconds']:.2f} s -> {out}")
-    if not args.no_preview and len(cloud):
-        first = views[min(views)]
-        height, width = first.depth.shape
-        preview = args.preview or args.run_dir / "preview" / "points.png"
-        write_render(preview, cloud.points, cloud.colors, scale_camera(first.camera, 2.0), (2 * width, 2 * height))
-        print(f"preview -> {preview}")
+          f"in {stats['seconds']:.2f} s -> {stats['ply']}")
+    if "preview" in stats:
+        print(f"preview -> {stats['preview']}")
     return 0

@@ -434,3 +434,34 @@ def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress
     options = (options or FusionOptions()).validate()
     views, pairs = load_run(run_dir, options)
     return fuse_views(views, pairs, options, progress)
+
+
+def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, out: str | Path | None = None,
+                   preview: str | Path | None | bool = True, progress: bool = True,
+                   comment: str | None = None) -> tuple[FusedCloud, dict]:
+    """Fuse a run folder, write the PLY (default ``RUN/points.ply``) and a rendering of the cloud seen
+    from the first view (default ``RUN/preview/points.png``; ``preview=False`` for none).
+
+    Returns the cloud and its statistics with the paths written.  This is ``m3vsnet fuse``'s work
+    and the fusion stage of ``m3vsnet reconstruct``.
+    """
+    from m3vsnet.fusion.ply import write_ply
+    from m3vsnet.fusion.render import write_render
+
+    run_dir = Path(run_dir)
+    options = (options or FusionOptions()).validate()
+    views, pairs = load_run(run_dir, options)
+    cloud = fuse_views(views, pairs, options, progress)
+    out = Path(out) if out is not None else run_dir / "points.ply"
+    thresholds = (f"photometric={options.photometric:g} geo_pixel={options.geo_pixel:g} "
+                  f"geo_depth={options.geo_depth:g} geo_views={options.geo_views}")
+    write_ply(out, cloud, comments=[f"m3vsnet fuse {comment + ' ' if comment else ''}{thresholds}"])
+    stats = dict(cloud.stats, ply=str(out))
+    if preview is not False and len(cloud):
+        first = views[min(views)]
+        height, width = first.depth.shape
+        preview_path = Path(preview) if preview not in (True, None) else run_dir / "preview" / "points.png"
+        # Twice the depth map's size: enough to see the cloud's structure.
+        write_render(preview_path, cloud.points, cloud.colors, scale_camera(first.camera, 2.0), (2 * width, 2 * height))
+        stats["preview"] = str(preview_path)
+    return cloud, stats

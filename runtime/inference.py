@@ -305,11 +305,13 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
         raise InputError("no reference view has enough source views in pair.txt", scene.root / "pair.txt")
     estimator.check_memory(width, height, num_views, scene.root)
 
-    scores = {ref: dict(scene.pairs.get(ref, [])) for ref in plan}
+    # The run's pair.txt keeps every usable source, best first: the network used the first N-1,
+    # fusion checks consistency against up to ten of them.
     out_dir.mkdir(parents=True, exist_ok=True)
+    scores = {ref: dict(scene.pairs.get(ref, [])) for ref in plan}
     atomic_write_text(out_dir / "pair.txt",
-                      format_pairs({ref: [(src, scores[ref].get(src, 0.0)) for src in srcs]
-                                    for ref, srcs in plan.items()}))
+                      format_pairs({ref: [(src, scores[ref].get(src, 0.0)) for src in scene.sources(ref)]
+                                    for ref in plan}))
 
     cache: collections.OrderedDict[int, tuple[np.ndarray, Camera]] = collections.OrderedDict()
 
