@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-memory", type=float, default=None, metavar="GIB",
                         help="memory budget of a view in GiB (default: what is available)")
     parser.add_argument("--window", type=int, default=None, metavar="W",
-                        help="--method planesweep: side of the NCC window in depth-map pixels (odd, default 7)")
+                        help="--method planesweep: side of the NCC window in depth-map pixels (odd, default 5)")
     parser.add_argument("--best-k", type=int, default=None, metavar="K",
                         help="--method planesweep: average the best K sources' NCC (default: all sources)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

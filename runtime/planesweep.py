@@ -50,8 +50,8 @@ from m3vsnet.runtime.memory import GIB, memory_budget
 from m3vsnet.runtime.model import ModelInfo
 from m3vsnet.runtime.preprocess import SIZE_MULTIPLE
 
-#: Default window side (pixels of the depth map) of the NCC.
-DEFAULT_WINDOW = 7
+#: Default window side (pixels of the depth map) of the NCC (5 beat 7 and 9 on the synthetic scenes at 320x256).
+DEFAULT_WINDOW = 5
 #: Kinds of confidence (see the module docstring).
 CONFIDENCE_KINDS = ("ncc", "softmax")
 #: Default softmax temperature of the ``"softmax"`` confidence, in NCC units (NCC is in [-1, 1]).
