@@ -292,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
                                           depths, f"synthetic seed {seed} view {view}", panel_width))
     block = {}
     for method in METHODS:
-        mean_cloud = {k: float(np.nanmean([c[k] for c in clouds[method]])) for k in ("accuracy", "completeness", "overall")}
+        # Plain mean: a scene whose fusion kept no point makes the mean undefined (shown as "-").
+        mean_cloud = {k: float(np.mean([c[k] for c in clouds[method]])) for k in ("accuracy", "completeness", "overall")}
         mean_cloud["points"] = int(sum(c["points"] for c in clouds[method]))
         block[method] = {"depth": summarise_depth(counts[method]), "cloud": mean_cloud}
     block["model_minus_baseline"] = margins(block)
@@ -323,12 +324,13 @@ def main(argv: list[str] | None = None) -> int:
     figure = args.out / "depth_maps.png"
     write_figure(figure, figure_rows)
     report["figure"] = str(figure)
+    photometric = "" if args.photometric is None else f" with photometric {args.photometric:g}"
     notes = (f"Depth: share of ground-truth pixels within 2 / 4 / 8 mm (missing = miss), mean abs error over "
-             f"predicted pixels, coverage = predicted share.  Clouds: fusion preset {args.preset}, DTU metrics "
-             f"{'' if args.photometric is None else f' with photometric {args.photometric:g}'} "
-             f"(mm; spacing {args.spacing:g}, distances above {args.max_dist:g} ignored), mean over scenes.  "
-             f"D={depth_num}, N={args.views} on the synthetic scenes ({args.size[0]}x{args.size[1]}), N=2 at "
-             f"640x512 on DTU.  model - baseline: positive shares / negative errors favour the model.")
+             f"predicted pixels, coverage = predicted share.  Clouds: fusion preset {args.preset}{photometric}, "
+             f"DTU metrics (mm; spacing {args.spacing:g}, distances above {args.max_dist:g} ignored), mean over "
+             f"scenes (- when a scene's fusion kept no point; per scene in the JSON).  D={depth_num}, "
+             f"N={args.views} on the synthetic scenes ({args.size[0]}x{args.size[1]}), N=2 at 640x512 on DTU.  "
+             f"model - baseline: positive shares / negative errors favour the model.")
     markdown = f"{table}\n\n{notes}\n\n![depth maps]({figure.name})\n"
     atomic_write_text(args.out / "quality_report.md", markdown)
     atomic_write_text(args.out / "quality_report.json", json.dumps(report, indent=1, default=float) + "\n")
