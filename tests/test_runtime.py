@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from m3vsnet.runtime.scene import load_scene
 import pytest
 
 from m3vsnet.runtime import Camera, DepthEstimator, InferOptions, InputError, infer_scene
@@ -111,7 +113,8 @@ def test_scene_outputs_are_complete_and_consistent(scene, model_path, tmp_path):
         assert seen.shape == (64, 96, 3)
         red = ((seen[..., 0] - MEAN[0]) / STD[0]).reshape(16, 4, 24, 4).mean(axis=(1, 3))
         np.testing.assert_allclose(read_pfm(paths["confidence"]), red, atol=1e-5)
-        assert len(pairs[ref]) == 2
+        # every usable source, best first (the network used the first two; fusion checks them all)
+        assert [src for src, _ in pairs[ref]] == load_scene(scene).sources(ref)
     assert not list(out.rglob(".*")), "temporary files left behind"
 
 
