@@ -207,7 +207,12 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
         times["sfm" if scene.kind == "images" else "convert"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    infer_options = InferOptions(model=args.model, num_views=args.num_views, max_side=args.max_side,
+    model = args.model
+    if model is None and scene.kind == "demo":
+        from m3vsnet.runtime.model import DEMO_MODEL_PATH
+
+        model = DEMO_MODEL_PATH
+    infer_options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
                                  inverse_depth=args.inverse_depth, resume=args.resume, threads=args.threads,
                                  max_memory=args.max_memory, progress=not args.quiet)
     summary = infer_scene(scene_dir, run_dir, infer_options)

@@ -23,7 +23,12 @@ import numpy as np
 from m3vsnet.runtime.errors import InputError
 
 #: The model bundled with the package (absent until a trained model is shipped).
-DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "models" / "m3vsnet_d192.onnx"
+BUNDLED_MODELS_DIR = Path(__file__).resolve().parent / "models"
+#: The default model: the paper's D=192 hypotheses.
+DEFAULT_MODEL_PATH = BUNDLED_MODELS_DIR / "m3vsnet_d192.onnx"
+#: The same network exported with the D it was trained with (48): the built-in demo uses it, since
+#: its confidence is calibrated for that sampling and it is four times faster.
+DEMO_MODEL_PATH = BUNDLED_MODELS_DIR / "m3vsnet_d48.onnx"
 
 INPUT_NAMES = ("images", "proj_matrices", "depth_values", "inv_intrinsics")
 #: ``inv_intrinsics`` feeds only the normal-depth refinement: a model without it has no such input.
