@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +20,5 @@ def run(args: argparse.Namespace) -> int:
     from m3vsnet.export.onnx_export import export_checkpoint
 
     torch.set_grad_enabled(False)
-    report = export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter)
-    print(report.format(), file=sys.stderr)
+    export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter)  # logs its report
     return 0
