@@ -162,6 +162,27 @@ class Camera:
         return found
 
 
+def look_at(center, target, up=(0.0, 0.0, 1.0), roll: float = 0.0) -> np.ndarray:
+    """World-to-camera 4x4 of a camera at ``center`` looking at ``target``.
+
+    Camera x is ``forward x up`` (right), y is ``forward x right`` (down in the image), z is
+    forward; ``roll`` turns the camera about its axis (radians).
+    """
+    center = np.asarray(center, dtype=np.float64)
+    forward = np.asarray(target, dtype=np.float64) - center
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, np.asarray(up, dtype=np.float64))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    c, s = np.cos(roll), np.sin(roll)
+    right, down = c * right + s * down, -s * right + c * down
+    rot = np.stack([right, down, forward])
+    extrinsic = np.eye(4)
+    extrinsic[:3, :3] = rot
+    extrinsic[:3, 3] = -rot @ center
+    return extrinsic
+
+
 # --- camera operations (each returns a new Camera) ------------------------------------------
 def scale_camera(cam: Camera, sx: float, sy: float | None = None) -> Camera:
     """The camera of the image resized by ``(sx, sy)``: K's first row times ``sx``, second times ``sy``."""

@@ -46,6 +46,7 @@ import numpy as np
 from m3vsnet.runtime.cameras import Camera, depth_map_camera
 from m3vsnet.runtime.colmap import SIGMA1_DEG, SIGMA2_DEG, THETA0_DEG  # MVSNet's view-selection score
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.cameras import look_at
 
 KINDS = ("object", "heightfield", "relief")
 #: The depth range of every synthetic camera (DTU's): ``DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX``.
@@ -522,23 +523,6 @@ class RigCamera:
         return Camera(self.extrinsic.copy(), k, DEPTH_MIN, DEPTH_INTERVAL, DEPTH_NUM, DEPTH_MAX)
 
 
-def look_at(center: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
-    """World-to-camera 4x4 of a camera at ``center`` looking at ``target`` with world ``+z`` up
-    (camera x right, y down, z forward), turned by ``roll`` radians about its axis."""
-    forward = target - center
-    forward = forward / np.linalg.norm(forward)
-    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    c, s = math.cos(roll), math.sin(roll)
-    right, down = c * right + s * down, -s * right + c * down
-    rot = np.stack([right, down, forward])
-    ext = np.eye(4)
-    ext[:3, :3] = rot
-    ext[:3, 3] = -rot @ center
-    return ext
-
-
 # --- the scene ------------------------------------------------------------------------------------
 class RayHits(NamedTuple):
     """What rays hit: ``depth`` (N,) camera z (0 on a miss), ``points`` (N, 3) world (NaN on a
@@ -809,7 +793,7 @@ def _draw_rig(rng: np.random.Generator, kind: str, num_views: int) -> list[RigCa
             direction = np.array([math.cos(el) * math.sin(azimuth), -math.cos(el) * math.cos(azimuth), math.sin(el)])
             target = target0 + np.append(rng.normal(0.0, 6.0, 2), 0.0)
             center = target + rng.uniform(*distances) * direction
-            extrinsic = look_at(center, target, math.radians(rng.uniform(-2.0, 2.0)))
+            extrinsic = look_at(center, target, roll=math.radians(rng.uniform(-2.0, 2.0)))
             rig.append(RigCamera(extrinsic, float(focal * rng.uniform(0.995, 1.005)),
                                  float(0.5 + rng.uniform(-0.015, 0.015)), float(0.5 + rng.uniform(-0.015, 0.015))))
     return rig

@@ -15,6 +15,7 @@ from m3vsnet.runtime.colmap import ColmapCamera, Undistortion
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import read_image
 from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.cameras import look_at
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -33,15 +34,6 @@ def camera_params(model: str) -> list[float]:
     return ([80.0, 48.3, 35.7] if single else [80.0, 82.0, 48.3, 35.7]) + EXTRA_PARAMS[model]
 
 
-def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """World-to-camera rotation of a camera at ``center`` looking at ``target`` (y down)."""
-    z = target - center
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, -1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(z, x), z])
-
-
 def build_reconstruction(model: str, num_views: int = 5, num_points: int = 150, seed: int = 0):
     """A pycolmap reconstruction of known cameras on an arc around a cloud of points."""
     rng = np.random.default_rng(seed)
@@ -53,7 +45,7 @@ def build_reconstruction(model: str, num_views: int = 5, num_points: int = 150, 
     for i in range(num_views):
         angle = math.radians(-30 + 60 * i / max(1, num_views - 1))
         center = 5.0 * np.array([math.sin(angle), 0.3 * (i % 2), -math.cos(angle)])
-        rot = look_at(center, np.zeros(3))
+        rot = look_at(center, np.zeros(3), up=(0.0, 1.0, 0.0))[:3, :3]
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rot), -rot @ center)
         pts2d = []
         for j, x in enumerate(points):
@@ -226,7 +218,7 @@ def test_view_selection_score_is_the_triangulation_angle_recipe():
     images = {}
     for i, deg in enumerate(angles):
         center = 4.0 * np.array([math.sin(math.radians(deg)), 0.0, -math.cos(math.radians(deg))])
-        rot = look_at(center, np.zeros(3))
+        rot = look_at(center, np.zeros(3), up=(0.0, 1.0, 0.0))[:3, :3]
         q = pycolmap.Rotation3d(rot).quat  # x y z w
         images[i + 1] = colmap.ColmapImage(i + 1, np.array([q[3], q[0], q[1], q[2]]), -rot @ center, 1, f"{i}",
                                            np.zeros((1, 2)), np.array([7]))

@@ -16,20 +16,9 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import write_image
 from m3vsnet.runtime.pairfile import write_pairs
 from m3vsnet.runtime.pfm import write_pfm
+from m3vsnet.runtime.cameras import look_at
 
 SHARED_SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "dtu" / "train_sample_2view"
-
-
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    forward = (target - center) / np.linalg.norm(target - center)
-    right = np.cross(forward, [0.0, -1.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rot = np.stack([right, down, forward])
-    ext = np.eye(4)
-    ext[:3, :3] = rot
-    ext[:3, 3] = -rot @ center
-    return ext
 
 
 def make_layout(root: Path, scans=(3, 8), views=3, with_depth=True, seed=0) -> dict:
@@ -40,7 +29,7 @@ def make_layout(root: Path, scans=(3, 8), views=3, with_depth=True, seed=0) -> d
     for view in range(views):
         k = np.array([[361.5, 0, 80.2], [0, 360.4, 64.1], [0, 0, 1]])
         center = np.array([60.0 * view - 60.0, 0.0, -600.0])
-        cams[view] = Camera(_look_at(center, np.zeros(3)), k, 425.0, 2.5)
+        cams[view] = Camera(look_at(center, np.zeros(3), up=(0.0, -1.0, 0.0)), k, 425.0, 2.5)
         write_cam(root / "Cameras" / "train" / f"{view:08d}_cam.txt", cams[view])
     write_pairs(root / "Cameras" / "pair.txt",
                 {v: [(s, 1.0 - 0.1 * s) for s in range(views) if s != v] for v in range(views)})

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
+
+from torchless import run_cli_without_torch  # noqa: E402
 
 from m3vsnet.export.onnx_export import DEPTH_TOLERANCE, export_checkpoint, export_model, relative_error  # noqa: E402
 from m3vsnet.runtime import DepthEstimator, InputError  # noqa: E402
@@ -35,23 +36,6 @@ from m3vsnet.training.network import M3VSNet  # noqa: E402
 
 WIDTH, HEIGHT, TRAIN_D, TRAIN_STEPS = 128, 96, 16, 40
 
-#: Runs a runtime command with every import of torch failing.
-TORCH_BLOCKED = textwrap.dedent("""
-    import sys
-    class BlockTorch:
-        def find_spec(self, name, path=None, target=None):
-            if name == "torch" or name.startswith("torch."):
-                raise ImportError("torch is blocked in this test")
-            return None
-    sys.meta_path.insert(0, BlockTorch())
-    import argparse
-    from m3vsnet.runtime import cli_infer
-    parser = argparse.ArgumentParser()
-    cli_infer.add_arguments(parser)
-    status = cli_infer.run(parser.parse_args(sys.argv[1:]))
-    assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules), "torch was imported"
-    sys.exit(status)
-""")
 
 
 def scene_tensors(scene, ref: int, depth_num: int):
@@ -101,8 +85,7 @@ def test_export_then_runtime_without_torch(scene, checkpoint, tmp_path):
                              "--out", str(model_path)], capture_output=True, text=True)
     assert export.returncode == 0, export.stderr[-3000:]
     out = tmp_path / "out"
-    infer = subprocess.run([sys.executable, "-c", TORCH_BLOCKED, str(scene), "--model", str(model_path),
-                            "--out", str(out), "--no-progress"], capture_output=True, text=True)
+    infer = run_cli_without_torch("infer", scene, "--model", model_path, "--out", out, "--no-progress")
     assert infer.returncode == 0, infer.stderr[-3000:]
     summary = json.loads(infer.stdout)
     assert summary["views_done"] == [0, 1, 2, 3] and summary["input_size"] == [WIDTH, HEIGHT]

@@ -2,29 +2,14 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
+
+from torchless import run_cli_without_torch, run_python_without_torch
 
 from m3vsnet.cli import COMMANDS, build_parser, main
 
 REPO = Path(__file__).resolve().parents[1]
-
-# Runs Python with `import torch` (and torchvision) failing, as on a base install.
-BLOCK_TORCH = """
-import importlib.abc, sys
-class _NoTorch(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split('.')[0] in ('torch', 'torchvision', 'onnxscript'):
-            raise ImportError(f'{name} is blocked: this process must stay torch-free')
-sys.meta_path.insert(0, _NoTorch())
-"""
-
-
-def run_without_torch(code: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", BLOCK_TORCH + code], capture_output=True, text=True, timeout=300)
-
 
 def test_base_dependencies_never_pull_torch():
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
@@ -42,13 +27,13 @@ for pkg in (m3vsnet.runtime, m3vsnet.fusion):
 assert 'torch' not in sys.modules
 print('ok')
 """
-    result = run_without_torch(code)
+    result = run_python_without_torch(code)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().endswith("ok")
 
 
 def test_cli_help_lists_every_command_without_torch():
-    result = run_without_torch("from m3vsnet.cli import main; raise SystemExit(main(['--help']))")
+    result = run_cli_without_torch("--help")
     assert result.returncode == 0, result.stderr
     for name in COMMANDS:
         assert name in result.stdout

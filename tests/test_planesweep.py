@@ -4,12 +4,12 @@ the estimator interface, and ``m3vsnet infer --method planesweep``.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from torchless import run_cli_without_torch
 
 from m3vsnet.cli import main
 from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projections, scale_camera
@@ -191,16 +191,7 @@ def test_cli_planesweep_needs_no_model(scenes, tmp_path, capsys):
 
 
 def test_cli_planesweep_runs_without_torch(scenes, tmp_path):
-    block = ("import importlib.abc, sys, runpy\n"
-             "class NoTorch(importlib.abc.MetaPathFinder):\n"
-             "    def find_spec(self, name, path=None, target=None):\n"
-             "        if name.split('.')[0] == 'torch':\n"
-             "            raise ImportError('torch is blocked')\n"
-             "sys.meta_path.insert(0, NoTorch())\n"
-             "sys.argv = ['m3vsnet'] + sys.argv[1:]\n"
-             "runpy.run_module('m3vsnet', run_name='__main__')\n")
-    result = subprocess.run([sys.executable, "-c", block, "infer", str(scenes["object"]), "--method", "planesweep",
-                             "--depth-num", "16", "--only", "0", "--out", str(tmp_path / "o"), "--no-progress"],
-                            capture_output=True, text=True, timeout=120)
+    result = run_cli_without_torch("infer", scenes["object"], "--method", "planesweep", "--depth-num", "16",
+                                   "--only", "0", "--out", tmp_path / "o", "--no-progress")
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "o" / "depth" / "00000000.pfm").is_file()

@@ -28,6 +28,7 @@ from m3vsnet.runtime.cameras import Camera
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.scene import load_scene
 from m3vsnet.runtime.sfm import images_to_scene, run_sfm, similarity_align
+from m3vsnet.runtime.cameras import look_at
 
 needs_pycolmap = pytest.mark.skipif(importlib.util.find_spec("pycolmap") is None,
                                     reason="needs pycolmap (the [sfm] extra)")
@@ -47,19 +48,6 @@ def _noise_texture(rng: np.random.Generator, size: int = 1024) -> np.ndarray:
     return tex / tex.max()
 
 
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """World-to-camera 4x4 for a camera at ``center`` looking at ``target`` (world z up, image y down)."""
-    forward = (target - center) / np.linalg.norm(target - center)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rot = np.stack([right, down, forward])
-    extrinsic = np.eye(4)
-    extrinsic[:3, :3] = rot
-    extrinsic[:3, 3] = -rot @ center
-    return extrinsic
-
-
 class Scene:
     """Ground plane z = 0 (textured over |x|, |y| < 500) with four spheres resting on it."""
 
@@ -77,7 +65,7 @@ class Scene:
         for i in range(num_views):
             angle = np.pi * i / num_views  # a half ring, like a turntable capture
             center = np.array([400 * np.cos(angle), 400 * np.sin(angle), 450 + 30 * np.sin(3 * angle)])
-            self.cameras.append(Camera(_look_at(center, np.array([0.0, 0.0, 30.0])), intrinsic, 1.0, 1.0))
+            self.cameras.append(Camera(look_at(center, np.array([0.0, 0.0, 30.0])), intrinsic, 1.0, 1.0))
 
     def distance_to_surface(self, points: np.ndarray) -> np.ndarray:
         """Exact distance of world points ``(N, 3)`` to the nearest surface."""

@@ -8,13 +8,13 @@ equations of the surfaces listed in gt/scene.json, re-implemented here).
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from plyfile import PlyData
+
+from torchless import run_cli_without_torch
 
 from m3vsnet.cli import main
 from m3vsnet.runtime import cli_synth
@@ -411,20 +411,10 @@ def test_cli_rejects_a_file_as_output_and_unknown_kinds(tmp_path, capsys):
 
 def test_cli_runs_as_a_torch_free_process(tmp_path):
     """``python -m m3vsnet synth`` in a process where importing torch fails (the base install)."""
-    block = ("import importlib.abc, sys, runpy\n"
-             "class NoTorch(importlib.abc.MetaPathFinder):\n"
-             "    def find_spec(self, name, path=None, target=None):\n"
-             "        if name.split('.')[0] == 'torch':\n"
-             "            raise ImportError('torch is blocked')\n"
-             "sys.meta_path.insert(0, NoTorch())\n"
-             "sys.argv = ['m3vsnet'] + sys.argv[1:]\n"
-             "runpy.run_module('m3vsnet', run_name='__main__')\n")
     out = tmp_path / "scene"
-    result = subprocess.run([sys.executable, "-c", block, "synth", str(out), "--seed", "2", "--width", "64",
-                             "--height", "48", "--views", "3"], capture_output=True, text=True, timeout=120)
+    result = run_cli_without_torch("synth", out, "--seed", "2", "--width", "64", "--height", "48", "--views", "3")
     assert result.returncode == 0, result.stderr
     assert "relief scene, seed 2" in result.stdout  # KINDS[2 % 3]
     assert load_scene(out).view_ids == [0, 1, 2]
-    bad = subprocess.run([sys.executable, "-c", block, "synth", str(out), "--height", "-3"],
-                         capture_output=True, text=True, timeout=120)
+    bad = run_cli_without_torch("synth", out, "--height", "-3")
     assert bad.returncode == 2 and "height must be" in bad.stderr and "Traceback" not in bad.stderr

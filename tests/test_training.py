@@ -26,6 +26,7 @@ from m3vsnet.training.checkpoint import build_model_from_checkpoint, load_checkp
 from m3vsnet.training.config import TrainConfig, add_config_arguments, config_overrides, merge_config
 from m3vsnet.training.datasets import DTUTrainingDataset, MVSNetScenesDataset, depth_hypotheses, detect_data_kind
 from m3vsnet.training.train import train
+from m3vsnet.runtime.cameras import look_at
 
 REPO = Path(__file__).resolve().parents[1]
 PLANE_DEPTH = 550.0
@@ -40,15 +41,6 @@ def _one_thread():
 
 
 # --- an exact synthetic scene -------------------------------------------------------------------
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    forward = (target - center) / np.linalg.norm(target - center)
-    right = np.cross(forward, [0.0, -1.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    ext = np.eye(4)
-    ext[:3, :3] = np.stack([right, down, forward])
-    ext[:3, 3] = -ext[:3, :3] @ center
-    return ext
 
 
 def plane_depth(cam: Camera, width: int, height: int, normal: np.ndarray, offset: float) -> np.ndarray:
@@ -72,7 +64,7 @@ def make_plane_scene(root: Path, width: int = 128, height: int = 96, views: int 
     for view in range(views):
         angle = (view - (views - 1) / 2) * 0.25
         center = np.array([550 * np.sin(angle), 30.0 * (view % 2), 550 - 550 * np.cos(angle)])
-        cam = Camera(_look_at(center, target), k, 425.0, 350.0 / 191, 192, 775.0)
+        cam = Camera(look_at(center, target, up=(0.0, -1.0, 0.0)), k, 425.0, 350.0 / 191, 192, 775.0)
         depth = plane_depth(cam, width, height, normal, offset)
         u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
         points = cam.unproject(np.stack([u, v], -1), depth)
