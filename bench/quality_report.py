@@ -6,8 +6,8 @@ never used in training, through the same inference driver, the same fusion and t
   truth, a missing prediction counting as a miss; mean absolute error over predicted pixels), then
   fusion (preset ``dtu``) and the point cloud against ``gt/points.ply`` the DTU way (accuracy,
   completeness, overall; mm, distances above ``--max-dist`` ignored).
-* The real DTU two-view sample (``../shared/data/dtu/train_sample_2view``, N=2, D=192 planes
-  ``425 + 2.5 i`` mm, 640x512 input, 160x128 depth maps) against its ground-truth depth: share within
+* The real DTU two-view sample (``../shared/data/dtu/train_sample_2view``, N=2, depth
+  425..902.5 mm over the model's D, 640x512 input, 160x128 depth maps) against its ground-truth depth: share within
   2 / 4 / 8 mm, next to the paper's 60.3 / 76.9 / 85.7 (the paper's model was trained on all of DTU on
   GPUs; ours on a CPU at small scale).
 
@@ -26,6 +26,7 @@ import json
 import shutil
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -75,7 +76,9 @@ def synthetic_scene(root: Path, seed: int, size: tuple[int, int], num_views: int
 def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
     """An MVSNet-layout scene of the DTU two-view sample: its 640x512 images, its cameras with the
     intrinsics brought from the 160x128 depth maps to the images (first two rows times 4), the
-    2-number depth line ``425 2.5`` kept, pair.txt 0 <-> 1.  Returns the scene and the GT depth per view."""
+    2-number depth line ``425 2.5`` completed as MVSNet's training default of 192 planes
+    (``425 2.5 192 902.5``, as the sample's README says), so that any D spans 425..902.5 mm;
+    pair.txt 0 <-> 1.  Returns the scene and the GT depth per view."""
     from m3vsnet.runtime.camfile import read_cam, write_cam
     from m3vsnet.runtime.cameras import scale_camera
     from m3vsnet.runtime.pairfile import write_pairs
@@ -86,7 +89,9 @@ def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
     (out / "cams").mkdir(parents=True, exist_ok=True)
     for view, (image, cam, _) in names.items():
         shutil.copyfile(sample / image, out / "images" / f"{view:08d}.png")
-        write_cam(out / "cams" / f"{view:08d}_cam.txt", scale_camera(read_cam(sample / cam), 4.0))
+        camera = scale_camera(read_cam(sample / cam), 4.0)
+        camera = replace(camera, depth_num=192, depth_max=camera.depth_min + 191 * camera.depth_interval)
+        write_cam(out / "cams" / f"{view:08d}_cam.txt", camera)
     write_pairs(out / "pair.txt", {0: [(1, 1.0)], 1: [(0, 1.0)]})
     return out, {view: sample / depth for view, (_, _, depth) in names.items()}
 
