@@ -31,6 +31,10 @@ DEMO_SEED = 1000
 DEMO_KIND = "object"
 DEMO_SIZE = (320, 256)
 DEMO_VIEWS = 12
+#: The demo's fusion confidence threshold.  The unsupervised model's probability volumes are flatter
+#: than a supervised MVSNet's, so DTU's 0.8 keeps a third of what 0.5 keeps, at a worse overall
+#: score (measured on the demo: overall 3.13 mm at 0.8, 2.31 mm at 0.5).
+DEMO_PHOTOMETRIC = 0.5
 
 
 @dataclass
@@ -221,7 +225,10 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
 
     t0 = time.perf_counter()
     preset = args.preset or "dtu"
-    fusion_options = preset_options(preset, photometric=args.photometric, geo_views=args.geo_views,
+    photometric = args.photometric
+    if photometric is None and scene.kind == "demo":
+        photometric = DEMO_PHOTOMETRIC
+    fusion_options = preset_options(preset, photometric=photometric, geo_views=args.geo_views,
                                     voxel_size=args.voxel_size)
     cloud, fusion_stats = fuse_and_write(run_dir, fusion_options, progress=not args.quiet, comment=f"preset={preset}")
     times["fuse"] = time.perf_counter() - t0
