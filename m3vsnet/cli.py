@@ -33,13 +33,6 @@ TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU bu
               "pip install 'm3vsnet[train]'")
 
 
-def _not_available(name: str):
-    def run(args: argparse.Namespace) -> int:
-        print(f"m3vsnet {name}: not yet available in this version", file=sys.stderr)
-        return 3
-    return run
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
                                      "(M3VSNet): training, ONNX export, torch-free inference and fusion.")
@@ -48,13 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         command = sub.add_parser(name, help=help_text, description=help_text)
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as err:
-            if err.name != module_name:
-                raise
-            command.set_defaults(func=_not_available(name))
-            continue
+        module = importlib.import_module(module_name)
         module.add_arguments(command)
         command.set_defaults(func=module.run)
     return parser
