@@ -115,7 +115,7 @@ def run_method(estimator, scene: Path, run_dir: Path, num_views: int, depth_line
 
 def depth_scores(run_dir: Path, truths: dict[int, Path]):
     """Pooled depth counts of a run's depth maps against ground-truth depth files (same grid)."""
-    from m3vsnet.fusion.metrics import depth_map_counts, pool_depth_counts
+    from m3vsnet.fusion.metrics import depth_map_counts
     from m3vsnet.runtime.pfm import read_pfm
 
     counts = []

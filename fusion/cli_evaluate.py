@@ -43,36 +43,10 @@ def _fmt(value: float) -> str:
     return "nan" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.4g}"
 
 
-def evaluate_depth_dirs(depth_dir: Path, gt_dir: Path, thresholds: list[float]) -> dict:
-    """Metrics of every ground-truth depth map in ``gt_dir`` against the same-named prediction."""
-    from m3vsnet.fusion.metrics import depth_map_counts, pool_depth_counts
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.pfm import read_pfm
-
-    for folder in (depth_dir, gt_dir):
-        if not folder.is_dir():
-            raise InputError("depth folder does not exist", folder)
-    gt_files = sorted(p for p in gt_dir.glob("*.pfm") if not p.name.startswith("."))
-    if not gt_files:
-        raise InputError("no ground-truth depth maps (*.pfm)", gt_dir)
-    counts, per_view = [], {}
-    for gt_path in gt_files:
-        pred_path = depth_dir / gt_path.name
-        if not pred_path.is_file():
-            raise InputError(f"no prediction for the ground truth {gt_path.name}", pred_path)
-        gt, pred = read_pfm(gt_path), read_pfm(pred_path)
-        if pred.shape != gt.shape:
-            raise InputError(f"depth map is {pred.shape[::-1]} (WxH), its ground truth {gt.shape[::-1]}", pred_path)
-        view_counts = depth_map_counts(pred, gt, tuple(thresholds))
-        counts.append(view_counts)
-        per_view[gt_path.stem] = view_counts.summary()
-    return {"pooled": pool_depth_counts(counts).summary(), "per_view": per_view}
-
-
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from m3vsnet.fusion.metrics import dtu_metrics, point_errors, tanks_metrics
+    from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs, point_errors, tanks_metrics
     from m3vsnet.fusion.ply import read_ply
     from m3vsnet.runtime.atomic import atomic_write_text
     from m3vsnet.runtime.errors import InputError
@@ -89,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--render needs --cloud, --gt-cloud and --camera")
     results: dict = {}
     if depth_mode:
-        depth = evaluate_depth_dirs(args.depth_dir, args.gt_dir, args.thresholds)
+        depth = evaluate_depth_dirs(args.depth_dir, args.gt_dir, tuple(args.thresholds))
         results["depth"] = depth
         pooled = depth["pooled"]
         print(f"depth maps: {len(depth['per_view'])} views, {pooled['gt_pixels']} ground-truth pixels")

@@ -20,9 +20,13 @@ the reconstruction, F-score their harmonic mean.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.pfm import read_pfm
 
 DEFAULT_DEPTH_THRESHOLDS = (2.0, 4.0, 8.0)
 
@@ -79,6 +83,30 @@ def depth_map_metrics(prediction: np.ndarray, ground_truth: np.ndarray,
                       mask: np.ndarray | None = None) -> dict:
     """Share within each absolute error, coverage, mean and median absolute error of one depth map."""
     return depth_map_counts(prediction, ground_truth, thresholds, mask).summary()
+
+
+def evaluate_depth_dirs(depth_dir: Path, gt_dir: Path,
+                        thresholds: tuple[float, ...] = DEFAULT_DEPTH_THRESHOLDS) -> dict:
+    """Metrics of every ground-truth depth map in ``gt_dir`` against the same-named prediction in
+    ``depth_dir``: ``{"pooled": summary over all pixels, "per_view": {name: summary}}``."""
+    for folder in (depth_dir, gt_dir):
+        if not folder.is_dir():
+            raise InputError("depth folder does not exist", folder)
+    gt_files = sorted(p for p in gt_dir.glob("*.pfm") if not p.name.startswith("."))
+    if not gt_files:
+        raise InputError("no ground-truth depth maps (*.pfm)", gt_dir)
+    counts, per_view = [], {}
+    for gt_path in gt_files:
+        pred_path = depth_dir / gt_path.name
+        if not pred_path.is_file():
+            raise InputError(f"no prediction for the ground truth {gt_path.name}", pred_path)
+        gt, pred = read_pfm(gt_path), read_pfm(pred_path)
+        if pred.shape != gt.shape:
+            raise InputError(f"depth map is {pred.shape[::-1]} (WxH), its ground truth {gt.shape[::-1]}", pred_path)
+        view_counts = depth_map_counts(pred, gt, tuple(thresholds))
+        counts.append(view_counts)
+        per_view[gt_path.stem] = view_counts.summary()
+    return {"pooled": pool_depth_counts(counts).summary(), "per_view": per_view}
 
 
 # --- point clouds -------------------------------------------------------------------------------

@@ -60,15 +60,9 @@ class SceneOutcome:
     metrics: dict = field(default_factory=dict)
 
 
-def cache_dir() -> Path:
-    """The user's cache folder for m3vsnet ($M3VSNET_CACHE, else $XDG_CACHE_HOME/m3vsnet, else ~/.cache/m3vsnet)."""
-    if os.environ.get("M3VSNET_CACHE"):
-        return Path(os.environ["M3VSNET_CACHE"])
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "m3vsnet"
-
-
 def demo_scene(width: int = DEMO_SIZE[0], height: int = DEMO_SIZE[1]) -> Path:
     """The built-in demo scene, rendered into the cache on first use and reused afterwards."""
+    from m3vsnet.runtime.cache import cache_dir
     from m3vsnet.runtime.synthetic import make_synthetic_scene
 
     path = cache_dir() / "demo" / f"{DEMO_KIND}-seed{DEMO_SEED}-{width}x{height}-{DEMO_VIEWS}views"
@@ -162,18 +156,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def evaluate_demo(cloud, scene_dir: Path, run_dir: Path) -> dict:
     """Accuracy and completeness of the demo's cloud against the scene's exact ground truth."""
-    from m3vsnet.fusion.metrics import depth_map_counts, dtu_metrics, pool_depth_counts
+    from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs
     from m3vsnet.fusion.ply import read_ply
-    from m3vsnet.runtime.pfm import read_pfm
 
     gt_cloud = read_ply(scene_dir / "gt" / "points.ply")
     cloud_metrics = dtu_metrics(cloud.points, gt_cloud.points, spacing=0.0, max_dist=20.0)
-    counts = []
-    for depth_file in sorted((run_dir / "depth").glob("[0-9]*.pfm")):
-        gt_file = scene_dir / "gt" / "depth_4" / depth_file.name
-        if gt_file.is_file():
-            counts.append(depth_map_counts(read_pfm(depth_file), read_pfm(gt_file)))
-    depth_metrics = pool_depth_counts(counts).summary() if counts else {}
+    depth_metrics = evaluate_depth_dirs(run_dir / "depth", scene_dir / "gt" / "depth_4")["pooled"]
     return {"cloud": cloud_metrics.as_dict(), "depth": depth_metrics}
 
 

@@ -23,7 +23,6 @@ from torchless import run_cli_without_torch  # noqa: E402
 
 from m3vsnet.export.onnx_export import DEPTH_TOLERANCE, export_checkpoint, export_model, relative_error  # noqa: E402
 from m3vsnet.runtime import DepthEstimator, InputError  # noqa: E402
-from m3vsnet.runtime.camfile import read_cam  # noqa: E402
 from m3vsnet.runtime.images import read_image  # noqa: E402
 from m3vsnet.runtime.inference import network_inputs  # noqa: E402
 from m3vsnet.runtime.pfm import read_pfm  # noqa: E402

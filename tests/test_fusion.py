@@ -20,7 +20,6 @@ from m3vsnet.fusion.fuse import (FusionOptions, depth_normals, fuse_run, load_ru
 from m3vsnet.fusion.metrics import dtu_metrics
 from m3vsnet.fusion.ply import PointCloud, read_ply, write_ply
 from m3vsnet.runtime.camfile import write_cam
-from m3vsnet.runtime.cameras import scale_camera
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.pairfile import read_pairs, select_sources
 from m3vsnet.runtime.pfm import write_pfm

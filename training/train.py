@@ -19,7 +19,6 @@ of a dataset is never given to the loss; it only feeds the validation metrics.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import logging
 import os
