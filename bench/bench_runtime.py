@@ -1,14 +1,24 @@
-"""Seconds per view and peak memory: the onnxruntime runtime vs the same network in PyTorch eager.
+"""Seconds per view and peak memory: the runtime against the same network in PyTorch eager (issue 7).
 
-Each (backend, size) runs in its own subprocess so that peak RSS (``ru_maxrss``) belongs to it
-alone.  Both backends run the same weights on the same inputs (a synthetic scene's views, resized
-with their cameras) with the same number of threads; the table also gives the runtime's memory
-estimate and the depth difference between the two.
+Backends, each (backend, size) in its own subprocess so that peak RSS (``ru_maxrss``) is its own:
 
-    python bench/bench_runtime.py                      # 640x512 and 1600x1184, D=192, N=3
-    python bench/bench_runtime.py --sizes 640x512 --repeats 3
+* ``eager``: the PyTorch network, ``torch.inference_mode()`` (BatchNorm/ReLU in place as written);
+* ``whole``: onnxruntime running the exported model's whole graph (GridSample warp), when it fits;
+* ``runtime``: the runtime's default path: feature stage, NumPy cost volume, head stage, in tiles
+  chosen by the memory budget (``--max-memory``, default what is available);
+* ``untiled``: the staged path forced into one tile (only for the tiled-vs-untiled depth column).
 
-The machine may be shared: compare the two columns of one run (ratios), not runs of different days.
+All run the same weights on the same views (the real ``../shared/data/dtu/scan37_full`` when
+present, else a synthetic scene; resized with their cameras) with the same threads.  The table gives
+seconds per view, the speed-up over eager, peak RSS, the achieved GFLOP/s (the network's
+convolution FLOPs counted by hooks over the runtime's seconds) against the machine's float32
+matrix-product peak measured in the same run, and the depth differences (runtime vs eager, tiled vs
+untiled).
+
+    python bench/bench_runtime.py --checkpoint training/configs/default_model.pt \\
+        --sizes 640x512,1600x1184 --max-memory 4.5
+
+The machine may be shared: compare the columns of one run (ratios), not runs of different days.
 """
 
 from __future__ import annotations
@@ -24,17 +34,24 @@ from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_SCENE = REPO.parent / "shared" / "data" / "dtu" / "scan37_full"
+BACKENDS = ("eager", "whole", "runtime", "untiled")
 
-def views_at(width: int, height: int, num_views: int, seed: int = 5):
-    """A synthetic scene's first views rendered at 640x512 and resized to ``width x height`` (cameras too)."""
+
+def views_at(width: int, height: int, num_views: int, scene_path: str | None):
+    """The first reference view of ``scene_path`` (or of a synthetic scene) and its best sources,
+    brought to ``width x height`` with their cameras."""
     from m3vsnet.runtime.images import read_image
     from m3vsnet.runtime.preprocess import prepare_view
     from m3vsnet.runtime.scene import load_scene
     from m3vsnet.runtime.synthetic import make_synthetic_scene
 
     with tempfile.TemporaryDirectory() as tmp:
-        scene = load_scene(make_synthetic_scene(Path(tmp) / "s", seed=seed, width=640, height=512,
-                                                num_views=max(3, num_views)))
+        if scene_path is None:
+            scene_path = make_synthetic_scene(Path(tmp) / "s", seed=5, width=640, height=512,
+                                              num_views=max(3, num_views))
+        scene = load_scene(scene_path)
         ref = scene.view_ids[0]
         ids = [ref] + scene.sources(ref, num_views - 1)
         views = [prepare_view(read_image(scene.views[i].image_path), scene.views[i].cam, width, height)
@@ -42,36 +59,60 @@ def views_at(width: int, height: int, num_views: int, seed: int = 5):
     return [v[0] for v in views], [v[1] for v in views]
 
 
+def conv_flops(network, inputs) -> float:
+    """FLOPs (2 per multiply-add) of the network's 2D/3D (transposed) convolutions on ``inputs``."""
+    import torch
+
+    total = [0.0]
+
+    def hook(module, args, output):
+        weight = module.weight
+        per_output = weight[0].numel() if not isinstance(module, torch.nn.modules.conv._ConvTransposeNd) else \
+            weight.shape[0] * int(np.prod(weight.shape[2:])) / int(np.prod(module.stride))
+        total[0] += 2.0 * output.numel() * per_output
+
+    handles = [m.register_forward_hook(hook) for m in network.modules()
+               if isinstance(m, (torch.nn.modules.conv._ConvNd,))]
+    with torch.inference_mode():
+        network(*inputs)
+    for handle in handles:
+        handle.remove()
+    return total[0]
+
+
 def worker(args: argparse.Namespace) -> None:
     """One backend at one size: prints a JSON line with seconds per view, peak RSS and the depth."""
     from m3vsnet.runtime.inference import network_inputs
-    from m3vsnet.runtime.memory import estimate_view_memory, peak_rss
+    from m3vsnet.runtime.memory import peak_rss
 
     width, height = args.size
-    images, cams = views_at(width, height, args.views)
+    images, cams = views_at(width, height, args.views, args.scene)
     feeds = network_inputs(images, cams, cams[0].depth_hypotheses(args.depth_num),
                            (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
-    times = []
-    if args.worker == "runtime":
-        from m3vsnet.runtime.model import DepthModel
-
-        from m3vsnet.runtime.memory import check_memory, memory_budget
-
-        check_memory(estimate_view_memory(width, height, args.depth_num, args.views), memory_budget())
-        model = DepthModel(args.model, threads=args.threads)
-        run = lambda: model.run(**feeds)["depth"]  # noqa: E731
-    else:
+    extra = {}
+    if args.worker == "eager":
         import torch
 
         from m3vsnet.training.checkpoint import build_model_from_checkpoint
 
         torch.set_num_threads(args.threads)
-        network = build_model_from_checkpoint(args.checkpoint)
+        network = build_model_from_checkpoint(args.checkpoint).eval()
         inputs = [torch.from_numpy(feeds[k]) for k in ("images", "proj_matrices", "depth_values", "inv_intrinsics")]
 
         def run():
             with torch.inference_mode():
                 return network(*inputs)["depth"].numpy()
+    else:
+        from m3vsnet.runtime.inference import DepthEstimator
+
+        estimator = DepthEstimator(args.model, threads=args.threads, max_memory=args.max_memory)
+        if args.worker == "whole":
+            estimator.model.stages = None  # the whole graph, with its own memory check
+        tile = None if args.worker == "untiled" else estimator.plan_tile(width, height, args.views)
+        extra["tile"] = tile
+        whole = args.worker == "whole"
+        run = lambda: estimator.model.run(**feeds, tile=tile, whole=whole)["depth"]  # noqa: E731
+    times = []
     depth = None
     for i in range(args.repeats + 1):
         start = time.perf_counter()
@@ -79,8 +120,20 @@ def worker(args: argparse.Namespace) -> None:
         if i > 0 or args.repeats == 0:
             times.append(time.perf_counter() - start)
     np.save(args.depth_out, depth)
-    estimate = estimate_view_memory(width, height, args.depth_num, args.views).bytes
-    print(json.dumps({"seconds": float(np.median(times)), "peak_rss": peak_rss(), "estimate": estimate}))
+    if args.worker == "eager" and args.flops:
+        extra["flops"] = conv_flops(network, inputs)
+    print(json.dumps({"seconds": float(np.median(times)), "peak_rss": peak_rss(), **extra}))
+
+
+def matmul_gflops(threads: int, size: int = 2048, repeats: int = 5) -> float:
+    """The machine's float32 matrix-product rate (GFLOP/s) with ``threads`` threads, best of ``repeats``."""
+    code = (f"import numpy as np, time; a = np.random.rand({size}, {size}).astype(np.float32); b = a.copy(); "
+            f"a @ b; best = min((lambda t: (a @ b, time.perf_counter() - t)[1])(time.perf_counter()) "
+            f"for _ in range({repeats})); print(2 * {size} ** 3 / best / 1e9)")
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "OPENBLAS_NUM_THREADS": str(threads),
+           "MKL_NUM_THREADS": str(threads)}
+    return float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                                check=True).stdout)
 
 
 def main() -> None:
@@ -88,13 +141,18 @@ def main() -> None:
     parser.add_argument("--sizes", default="640x512,1600x1184")
     parser.add_argument("--depth-num", type=int, default=192)
     parser.add_argument("--views", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None, help="threads for both backends (default: physical cores)")
-    parser.add_argument("--repeats", type=int, default=2, help="timed runs after one warm-up (median reported)")
+    parser.add_argument("--threads", type=int, default=None, help="threads for every backend (default: physical cores)")
+    parser.add_argument("--repeats", type=int, default=1, help="timed runs after one warm-up (median reported)")
     parser.add_argument("--checkpoint", default=None, help="checkpoint to use (default: random weights)")
     parser.add_argument("--model", default=None, help="exported model of that checkpoint (default: export it)")
-    parser.add_argument("--worker", choices=("runtime", "eager"), help=argparse.SUPPRESS)
+    parser.add_argument("--max-memory", type=float, default=None, help="the runtime's memory budget in GiB")
+    parser.add_argument("--scene", default=str(DEFAULT_SCENE) if DEFAULT_SCENE.is_dir() else None,
+                        help="MVSNet-layout scene of the views (default: ../shared/data/dtu/scan37_full, else synthetic)")
+    parser.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated subset of {BACKENDS}")
+    parser.add_argument("--worker", choices=BACKENDS, help=argparse.SUPPRESS)
     parser.add_argument("--size", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--depth-out", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--flops", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.threads is None:
         from m3vsnet.runtime.model import physical_cores
@@ -105,10 +163,11 @@ def main() -> None:
         worker(args)
         return
 
+    import onnxruntime
     import torch
 
     from m3vsnet.export.onnx_export import export_model
-    from m3vsnet.training.checkpoint import save_checkpoint
+    from m3vsnet.training.checkpoint import build_model_from_checkpoint, save_checkpoint
     from m3vsnet.training.network import M3VSNet
 
     work = Path(tempfile.mkdtemp(prefix="m3vsnet-bench-"))
@@ -117,25 +176,27 @@ def main() -> None:
         args.checkpoint = str(work / "random.pt")
         save_checkpoint(args.checkpoint, M3VSNet(), None, None, 0, 0, {"bench": "random weights"})
     if args.model is None:
-        from m3vsnet.training.checkpoint import build_model_from_checkpoint
-
         args.model = str(work / f"d{args.depth_num}.onnx")
         t0 = time.perf_counter()
         report = export_model(build_model_from_checkpoint(args.checkpoint), args.model, args.depth_num,
                               Path(args.checkpoint).name)
         print(f"exported with the {report.exporter} exporter in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
 
-    import onnxruntime
-
+    peak = matmul_gflops(args.threads)
+    backends = [b for b in args.backends.split(",") if b]
     rows = []
     for size in args.sizes.split(","):
         result = {}
-        for backend in ("eager", "runtime"):
+        for backend in backends:
             depth_out = work / f"{backend}_{size}.npy"
             cmd = [sys.executable, __file__, "--worker", backend, "--size", size, "--depth-num", str(args.depth_num),
                    "--views", str(args.views), "--threads", str(args.threads), "--repeats", str(args.repeats),
                    "--checkpoint", args.checkpoint, "--model", args.model, "--depth-out", str(depth_out)]
-            proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(args.threads)})
+            cmd += ["--scene", args.scene] if args.scene else []
+            cmd += ["--max-memory", str(args.max_memory)] if args.max_memory and backend == "runtime" else []
+            cmd += ["--flops"] if backend == "eager" else []
+            env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if proc.returncode != 0:
                 last = (proc.stderr.strip().splitlines() or ["killed"])[-1]
                 result[backend] = {"error": ("refused by the memory estimate" if "needs about" in last
@@ -146,21 +207,34 @@ def main() -> None:
             print(f"{size} {backend}: {result[backend].get('seconds', result[backend].get('error'))}", file=sys.stderr)
         rows.append((size, result))
 
-    print(f"\nM3VSNet D={args.depth_num} N={args.views}, {args.threads} threads, torch {torch.__version__}, "
-          f"onnxruntime {onnxruntime.__version__}\n")
-    print("| input | eager s/view | runtime s/view | speed-up | eager peak GB | runtime peak GB | "
-          "runtime estimate GB | depth rel. diff |")
-    print("|---|---|---|---|---|---|---|---|")
-    for size, result in rows:
-        eager, rt = result["eager"], result["runtime"]
+    source = Path(args.scene).name if args.scene else "a synthetic scene"
+    print(f"\nM3VSNet D={args.depth_num} N={args.views}, views of {source}, {args.threads} threads, "
+          f"torch {torch.__version__}, onnxruntime {onnxruntime.__version__}; machine float32 matmul peak "
+          f"{peak:.0f} GFLOP/s; runtime budget {args.max_memory or 'available'} GiB\n")
+    print("| input | eager s/view | whole graph s/view | runtime s/view | runtime / eager | eager peak GB | "
+          "whole peak GB | runtime peak GB | runtime tile | runtime GFLOP/s (% of peak) | "
+          "runtime vs eager depth | tiled vs untiled depth |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
 
-        def cell(r, key, scale=1.0, fmt="{:.2f}"):
-            return fmt.format(r[key] / scale) if key in r else (r.get("error", "-") if key == "seconds" else "-")
-        speed = f"{eager['seconds'] / rt['seconds']:.2f}x" if "seconds" in eager and "seconds" in rt else "-"
-        diff = (f"{float(np.max(np.abs(rt['depth'] - eager['depth']) / np.abs(eager['depth']))):.1e}"
-                if "depth" in eager and "depth" in rt else "-")
-        print(f"| {size} | {cell(eager, 'seconds')} | {cell(rt, 'seconds')} | {speed} | "
-              f"{cell(eager, 'peak_rss', 1e9)} | {cell(rt, 'peak_rss', 1e9)} | {cell(rt, 'estimate', 1e9)} | {diff} |")
+    def seconds(r):
+        return f"{r['seconds']:.2f}" if "seconds" in r else r.get("error", "-")
+
+    def gb(r):
+        return f"{r['peak_rss'] / 1e9:.2f}" if "peak_rss" in r else "-"
+
+    def rel(a, b):
+        if "depth" not in a or "depth" not in b:
+            return "-"
+        return f"{float(np.max(np.abs(a['depth'].astype(np.float64) - b['depth']) / np.abs(b['depth']))):.1e}"
+
+    for size, result in rows:
+        eager, whole, rt, untiled = (result.get(b, {}) for b in BACKENDS)
+        ratio = f"{rt['seconds'] / eager['seconds']:.2f}" if "seconds" in rt and "seconds" in eager else "-"
+        rate = (f"{eager['flops'] / rt['seconds'] / 1e9:.0f} ({100 * eager['flops'] / rt['seconds'] / 1e9 / peak:.0f}%)"
+                if "flops" in eager and "seconds" in rt else "-")
+        tile = rt.get("tile", "-") if "seconds" in rt else "-"
+        print(f"| {size} | {seconds(eager)} | {seconds(whole)} | {seconds(rt)} | {ratio} | {gb(eager)} | {gb(whole)} | "
+              f"{gb(rt)} | {tile if tile is not None else 'none'} | {rate} | {rel(rt, eager)} | {rel(rt, untiled)} |")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ sizes (and two numbers of views) and is compared with PyTorch; a relative depth 
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import json
 import logging
@@ -37,7 +38,7 @@ import torch
 
 from m3vsnet.runtime.atomic import atomic_path
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.model import INPUT_NAMES, OUTPUT_NAMES
+from m3vsnet.runtime.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
 
 log = logging.getLogger("m3vsnet")
 
@@ -47,6 +48,8 @@ SIZE_MULTIPLE = 32
 OPSET = 18
 #: Input sizes (width, height) and numbers of views of the parity check.
 VERIFY_CASES: tuple[tuple[int, int, int], ...] = ((160, 128, 3), (224, 160, 4))
+#: Tile side (depth-map pixels) of the tiled parity case: several tiles even at the smallest size.
+VERIFY_TILE = 16
 #: The size the graph is traced at (different from the verification sizes on purpose).
 TRACE_SIZE = (128, 96)
 
@@ -80,13 +83,36 @@ class ExportReport:
 
     @property
     def max_depth_error(self) -> float:
-        return max((case["depth_rel_error"] for case in self.parity), default=float("nan"))
+        return worst_error(self.parity) if self.parity else float("nan")
 
     def format(self) -> str:
         cases = ", ".join(f"{c['width']}x{c['height']} N={c['num_views']}: {c['depth_rel_error']:.2e}"
                           for c in self.parity)
         return (f"exported {self.path} (D={self.depth_num}, N={self.num_views}, {self.exporter} exporter, "
                 f"{self.seconds:.1f} s); depth relative error vs PyTorch: {cases}")
+
+
+class _FeatureStage(torch.nn.Module):
+    """Stage 1 of the runtime's tiled path: views ``(V, 3, H, W)`` -> features, guides (see :data:`STAGES`)."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images):
+        return self.model.features_and_guides(images)
+
+
+class _HeadStage(torch.nn.Module):
+    """Stage 2: a variance volume (one window of the depth map) -> depth, depth_initial, confidence."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, variance, depth_values, inv_intrinsics, guide):
+        out = self.model.depth_from_variance(variance, depth_values, inv_intrinsics, guide)
+        return out["depth"], out["depth_initial"], out["confidence"]
 
 
 class _InferenceGraph(torch.nn.Module):
@@ -155,33 +181,40 @@ def verify_onnx(onnx_path: str | os.PathLike, model: torch.nn.Module, depth_num:
                 cases=VERIFY_CASES, dynamic_views: bool = True, fixed_views: int | None = None,
                 threads: int = 1) -> list[dict]:
     """Run the ONNX file and PyTorch on synthetic views for each ``(width, height, N)``; per case the
-    relative depth error (and confidence difference)."""
-    import onnxruntime as ort
-
+    relative depth error (and confidence difference) of the whole graph, and, when the file carries
+    the runtime's stages, of the staged path untiled and in tiles of :data:`VERIFY_TILE` pixels."""
+    from m3vsnet.runtime.model import DepthModel
     from m3vsnet.training.geometry import IMAGE_MEAN, IMAGE_STD
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.log_severity_level = 3
-    session = ort.InferenceSession(str(onnx_path), sess_options=options, providers=["CPUExecutionProvider"])
+    runtime = DepthModel(onnx_path, threads=threads)
     results = []
     for width, height, views in cases:
         views = views if dynamic_views else fixed_views
         images, cams = synthetic_views(width, height, views)
         feeds = network_feeds(images, cams, depth_num, IMAGE_MEAN, IMAGE_STD)
-        known = {i.name for i in session.get_inputs()}  # inv_intrinsics is absent without the refinement
-        onnx_out = dict(zip(OUTPUT_NAMES, session.run(list(OUTPUT_NAMES),
-                                                      {k: v for k, v in feeds.items() if k in known})))
         with torch.inference_mode():
             torch_out = model(*(torch.from_numpy(feeds[name]) for name in INPUT_NAMES))
-        results.append({
+        expected = {name: value.numpy() for name, value in torch_out.items()}
+        onnx_out = runtime.run(**feeds, whole=True)
+        case = {
             "width": width, "height": height, "num_views": views,
-            "depth_rel_error": relative_error(onnx_out["depth"], torch_out["depth"].numpy()),
-            "depth_initial_rel_error": relative_error(onnx_out["depth_initial"], torch_out["depth_initial"].numpy()),
-            "confidence_abs_error_mean": float(np.mean(np.abs(onnx_out["confidence"]
-                                                              - torch_out["confidence"].numpy()))),
-        })
+            "depth_rel_error": relative_error(onnx_out["depth"], expected["depth"]),
+            "depth_initial_rel_error": relative_error(onnx_out["depth_initial"], expected["depth_initial"]),
+            "confidence_abs_error_mean": float(np.mean(np.abs(onnx_out["confidence"] - expected["confidence"]))),
+        }
+        if runtime.has_stages:
+            staged = runtime.run(**feeds)
+            tiled = runtime.run(**feeds, tile=VERIFY_TILE)
+            case["staged_depth_rel_error"] = relative_error(staged["depth"], expected["depth"])
+            case["tiled_depth_rel_error"] = relative_error(tiled["depth"], expected["depth"])
+        results.append(case)
     return results
+
+
+def worst_error(parity: list[dict]) -> float:
+    """The largest depth error of a verification, over the whole graph and the staged paths."""
+    keys = ("depth_rel_error", "staged_depth_rel_error", "tiled_depth_rel_error")
+    return max(case[key] for case in parity for key in keys if key in case)
 
 
 # --- export ---------------------------------------------------------------------------------
@@ -196,31 +229,89 @@ def _example_inputs(depth_num: int, num_views: int = 3) -> tuple[torch.Tensor, .
     return images, proj, depth_values, torch.linalg.inv(k).unsqueeze(0)
 
 
-def _export_dynamo(graph: torch.nn.Module, example, path: Path) -> None:
+@dataclass(frozen=True)
+class GraphSpec:
+    """One graph to export: its module, example inputs, names and dynamic axes (``{input: {axis: name}}``,
+    outputs included for the TorchScript exporter)."""
+
+    module: torch.nn.Module
+    example: tuple
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    dynamic: dict
+
+
+def graph_specs(model: torch.nn.Module, depth_num: int) -> dict[str, GraphSpec]:
+    """The whole network and the runtime's two stages (:data:`m3vsnet.runtime.model.STAGES`)."""
+    example = _example_inputs(depth_num)
+    images, proj, depth_values, inv_k = example
+    with torch.inference_mode():
+        features, guides = model.features_and_guides(images[0])
+    variance = torch.rand(1, features.shape[1], depth_num, *features.shape[-2:], generator=torch.Generator().manual_seed(1))
+    map_axes = {1: "height_4", 2: "width_4"}
+    return {
+        "network": GraphSpec(_InferenceGraph(model).eval(), example, INPUT_NAMES, OUTPUT_NAMES,
+                             {"images": {1: "num_views", 3: "height", 4: "width"}, "proj_matrices": {1: "num_sources"},
+                              **{name: map_axes for name in OUTPUT_NAMES}}),
+        "features": GraphSpec(_FeatureStage(model).eval(), (images[0],), STAGES["features"][0], STAGES["features"][1],
+                              {"images": {0: "views", 2: "height", 3: "width"},
+                               "features": {0: "views", 2: "height_4", 3: "width_4"},
+                               "guides": {0: "views", 2: "height_4", 3: "width_4"}}),
+        "head": GraphSpec(_HeadStage(model).eval(), (variance, depth_values, inv_k, guides[:1]),
+                          STAGES["head"][0], STAGES["head"][1],
+                          {"variance": {3: "height_4", 4: "width_4"}, "guide": {2: "height_4", 3: "width_4"},
+                           **{name: map_axes for name in OUTPUT_NAMES}}),
+    }
+
+
+def _export_dynamo(spec: GraphSpec, path: Path) -> None:
     from torch.export import Dim
 
-    dynamic = {"images": {1: Dim.DYNAMIC, 3: Dim.DYNAMIC, 4: Dim.DYNAMIC}, "proj_matrices": {1: Dim.DYNAMIC},
-               "depth_values": None, "inv_intrinsics": None}
+    dynamic = {name: ({axis: Dim.DYNAMIC for axis in spec.dynamic[name]} if name in spec.dynamic else None)
+               for name in spec.inputs}
     quiet = [logging.getLogger(name) for name in ("onnx_ir", "onnxscript", "torch.onnx", "torch.export")]
     levels = [logger.level for logger in quiet]
     for logger in quiet:
         logger.setLevel(logging.ERROR)
     try:
-        program = torch.onnx.export(graph, example, dynamo=True, dynamic_shapes=dynamic, opset_version=OPSET,
-                                    input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
-                                    optimize=True, verify=False, verbose=False)
+        program = torch.onnx.export(spec.module, spec.example, dynamo=True, dynamic_shapes=dynamic,
+                                    opset_version=OPSET, input_names=list(spec.inputs),
+                                    output_names=list(spec.outputs), optimize=True, verify=False, verbose=False)
     finally:
         for logger, level in zip(quiet, levels):
             logger.setLevel(level)
     program.save(str(path), external_data=False)
 
 
-def _export_torchscript(graph: torch.nn.Module, example, path: Path) -> None:
-    dynamic = {"images": {1: "num_views", 3: "height", 4: "width"}, "proj_matrices": {1: "num_sources"},
-               "depth": {1: "height_4", 2: "width_4"}, "depth_initial": {1: "height_4", 2: "width_4"},
-               "confidence": {1: "height_4", 2: "width_4"}}
-    torch.onnx.export(graph, example, str(path), dynamo=False, opset_version=OPSET, input_names=list(INPUT_NAMES),
-                      output_names=list(OUTPUT_NAMES), dynamic_axes=dynamic, do_constant_folding=True)
+def _export_torchscript(spec: GraphSpec, path: Path) -> None:
+    torch.onnx.export(spec.module, spec.example, str(path), dynamo=False, opset_version=OPSET,
+                      input_names=list(spec.inputs), output_names=list(spec.outputs), dynamic_axes=spec.dynamic,
+                      do_constant_folding=True)
+
+
+def _export_graph(spec: GraphSpec, path: Path, exporter: str, what: str) -> str:
+    """Export one graph with ``exporter`` ("auto": dynamo, then TorchScript); the exporter used."""
+    errors = []
+    for name in (("dynamo", "torchscript") if exporter == "auto" else (exporter,)):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                (_export_dynamo if name == "dynamo" else _export_torchscript)(spec, path)
+            return name
+        except Exception as exc:  # an exporter's failure: try the next one, report all
+            errors.append(f"{name}: {exc.__class__.__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}")
+            log.warning("the %s exporter failed on the %s (%s)%s", name, what, errors[-1],
+                        "; trying the TorchScript exporter" if name == "dynamo" and exporter == "auto" else "")
+    raise InputError(f"the {what} could not be exported to ONNX: " + " | ".join(errors))
+
+
+def _stage_blob(path: Path) -> str:
+    """A stage graph as the text of a metadata entry (base64 of the checked ONNX file)."""
+    import onnx
+
+    proto = onnx.load(str(path))
+    onnx.checker.check_model(proto)
+    return base64.b64encode(proto.SerializeToString()).decode("ascii")
 
 
 def _annotate(path: Path, metadata: dict[str, str]) -> None:
@@ -263,25 +354,16 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
     out = Path(out)
     start = time.perf_counter()
     model = model.eval()
-    graph = _InferenceGraph(model).eval()
-    example = _example_inputs(depth_num)
+    specs = graph_specs(model, depth_num)
     with tempfile.TemporaryDirectory(prefix="m3vsnet-export-") as tmp:
         raw = Path(tmp) / "model.onnx"
-        used = None
-        errors = []
-        for name in (("dynamo", "torchscript") if exporter == "auto" else (exporter,)):
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    (_export_dynamo if name == "dynamo" else _export_torchscript)(graph, example, raw)
-                used = name
-                break
-            except Exception as exc:  # an exporter's failure: try the next one, report all
-                errors.append(f"{name}: {exc.__class__.__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}")
-                log.warning("the %s exporter failed (%s)%s", name, errors[-1],
-                            "; trying the TorchScript exporter" if name == "dynamo" and exporter == "auto" else "")
-        if used is None:
-            raise InputError("the model could not be exported to ONNX: " + " | ".join(errors), out)
+        try:
+            used = _export_graph(specs["network"], raw, exporter, "network")
+            stages = {name: Path(tmp) / f"{name}.onnx" for name in STAGES}
+            for name, path in stages.items():
+                _export_graph(specs[name], path, used, f"{name} stage")
+        except InputError as exc:
+            raise InputError(exc.message, out) from None
         config = getattr(model, "config", {})
         metadata = {
             "m3vsnet_version": __version__,
@@ -299,10 +381,11 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
             "outputs": json.dumps(OUTPUT_DOCS),
             "exporter": used,
             "opset": str(OPSET),
+            **{f"stage_{name}": _stage_blob(path) for name, path in stages.items()},
         }
         _annotate(raw, metadata)
         parity = verify_onnx(raw, model, depth_num, verify_cases)
-        worst = max(case["depth_rel_error"] for case in parity)
+        worst = worst_error(parity)
         if not worst <= tolerance:
             raise InputError(f"refusing to write the model: the exported depth differs from PyTorch by "
                              f"{worst:.2e} (relative) > {tolerance:.0e}; parity: {parity}", out)

@@ -142,7 +142,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--views", type=int, dest="num_views", help="views per depth map, reference included "
                         "(default: the model's, or 3)")
     parser.add_argument("--max-side", type=int, help="shrink images so the longer side is at most this")
-    parser.add_argument("--max-memory", type=float, metavar="GIB", help="memory budget per view in GiB")
+    parser.add_argument("--max-memory", type=float, metavar="GIB",
+                        help="memory budget per view in GiB (the cost volume is processed in tiles that fit it)")
+    parser.add_argument("--tile", type=int, metavar="PIXELS",
+                        help="tile side in depth-map pixels (default: the largest that fits the memory budget)")
     parser.add_argument("--inverse-depth", action="store_true", help="sample depth hypotheses in inverse depth")
     parser.add_argument("--threads", type=int, help="onnxruntime threads (default: physical cores)")
     parser.add_argument("--preset", default=None, help="fusion preset (dtu, tanks, eth3d, generic; default dtu)")
@@ -206,7 +209,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
         model = DEMO_MODEL_PATH
     infer_options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
                                  inverse_depth=args.inverse_depth, resume=args.resume, threads=args.threads,
-                                 max_memory=args.max_memory, progress=not args.quiet)
+                                 max_memory=args.max_memory, tile=args.tile, progress=not args.quiet)
     summary = infer_scene(scene_dir, run_dir, infer_options)
     times["infer"] = time.perf_counter() - t0
     log.info("%s: %s", scene.name, summary.format())

@@ -44,7 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="skip views whose outputs are complete")
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: physical cores)")
     parser.add_argument("--max-memory", type=float, default=None, metavar="GIB",
-                        help="memory budget of a view in GiB (default: what is available)")
+                        help="memory budget of a view in GiB (default: what is available); the cost volume "
+                             "is processed in tiles that fit it")
+    parser.add_argument("--tile", type=int, default=None, metavar="PIXELS",
+                        help="tile side in depth-map pixels (1/4 of the input; default: the largest that fits "
+                             "--max-memory, untiled when the whole view fits)")
     parser.add_argument("--window", type=int, default=None, metavar="W",
                         help="--method planesweep: side of the NCC window in depth-map pixels (odd, default 5)")
     parser.add_argument("--best-k", type=int, default=None, metavar="K",
@@ -58,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     options = InferOptions(model=args.model, num_views=args.views, depth_num=args.depth_num,
                            max_side=args.max_side, inverse_depth=args.inverse_depth, resume=args.resume,
-                           views=args.only, threads=args.threads, max_memory=args.max_memory,
+                           views=args.only, threads=args.threads, max_memory=args.max_memory, tile=args.tile,
                            depth_line=args.depth_line, resize_mode="resize" if args.resize else "crop",
                            progress=not args.no_progress)
     estimator = None
@@ -67,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
 
         if args.model is not None:
             raise InputError("--model is not used by --method planesweep", args.model)
+        if args.tile is not None:
+            raise InputError("--tile belongs to the network (--method m3vsnet)")
         estimator = PlaneSweepEstimator(depth_num=args.depth_num or 192, window=args.window or DEFAULT_WINDOW,
                                         best_k=args.best_k, inverse_depth=args.inverse_depth,
                                         max_side=args.max_side, max_memory=args.max_memory,

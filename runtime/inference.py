@@ -32,12 +32,13 @@ from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projectio
 from m3vsnet.runtime.camfile import write_cam
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import read_image, write_image
-from m3vsnet.runtime.memory import check_memory, estimate_view_memory, memory_budget, peak_rss
+from m3vsnet.runtime.memory import check_memory, choose_tile, estimate_view_memory, memory_budget, peak_rss
 from m3vsnet.runtime.model import DepthModel
 from m3vsnet.runtime.pairfile import format_pairs
 from m3vsnet.runtime.pfm import write_pfm
 from m3vsnet.runtime.preprocess import network_size, prepare_view
 from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.tiling import DEFAULT_MARGIN
 
 log = logging.getLogger("m3vsnet")
 
@@ -60,6 +61,7 @@ class DepthResult:
     image: np.ndarray
     depth_values: np.ndarray
     seconds: float
+    tile: int | None = None     # tile side (depth-map pixels) of the staged path; None = untiled
 
 
 def normalise_images(images: list[np.ndarray], mean, std) -> np.ndarray:
@@ -98,13 +100,16 @@ class DepthEstimator:
 
     def __init__(self, model: str | os.PathLike | DepthModel | None = None, threads: int | None = None,
                  inverse_depth: bool = False, max_side: int | None = None, max_memory: float | None = None,
-                 resize_mode: str = "crop"):
+                 resize_mode: str = "crop", tile: int | None = None):
         self.model = model if isinstance(model, DepthModel) else DepthModel(model, threads)
         self.info = self.model.info
         self.inverse_depth = inverse_depth
         self.max_side = max_side
         self.max_memory = max_memory
         self.resize_mode = resize_mode
+        if tile is not None and tile < 8:
+            raise InputError(f"--tile must be at least 8 depth-map pixels, not {tile}")
+        self.tile = tile
 
     def check_request(self, depth_num: int | None = None, num_views: int | None = None) -> None:
         """:class:`InputError` when ``depth_num`` or ``num_views`` do not suit the model."""
@@ -121,11 +126,26 @@ class DepthEstimator:
             raise InputError(f"images must be uint8 RGB (H, W, 3) arrays, not {image.dtype} {image.shape}")
         return prepare_view(image, cam, size[0], size[1], self.resize_mode)
 
+    def plan_tile(self, width: int, height: int, num_views: int, path=None) -> int | None:
+        """The tile side (depth-map pixels) a ``width x height`` input runs in: the ``tile`` asked for,
+        else the largest within the memory budget (None = untiled).  :class:`InputError` (saying what
+        would fit) when the view cannot fit, or, for a model without stages, when it does not fit whole."""
+        if not self.model.has_stages:
+            estimate = estimate_view_memory(width, height, self.info.depth_num, num_views, self.info.depth_scale)
+            check_memory(estimate, memory_budget(self.max_memory), self.info.size_multiple, self.info.depth_scale,
+                         path)
+            return None
+        if self.tile is not None:
+            return self.tile
+        try:
+            return choose_tile(width, height, self.info.depth_num, num_views, memory_budget(self.max_memory),
+                               DEFAULT_MARGIN, self.info.depth_scale)
+        except InputError as exc:
+            raise InputError(exc.message, path) from None
+
     def check_memory(self, width: int, height: int, num_views: int, path=None) -> None:
-        """:class:`InputError` (saying which size would fit) when the view would not fit in memory."""
-        estimate = estimate_view_memory(width, height, self.info.depth_num, num_views, self.info.depth_scale)
-        check_memory(estimate, memory_budget(self.max_memory), self.info.size_multiple, self.info.depth_scale,
-                     path)
+        """:class:`InputError` (saying what would fit) when the view would not fit in memory."""
+        self.plan_tile(width, height, num_views, path)
 
     def depth_values(self, ref_cam: Camera) -> np.ndarray:
         """The model's D hypotheses over the reference camera's depth range."""
@@ -151,18 +171,18 @@ class DepthEstimator:
                           depth_values: np.ndarray | None = None) -> DepthResult:
         """Like :meth:`estimate` for views already at one network size (multiple of 32)."""
         height, width = images[0].shape[:2]
-        self.check_memory(width, height, len(images))
+        tile = self.plan_tile(width, height, len(images))
         values = self.depth_values(cams[0]) if depth_values is None else np.asarray(depth_values, np.float32)
         self.model.check_request(depth_num=len(values))
         feeds = network_inputs(images, cams, values, self.info.image_mean, self.info.image_std,
                                self.info.depth_scale)
         start = time.perf_counter()
-        out = self.model.run(**feeds)
+        out = self.model.run(**feeds, tile=tile)
         seconds = time.perf_counter() - start
         return DepthResult(depth=out["depth"][0], confidence=out["confidence"][0],
                            camera=output_camera(cams[0], values, self.info.depth_scale),
                            depth_initial=out["depth_initial"][0], image=images[0], depth_values=values,
-                           seconds=seconds)
+                           seconds=seconds, tile=tile)
 
 
 # --- scene driver -----------------------------------------------------------------------------
@@ -179,6 +199,7 @@ class InferOptions:
     views: list[int] | None = None      # reference views to run (default: all with sources)
     threads: int | None = None
     max_memory: float | None = None     # GiB
+    tile: int | None = None             # tile side in depth-map pixels; None = chosen from the memory budget
     depth_line: str = "auto"
     resize_mode: str = "crop"
     progress: bool = True
@@ -200,6 +221,7 @@ class InferSummary:
     seconds_read: float = 0.0
     seconds_write: float = 0.0
     peak_memory: int = 0
+    tile: int | None = None             # tile side of the network's cost volume (None = untiled)
 
     @property
     def seconds_per_view(self) -> float:
@@ -211,13 +233,15 @@ class InferSummary:
                 "depth_num": self.depth_num, "num_views": self.num_views,
                 "seconds_total": round(self.seconds_total, 3), "seconds_network": round(self.seconds_network, 3),
                 "seconds_read": round(self.seconds_read, 3), "seconds_write": round(self.seconds_write, 3),
-                "seconds_per_view": round(self.seconds_per_view, 3), "peak_memory_bytes": self.peak_memory}
+                "seconds_per_view": round(self.seconds_per_view, 3), "peak_memory_bytes": self.peak_memory,
+                "tile": self.tile}
 
     def format(self) -> str:
         width, height = self.input_size
         return (f"{len(self.views_done)} views done, {len(self.views_skipped)} skipped (complete)"
                 + (f", {len(self.views_without_sources)} without sources" if self.views_without_sources else "")
-                + f"; input {width}x{height}, D={self.depth_num}, N={self.num_views}; "
+                + f"; input {width}x{height}, D={self.depth_num}, N={self.num_views}"
+                + (f", tiles of {self.tile}" if self.tile else "") + "; "
                 f"{self.seconds_per_view:.2f} s/view in the network, total {self.seconds_total:.1f} s "
                 f"(read {self.seconds_read:.1f}, network {self.seconds_network:.1f}, write {self.seconds_write:.1f}); "
                 f"peak memory {self.peak_memory / 1024 ** 3:.2f} GiB -> {self.out_dir}")
@@ -280,7 +304,7 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     scene = load_scene(scene_dir, depth_line=options.depth_line)
     if estimator is None:
         estimator = DepthEstimator(options.model, options.threads, options.inverse_depth, options.max_side,
-                                   options.max_memory, options.resize_mode)
+                                   options.max_memory, options.resize_mode, options.tile)
     info = estimator.info
     estimator.check_request(depth_num=options.depth_num, num_views=options.num_views)
     num_views = options.num_views or info.num_views or DEFAULT_NUM_VIEWS
@@ -303,7 +327,10 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
         plan[ref] = sources
     if not plan:
         raise InputError("no reference view has enough source views in pair.txt", scene.root / "pair.txt")
-    estimator.check_memory(width, height, num_views, scene.root)
+    summary.tile = estimator.plan_tile(width, height, num_views, scene.root)  # refuses what cannot fit
+    if summary.tile is not None:
+        log.info("%s: the cost volume runs in tiles of %d depth-map pixels (+%d of context) to fit %.1f GiB",
+                 scene.root, summary.tile, DEFAULT_MARGIN, memory_budget(options.max_memory) / 1024 ** 3)
 
     # The run's pair.txt keeps every usable source, best first: the network used the first N-1,
     # fusion checks consistency against up to ten of them.

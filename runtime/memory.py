@@ -1,10 +1,16 @@
-"""Memory: what a view will need, what the machine has, and which size would fit.
+"""Memory: what a view will need, what the machine has, which tile size fits and which input size would.
 
 The estimate is a linear model in the two quantities that dominate the network's memory:
-cost-volume voxels ``D * (H/4) * (W/4)`` (the warped features, the variance volume and the 3D
-U-Net's activations) and input pixels ``N * H * W`` (images and 2D feature maps).  Its
-coefficients were measured with ``bench/bench_runtime.py`` (peak RSS of onnxruntime runs at
-320x256 and 640x512, D=192, N=3: 1.1 and 4.2 GB) and rounded up, so the estimate errs on the safe side.
+cost-volume voxels ``D * h * w`` (the variance volume and the 3D U-Net's activations; for the whole
+graph also the warped features) and input pixels ``N * H * W`` (images and 2D feature maps).
+Its coefficients were measured with ``bench/bench_runtime.py`` and rounded up, so the estimate errs
+on the safe side:
+
+* the whole graph (a model without stages): peak RSS at 320x256 and 640x512, D=192, N=3: 1.1 and 4.2 GB;
+* the staged path (:mod:`m3vsnet.runtime.tiling`): at 640x512 untiled 1.6 GB, at 1600x1184 in
+  windows of 192x192 depth-map pixels 2.6 GB (about 250 bytes per window voxel, 55 per pixel and view).
+  Only one window's volume exists at a time, so :func:`choose_tile` picks the largest tile whose
+  window fits the budget: memory is bounded at any resolution.
 """
 
 from __future__ import annotations
@@ -22,6 +28,10 @@ GIB = 1024 ** 3
 BYTES_PER_VOXEL = 1000.0
 #: Bytes per input pixel and view (N * H * W): images, 2D features at 1 .. 1/8 scale.
 BYTES_PER_PIXEL_VIEW = 420.0
+#: Bytes per window voxel (D * window) of the staged path: variance volume (128) + head activations.
+STAGED_BYTES_PER_VOXEL = 350.0
+#: Bytes per input pixel and view of the staged path: images, the feature stage, padded features.
+STAGED_BYTES_PER_PIXEL_VIEW = 100.0
 #: Fixed cost: onnxruntime, the model's weights, Python, NumPy, OpenCV.
 BASE_BYTES = 350 * 1024 ** 2
 #: Share of the available memory a view may plan to use.
@@ -44,16 +54,44 @@ class MemoryEstimate:
 
 
 def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int, depth_scale: int = 4,
-                         tile: tuple[int, int] | None = None) -> MemoryEstimate:
+                         window: tuple[int, int] | None = None, staged: bool = False) -> MemoryEstimate:
     """Peak memory of running one ``width x height`` view with ``depth_num`` planes and ``num_views`` views.
 
-    ``tile`` = ``(tile_width, tile_height)`` in input pixels bounds the cost volume to one tile at a time.
+    ``staged``: through the model's stages, whose cost volume is one ``window`` = ``(w, h)`` of the
+    depth map at a time (default: the whole map); else the whole graph at once.
     """
-    cw, ch = tile if tile is not None else (width, height)
-    voxels = depth_num * (ch // depth_scale) * (cw // depth_scale)
+    map_w, map_h = width // depth_scale, height // depth_scale
     pixels = num_views * width * height
-    total = BASE_BYTES + BYTES_PER_VOXEL * voxels + BYTES_PER_PIXEL_VIEW * pixels
+    if not staged:
+        total = BASE_BYTES + BYTES_PER_VOXEL * depth_num * map_w * map_h + BYTES_PER_PIXEL_VIEW * pixels
+    else:
+        win_w, win_h = window if window is not None else (map_w, map_h)
+        total = (BASE_BYTES + STAGED_BYTES_PER_VOXEL * depth_num * min(win_w, map_w) * min(win_h, map_h)
+                 + STAGED_BYTES_PER_PIXEL_VIEW * pixels)
     return MemoryEstimate(width, height, depth_num, num_views, int(total))
+
+
+def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget: int, margin: int,
+                depth_scale: int = 4, multiple: int = 8) -> int | None:
+    """The tile side (depth-map pixels, a multiple of ``multiple``) of the staged path within ``budget``:
+    None when the whole map fits at once, else the largest tile whose window (tile + 2 ``margin``)
+    fits; :class:`InputError` when not even the smallest does."""
+    if estimate_view_memory(width, height, depth_num, num_views, depth_scale, staged=True).bytes <= budget:
+        return None
+    map_w, map_h = width // depth_scale, height // depth_scale
+    best = None
+    for side in range(multiple, max(map_w, map_h) + multiple, multiple):
+        window = (min(map_w, side + 2 * margin), min(map_h, side + 2 * margin))
+        if estimate_view_memory(width, height, depth_num, num_views, depth_scale, window, staged=True).bytes > budget:
+            break
+        best = side
+    if best is None:
+        smallest = estimate_view_memory(width, height, depth_num, num_views, depth_scale,
+                                        (multiple + 2 * margin, multiple + 2 * margin), staged=True)
+        raise InputError(f"a {width}x{height} view with D={depth_num} and N={num_views} needs about "
+                         f"{smallest.gib:.1f} GiB even in the smallest tiles, but only {budget / GIB:.1f} GiB "
+                         f"may be used; free memory, raise --max-memory or use a smaller --max-side")
+    return best
 
 
 def available_memory() -> int:

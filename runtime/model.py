@@ -8,7 +8,13 @@ The model contract (written by :mod:`m3vsnet.export`, read here):
 * outputs ``depth``, ``depth_initial``, ``confidence`` (1, H/4, W/4);
 * string metadata: ``m3vsnet_version``, ``depth_num``, ``num_views`` (``"dynamic"`` or an int),
   ``image_mean`` and ``image_std`` (JSON lists), ``size_multiple``, ``depth_scale``, ``feature``,
-  ``normal_depth``, ``checkpoint`` and the input/output docs.
+  ``normal_depth``, ``checkpoint`` and the input/output docs;
+* the same network cut in two around the cost volume, as two more ONNX graphs carried in the
+  metadata (``stage_features``, ``stage_head``: base64), see :data:`STAGES`.  The runtime runs
+  these: the feature stage on all views, the variance volume in NumPy
+  (:mod:`m3vsnet.runtime.costvolume`, no GridSample), then the head on one window of the depth map
+  at a time (:mod:`m3vsnet.runtime.tiling`), which bounds the memory at any resolution.  A model
+  without them (older exports) runs whole, through the main graph.
 """
 
 from __future__ import annotations
@@ -34,6 +40,15 @@ INPUT_NAMES = ("images", "proj_matrices", "depth_values", "inv_intrinsics")
 #: ``inv_intrinsics`` feeds only the normal-depth refinement: a model without it has no such input.
 REQUIRED_INPUTS = INPUT_NAMES[:3]
 OUTPUT_NAMES = ("depth", "depth_initial", "confidence")
+#: The runtime's two stages: name -> (inputs, outputs).  ``features``: views ``(V, 3, H, W)``
+#: normalised -> ``features`` ``(V, 32, H/4, W/4)`` and ``guides`` (each image in [0, 1] on the depth
+#: map's grid, ``(V, 3, H/4, W/4)``).  ``head``: ``variance`` ``(1, 32, D, h, w)`` of a window of the
+#: depth map, ``depth_values`` ``(1, D)``, ``inv_intrinsics`` ``(1, 3, 3)`` of that window's camera and
+#: the reference's ``guide`` over it ``(1, 3, h, w)`` -> the three outputs over the window (h, w multiples of 8).
+STAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "features": (("images",), ("features", "guides")),
+    "head": (("variance", "depth_values", "inv_intrinsics", "guide"), OUTPUT_NAMES),
+}
 REQUIRED_METADATA = ("m3vsnet_version", "depth_num", "num_views", "image_mean", "image_std",
                      "size_multiple", "depth_scale")
 
@@ -123,10 +138,22 @@ class DepthModel:
     """An exported model with one onnxruntime session, created once and reused for every view."""
 
     def __init__(self, path: str | os.PathLike | None = None, threads: int | None = None):
-        import onnxruntime as ort
-
         self.path = resolve_model_path(path)
         self.threads = threads or physical_cores()
+        try:
+            self.session = self._session(str(self.path))
+        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
+            first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+            raise InputError(f"not a loadable ONNX model ({first_line[:200]})", self.path) from None
+        props = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.info = parse_metadata(props, self.path)
+        self._check_signature()
+        self.stages = self._load_stages(props)
+
+    def _session(self, model):
+        """An onnxruntime CPU session of a file name or serialized model bytes."""
+        import onnxruntime as ort
+
         options = ort.SessionOptions()
         options.intra_op_num_threads = self.threads
         options.inter_op_num_threads = 1
@@ -136,15 +163,47 @@ class DepthModel:
         # The arena keeps freed cost-volume buffers and fragments: measured at 640x512 D=192 it doubled
         # the peak on the second view (8.5 GB vs 4.2 GB) and was slower.  Plain malloc/free bounds it.
         options.enable_cpu_mem_arena = False
-        try:
-            self.session = ort.InferenceSession(str(self.path), sess_options=options,
-                                                providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
-            first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-            raise InputError(f"not a loadable ONNX model ({first_line[:200]})", self.path) from None
-        props = dict(self.session.get_modelmeta().custom_metadata_map)
-        self.info = parse_metadata(props, self.path)
-        self._check_signature()
+        return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
+
+    def _load_stages(self, props: dict[str, str]) -> dict | None:
+        """The stage sessions carried in the metadata (None for a model exported without them)."""
+        import base64
+
+        if not all(f"stage_{name}" in props for name in STAGES):
+            return None
+        stages = {}
+        for name, (inputs, outputs) in STAGES.items():
+            try:
+                session = self._session(base64.b64decode(props[f"stage_{name}"], validate=True))
+            except Exception as exc:  # a corrupt blob (binascii.Error) or graph (onnxruntime's own types)
+                raise InputError(f"the model's {name} stage cannot be loaded ({str(exc).splitlines()[0][:200]})",
+                                 self.path) from None
+            known = {i.name for i in session.get_inputs()}
+            produced = {o.name for o in session.get_outputs()}
+            missing = [n for n in outputs if n not in produced] + [n for n in inputs[:2] if n not in known]
+            if missing:
+                raise InputError(f"the model's {name} stage lacks {missing}", self.path)
+            stages[name] = (session, [n for n in inputs if n in known], list(outputs))
+        return stages
+
+    @property
+    def has_stages(self) -> bool:
+        """Whether the model carries the stages of the tiled, GridSample-free path."""
+        return self.stages is not None
+
+    def run_features(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The feature stage on views ``(V, 3, H, W)``: ``(features, guides)``."""
+        session, inputs, outputs = self.stages["features"]
+        features, guides = session.run(outputs, {inputs[0]: np.ascontiguousarray(images, dtype=np.float32)})
+        return features, guides
+
+    def run_head(self, variance: np.ndarray, depth_values: np.ndarray, inv_intrinsics: np.ndarray,
+                 guide: np.ndarray) -> dict[str, np.ndarray]:
+        """The head stage on one window's variance volume; ``{"depth", "depth_initial", "confidence"}``."""
+        session, inputs, outputs = self.stages["head"]
+        feeds = {"variance": variance, "depth_values": depth_values, "inv_intrinsics": inv_intrinsics, "guide": guide}
+        values = session.run(outputs, {name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in inputs})
+        return dict(zip(outputs, values))
 
     def _check_signature(self) -> None:
         inputs = {i.name: i for i in self.session.get_inputs()}
@@ -175,8 +234,16 @@ class DepthModel:
             raise InputError(f"at least 2 views (reference + 1 source) are needed, not {num_views}", self.path)
 
     def run(self, images: np.ndarray, proj_matrices: np.ndarray, depth_values: np.ndarray,
-            inv_intrinsics: np.ndarray) -> dict[str, np.ndarray]:
-        """Run the network on prepared float32 inputs; returns ``{"depth", "depth_initial", "confidence"}``."""
+            inv_intrinsics: np.ndarray, tile: int | None = None, margin: int | None = None,
+            whole: bool = False) -> dict[str, np.ndarray]:
+        """Run the network on prepared float32 inputs; returns ``{"depth", "depth_initial", "confidence"}``.
+
+        With stages (and not ``whole``) the depth map is computed in tiles of ``tile`` depth-map pixels
+        (None = one tile) with ``margin`` pixels of context (:mod:`m3vsnet.runtime.tiling`); else the
+        whole graph runs at once.
+        """
+        from m3vsnet.runtime.tiling import DEFAULT_MARGIN, run_tiled
+
         feeds = {"images": np.ascontiguousarray(images, dtype=np.float32),
                  "proj_matrices": np.ascontiguousarray(proj_matrices, dtype=np.float32),
                  "depth_values": np.ascontiguousarray(depth_values, dtype=np.float32),
@@ -187,6 +254,10 @@ class DepthModel:
             raise InputError(f"network input {width}x{height} is not a multiple of {multiple}", self.path)
         if feeds["depth_values"].shape[-1] != self.info.depth_num:
             self.check_request(depth_num=feeds["depth_values"].shape[-1])
+        if self.has_stages and not whole:
+            intrinsic = np.linalg.inv(feeds["inv_intrinsics"][0].astype(np.float64))
+            return run_tiled(self, feeds["images"], feeds["proj_matrices"], feeds["depth_values"], intrinsic, tile,
+                             DEFAULT_MARGIN if margin is None else margin, self.threads)
         values = self.session.run(list(OUTPUT_NAMES), {name: feeds[name] for name in self.input_names})
         return dict(zip(OUTPUT_NAMES, values))
 

@@ -278,6 +278,11 @@ class PlaneSweepEstimator(DepthEstimator):
                              f"{need / GIB:.1f} GiB but only {budget / GIB:.1f} GiB may be used; "
                              "use --max-side or fewer depth hypotheses", path)
 
+    def plan_tile(self, width: int, height: int, num_views: int, path=None) -> None:
+        """The sweep runs untiled: only the memory check (:class:`InputError` when it cannot fit)."""
+        self.check_memory(width, height, num_views, path)
+        return None
+
     def estimate_prepared(self, images: list[np.ndarray], cams: list[Camera],
                           depth_values: np.ndarray | None = None) -> DepthResult:
         """Like :meth:`DepthEstimator.estimate_prepared`: views at one input size, reference first."""

@@ -274,7 +274,7 @@ class M3VSNet(nn.Module):
         Returns ``depth`` (refined), ``depth_initial`` and ``confidence``, each ``(B, H/4, W/4)``.
         """
         batch, views, _, height, width = images.shape
-        features = self.feature(images.reshape(batch * views, 3, height, width))
+        features, guides = self.features_and_guides(images.reshape(batch * views, 3, height, width))
         channels, fh, fw = features.shape[1:]
         features = features.view(batch, views, channels, fh, fw)
         depth_num = depth_values.shape[1]
@@ -287,14 +287,28 @@ class M3VSNet(nn.Module):
         mean = (ref_volume + warped.sum(dim=1)) / views
         mean_sq = (ref_volume * ref_volume + (warped * warped).sum(dim=1)) / views
         variance = mean_sq - mean * mean
+        guide = guides.view(batch, views, 3, fh, fw)[:, 0]
+        return self.depth_from_variance(variance, depth_values, inv_intrinsics, guide)
 
+    # The two stages of :meth:`forward` around the cost volume (the runtime runs them as separate
+    # graphs, building the variance volume itself in tiles: :mod:`m3vsnet.runtime.costvolume`).
+    def features_and_guides(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per view ``(V, 3, H, W)`` normalised: the features ``(V, 32, H/4, W/4)`` and the refinement's
+        guide, the image in [0, 1] on the depth map's grid ``(V, 3, H/4, W/4)``."""
+        guides = downsample_to_depth_grid(denormalise_images(images), DEPTH_SCALE)
+        return self.feature(images), guides
+
+    def depth_from_variance(self, variance: torch.Tensor, depth_values: torch.Tensor,
+                            inv_intrinsics: torch.Tensor, guide: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The variance volume ``(B, 32, D, h, w)`` to ``depth``, ``depth_initial`` and ``confidence``
+        ``(B, h, w)``: 3D U-Net, softmax, soft-argmin, confidence, normal-depth refinement (with the
+        reference's ``guide`` ``(B, 3, h, w)`` and the inverse of the depth map's K)."""
+        batch, depth_num = depth_values.shape
         prob_volume = F.softmax(self.cost_regularization(variance), dim=1)
         depth_initial = (prob_volume * depth_values.view(batch, depth_num, 1, 1)).sum(dim=1)
         confidence = depth_confidence(prob_volume.detach())
-
         if self.normal_depth:
-            ref_small = downsample_to_depth_grid(denormalise_images(images[:, 0]), DEPTH_SCALE)
-            depth, _ = refine_depth(depth_initial, inv_intrinsics, ref_small, self.alpha1)
+            depth, _ = refine_depth(depth_initial, inv_intrinsics, guide, self.alpha1)
         else:
             depth = depth_initial
         return {"depth": depth, "depth_initial": depth_initial, "confidence": confidence}

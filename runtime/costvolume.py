@@ -1,0 +1,197 @@
+"""The variance cost volume in NumPy, one window of the depth map at a time (no GridSample).
+
+The network's cost volume (paper eq. 1, MVSNet's variance) over ``D`` fronto-parallel planes is
+built here from the feature maps the feature stage returns, so that the rest of the network can
+run on spatial windows (tiles) of it and so that no graph has to sample bilinearly:
+
+* for every plane ``d`` and source ``s`` the reference pixel ``(u, v)`` of the window maps to
+  ``M_s (u d, v d, d, 1)`` (``M_s = P_s inv(P_ref)``, :func:`~m3vsnet.runtime.cameras.relative_projections`
+  at the depth map's scale), and the source features are sampled there bilinearly with the
+  semantics of ``torch.nn.functional.grid_sample(align_corners=True, padding_mode="zeros")``
+  (pixel centres at integers; taps outside the map read 0; points at or behind the source camera read 0),
+  as gathers of the four neighbours' feature rows with weights computed once per plane;
+* the variance is accumulated per plane, source by source, in the cache:
+  ``mean(f^2) - mean(f)^2`` over the reference and the ``N - 1`` warped sources.
+
+:func:`variance_volume` is the whole computation for one window; :func:`reference_volume` is the
+straightforward reference (every plane warped for the whole map at once, then the variance), kept
+for the tests.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Points closer to the source camera than this (in depth units) are treated as behind it (as in the network).
+MIN_CAMERA_DEPTH = 1e-6
+
+
+@dataclass(frozen=True)
+class Window:
+    """A rectangle of the depth map's grid: columns ``x0 .. x0+width-1``, rows ``y0 .. y0+height-1``."""
+
+    x0: int
+    y0: int
+    width: int
+    height: int
+
+    @property
+    def slices(self) -> tuple[slice, slice]:
+        """``(rows, columns)`` slices of this window in a map."""
+        return slice(self.y0, self.y0 + self.height), slice(self.x0, self.x0 + self.width)
+
+
+class SourceFeatures:
+    """One source's feature map ``(C, h, w)`` laid out for bilinear gathers: channels last with a
+    zero border (one pixel before, two after), so that every tap is one contiguous row, the four taps
+    of a sample are ``i, i + 1, i + row, i + row + 1`` and taps off the map read zeros."""
+
+    def __init__(self, features: np.ndarray):
+        channels, height, width = features.shape
+        padded = np.zeros((height + 3, width + 3, channels), np.float32)
+        padded[1:height + 1, 1:width + 1] = features.transpose(1, 2, 0)
+        self.rows = padded.reshape(-1, channels)
+        self.height, self.width, self.channels = height, width, channels
+        self.row_stride = width + 3
+
+    def sample(self, x: np.ndarray, y: np.ndarray, out: np.ndarray | None = None,
+               scratch: np.ndarray | None = None) -> np.ndarray:
+        """Bilinear samples ``(P, C)`` at finite pixel coordinates ``x``, ``y`` ``(P,)`` (float32).
+
+        ``out`` and ``scratch`` (``(P, C)`` float32) may be given to avoid allocations.
+        """
+        x = np.clip(x, -1.0, self.width, dtype=np.float32)
+        y = np.clip(y, -1.0, self.height, dtype=np.float32)
+        x0 = np.floor(x)
+        y0 = np.floor(y)
+        fx = x - x0
+        fy = y - y0
+        base = (y0.astype(np.intp) + 1) * self.row_stride + (x0.astype(np.intp) + 1)
+        gx = 1 - fx
+        gy = 1 - fy
+        out = np.empty((x.size, self.channels), np.float32) if out is None else out
+        scratch = np.empty_like(out) if scratch is None else scratch
+        rows, stride = self.rows, self.row_stride
+        np.take(rows, base, axis=0, out=out)
+        out *= (gx * gy)[:, None]
+        for offset, weight in ((1, fx * gy), (stride, gx * fy), (stride + 1, fx * fy)):
+            np.take(rows, base + offset, axis=0, out=scratch)
+            scratch *= weight[:, None]
+            out += scratch
+        return out
+
+
+def _plane_coordinates(proj: np.ndarray, rays: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """Source pixel coordinates ``(P,)`` x, y of rays ``(3, P)`` at reference depth ``depth``
+    (``(-1, -1)``, a zero tap, where the point is not in front of the source camera)."""
+    points = rays * np.float32(depth) + proj[:3, 3:4]
+    z = points[2]
+    in_front = z > MIN_CAMERA_DEPTH
+    safe = np.where(in_front, z, np.float32(1))
+    x = np.where(in_front, points[0] / safe, np.float32(-1))
+    y = np.where(in_front, points[1] / safe, np.float32(-1))
+    return x, y
+
+
+#: Reference pixels per block of the plane loop (its (P, C) buffers stay in the cache).
+BLOCK_PIXELS = 2048
+
+
+def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | list[SourceFeatures],
+                    proj_matrices: np.ndarray, depth_values: np.ndarray, window: Window | None = None,
+                    threads: int = 1) -> np.ndarray:
+    """The variance volume ``(1, C, D, height, width)`` (float32) of ``window`` of the depth map.
+
+    ``ref_features`` ``(C, h, w)``; ``src_features`` one ``(C, h, w)`` map (or prepared
+    :class:`SourceFeatures`) per source; ``proj_matrices`` ``(N-1, 4, 4)`` at the depth map's scale;
+    ``depth_values`` ``(D,)``; ``window`` defaults to the whole map.  ``threads`` > 1 splits the
+    planes over threads (NumPy releases the GIL in the gathers and arithmetic).
+    """
+    channels, height, width = ref_features.shape
+    window = window or Window(0, 0, width, height)
+    sources = [s if isinstance(s, SourceFeatures) else SourceFeatures(np.asarray(s, np.float32)) for s in src_features]
+    proj_matrices = np.asarray(proj_matrices, np.float32).reshape(-1, 4, 4)
+    if len(sources) != len(proj_matrices) or not sources:
+        raise ValueError(f"{len(sources)} source feature maps but {len(proj_matrices)} projection matrices")
+    depth_values = np.asarray(depth_values, np.float32).reshape(-1)
+    rows, cols = window.slices
+    ref = np.ascontiguousarray(ref_features[:, rows, cols].reshape(channels, -1).T)  # (P, C)
+    ref_sq = ref * ref
+    v, u = np.mgrid[window.y0:window.y0 + window.height, window.x0:window.x0 + window.width].astype(np.float32)
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size, np.float32)])           # (3, P)
+    rays = [np.ascontiguousarray(m[:3, :3] @ pixels) for m in proj_matrices]
+    inv_views = np.float32(1.0 / (len(sources) + 1))
+    volume = np.empty((1, channels, len(depth_values), window.height, window.width), np.float32)
+    flat = volume.reshape(channels, len(depth_values), -1)
+    blocks = [slice(b, min(b + BLOCK_PIXELS, u.size)) for b in range(0, u.size, BLOCK_PIXELS)]
+
+    def planes(indices: range) -> None:
+        size = min(BLOCK_PIXELS, u.size)
+        total, total_sq, warped, scratch = (np.empty((size, channels), np.float32) for _ in range(4))
+        for d in indices:
+            depth = float(depth_values[d])
+            for block in blocks:
+                n = block.stop - block.start
+                t, t2, w, sc = total[:n], total_sq[:n], warped[:n], scratch[:n]
+                t[:] = ref[block]
+                t2[:] = ref_sq[block]
+                for source, proj, ray in zip(sources, proj_matrices, rays):
+                    x, y = _plane_coordinates(proj, ray[:, block], depth)
+                    source.sample(x, y, w, sc)
+                    t += w
+                    w *= w
+                    t2 += w
+                t *= inv_views
+                t2 *= inv_views
+                t *= t
+                t2 -= t
+                flat[:, d, block] = t2.T
+
+    count = len(depth_values)
+    if threads <= 1 or count < 2:
+        planes(range(count))
+    else:
+        bounds = np.linspace(0, count, min(threads, count) + 1).round().astype(int)
+        with ThreadPoolExecutor(max_workers=len(bounds) - 1) as pool:
+            list(pool.map(planes, [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]))
+    return volume
+
+
+def reference_volume(ref_features: np.ndarray, src_features: list[np.ndarray], proj_matrices: np.ndarray,
+                     depth_values: np.ndarray) -> np.ndarray:
+    """The same volume ``(1, C, D, h, w)`` computed the plain way (float64, every plane of every source
+    warped for the whole map first, explicit bounds tests per tap): the tests' reference."""
+    channels, height, width = ref_features.shape
+    depth_values = np.asarray(depth_values, np.float64).reshape(-1)
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    warped_all = []
+    for features, proj in zip(src_features, np.asarray(proj_matrices, np.float64).reshape(-1, 4, 4)):
+        features = np.asarray(features, np.float64)
+        planes = []
+        for depth in depth_values:
+            points = proj[:3, :3] @ pixels * depth + proj[:3, 3:4]
+            z = points[2]
+            ok = z > MIN_CAMERA_DEPTH
+            x = np.where(ok, points[0] / np.where(ok, z, 1), -10)
+            y = np.where(ok, points[1] / np.where(ok, z, 1), -10)
+            x0, y0 = np.floor(x), np.floor(y)
+            sample = np.zeros((channels, x.size))
+            for dx in (0, 1):
+                for dy in (0, 1):
+                    xi, yi = x0 + dx, y0 + dy
+                    weight = (1 - np.abs(x - xi)) * (1 - np.abs(y - yi))
+                    inside = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
+                    xi_c = np.clip(xi, 0, width - 1).astype(int)
+                    yi_c = np.clip(yi, 0, height - 1).astype(int)
+                    sample += features[:, yi_c, xi_c] * np.where(inside, weight, 0)
+            planes.append(sample.reshape(channels, height, width))
+        warped_all.append(np.stack(planes, axis=1))
+    ref = np.asarray(ref_features, np.float64)[:, None]
+    stack = [np.broadcast_to(ref, warped_all[0].shape)] + warped_all
+    mean = sum(stack) / len(stack)
+    mean_sq = sum(f * f for f in stack) / len(stack)
+    return (mean_sq - mean * mean)[None].astype(np.float32)

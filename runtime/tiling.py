@@ -1,0 +1,102 @@
+"""The network in stages and tiles: bounded memory at any resolution, the same depth as untiled.
+
+The model's feature stage runs once on all views (2D, small); then the depth map is covered by
+tiles: for each, the variance volume of a *window* (the tile grown by ``margin`` pixels of the depth
+map on every side, clipped at the map's borders) is built in NumPy
+(:func:`~m3vsnet.runtime.costvolume.variance_volume`) and the head (3D U-Net, soft-argmin,
+confidence, normal-depth refinement) runs on it; only the tile's own pixels are kept.
+
+Why the margin makes tiling exact: a depth pixel depends only on the cost volume within the head's
+receptive field, 32 pixels of the depth map by the layers (3D U-Net with three halvings, then the
+3x3 refinement).  Measured on the trained model (320x256 input, tiles of 16), the tiled depth
+differs from the untiled by up to 2.4e-2 (relative) with a margin of 16, 9e-4 with 24 and 4.5e-7
+(float rounding) with 32, the default :data:`DEFAULT_MARGIN`.  Windows are multiples of 8 (the
+U-Net halves them three times): tiles start on multiples of 8 and margins are multiples of 8, so
+every window's stride-2 grids are the whole map's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from m3vsnet.runtime.costvolume import SourceFeatures, Window, variance_volume
+
+#: Pixels of the depth map added around each tile (see the module docstring); a multiple of 8.
+DEFAULT_MARGIN = 32
+#: Windows and tiles are multiples of this (the 3D U-Net's three halvings).
+WINDOW_MULTIPLE = 8
+
+
+@dataclass(frozen=True)
+class Tile:
+    """One piece of the depth map: ``core`` is kept, ``window`` (``core`` plus margins) is computed."""
+
+    core: Window
+    window: Window
+
+    @property
+    def core_in_window(self) -> tuple[slice, slice]:
+        """``(rows, columns)`` of the core within the window's outputs."""
+        x, y = self.core.x0 - self.window.x0, self.core.y0 - self.window.y0
+        return slice(y, y + self.core.height), slice(x, x + self.core.width)
+
+
+def plan_tiles(width: int, height: int, tile: int | None, margin: int = DEFAULT_MARGIN) -> list[Tile]:
+    """Tiles of side ``tile`` (depth-map pixels, rounded up to a multiple of 8) covering a
+    ``width x height`` depth map, each with its window; one tile (no margin) when ``tile`` is None or
+    covers the map.  ``width`` and ``height`` must be multiples of 8."""
+    if width % WINDOW_MULTIPLE or height % WINDOW_MULTIPLE:
+        raise ValueError(f"the depth map {width}x{height} is not a multiple of {WINDOW_MULTIPLE}")
+    if margin < 0 or margin % WINDOW_MULTIPLE:
+        raise ValueError(f"the tile margin must be a non-negative multiple of {WINDOW_MULTIPLE}, not {margin}")
+    whole = Window(0, 0, width, height)
+    if tile is None or (tile >= width and tile >= height):
+        return [Tile(whole, whole)]
+    side = max(WINDOW_MULTIPLE, math.ceil(tile / WINDOW_MULTIPLE) * WINDOW_MULTIPLE)
+    tiles = []
+    for y0 in range(0, height, side):
+        for x0 in range(0, width, side):
+            core = Window(x0, y0, min(side, width - x0), min(side, height - y0))
+            wx0, wy0 = max(0, x0 - margin), max(0, y0 - margin)
+            wx1, wy1 = min(width, x0 + core.width + margin), min(height, y0 + core.height + margin)
+            tiles.append(Tile(core, Window(wx0, wy0, wx1 - wx0, wy1 - wy0)))
+    return tiles
+
+
+def window_inverse_intrinsics(intrinsic: np.ndarray, window: Window) -> np.ndarray:
+    """``inv(K)`` of the depth map's camera cropped to ``window`` (``(1, 3, 3)`` float32)."""
+    k = np.asarray(intrinsic, np.float64).copy()
+    k[0, 2] -= window.x0
+    k[1, 2] -= window.y0
+    return np.linalg.inv(k).astype(np.float32)[None]
+
+
+def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values: np.ndarray,
+              intrinsic: np.ndarray, tile: int | None = None, margin: int = DEFAULT_MARGIN,
+              threads: int = 1) -> dict[str, np.ndarray]:
+    """The network's outputs ``(1, h, w)`` through ``model``'s stages, tile by tile.
+
+    ``model`` is a :class:`~m3vsnet.runtime.model.DepthModel` with stages; ``images`` ``(1, N, 3, H, W)``
+    normalised, ``proj_matrices`` ``(1, N-1, 4, 4)`` and ``depth_values`` ``(1, D)`` as for the whole
+    network; ``intrinsic`` the depth map's K ``(3, 3)`` (each window's inverse is derived from it).
+    """
+    features, guides = model.run_features(images[0])
+    _, _, height, width = features.shape
+    sources = [SourceFeatures(f) for f in features[1:]]
+    values = np.asarray(depth_values, np.float32).reshape(1, -1)
+    outputs = {name: np.zeros((1, height, width), np.float32) for name in ("depth", "depth_initial", "confidence")}
+    for piece in plan_tiles(width, height, tile, margin):
+        window = piece.window
+        variance = variance_volume(features[0], sources, proj_matrices[0], values[0], window, threads)
+        rows, cols = window.slices
+        guide = np.ascontiguousarray(guides[:1, :, rows, cols])
+        out = model.run_head(variance, values, window_inverse_intrinsics(intrinsic, window), guide)
+        del variance
+        core_rows, core_cols = piece.core_in_window
+        dest_rows, dest_cols = piece.core.slices
+        for name, value in out.items():
+            outputs[name][0, dest_rows, dest_cols] = value[0, core_rows, core_cols]
+    return outputs

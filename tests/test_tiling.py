@@ -1,0 +1,184 @@
+"""The runtime's staged path: the NumPy cost volume against grid_sample, tiles against the whole map.
+
+* :func:`variance_volume` (gathers, per-plane accumulation) equals a plain float64 reference and the
+  network's own ``grid_sample`` warp, including taps off the map and planes behind a source camera;
+* tiles partition the depth map and their windows keep the U-Net's grid;
+* the bundled model in tiles equals the bundled model untiled (synthetic scene and a crop of the real
+  full-resolution DTU scan at its own scale), and the tile follows ``--max-memory``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from torchless import run_cli_without_torch
+
+from m3vsnet.runtime.cameras import crop_camera
+from m3vsnet.runtime.costvolume import SourceFeatures, Window, reference_volume, variance_volume
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.images import read_image
+from m3vsnet.runtime.inference import DepthEstimator, network_inputs
+from m3vsnet.runtime.memory import GIB, choose_tile, estimate_view_memory
+from m3vsnet.runtime.model import DEMO_MODEL_PATH, DepthModel
+from m3vsnet.runtime.pfm import read_pfm
+from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.synthetic import make_synthetic_scene
+from m3vsnet.runtime.tiling import DEFAULT_MARGIN, plan_tiles
+
+
+def rig_inputs(width=160, height=128, depth_num=24, seed=2):
+    """Real cameras of a synthetic scene (reference + 2 sources) and random 32-channel feature maps."""
+    from m3vsnet.export.onnx_export import synthetic_views
+
+    images, cams = synthetic_views(width, height, 3, seed=seed)
+    feeds = network_inputs(images, cams, cams[0].depth_hypotheses(depth_num), (0.5,) * 3, (0.25,) * 3)
+    rng = np.random.default_rng(seed)
+    features = rng.standard_normal((3, 32, height // 4, width // 4)).astype(np.float32)
+    return features, feeds["proj_matrices"][0], feeds["depth_values"][0]
+
+
+def test_variance_volume_matches_the_reference_and_grid_sample():
+    torch = pytest.importorskip("torch")
+    from m3vsnet.training.geometry import homography_warp
+
+    features, proj, depth_values = rig_inputs()
+    # a third source whose camera sits between the planes: the nearer planes lie behind it
+    behind = proj[0].copy()
+    behind[2, 3] -= float(depth_values[len(depth_values) // 2]) * behind[2, 2]
+    proj3 = np.concatenate([proj, behind[None]])
+    feats3 = np.concatenate([features, features[1:2] * 0.5])
+    fast = variance_volume(feats3[0], list(feats3[1:]), proj3, depth_values)
+    reference = reference_volume(feats3[0], list(feats3[1:]), proj3, depth_values)
+    assert fast.shape == (1, 32, len(depth_values), 32, 40)
+    assert np.max(np.abs(fast - reference)) < 1e-4 * np.max(np.abs(reference))
+
+    f = torch.from_numpy(feats3)
+    d = len(depth_values)
+    warped = homography_warp(f[1:], torch.from_numpy(proj3), torch.from_numpy(depth_values)[None].expand(3, d))
+    stack = torch.cat([f[:1, :, None].expand(1, 32, d, 32, 40), warped])
+    expected = ((stack * stack).mean(0) - stack.mean(0) ** 2).numpy()
+    assert np.max(np.abs(fast[0] - expected)) < 1e-4 * np.max(np.abs(expected))
+    # the scene really has off-map taps and planes behind the third camera
+    assert np.mean(warped[2].numpy() == 0) > 0.2 and np.mean(warped[0].numpy() == 0) > 0.01
+
+
+def test_windows_and_threads_give_the_same_volume():
+    features, proj, depth_values = rig_inputs()
+    sources = [SourceFeatures(f) for f in features[1:]]
+    whole = variance_volume(features[0], sources, proj, depth_values)
+    window = Window(8, 16, 24, 8)
+    part = variance_volume(features[0], sources, proj, depth_values, window, threads=2)
+    rows, cols = window.slices
+    np.testing.assert_array_equal(part[0], whole[0][:, :, rows, cols])
+    with pytest.raises(ValueError, match="source feature maps"):
+        variance_volume(features[0], sources, proj[:1], depth_values)
+
+
+@pytest.mark.parametrize("size", [(40, 32), (100, 74), (8, 8)])
+@pytest.mark.parametrize("tile", [8, 16, 50])
+def test_tiles_partition_the_map_and_windows_keep_the_grid(size, tile):
+    if size[0] % 8 or size[1] % 8:
+        with pytest.raises(ValueError, match="multiple of 8"):
+            plan_tiles(*size, tile)
+        return
+    width, height = size
+    covered = np.zeros((height, width), int)
+    for piece in plan_tiles(width, height, tile):
+        core, window = piece.core, piece.window
+        covered[core.slices] += 1
+        assert window.x0 % 8 == 0 and window.y0 % 8 == 0 and window.width % 8 == 0 and window.height % 8 == 0
+        assert window.x0 <= core.x0 and window.y0 <= core.y0
+        assert window.x0 + window.width >= core.x0 + core.width and window.y0 + window.height >= core.y0 + core.height
+        # the margin is there wherever the map allows it
+        assert core.x0 - window.x0 == min(DEFAULT_MARGIN, core.x0)
+        assert (window.y0 + window.height) - (core.y0 + core.height) == min(DEFAULT_MARGIN,
+                                                                            height - core.y0 - core.height)
+    np.testing.assert_array_equal(covered, 1)
+    assert len(plan_tiles(width, height, None)) == 1
+
+
+def test_the_tile_follows_the_memory_budget():
+    untiled = estimate_view_memory(1600, 1184, 192, 3, staged=True)
+    assert choose_tile(1600, 1184, 192, 3, untiled.bytes, DEFAULT_MARGIN) is None
+    previous = None
+    for gib in (6.0, 4.0, 2.0, 1.5):
+        tile = choose_tile(1600, 1184, 192, 3, int(gib * GIB), DEFAULT_MARGIN)
+        assert tile % 8 == 0 and (previous is None or tile <= previous)
+        window = (min(400, tile + 2 * DEFAULT_MARGIN), min(296, tile + 2 * DEFAULT_MARGIN))
+        assert estimate_view_memory(1600, 1184, 192, 3, window=window, staged=True).bytes <= gib * GIB
+        bigger = (min(400, tile + 8 + 2 * DEFAULT_MARGIN), min(296, tile + 8 + 2 * DEFAULT_MARGIN))
+        assert estimate_view_memory(1600, 1184, 192, 3, window=bigger, staged=True).bytes > gib * GIB
+        previous = tile
+    # the 5 GB target of a full DTU view is met with big tiles, far above the smallest
+    assert choose_tile(1600, 1184, 192, 3, 5 * 10 ** 9, DEFAULT_MARGIN) >= 128
+    with pytest.raises(InputError, match="even in the smallest tiles"):
+        choose_tile(1600, 1184, 192, 3, int(0.5 * GIB), DEFAULT_MARGIN)
+
+
+@pytest.fixture(scope="module")
+def bundled() -> DepthModel:
+    model = DepthModel(DEMO_MODEL_PATH, threads=1)
+    assert model.has_stages, "the bundled model carries the runtime's stages"
+    return model
+
+
+def max_relative(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a.astype(np.float64) - b) / np.abs(b)))
+
+
+def test_tiled_equals_untiled_and_the_whole_graph(bundled, tmp_path):
+    scene = load_scene(make_synthetic_scene(tmp_path / "s", seed=21, width=320, height=256, num_views=3))
+    ids = [0] + scene.sources(0, 2)
+    feeds = network_inputs([read_image(scene.views[i].image_path) for i in ids], [scene.views[i].cam for i in ids],
+                           scene.views[0].cam.depth_hypotheses(bundled.info.depth_num), bundled.info.image_mean,
+                           bundled.info.image_std)
+    whole = bundled.run(**feeds, whole=True)
+    untiled = bundled.run(**feeds)
+    assert max_relative(untiled["depth"], whole["depth"]) < 1e-4
+    for tile in (16, 24, 40):
+        tiled = bundled.run(**feeds, tile=tile)
+        assert max_relative(tiled["depth"], untiled["depth"]) < 1e-4, tile
+        assert np.max(np.abs(tiled["confidence"] - untiled["confidence"])) < 1e-3
+    # without the margin the tiles would show: the margin is what makes them exact
+    seams = bundled.run(**feeds, tile=16, margin=0)
+    assert max_relative(seams["depth"], untiled["depth"]) > 1e-3
+
+
+def test_tiled_equals_untiled_on_the_full_resolution_dtu_scan(bundled):
+    from conftest import shared_path
+
+    scan = load_scene(shared_path("dtu", "scan37_full"))
+    ref = scan.view_ids[0]
+    ids = [ref] + scan.sources(ref, 2)
+    # a 512x384 window of the 1600x1200 images at their own scale (the test's time), cameras cropped
+    images, cams = [], []
+    for i in ids:
+        image = read_image(scan.views[i].image_path)
+        images.append(np.ascontiguousarray(image[400:784, 544:1056]))
+        cams.append(crop_camera(scan.views[i].cam, 544, 400))
+    feeds = network_inputs(images, cams, cams[0].depth_hypotheses(bundled.info.depth_num),
+                           bundled.info.image_mean, bundled.info.image_std)
+    untiled = bundled.run(**feeds)
+    tiled = bundled.run(**feeds, tile=48)
+    assert max_relative(tiled["depth"], untiled["depth"]) < 1e-3
+
+
+def test_infer_with_a_small_memory_budget_runs_in_tiles_without_torch(tmp_path):
+    scene = make_synthetic_scene(tmp_path / "s", seed=22, width=640, height=512, num_views=3)
+    budget = estimate_view_memory(640, 512, 48, 3, window=(128, 128), staged=True).bytes / GIB
+    small = run_cli_without_torch("infer", scene, "--model", DEMO_MODEL_PATH, "--out", tmp_path / "tiled",
+                                  "--max-memory", f"{budget:.4f}", "--no-progress", "--only", "0")
+    assert small.returncode == 0, small.stderr[-2000:]
+    summary = json.loads(small.stdout)
+    assert summary["tile"] is not None and summary["tile"] + 2 * DEFAULT_MARGIN <= 128
+    est = DepthEstimator(DEMO_MODEL_PATH, threads=1, max_memory=budget)
+    assert est.plan_tile(640, 512, 3) == summary["tile"]
+    whole = run_cli_without_torch("infer", scene, "--model", DEMO_MODEL_PATH, "--out", tmp_path / "whole",
+                                  "--no-progress", "--only", "0")
+    assert whole.returncode == 0 and json.loads(whole.stdout)["tile"] is None
+    depth_tiled = read_pfm(tmp_path / "tiled" / "depth" / "00000000.pfm")
+    depth_whole = read_pfm(tmp_path / "whole" / "depth" / "00000000.pfm")
+    assert max_relative(depth_tiled, depth_whole) < 1e-4
