@@ -163,6 +163,60 @@ def test_project_synthetic_scene_loads(tmp_path):
     assert float((sample["depth_gt"] > 0).float().mean()) > 0.1
 
 
+def test_native_crops_keep_the_scale_and_follow_the_reference_window(tmp_path):
+    from m3vsnet.runtime.images import read_image
+    from m3vsnet.runtime.pfm import read_pfm
+    from m3vsnet.runtime.scene import load_scene
+    from m3vsnet.runtime.synthetic import make_synthetic_scene
+    from m3vsnet.training.datasets import build_dataset
+
+    root = make_synthetic_scene(tmp_path / "s", seed=4, width=320, height=256, num_views=5)
+    config = TrainConfig(width=96, height=64, depth_num=16, num_views=3, native_crop=True)
+    dataset = build_dataset(root, "synthetic", config)
+    assert dataset.crop == "random"
+    scene = load_scene(root)
+    index = 2
+    _, ref, sources = dataset.samples[index]
+    sample = dataset[index]
+    k = sample["intrinsics"].double().numpy()
+    full_k = scene.views[ref].cam.intrinsic
+    # the reference window is the image's own pixels: focal kept, principal point shifted by the offset
+    assert k[0, 0, 0] == pytest.approx(full_k[0, 0]) and sample["images"].shape == (3, 3, 64, 96)
+    x0, y0 = round(full_k[0, 2] - k[0, 0, 2]), round(full_k[1, 2] - k[0, 1, 2])
+    image = read_image(scene.views[ref].image_path)
+    np.testing.assert_allclose(sample["images"][0].permute(1, 2, 0).numpy() * 255, image[y0:y0 + 64, x0:x0 + 96],
+                               atol=1e-3)
+    # the ground truth is the same crop of the 1/4 map (offsets on the 4-pixel grid: exact pixels)
+    if x0 % 4 == 0 and y0 % 4 == 0:
+        truth = read_pfm(root / "gt" / "depth_4" / f"{ref:08d}.pfm")
+        np.testing.assert_allclose(sample["depth_gt"].numpy(), truth[y0 // 4:y0 // 4 + 16, x0 // 4:x0 // 4 + 24])
+    # each source's window sees the reference window's centre (its true surface point)
+    ref_cam = Camera(sample["extrinsics"][0].double().numpy(), k[0], 425, 1)
+    gt = sample["depth_gt"].numpy()
+    centre = np.array([47.5, 31.5])
+    depth = float(gt[8, 12]) if gt[8, 12] > 0 else float(sample["depth_values"][8])
+    point = ref_cam.unproject(centre, np.asarray(depth))
+    for view in (1, 2):
+        cam = Camera(sample["extrinsics"][view].double().numpy(), k[view], 425, 1)
+        pixel, z = cam.project(point)
+        assert z > 0 and 0 <= pixel[0] < 96 and 0 <= pixel[1] < 64
+    # the window of (epoch, sample) is fixed (workers, resume), and moves with the epoch
+    again = dataset[index]
+    np.testing.assert_array_equal(again["intrinsics"].numpy(), sample["intrinsics"].numpy())
+    offsets = set()
+    for epoch in range(6):
+        dataset.set_epoch(epoch)
+        offsets.add(tuple(dataset[index]["intrinsics"][0, :2, 2].tolist()))
+    assert len(offsets) > 3
+    # validation windows are centred and do not move
+    val = build_dataset(root, "synthetic", config, validation=True)
+    assert val.crop == "centre"
+    first = val[index]["intrinsics"][0, :2, 2]
+    val.set_epoch(3)
+    np.testing.assert_array_equal(val[index]["intrinsics"][0, :2, 2].numpy(), first.numpy())
+    np.testing.assert_allclose(first.numpy(), full_k[:2, 2] - [(320 - 96) // 2, (256 - 64) // 2], atol=1e-4)
+
+
 # --- config -------------------------------------------------------------------------------------
 def test_config_defaults_json_and_cli_overrides(tmp_path):
     import argparse

@@ -37,6 +37,7 @@ class TrainConfig:
     depth_num: int = 192                 #: D, the number of depth hypotheses
     depth_min: float = 0.0               #: > 0: override the near end of every view's range
     depth_max: float = 0.0               #: > 0: override the far end (DTU default: the paper's 425..935)
+    native_crop: bool = False            #: train on width x height windows of the images at their own scale
     lightings: list[int] = field(default_factory=lambda: list(range(7)))  #: DTU lightings used
     scans: list[int] = field(default_factory=list)       #: DTU scans (empty: MVSNet's train split present)
     val_scans: list[int] = field(default_factory=list)   #: DTU validation scans (empty: MVSNet's val split present)

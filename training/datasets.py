@@ -9,7 +9,9 @@ Every dataset yields the contract dict (``../shared/docs`` contracts, :mod:`m3vs
   metrics only: the training loss never sees it.
 
 Images are brought to the training size with :func:`m3vsnet.runtime.preprocess.prepare_view`
-(scale to cover, centre crop; the camera changes with the pixels).  Ground truth follows the
+(scale to cover, centre crop; the camera changes with the pixels), or, with ``crop="random"``
+(``TrainConfig.native_crop``), cut at their own scale by :func:`native_crops`: the network then
+trains on windows with the texture scale of full-size inference at the cost of a small input.  Ground truth follows the
 same change exactly: each pixel of the new 1/4 grid takes the nearest pixel of the old one
 (:func:`resample_depth`), so invalid zeros never blend into valid depths.
 """
@@ -31,7 +33,7 @@ from m3vsnet.runtime.dtu import DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTUTrainingLay
     load_dtu_training
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.preprocess import prepare_view
+from m3vsnet.runtime.preprocess import crop_view, prepare_view, resize_view
 from m3vsnet.runtime.scene import Scene, is_mvsnet_scene, load_scene
 
 log = logging.getLogger("m3vsnet")
@@ -41,6 +43,10 @@ DEPTH_SCALE = 4
 #: Plane count a 2-number cam line (``DEPTH_MIN DEPTH_INTERVAL``) refers to when it gives none
 #: (MVSNet's D): the range it describes is ``min .. min + interval * (192 - 1)``.
 REFERENCE_DEPTH_NUM = 192
+#: How :func:`make_sample` brings views to the training size: ``None`` = whole views resized
+#: (:func:`prepare_view`); ``"random"`` / ``"centre"`` = a window at the images' own scale
+#: (:func:`native_crops`), the reference's at a random place / at the centre.
+CROP_MODES = (None, "random", "centre")
 
 
 def depth_hypotheses(cam: Camera, depth_num: int, depth_min: float = 0.0, depth_max: float = 0.0) -> np.ndarray:
@@ -79,20 +85,66 @@ def resample_depth(depth: np.ndarray, cam_from: Camera, cam_to: Camera, size_to:
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 
 
+def native_crops(images: list[np.ndarray], cams: list[Camera], width: int, height: int, depth: float,
+                 origin: tuple[int, int] | None = None) -> list[tuple[np.ndarray, Camera]]:
+    """``width x height`` windows of the views at their own scale (cameras follow), reference first.
+
+    The reference's window has its top-left pixel at ``origin`` (default: centred); each source's
+    window is centred where the reference window's centre at depth ``depth`` projects (clamped to
+    the image), so that the sources see what the reference crop sees.  A view smaller than the
+    window is first scaled up to cover it.
+    """
+    views = []
+    for image, cam in zip(images, cams):
+        h, w = image.shape[:2]
+        if w < width or h < height:
+            scale = max(width / w, height / h)
+            image, cam = resize_view(image, cam, max(width, round(w * scale)), max(height, round(h * scale)))
+        views.append((image, cam))
+    ref_image, ref_cam = views[0]
+    h, w = ref_image.shape[:2]
+    x0, y0 = origin if origin is not None else ((w - width) // 2, (h - height) // 2)
+    x0, y0 = int(np.clip(x0, 0, w - width)), int(np.clip(y0, 0, h - height))
+    centre = np.array([x0 + (width - 1) / 2, y0 + (height - 1) / 2])
+    point = ref_cam.unproject(centre, np.asarray(depth))
+    crops = [crop_view(ref_image, ref_cam, x0, y0, width, height)]
+    for image, cam in views[1:]:
+        h, w = image.shape[:2]
+        pixel, z = cam.project(point)
+        if not (z > 0 and np.all(np.isfinite(pixel))):
+            pixel = np.array([(w - 1) / 2, (h - 1) / 2])
+        sx = int(np.clip(round(pixel[0] - (width - 1) / 2), 0, w - width))
+        sy = int(np.clip(round(pixel[1] - (height - 1) / 2), 0, h - height))
+        crops.append(crop_view(image, cam, sx, sy, width, height))
+    return crops
+
+
 def make_sample(images: list[np.ndarray], cams: list[Camera], width: int, height: int, depth_num: int,
                 depth_min: float = 0.0, depth_max: float = 0.0,
-                depth_gt: tuple[np.ndarray, Camera] | None = None) -> dict[str, torch.Tensor]:
+                depth_gt: tuple[np.ndarray, Camera] | None = None, crop: str | None = None,
+                rng: np.random.Generator | None = None) -> dict[str, torch.Tensor]:
     """The contract dict of one sample from RGB uint8 images and their cameras (reference first).
 
     ``depth_gt`` = (depth map, the camera of that depth map) of the reference, if known.
+    ``crop`` is one of :data:`CROP_MODES`; ``"random"`` draws the reference window from ``rng``.
     """
-    prepared = [prepare_view(image, cam, width, height) for image, cam in zip(images, cams)]
+    hypotheses = depth_hypotheses(cams[0], depth_num, depth_min, depth_max)
+    if crop is None:
+        prepared = [prepare_view(image, cam, width, height) for image, cam in zip(images, cams)]
+    else:
+        origin = None
+        if crop == "random":
+            h, w = images[0].shape[:2]
+            rng = rng if rng is not None else np.random.default_rng()
+            origin = (int(rng.integers(0, max(w - width, 0) + 1)), int(rng.integers(0, max(h - height, 0) + 1)))
+        middle = float(hypotheses[len(hypotheses) // 2])
+        prepared = native_crops(images, cams, width, height, middle, origin)
     stack = np.stack([image for image, _ in prepared]).astype(np.float32) / 255.0
     sample = {
         "images": torch.from_numpy(np.ascontiguousarray(stack.transpose(0, 3, 1, 2))),
         "intrinsics": torch.from_numpy(np.stack([cam.intrinsic for _, cam in prepared]).astype(np.float32)),
         "extrinsics": torch.from_numpy(np.stack([cam.extrinsic for _, cam in prepared]).astype(np.float32)),
-        "depth_values": torch.from_numpy(depth_hypotheses(prepared[0][1], depth_num, depth_min, depth_max)),
+        "depth_values": torch.from_numpy(hypotheses),
     }
     if depth_gt is not None:
         depth, depth_cam = depth_gt
@@ -102,7 +154,30 @@ def make_sample(images: list[np.ndarray], cams: list[Camera], width: int, height
     return sample
 
 
-class DTUTrainingDataset(Dataset):
+class CroppingMixin:
+    """The crop mode and its per-epoch random stream, shared by the datasets.
+
+    The window of sample ``i`` in epoch ``e`` comes from ``default_rng([seed, e, i])``: the same
+    on every worker and after ``--resume``; the training loop calls :meth:`set_epoch`.
+    """
+
+    crop: str | None = None
+    crop_seed: int = 0
+    epoch: int = 0
+
+    def set_crop(self, crop: str | None, seed: int = 0) -> None:
+        if crop not in CROP_MODES:
+            raise ValueError(f"crop must be one of {CROP_MODES}, not {crop!r}")
+        self.crop, self.crop_seed = crop, seed
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def crop_rng(self, index: int) -> np.random.Generator:
+        return np.random.default_rng([self.crop_seed, self.epoch, index])
+
+
+class DTUTrainingDataset(CroppingMixin, Dataset):
     """The DTU training layout: one sample per (scan, reference view, lighting).
 
     Every lighting is its own sample (7 per view by default); the sources are the reference's best
@@ -143,7 +218,8 @@ class DTUTrainingDataset(Dataset):
         cams = [self.layout.cameras[view] for view in views]
         depth = self.layout.read_depth(scan, ref)
         gt = None if depth is None else (depth, depth_map_camera(cams[0], DEPTH_SCALE))
-        return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt)
+        return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt,
+                           self.crop, self.crop_rng(index))
 
 
 def find_scenes(path: str | os.PathLike) -> list[Path]:
@@ -159,7 +235,7 @@ def find_scenes(path: str | os.PathLike) -> list[Path]:
     return scenes
 
 
-class MVSNetScenesDataset(Dataset):
+class MVSNetScenesDataset(CroppingMixin, Dataset):
     """MVSNet-layout scenes (one, or a folder of them): one sample per reference view with enough sources.
 
     Views are brought to ``width x height`` (cameras adjusted); the hypotheses come from the
@@ -219,7 +295,8 @@ class MVSNetScenesDataset(Dataset):
                                  f"not {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]}", gt_file)
             depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
             gt = (depth, depth_map_camera(cams[0], DEPTH_SCALE))
-        return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt)
+        return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt,
+                           self.crop, self.crop_rng(index))
 
 
 def detect_data_kind(path: str | os.PathLike) -> str:
@@ -238,6 +315,8 @@ def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool =
 
     For the DTU layout, ``validation`` picks ``config.val_scans`` (else MVSNet's val split present)
     instead of ``config.scans`` (else MVSNet's train split present; all scans when none of them is).
+    With ``config.native_crop`` the views are cut at their own scale (:func:`native_crops`): at a
+    random place for training, at the centre for validation.
     """
     from m3vsnet.runtime.dtu import DTU_VAL_SCANS, find_scans
 
@@ -253,7 +332,11 @@ def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool =
                 raise InputError("no DTU validation scans (MVSNet's val split) in this layout", path)
         else:
             scans = list(config.scans) or [s for s in present if s in DTU_TRAIN_SCANS] or present
-        return DTUTrainingDataset(path, scans=scans, lightings=config.lightings, **common)
-    if kind in ("mvsnet", "synthetic"):
-        return MVSNetScenesDataset(path, require_gt=kind == "synthetic", **common)
-    raise InputError(f"unknown data kind {kind!r}", path)
+        dataset = DTUTrainingDataset(path, scans=scans, lightings=config.lightings, **common)
+    elif kind in ("mvsnet", "synthetic"):
+        dataset = MVSNetScenesDataset(path, require_gt=kind == "synthetic", **common)
+    else:
+        raise InputError(f"unknown data kind {kind!r}", path)
+    if getattr(config, "native_crop", False):
+        dataset.set_crop("centre" if validation else "random", config.seed)
+    return dataset

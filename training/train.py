@@ -18,6 +18,7 @@ of a dataset is never given to the loss; it only feeds the validation metrics.
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import logging
@@ -187,6 +188,9 @@ def validation_dataset(config: TrainConfig, train_set: Dataset, kind: str) -> Da
         dataset = build_dataset(config.val_data, "auto", config, validation=True)
     else:
         dataset = train_set
+        if getattr(train_set, "crop", None) == "random":  # validation windows stay put
+            dataset = copy.copy(train_set)
+            dataset.set_crop("centre", config.seed)
         if kind == "dtu":
             try:
                 dataset = build_dataset(config.data, "dtu", config, validation=True)
@@ -448,6 +452,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
         finished = step >= total_steps
         while not finished and epoch < config.epochs:
             sampler.set_epoch(epoch, epoch_step, steps_per_epoch)
+            if hasattr(train_set, "set_epoch"):  # the epoch's crop windows
+                train_set.set_epoch(epoch)
             loader = DataLoader(train_set, batch_size=batch_per_rank, sampler=sampler, num_workers=config.workers,
                                 pin_memory=info.device.type == "cuda", drop_last=True,
                                 worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(config.seed + epoch))
