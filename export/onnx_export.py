@@ -12,11 +12,16 @@ softmax, soft-argmin, confidence, normal-depth refinement).  Its contract
 * H and W dynamic, N dynamic (the network folds the sources into the batch), D fixed;
 * string metadata: ``m3vsnet_version``, ``depth_num``, ``num_views``, ``image_mean``, ``image_std``,
   ``size_multiple``, ``depth_scale``, ``feature``, ``normal_depth``, ``alpha1``, ``checkpoint``
-  (file name and sha256), ``inputs``/``outputs`` (docs), ``exporter``, ``opset``, ``verification``.
+  (file name and sha256), ``inputs``/``outputs`` (docs), ``exporter``, ``opset``, ``verification``;
+* the runtime's two stages, the same weights cut around the cost volume
+  (:data:`m3vsnet.runtime.model.STAGES`: features of all views; a variance-volume window to the
+  outputs), as ONNX graphs in the metadata entries ``stage_features`` and ``stage_head`` (base64),
+  so that the one file still carries everything.
 
 Before the file is written, the model runs in onnxruntime on a synthetic scene's views at two
-sizes (and two numbers of views) and is compared with PyTorch; a relative depth error above
-:data:`DEPTH_TOLERANCE` anywhere refuses the export (nothing is written).
+sizes (and two numbers of views) and is compared with PyTorch: the whole graph, the staged path
+and the staged path in tiles; a relative depth error above :data:`DEPTH_TOLERANCE` anywhere refuses
+the export (nothing is written).
 """
 
 from __future__ import annotations
@@ -87,6 +92,8 @@ class ExportReport:
 
     def format(self) -> str:
         cases = ", ".join(f"{c['width']}x{c['height']} N={c['num_views']}: {c['depth_rel_error']:.2e}"
+                          + (f" (staged {c['staged_depth_rel_error']:.2e}, tiled {c['tiled_depth_rel_error']:.2e})"
+                             if "tiled_depth_rel_error" in c else "")
                           for c in self.parity)
         return (f"exported {self.path} (D={self.depth_num}, N={self.num_views}, {self.exporter} exporter, "
                 f"{self.seconds:.1f} s); depth relative error vs PyTorch: {cases}")

@@ -182,3 +182,16 @@ def test_infer_with_a_small_memory_budget_runs_in_tiles_without_torch(tmp_path):
     depth_tiled = read_pfm(tmp_path / "tiled" / "depth" / "00000000.pfm")
     depth_whole = read_pfm(tmp_path / "whole" / "depth" / "00000000.pfm")
     assert max_relative(depth_tiled, depth_whole) < 1e-4
+
+
+def test_a_damaged_stage_is_a_clear_error(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    proto = onnx.load(str(DEMO_MODEL_PATH))
+    for entry in proto.metadata_props:
+        if entry.key == "stage_head":
+            entry.value = entry.value[: len(entry.value) // 2]
+    damaged = tmp_path / "damaged.onnx"
+    onnx.save(proto, str(damaged))
+    with pytest.raises(InputError, match="head stage cannot be loaded") as error:
+        DepthModel(damaged)
+    assert str(damaged) in str(error.value)
