@@ -45,23 +45,26 @@ class Window:
 
 
 class SourceFeatures:
-    """One source's feature map ``(C, h, w)`` laid out for bilinear gathers: channels last with a
-    zero border (one pixel before, two after), so that every tap is one contiguous row, the four taps
-    of a sample are ``i, i + 1, i + row, i + row + 1`` and taps off the map read zeros."""
+    """One source's feature map ``(C, h, w)`` laid out for bilinear gathers: channels last, with a
+    zero border (one pixel before, two after, so taps off the map read zeros), and each pixel's row
+    holding its four bilinear taps ``(i, i + 1, i + row, i + row + 1)``: one gather per sample."""
 
     def __init__(self, features: np.ndarray):
         channels, height, width = features.shape
         padded = np.zeros((height + 3, width + 3, channels), np.float32)
         padded[1:height + 1, 1:width + 1] = features.transpose(1, 2, 0)
-        self.rows = padded.reshape(-1, channels)
+        rows = padded.reshape(-1, channels)
+        self.row_stride = stride = width + 3
+        self.taps = np.zeros((len(rows), 4, channels), np.float32)
+        for k, offset in enumerate((0, 1, stride, stride + 1)):
+            self.taps[:len(rows) - offset, k] = rows[offset:]
         self.height, self.width, self.channels = height, width, channels
-        self.row_stride = width + 3
 
     def sample(self, x: np.ndarray, y: np.ndarray, out: np.ndarray | None = None,
-               scratch: np.ndarray | None = None) -> np.ndarray:
+               gathered: np.ndarray | None = None) -> np.ndarray:
         """Bilinear samples ``(P, C)`` at finite pixel coordinates ``x``, ``y`` ``(P,)`` (float32).
 
-        ``out`` and ``scratch`` (``(P, C)`` float32) may be given to avoid allocations.
+        ``out`` ``(P, C)`` and ``gathered`` ``(P, 4, C)`` (float32) may be given to avoid allocations.
         """
         x = np.clip(x, -1.0, self.width, dtype=np.float32)
         y = np.clip(y, -1.0, self.height, dtype=np.float32)
@@ -69,19 +72,15 @@ class SourceFeatures:
         y0 = np.floor(y)
         fx = x - x0
         fy = y - y0
-        base = (y0.astype(np.intp) + 1) * self.row_stride + (x0.astype(np.intp) + 1)
         gx = 1 - fx
         gy = 1 - fy
-        out = np.empty((x.size, self.channels), np.float32) if out is None else out
-        scratch = np.empty_like(out) if scratch is None else scratch
-        rows, stride = self.rows, self.row_stride
-        np.take(rows, base, axis=0, out=out)
-        out *= (gx * gy)[:, None]
-        for offset, weight in ((1, fx * gy), (stride, gx * fy), (stride + 1, fx * fy)):
-            np.take(rows, base + offset, axis=0, out=scratch)
-            scratch *= weight[:, None]
-            out += scratch
-        return out
+        weights = np.stack([gx * gy, fx * gy, gx * fy, fx * fy], axis=1)
+        base = (y0.astype(np.intp) + 1) * self.row_stride + (x0.astype(np.intp) + 1)
+        gathered = np.empty((x.size, 4, self.channels), np.float32) if gathered is None else gathered
+        np.take(self.taps, base, axis=0, out=gathered)
+        if out is None:
+            out = np.empty((x.size, self.channels), np.float32)
+        return np.einsum("pk,pkc->pc", weights, gathered, out=out)
 
 
 def _plane_coordinates(proj: np.ndarray, rays: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
@@ -102,13 +101,15 @@ BLOCK_PIXELS = 2048
 
 def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | list[SourceFeatures],
                     proj_matrices: np.ndarray, depth_values: np.ndarray, window: Window | None = None,
-                    threads: int = 1) -> np.ndarray:
+                    threads: int = 1, buffer: np.ndarray | None = None) -> np.ndarray:
     """The variance volume ``(1, C, D, height, width)`` (float32) of ``window`` of the depth map.
 
     ``ref_features`` ``(C, h, w)``; ``src_features`` one ``(C, h, w)`` map (or prepared
     :class:`SourceFeatures`) per source; ``proj_matrices`` ``(N-1, 4, 4)`` at the depth map's scale;
     ``depth_values`` ``(D,)``; ``window`` defaults to the whole map.  ``threads`` > 1 splits the
-    planes over threads (NumPy releases the GIL in the gathers and arithmetic).
+    planes over threads (NumPy releases the GIL in the gathers and arithmetic).  ``buffer``, a flat
+    float32 array of at least the volume's size, is written into instead of new memory: reusing it
+    saves the first-touch page faults of a fresh volume (0.5 s for 500 MB on the test machine).
     """
     channels, height, width = ref_features.shape
     window = window or Window(0, 0, width, height)
@@ -124,23 +125,29 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size, np.float32)])           # (3, P)
     rays = [np.ascontiguousarray(m[:3, :3] @ pixels) for m in proj_matrices]
     inv_views = np.float32(1.0 / (len(sources) + 1))
-    volume = np.empty((1, channels, len(depth_values), window.height, window.width), np.float32)
+    shape = (1, channels, len(depth_values), window.height, window.width)
+    size = int(np.prod(shape))
+    if buffer is not None and buffer.dtype == np.float32 and buffer.ndim == 1 and buffer.size >= size:
+        volume = buffer[:size].reshape(shape)
+    else:
+        volume = np.empty(shape, np.float32)
     flat = volume.reshape(channels, len(depth_values), -1)
     blocks = [slice(b, min(b + BLOCK_PIXELS, u.size)) for b in range(0, u.size, BLOCK_PIXELS)]
 
     def planes(indices: range) -> None:
         size = min(BLOCK_PIXELS, u.size)
-        total, total_sq, warped, scratch = (np.empty((size, channels), np.float32) for _ in range(4))
+        total, total_sq, warped = (np.empty((size, channels), np.float32) for _ in range(3))
+        gathered = np.empty((size, 4, channels), np.float32)
         for d in indices:
             depth = float(depth_values[d])
             for block in blocks:
                 n = block.stop - block.start
-                t, t2, w, sc = total[:n], total_sq[:n], warped[:n], scratch[:n]
+                t, t2, w, g = total[:n], total_sq[:n], warped[:n], gathered[:n]
                 t[:] = ref[block]
                 t2[:] = ref_sq[block]
                 for source, proj, ray in zip(sources, proj_matrices, rays):
                     x, y = _plane_coordinates(proj, ray[:, block], depth)
-                    source.sample(x, y, w, sc)
+                    source.sample(x, y, w, g)
                     t += w
                     w *= w
                     t2 += w

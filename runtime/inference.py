@@ -61,7 +61,7 @@ class DepthResult:
     image: np.ndarray
     depth_values: np.ndarray
     seconds: float
-    tile: int | None = None     # tile side (depth-map pixels) of the staged path; None = untiled
+    tile: tuple[int, int] | None = None  # tile (w, h) in depth-map pixels of the staged path; None = untiled
 
 
 def normalise_images(images: list[np.ndarray], mean, std) -> np.ndarray:
@@ -126,9 +126,9 @@ class DepthEstimator:
             raise InputError(f"images must be uint8 RGB (H, W, 3) arrays, not {image.dtype} {image.shape}")
         return prepare_view(image, cam, size[0], size[1], self.resize_mode)
 
-    def plan_tile(self, width: int, height: int, num_views: int, path=None) -> int | None:
-        """The tile side (depth-map pixels) a ``width x height`` input runs in: the ``tile`` asked for,
-        else the largest within the memory budget (None = untiled).  :class:`InputError` (saying what
+    def plan_tile(self, width: int, height: int, num_views: int, path=None) -> tuple[int, int] | None:
+        """The tile ``(w, h)`` (depth-map pixels) a ``width x height`` input runs in: the ``tile`` asked
+        for (a square), else the least work within the memory budget (None = untiled).  :class:`InputError` (saying what
         would fit) when the view cannot fit, or, for a model without stages, when it does not fit whole."""
         if not self.model.has_stages:
             estimate = estimate_view_memory(width, height, self.info.depth_num, num_views, self.info.depth_scale)
@@ -136,7 +136,7 @@ class DepthEstimator:
                          path)
             return None
         if self.tile is not None:
-            return self.tile
+            return (self.tile, self.tile)
         try:
             return choose_tile(width, height, self.info.depth_num, num_views, memory_budget(self.max_memory),
                                DEFAULT_MARGIN, self.info.depth_scale)
@@ -221,7 +221,7 @@ class InferSummary:
     seconds_read: float = 0.0
     seconds_write: float = 0.0
     peak_memory: int = 0
-    tile: int | None = None             # tile side of the network's cost volume (None = untiled)
+    tile: tuple[int, int] | None = None  # tile (w, h) of the network's cost volume (None = untiled)
 
     @property
     def seconds_per_view(self) -> float:
@@ -234,14 +234,14 @@ class InferSummary:
                 "seconds_total": round(self.seconds_total, 3), "seconds_network": round(self.seconds_network, 3),
                 "seconds_read": round(self.seconds_read, 3), "seconds_write": round(self.seconds_write, 3),
                 "seconds_per_view": round(self.seconds_per_view, 3), "peak_memory_bytes": self.peak_memory,
-                "tile": self.tile}
+                "tile": list(self.tile) if self.tile else None}
 
     def format(self) -> str:
         width, height = self.input_size
         return (f"{len(self.views_done)} views done, {len(self.views_skipped)} skipped (complete)"
                 + (f", {len(self.views_without_sources)} without sources" if self.views_without_sources else "")
                 + f"; input {width}x{height}, D={self.depth_num}, N={self.num_views}"
-                + (f", tiles of {self.tile}" if self.tile else "") + "; "
+                + (f", tiles of {self.tile[0]}x{self.tile[1]}" if self.tile else "") + "; "
                 f"{self.seconds_per_view:.2f} s/view in the network, total {self.seconds_total:.1f} s "
                 f"(read {self.seconds_read:.1f}, network {self.seconds_network:.1f}, write {self.seconds_write:.1f}); "
                 f"peak memory {self.peak_memory / 1024 ** 3:.2f} GiB -> {self.out_dir}")
@@ -329,8 +329,8 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
         raise InputError("no reference view has enough source views in pair.txt", scene.root / "pair.txt")
     summary.tile = estimator.plan_tile(width, height, num_views, scene.root)  # refuses what cannot fit
     if summary.tile is not None:
-        log.info("%s: the cost volume runs in tiles of %d depth-map pixels (+%d of context) to fit %.1f GiB",
-                 scene.root, summary.tile, DEFAULT_MARGIN, memory_budget(options.max_memory) / 1024 ** 3)
+        log.info("%s: the cost volume runs in tiles of %dx%d depth-map pixels (+%d of context) to fit %.1f GiB",
+                 scene.root, *summary.tile, DEFAULT_MARGIN, memory_budget(options.max_memory) / 1024 ** 3)
 
     # The run's pair.txt keeps every usable source, best first: the network used the first N-1,
     # fusion checks consistency against up to ten of them.

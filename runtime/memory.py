@@ -7,10 +7,11 @@ Its coefficients were measured with ``bench/bench_runtime.py`` and rounded up, s
 on the safe side:
 
 * the whole graph (a model without stages): peak RSS at 320x256 and 640x512, D=192, N=3: 1.1 and 4.2 GB;
-* the staged path (:mod:`m3vsnet.runtime.tiling`): at 640x512 untiled 1.6 GB, at 1600x1184 in
-  windows of 192x192 depth-map pixels 2.6 GB (about 250 bytes per window voxel, 55 per pixel and view).
-  Only one window's volume exists at a time, so :func:`choose_tile` picks the largest tile whose
-  window fits the budget: memory is bounded at any resolution.
+* the staged path (:mod:`m3vsnet.runtime.tiling`): at 640x512 untiled 2.2 GB (about 440 bytes per
+  voxel: the head keeps onnxruntime's arena when it runs whole), in tiles about 310 bytes per window
+  voxel (the head without the arena), plus about 55 bytes per pixel and view.
+  Only one window's volume exists at a time, so :func:`choose_tile` picks the grid of tiles whose
+  windows fit the budget with the least total work: memory is bounded at any resolution.
 """
 
 from __future__ import annotations
@@ -28,8 +29,11 @@ GIB = 1024 ** 3
 BYTES_PER_VOXEL = 1000.0
 #: Bytes per input pixel and view (N * H * W): images, 2D features at 1 .. 1/8 scale.
 BYTES_PER_PIXEL_VIEW = 420.0
-#: Bytes per window voxel (D * window) of the staged path: variance volume (128) + head activations.
-STAGED_BYTES_PER_VOXEL = 350.0
+#: Bytes per voxel of the staged path run whole: variance volume (128) + the head's activations in
+#: onnxruntime's arena (measured 440 at 640x512).
+STAGED_BYTES_PER_VOXEL = 480.0
+#: Bytes per window voxel of the staged path in tiles, whose head runs without the arena (measured 310).
+TILED_BYTES_PER_VOXEL = 350.0
 #: Bytes per input pixel and view of the staged path: images, the feature stage, padded features.
 STAGED_BYTES_PER_PIXEL_VIEW = 100.0
 #: Fixed cost: onnxruntime, the model's weights, Python, NumPy, OpenCV.
@@ -58,7 +62,7 @@ def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int
     """Peak memory of running one ``width x height`` view with ``depth_num`` planes and ``num_views`` views.
 
     ``staged``: through the model's stages, whose cost volume is one ``window`` = ``(w, h)`` of the
-    depth map at a time (default: the whole map); else the whole graph at once.
+    depth map at a time (default: the whole map, run with onnxruntime's arena); else the whole graph.
     """
     map_w, map_h = width // depth_scale, height // depth_scale
     pixels = num_views * width * height
@@ -66,28 +70,41 @@ def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int
         total = BASE_BYTES + BYTES_PER_VOXEL * depth_num * map_w * map_h + BYTES_PER_PIXEL_VIEW * pixels
     else:
         win_w, win_h = window if window is not None else (map_w, map_h)
-        total = (BASE_BYTES + STAGED_BYTES_PER_VOXEL * depth_num * min(win_w, map_w) * min(win_h, map_h)
+        whole = win_w >= map_w and win_h >= map_h
+        per_voxel = STAGED_BYTES_PER_VOXEL if whole else TILED_BYTES_PER_VOXEL
+        total = (BASE_BYTES + per_voxel * depth_num * min(win_w, map_w) * min(win_h, map_h)
                  + STAGED_BYTES_PER_PIXEL_VIEW * pixels)
     return MemoryEstimate(width, height, depth_num, num_views, int(total))
 
 
 def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget: int, margin: int,
-                depth_scale: int = 4, multiple: int = 8) -> int | None:
-    """The tile side (depth-map pixels, a multiple of ``multiple``) of the staged path within ``budget``:
-    None when the whole map fits at once, else the largest tile whose window (tile + 2 ``margin``)
-    fits; :class:`InputError` when not even the smallest does."""
+                depth_scale: int = 4, max_tiles: int = 16) -> tuple[int, int] | None:
+    """The tile size ``(w, h)`` (depth-map pixels) of the staged path within ``budget``: None when the
+    whole map fits at once, else, over grids of up to ``max_tiles`` tiles per axis, the one whose
+    windows fit and whose total window area (the work, margins included) is least.
+    :class:`InputError` when not even the finest grid fits."""
+    from m3vsnet.runtime.tiling import WINDOW_MULTIPLE, window_size
+
     if estimate_view_memory(width, height, depth_num, num_views, depth_scale, staged=True).bytes <= budget:
         return None
     map_w, map_h = width // depth_scale, height // depth_scale
-    best = None
-    for side in range(multiple, max(map_w, map_h) + multiple, multiple):
-        window = (min(map_w, side + 2 * margin), min(map_h, side + 2 * margin))
-        if estimate_view_memory(width, height, depth_num, num_views, depth_scale, window, staged=True).bytes > budget:
-            break
-        best = side
+    best, best_area = None, math.inf
+    for nx in range(1, max_tiles + 1):
+        for ny in range(1, max_tiles + 1):
+            tile = (WINDOW_MULTIPLE * math.ceil(map_w / nx / WINDOW_MULTIPLE),
+                    WINDOW_MULTIPLE * math.ceil(map_h / ny / WINDOW_MULTIPLE))
+            if (nx, ny) == (1, 1) or (tile[0] * (nx - 1) >= map_w) or (tile[1] * (ny - 1) >= map_h):
+                continue  # untiled (checked above), or a grid that rounds to fewer tiles
+            window = window_size(map_w, map_h, tile, margin)
+            if estimate_view_memory(width, height, depth_num, num_views, depth_scale, window,
+                                    staged=True).bytes > budget:
+                continue
+            area = math.ceil(map_w / tile[0]) * math.ceil(map_h / tile[1]) * window[0] * window[1]
+            if area < best_area:
+                best, best_area = tile, area
     if best is None:
         smallest = estimate_view_memory(width, height, depth_num, num_views, depth_scale,
-                                        (multiple + 2 * margin, multiple + 2 * margin), staged=True)
+                                        window_size(map_w, map_h, WINDOW_MULTIPLE, margin), staged=True)
         raise InputError(f"a {width}x{height} view with D={depth_num} and N={num_views} needs about "
                          f"{smallest.gib:.1f} GiB even in the smallest tiles, but only {budget / GIB:.1f} GiB "
                          f"may be used; free memory, raise --max-memory or use a smaller --max-side")

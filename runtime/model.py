@@ -32,8 +32,9 @@ from m3vsnet.runtime.errors import InputError
 BUNDLED_MODELS_DIR = Path(__file__).resolve().parent / "models"
 #: The default model: the paper's D=192 hypotheses.
 DEFAULT_MODEL_PATH = BUNDLED_MODELS_DIR / "m3vsnet_d192.onnx"
-#: The same network exported with the D it was trained with (48): the built-in demo uses it, since
-#: its confidence is calibrated for that sampling and it is four times faster.
+#: The recipe's first stage (whole views, D=48; ``training/configs/default_model_stage1.pt``) exported
+#: with that D: the built-in demo uses it, since on the demo's object scene it is more accurate than the
+#: second stage (2.3 vs 4.1 mm overall; the second stage carries a +3.8 mm depth bias there) and faster.
 DEMO_MODEL_PATH = BUNDLED_MODELS_DIR / "m3vsnet_d48.onnx"
 
 INPUT_NAMES = ("images", "proj_matrices", "depth_values", "inv_intrinsics")
@@ -149,9 +150,16 @@ class DepthModel:
         self.info = parse_metadata(props, self.path)
         self._check_signature()
         self.stages = self._load_stages(props)
+        self._buffers: dict = {}  # the staged path's volume memory, reused from view to view
 
-    def _session(self, model):
-        """An onnxruntime CPU session of a file name or serialized model bytes."""
+    def _session(self, model, arena: bool = False):
+        """An onnxruntime CPU session of a file name or serialized model bytes.
+
+        The whole graph runs without onnxruntime's memory arena: it keeps freed cost-volume buffers and
+        fragments (measured at 640x512 D=192: the peak doubled on the second view, 8.5 GB vs 4.2 GB).
+        The head stage run whole keeps it (``arena``): its buffers are reused from view to view instead
+        of faulting fresh pages in each time (1.3x faster); in tiles it runs without (bounded memory).
+        """
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -160,9 +168,7 @@ class DepthModel:
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
-        # The arena keeps freed cost-volume buffers and fragments: measured at 640x512 D=192 it doubled
-        # the peak on the second view (8.5 GB vs 4.2 GB) and was slower.  Plain malloc/free bounds it.
-        options.enable_cpu_mem_arena = False
+        options.enable_cpu_mem_arena = arena
         return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
 
     def _load_stages(self, props: dict[str, str]) -> dict | None:
@@ -174,7 +180,7 @@ class DepthModel:
         stages = {}
         for name, (inputs, outputs) in STAGES.items():
             try:
-                session = self._session(base64.b64decode(props[f"stage_{name}"], validate=True))
+                session = self._session(base64.b64decode(props[f"stage_{name}"], validate=True), arena=name == "head")
             except Exception as exc:  # a corrupt blob (binascii.Error) or graph (onnxruntime's own types)
                 raise InputError(f"the model's {name} stage cannot be loaded ({str(exc).splitlines()[0][:200]})",
                                  self.path) from None
@@ -198,9 +204,20 @@ class DepthModel:
         return features, guides
 
     def run_head(self, variance: np.ndarray, depth_values: np.ndarray, inv_intrinsics: np.ndarray,
-                 guide: np.ndarray) -> dict[str, np.ndarray]:
-        """The head stage on one window's variance volume; ``{"depth", "depth_initial", "confidence"}``."""
+                 guide: np.ndarray, tiled: bool = False) -> dict[str, np.ndarray]:
+        """The head stage on one window's variance volume; ``{"depth", "depth_initial", "confidence"}``.
+
+        ``tiled`` runs it in a session without onnxruntime's arena (created on first use), so that a
+        memory-bounded run holds no more than the window it computes.
+        """
         session, inputs, outputs = self.stages["head"]
+        if tiled:
+            if "head_tiled" not in self.stages:
+                props = self.session.get_modelmeta().custom_metadata_map
+                import base64
+
+                self.stages["head_tiled"] = (self._session(base64.b64decode(props["stage_head"])), inputs, outputs)
+            session = self.stages["head_tiled"][0]
         feeds = {"variance": variance, "depth_values": depth_values, "inv_intrinsics": inv_intrinsics, "guide": guide}
         values = session.run(outputs, {name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in inputs})
         return dict(zip(outputs, values))
@@ -234,12 +251,12 @@ class DepthModel:
             raise InputError(f"at least 2 views (reference + 1 source) are needed, not {num_views}", self.path)
 
     def run(self, images: np.ndarray, proj_matrices: np.ndarray, depth_values: np.ndarray,
-            inv_intrinsics: np.ndarray, tile: int | None = None, margin: int | None = None,
+            inv_intrinsics: np.ndarray, tile: int | tuple[int, int] | None = None, margin: int | None = None,
             whole: bool = False) -> dict[str, np.ndarray]:
         """Run the network on prepared float32 inputs; returns ``{"depth", "depth_initial", "confidence"}``.
 
         With stages (and not ``whole``) the depth map is computed in tiles of ``tile`` depth-map pixels
-        (None = one tile) with ``margin`` pixels of context (:mod:`m3vsnet.runtime.tiling`); else the
+        (a side or ``(w, h)``; None = one tile) with ``margin`` pixels of context (:mod:`m3vsnet.runtime.tiling`); else the
         whole graph runs at once.
         """
         from m3vsnet.runtime.tiling import DEFAULT_MARGIN, run_tiled
@@ -257,7 +274,7 @@ class DepthModel:
         if self.has_stages and not whole:
             intrinsic = np.linalg.inv(feeds["inv_intrinsics"][0].astype(np.float64))
             return run_tiled(self, feeds["images"], feeds["proj_matrices"], feeds["depth_values"], intrinsic, tile,
-                             DEFAULT_MARGIN if margin is None else margin, self.threads)
+                             DEFAULT_MARGIN if margin is None else margin, self.threads, self._buffers)
         values = self.session.run(list(OUTPUT_NAMES), {name: feeds[name] for name in self.input_names})
         return dict(zip(OUTPUT_NAMES, values))
 

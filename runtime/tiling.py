@@ -44,25 +44,52 @@ class Tile:
         return slice(y, y + self.core.height), slice(x, x + self.core.width)
 
 
-def plan_tiles(width: int, height: int, tile: int | None, margin: int = DEFAULT_MARGIN) -> list[Tile]:
-    """Tiles of side ``tile`` (depth-map pixels, rounded up to a multiple of 8) covering a
-    ``width x height`` depth map, each with its window; one tile (no margin) when ``tile`` is None or
-    covers the map.  ``width`` and ``height`` must be multiples of 8."""
+def _side(tile: int | tuple[int, int]) -> tuple[int, int]:
+    """A tile size ``(width, height)`` from one side or a pair, rounded up to multiples of 8."""
+    tw, th = (tile, tile) if isinstance(tile, int) else tile
+    up = lambda v: max(WINDOW_MULTIPLE, math.ceil(v / WINDOW_MULTIPLE) * WINDOW_MULTIPLE)  # noqa: E731
+    return up(tw), up(th)
+
+
+def window_size(width: int, height: int, tile: int | tuple[int, int], margin: int = DEFAULT_MARGIN) -> tuple[int, int]:
+    """The one window size ``(w, h)`` of :func:`plan_tiles`: the tile plus a margin on each side that has
+    a neighbour (one side with two tiles along an axis, two with more), at most the map."""
+    tw, th = _side(tile)
+
+    def along(side: int, total: int) -> int:
+        count = math.ceil(total / side)
+        return min(total, side + margin * min(2, count - 1))
+    return along(tw, width), along(th, height)
+
+
+def plan_tiles(width: int, height: int, tile: int | tuple[int, int] | None,
+               margin: int = DEFAULT_MARGIN) -> list[Tile]:
+    """Tiles of ``tile`` (a side or ``(width, height)`` in depth-map pixels, rounded up to multiples
+    of 8) covering a ``width x height`` depth map, each with its window; one tile (no margin) when
+    ``tile`` is None or covers the map.  ``width`` and ``height`` must be multiples of 8.
+
+    Every window has the same size (:func:`window_size`): at the map's borders it is shifted
+    inwards, which only adds context, so each core keeps at least ``margin`` pixels (or the map's
+    border) around it and one window's memory serves all tiles.
+    """
     if width % WINDOW_MULTIPLE or height % WINDOW_MULTIPLE:
         raise ValueError(f"the depth map {width}x{height} is not a multiple of {WINDOW_MULTIPLE}")
     if margin < 0 or margin % WINDOW_MULTIPLE:
         raise ValueError(f"the tile margin must be a non-negative multiple of {WINDOW_MULTIPLE}, not {margin}")
     whole = Window(0, 0, width, height)
-    if tile is None or (tile >= width and tile >= height):
+    if tile is None:
         return [Tile(whole, whole)]
-    side = max(WINDOW_MULTIPLE, math.ceil(tile / WINDOW_MULTIPLE) * WINDOW_MULTIPLE)
+    tw, th = _side(tile)
+    if tw >= width and th >= height:
+        return [Tile(whole, whole)]
+    window_w, window_h = window_size(width, height, (tw, th), margin)
     tiles = []
-    for y0 in range(0, height, side):
-        for x0 in range(0, width, side):
-            core = Window(x0, y0, min(side, width - x0), min(side, height - y0))
-            wx0, wy0 = max(0, x0 - margin), max(0, y0 - margin)
-            wx1, wy1 = min(width, x0 + core.width + margin), min(height, y0 + core.height + margin)
-            tiles.append(Tile(core, Window(wx0, wy0, wx1 - wx0, wy1 - wy0)))
+    for y0 in range(0, height, th):
+        for x0 in range(0, width, tw):
+            core = Window(x0, y0, min(tw, width - x0), min(th, height - y0))
+            wx0 = min(max(0, x0 - margin), width - window_w)
+            wy0 = min(max(0, y0 - margin), height - window_h)
+            tiles.append(Tile(core, Window(wx0, wy0, window_w, window_h)))
     return tiles
 
 
@@ -75,25 +102,34 @@ def window_inverse_intrinsics(intrinsic: np.ndarray, window: Window) -> np.ndarr
 
 
 def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values: np.ndarray,
-              intrinsic: np.ndarray, tile: int | None = None, margin: int = DEFAULT_MARGIN,
-              threads: int = 1) -> dict[str, np.ndarray]:
+              intrinsic: np.ndarray, tile: int | tuple[int, int] | None = None, margin: int = DEFAULT_MARGIN,
+              threads: int = 1, buffers: dict | None = None) -> dict[str, np.ndarray]:
     """The network's outputs ``(1, h, w)`` through ``model``'s stages, tile by tile.
 
     ``model`` is a :class:`~m3vsnet.runtime.model.DepthModel` with stages; ``images`` ``(1, N, 3, H, W)``
     normalised, ``proj_matrices`` ``(1, N-1, 4, 4)`` and ``depth_values`` ``(1, D)`` as for the whole
     network; ``intrinsic`` the depth map's K ``(3, 3)`` (each window's inverse is derived from it).
+    ``buffers`` (a dict kept by the caller between views) holds the volume memory for reuse.
     """
     features, guides = model.run_features(images[0])
-    _, _, height, width = features.shape
+    _, channels, height, width = features.shape
+    tiles = plan_tiles(width, height, tile, margin)
     sources = [SourceFeatures(f) for f in features[1:]]
     values = np.asarray(depth_values, np.float32).reshape(1, -1)
     outputs = {name: np.zeros((1, height, width), np.float32) for name in ("depth", "depth_initial", "confidence")}
-    for piece in plan_tiles(width, height, tile, margin):
+    largest = max(piece.window.width * piece.window.height for piece in tiles) * channels * values.shape[1]
+    buffers = {} if buffers is None else buffers
+    if buffers.get("volume") is None or buffers["volume"].size < largest or buffers["volume"].size > 2 * largest:
+        buffers["volume"] = None  # free the old one before the new one is allocated
+        buffers["volume"] = np.empty(largest, np.float32)
+    for piece in tiles:
         window = piece.window
-        variance = variance_volume(features[0], sources, proj_matrices[0], values[0], window, threads)
+        variance = variance_volume(features[0], sources, proj_matrices[0], values[0], window, threads,
+                                   buffers["volume"])
         rows, cols = window.slices
         guide = np.ascontiguousarray(guides[:1, :, rows, cols])
-        out = model.run_head(variance, values, window_inverse_intrinsics(intrinsic, window), guide)
+        out = model.run_head(variance, values, window_inverse_intrinsics(intrinsic, window), guide,
+                             tiled=len(tiles) > 1)
         del variance
         core_rows, core_cols = piece.core_in_window
         dest_rows, dest_cols = piece.core.slices

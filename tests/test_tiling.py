@@ -26,7 +26,7 @@ from m3vsnet.runtime.model import DEMO_MODEL_PATH, DepthModel
 from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.runtime.scene import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
-from m3vsnet.runtime.tiling import DEFAULT_MARGIN, plan_tiles
+from m3vsnet.runtime.tiling import DEFAULT_MARGIN, plan_tiles, window_size
 
 
 def rig_inputs(width=160, height=128, depth_num=24, seed=2):
@@ -78,7 +78,7 @@ def test_windows_and_threads_give_the_same_volume():
 
 
 @pytest.mark.parametrize("size", [(40, 32), (100, 74), (8, 8)])
-@pytest.mark.parametrize("tile", [8, 16, 50])
+@pytest.mark.parametrize("tile", [8, 16, 50, (24, 16)])
 def test_tiles_partition_the_map_and_windows_keep_the_grid(size, tile):
     if size[0] % 8 or size[1] % 8:
         with pytest.raises(ValueError, match="multiple of 8"):
@@ -86,16 +86,21 @@ def test_tiles_partition_the_map_and_windows_keep_the_grid(size, tile):
         return
     width, height = size
     covered = np.zeros((height, width), int)
-    for piece in plan_tiles(width, height, tile):
+    pieces = plan_tiles(width, height, tile)
+    for piece in pieces:
         core, window = piece.core, piece.window
         covered[core.slices] += 1
         assert window.x0 % 8 == 0 and window.y0 % 8 == 0 and window.width % 8 == 0 and window.height % 8 == 0
-        assert window.x0 <= core.x0 and window.y0 <= core.y0
-        assert window.x0 + window.width >= core.x0 + core.width and window.y0 + window.height >= core.y0 + core.height
-        # the margin is there wherever the map allows it
-        assert core.x0 - window.x0 == min(DEFAULT_MARGIN, core.x0)
-        assert (window.y0 + window.height) - (core.y0 + core.height) == min(DEFAULT_MARGIN,
-                                                                            height - core.y0 - core.height)
+        assert 0 <= window.x0 and window.x0 + window.width <= width and 0 <= window.y0
+        assert window.y0 + window.height <= height
+        # at least the margin of context around the core wherever the map has it
+        assert core.x0 - window.x0 >= min(DEFAULT_MARGIN, core.x0)
+        assert core.y0 - window.y0 >= min(DEFAULT_MARGIN, core.y0)
+        assert (window.x0 + window.width) - (core.x0 + core.width) >= min(DEFAULT_MARGIN, width - core.x0 - core.width)
+        assert (window.y0 + window.height) - (core.y0 + core.height) >= min(DEFAULT_MARGIN,
+                                                                             height - core.y0 - core.height)
+    # one window size for all tiles (one window's memory serves them all)
+    assert len({(p.window.width, p.window.height) for p in pieces}) == 1
     np.testing.assert_array_equal(covered, 1)
     assert len(plan_tiles(width, height, None)) == 1
 
@@ -103,17 +108,18 @@ def test_tiles_partition_the_map_and_windows_keep_the_grid(size, tile):
 def test_the_tile_follows_the_memory_budget():
     untiled = estimate_view_memory(1600, 1184, 192, 3, staged=True)
     assert choose_tile(1600, 1184, 192, 3, untiled.bytes, DEFAULT_MARGIN) is None
-    previous = None
+    previous = 0
     for gib in (6.0, 4.0, 2.0, 1.5):
         tile = choose_tile(1600, 1184, 192, 3, int(gib * GIB), DEFAULT_MARGIN)
-        assert tile % 8 == 0 and (previous is None or tile <= previous)
-        window = (min(400, tile + 2 * DEFAULT_MARGIN), min(296, tile + 2 * DEFAULT_MARGIN))
+        assert tile[0] % 8 == 0 and tile[1] % 8 == 0
+        window = window_size(400, 296, tile)
         assert estimate_view_memory(1600, 1184, 192, 3, window=window, staged=True).bytes <= gib * GIB
-        bigger = (min(400, tile + 8 + 2 * DEFAULT_MARGIN), min(296, tile + 8 + 2 * DEFAULT_MARGIN))
-        assert estimate_view_memory(1600, 1184, 192, 3, window=bigger, staged=True).bytes > gib * GIB
-        previous = tile
-    # the 5 GB target of a full DTU view is met with big tiles, far above the smallest
-    assert choose_tile(1600, 1184, 192, 3, 5 * 10 ** 9, DEFAULT_MARGIN) >= 128
+        # a smaller budget never means fewer tiles (less work)
+        count = len(plan_tiles(400, 296, tile))
+        assert count >= previous
+        previous = count
+    # the 5 GB target of a full DTU view is met with a few big tiles, far above the smallest
+    assert len(plan_tiles(400, 296, choose_tile(1600, 1184, 192, 3, 5 * 10 ** 9, DEFAULT_MARGIN))) <= 6
     with pytest.raises(InputError, match="even in the smallest tiles"):
         choose_tile(1600, 1184, 192, 3, int(0.5 * GIB), DEFAULT_MARGIN)
 
@@ -168,14 +174,15 @@ def test_tiled_equals_untiled_on_the_full_resolution_dtu_scan(bundled):
 
 def test_infer_with_a_small_memory_budget_runs_in_tiles_without_torch(tmp_path):
     scene = make_synthetic_scene(tmp_path / "s", seed=22, width=640, height=512, num_views=3)
-    budget = estimate_view_memory(640, 512, 48, 3, window=(128, 128), staged=True).bytes / GIB
+    budget = round(estimate_view_memory(640, 512, 48, 3, window=(128, 128), staged=True).bytes / GIB, 4)
     small = run_cli_without_torch("infer", scene, "--model", DEMO_MODEL_PATH, "--out", tmp_path / "tiled",
-                                  "--max-memory", f"{budget:.4f}", "--no-progress", "--only", "0")
+                                  "--max-memory", str(budget), "--no-progress", "--only", "0")
     assert small.returncode == 0, small.stderr[-2000:]
     summary = json.loads(small.stdout)
-    assert summary["tile"] is not None and summary["tile"] + 2 * DEFAULT_MARGIN <= 128
+    assert summary["tile"] is not None
+    assert max(window_size(160, 128, tuple(summary["tile"]))) <= 128
     est = DepthEstimator(DEMO_MODEL_PATH, threads=1, max_memory=budget)
-    assert est.plan_tile(640, 512, 3) == summary["tile"]
+    assert list(est.plan_tile(640, 512, 3)) == summary["tile"]
     whole = run_cli_without_torch("infer", scene, "--model", DEMO_MODEL_PATH, "--out", tmp_path / "whole",
                                   "--no-progress", "--only", "0")
     assert whole.returncode == 0 and json.loads(whole.stdout)["tile"] is None

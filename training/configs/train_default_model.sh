@@ -5,12 +5,12 @@
 #   1. default_model.json: whole views resized to 160x128, D=48, to STAGE1_STEPS (3000) steps;
 #   2. default_model_crops.json: resumed on 160x128 windows cut at the images' own scale (native_crop), D=192
 #      (the exported D), to TOTAL_STEPS steps.
-# Then exported at D=192 (the default model) and D=48 (the demo's).
+# Then the stage-2 checkpoint is exported at D=192 (the default model), the stage-1 one at D=48 (the demo's).
 #   bash training/configs/train_default_model.sh DATA_DIR RUN_DIR [TOTAL_STEPS] [STAGE1_STEPS]
 # Every stage resumes from RUN_DIR/last.pt, so the script can be stopped and run again.
 # On GPUs, raise --resolution/--depth-num/--batch-size towards the paper's 640x512, D=192, batch 4.
 set -euo pipefail
-data=${1:?DATA_DIR}; run=${2:?RUN_DIR}; total=${3:-6500}; stage1=${4:-3000}
+data=${1:?DATA_DIR}; run=${2:?RUN_DIR}; total=${3:-7000}; stage1=${4:-3000}
 here=$(cd "$(dirname "$0")" && pwd)
 mkdir -p "$data"
 for seed in $(seq 0 39); do
@@ -26,6 +26,7 @@ if [ "$done_steps" -lt "$stage1" ]; then
   resume=(); [ -f "$run/last.pt" ] && resume=(--resume)
   m3vsnet train --config "$here/default_model.json" --data "$data" --out "$run" --max-steps "$stage1" "${resume[@]}"
 fi
+[ -f "$run/stage1.pt" ] || cp "$run/last.pt" "$run/stage1.pt"
 m3vsnet train --config "$here/default_model_crops.json" --data "$data" --out "$run" --max-steps "$total" --resume
 m3vsnet export "$run/last.pt" --depth-num 192 --out "$run/m3vsnet_d192.onnx"
-m3vsnet export "$run/last.pt" --depth-num 48 --out "$run/m3vsnet_d48.onnx"
+m3vsnet export "$run/stage1.pt" --depth-num 48 --out "$run/m3vsnet_d48.onnx"
