@@ -213,10 +213,13 @@ class DepthModel:
         session, inputs, outputs = self.stages["head"]
         if tiled:
             if "head_tiled" not in self.stages:
-                props = self.session.get_modelmeta().custom_metadata_map
                 import base64
 
-                self.stages["head_tiled"] = (self._session(base64.b64decode(props["stage_head"])), inputs, outputs)
+                blob = base64.b64decode(self.session.get_modelmeta().custom_metadata_map["stage_head"])
+                self.stages["head_tiled"] = (self._session(blob), inputs, outputs)
+                # a fresh arena session in place of one that may hold a whole view's buffers
+                self.stages["head"] = (self._session(blob, arena=True), inputs, outputs)
+                del session
             session = self.stages["head_tiled"][0]
         feeds = {"variance": variance, "depth_values": depth_values, "inv_intrinsics": inv_intrinsics, "guide": guide}
         values = session.run(outputs, {name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in inputs})
