@@ -90,7 +90,7 @@ def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
     for view, (image, cam, _) in names.items():
         shutil.copyfile(sample / image, out / "images" / f"{view:08d}.png")
         camera = scale_camera(read_cam(sample / cam), 4.0)
-        camera = replace(camera, depth_num=192, depth_max=camera.depth_min + 191 * camera.depth_interval)
+        camera = replace(camera, depth_num=192, depth_max=camera.resolved_depth_max(192))
         write_cam(out / "cams" / f"{view:08d}_cam.txt", camera)
     write_pairs(out / "pair.txt", {0: [(1, 1.0)], 1: [(0, 1.0)]})
     return out, {view: sample / depth for view, (_, _, depth) in names.items()}

@@ -670,15 +670,22 @@ def view_selection_scores(model: ColmapModel, image_ids: list[int], theta0: floa
             shared = np.intersect1d(rows[a], rows[b], assume_unique=True)
             if shared.size == 0:
                 continue
-            ray_a = centers[a] - xyz[shared]
-            ray_b = centers[b] - xyz[shared]
-            norms = np.linalg.norm(ray_a, axis=1) * np.linalg.norm(ray_b, axis=1)
-            ok = norms > 0
-            cos = np.clip(np.sum(ray_a * ray_b, axis=1)[ok] / norms[ok], -1.0, 1.0)
-            theta = np.degrees(np.arccos(cos))
-            sigma = np.where(theta <= theta0, sigma1, sigma2)
-            scores[a, b] = scores[b, a] = float(np.sum(np.exp(-((theta - theta0) ** 2) / (2 * sigma ** 2))))
+            scores[a, b] = scores[b, a] = triangulation_score(centers[a] - xyz[shared], centers[b] - xyz[shared],
+                                                              theta0, sigma1, sigma2)
     return scores
+
+
+def triangulation_score(ray_a: np.ndarray, ray_b: np.ndarray, theta0: float = THETA0_DEG,
+                        sigma1: float = SIGMA1_DEG, sigma2: float = SIGMA2_DEG) -> float:
+    """MVSNet's view-selection score of shared points seen along rays ``(P, 3)`` from two cameras:
+    the sum of ``exp(-(theta - theta0)^2 / (2 sigma^2))`` over the points' triangulation angles
+    (degrees), ``sigma1`` below ``theta0`` and ``sigma2`` above; zero-length rays are left out."""
+    norms = np.linalg.norm(ray_a, axis=1) * np.linalg.norm(ray_b, axis=1)
+    ok = norms > 0
+    cos = np.clip(np.sum(ray_a * ray_b, axis=1)[ok] / norms[ok], -1.0, 1.0)
+    theta = np.degrees(np.arccos(cos))
+    sigma = np.where(theta <= theta0, sigma1, sigma2)
+    return float(np.sum(np.exp(-((theta - theta0) ** 2) / (2 * sigma ** 2))))
 
 
 # --- planning and writing the conversion ----------------------------------------------------------

@@ -13,9 +13,8 @@ run on spatial windows (tiles) of it and so that no graph has to sample bilinear
 * the variance is accumulated per plane, source by source, in the cache:
   ``mean(f^2) - mean(f)^2`` over the reference and the ``N - 1`` warped sources.
 
-:func:`variance_volume` is the whole computation for one window; :func:`reference_volume` is the
-straightforward reference (every plane warped for the whole map at once, then the variance), kept
-for the tests.
+:func:`variance_volume` is the whole computation for one window (the tests hold a plain float64
+reference and compare it with the network's own ``grid_sample`` warp).
 """
 
 from __future__ import annotations
@@ -165,40 +164,3 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
         with ThreadPoolExecutor(max_workers=len(bounds) - 1) as pool:
             list(pool.map(planes, [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]))
     return volume
-
-
-def reference_volume(ref_features: np.ndarray, src_features: list[np.ndarray], proj_matrices: np.ndarray,
-                     depth_values: np.ndarray) -> np.ndarray:
-    """The same volume ``(1, C, D, h, w)`` computed the plain way (float64, every plane of every source
-    warped for the whole map first, explicit bounds tests per tap): the tests' reference."""
-    channels, height, width = ref_features.shape
-    depth_values = np.asarray(depth_values, np.float64).reshape(-1)
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-    warped_all = []
-    for features, proj in zip(src_features, np.asarray(proj_matrices, np.float64).reshape(-1, 4, 4)):
-        features = np.asarray(features, np.float64)
-        planes = []
-        for depth in depth_values:
-            points = proj[:3, :3] @ pixels * depth + proj[:3, 3:4]
-            z = points[2]
-            ok = z > MIN_CAMERA_DEPTH
-            x = np.where(ok, points[0] / np.where(ok, z, 1), -10)
-            y = np.where(ok, points[1] / np.where(ok, z, 1), -10)
-            x0, y0 = np.floor(x), np.floor(y)
-            sample = np.zeros((channels, x.size))
-            for dx in (0, 1):
-                for dy in (0, 1):
-                    xi, yi = x0 + dx, y0 + dy
-                    weight = (1 - np.abs(x - xi)) * (1 - np.abs(y - yi))
-                    inside = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
-                    xi_c = np.clip(xi, 0, width - 1).astype(int)
-                    yi_c = np.clip(yi, 0, height - 1).astype(int)
-                    sample += features[:, yi_c, xi_c] * np.where(inside, weight, 0)
-            planes.append(sample.reshape(channels, height, width))
-        warped_all.append(np.stack(planes, axis=1))
-    ref = np.asarray(ref_features, np.float64)[:, None]
-    stack = [np.broadcast_to(ref, warped_all[0].shape)] + warped_all
-    mean = sum(stack) / len(stack)
-    mean_sq = sum(f * f for f in stack) / len(stack)
-    return (mean_sq - mean * mean)[None].astype(np.float32)

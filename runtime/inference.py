@@ -143,10 +143,6 @@ class DepthEstimator:
         except InputError as exc:
             raise InputError(exc.message, path) from None
 
-    def check_memory(self, width: int, height: int, num_views: int, path=None) -> None:
-        """:class:`InputError` (saying what would fit) when the view would not fit in memory."""
-        self.plan_tile(width, height, num_views, path)
-
     def depth_values(self, ref_cam: Camera) -> np.ndarray:
         """The model's D hypotheses over the reference camera's depth range."""
         return ref_cam.depth_hypotheses(self.info.depth_num, self.inverse_depth)

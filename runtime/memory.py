@@ -22,6 +22,7 @@ import sys
 from dataclasses import dataclass
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.tiling import WINDOW_MULTIPLE, window_size
 
 GIB = 1024 ** 3
 
@@ -83,8 +84,6 @@ def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget:
     whole map fits at once, else, over grids of up to ``max_tiles`` tiles per axis, the one whose
     windows fit and whose total window area (the work, margins included) is least.
     :class:`InputError` when not even the finest grid fits."""
-    from m3vsnet.runtime.tiling import WINDOW_MULTIPLE, window_size
-
     if estimate_view_memory(width, height, depth_num, num_views, depth_scale, staged=True).bytes <= budget:
         return None
     map_w, map_h = width // depth_scale, height // depth_scale

@@ -180,7 +180,8 @@ class DepthModel:
         stages = {}
         for name, (inputs, outputs) in STAGES.items():
             try:
-                session = self._session(base64.b64decode(props[f"stage_{name}"], validate=True), arena=name == "head")
+                graph = base64.b64decode(props[f"stage_{name}"], validate=True)
+                session = self._session(graph, arena=name == "head")
             except Exception as exc:  # a corrupt blob (binascii.Error) or graph (onnxruntime's own types)
                 raise InputError(f"the model's {name} stage cannot be loaded ({str(exc).splitlines()[0][:200]})",
                                  self.path) from None
@@ -190,6 +191,8 @@ class DepthModel:
             if missing:
                 raise InputError(f"the model's {name} stage lacks {missing}", self.path)
             stages[name] = (session, [n for n in inputs if n in known], list(outputs))
+            if name == "head":
+                self._head_graph = graph  # for the tiled session, made when first needed
         return stages
 
     @property
@@ -213,12 +216,9 @@ class DepthModel:
         session, inputs, outputs = self.stages["head"]
         if tiled:
             if "head_tiled" not in self.stages:
-                import base64
-
-                blob = base64.b64decode(self.session.get_modelmeta().custom_metadata_map["stage_head"])
-                self.stages["head_tiled"] = (self._session(blob), inputs, outputs)
+                self.stages["head_tiled"] = (self._session(self._head_graph), inputs, outputs)
                 # a fresh arena session in place of one that may hold a whole view's buffers
-                self.stages["head"] = (self._session(blob, arena=True), inputs, outputs)
+                self.stages["head"] = (self._session(self._head_graph, arena=True), inputs, outputs)
                 del session
             session = self.stages["head_tiled"][0]
         feeds = {"variance": variance, "depth_values": depth_values, "inv_intrinsics": inv_intrinsics, "guide": guide}

@@ -115,14 +115,21 @@ def ncc(reference: WindowStats, warped: np.ndarray) -> np.ndarray:
     return cov / np.sqrt((reference.var + NCC_EPSILON) * (var + NCC_EPSILON))
 
 
-def warp_source(source: np.ndarray, homography: np.ndarray, shape: tuple[int, int], window: int
-                ) -> tuple[np.ndarray, np.ndarray]:
+def pixel_grids(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The column and row coordinates (float64) of every pixel of a ``(height, width)`` grid."""
+    height, width = shape
+    return np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+
+
+def warp_source(source: np.ndarray, homography: np.ndarray, shape: tuple[int, int], window: int,
+                pixels: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``source`` resampled (bilinear) at ``homography @ (u, v, 1)`` for every reference pixel, and a mask
-    of the pixels whose whole window lands inside the source, in front of it."""
+    of the pixels whose whole window lands inside the source, in front of it.  ``pixels`` = the
+    reference's ``(cols, rows)`` float64 grids (:func:`pixel_grids`), made here when not given."""
     height, width = shape
     warped = cv2.warpPerspective(source, homography, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_REPLICATE)
-    cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    cols, rows = pixels if pixels is not None else pixel_grids(shape)
     z = homography[2, 0] * cols + homography[2, 1] * rows + homography[2, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = (homography[0, 0] * cols + homography[0, 1] * rows + homography[0, 2]) / z
@@ -169,7 +176,7 @@ def winner_take_all(scores: np.ndarray, depth_values: np.ndarray, refine: bool =
             offset = np.where(curvature < 0, 0.5 * (left - right) / curvature, 0.0)
         offset = np.clip(np.nan_to_num(offset), -0.5, 0.5)
         interior = (best >= 1) & (best <= len(values) - 2)
-        step = np.where(offset >= 0, values[np.minimum(inner + 1, len(values) - 1)] - values[inner],
+        step = np.where(offset >= 0, values[inner + 1] - values[inner],
                         values[inner] - values[inner - 1])
         depth = np.where(interior, values[inner] + offset * step, depth)
     return depth.astype(np.float32), best
@@ -205,9 +212,10 @@ def plane_sweep(ref_image: np.ndarray, ref_cam: Camera, src_images: list[np.ndar
     scores = np.empty((len(depth_values),) + shape, np.float32)
     per_source = np.empty((len(src_images),) + shape, np.float32)
     seen = np.empty((len(src_images),) + shape, bool)
+    pixels = pixel_grids(shape)
     for index, depth in enumerate(np.asarray(depth_values, dtype=np.float64)):
         for s, (image, relative) in enumerate(zip(src_images, relatives)):
-            warped, inside = warp_source(image, plane_homography(relative, depth), shape, window)
+            warped, inside = warp_source(image, plane_homography(relative, depth), shape, window, pixels)
             per_source[s] = ncc(reference, warped)
             seen[s] = inside
         scores[index] = aggregate_scores(per_source, seen, best_k)

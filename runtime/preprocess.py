@@ -65,6 +65,17 @@ def to_multiple(image: np.ndarray, cam: Camera, multiple: int = SIZE_MULTIPLE,
     raise ValueError(f"mode must be 'crop' or 'resize', not {mode!r}")
 
 
+def cover_view(image: np.ndarray, cam: Camera, width: int, height: int,
+               grow_only: bool = False) -> tuple[np.ndarray, Camera]:
+    """Scale (aspect kept) so that the view just covers ``width x height``; with ``grow_only`` a view
+    that already covers it is left at its own scale."""
+    h, w = image.shape[:2]
+    scale = max(width / w, height / h)
+    if abs(scale - 1) <= 1e-12 or (grow_only and scale < 1):
+        return image, cam
+    return resize_view(image, cam, max(width, round(w * scale)), max(height, round(h * scale)))
+
+
 def prepare_view(image: np.ndarray, cam: Camera, width: int, height: int,
                  mode: str = "crop") -> tuple[np.ndarray, Camera]:
     """Bring a view to exactly ``width x height``: scale to cover it keeping the aspect, then
@@ -72,12 +83,9 @@ def prepare_view(image: np.ndarray, cam: Camera, width: int, height: int,
 
     This is how views of different sizes within one scene are brought to one network input size.
     """
-    h, w = image.shape[:2]
     if mode == "resize":
         return resize_view(image, cam, width, height)
-    scale = max(width / w, height / h)
-    if abs(scale - 1) > 1e-12:
-        image, cam = resize_view(image, cam, max(width, round(w * scale)), max(height, round(h * scale)))
+    image, cam = cover_view(image, cam, width, height)
     h, w = image.shape[:2]
     return crop_view(image, cam, (w - width) // 2, (h - height) // 2, width, height)
 

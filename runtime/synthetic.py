@@ -43,10 +43,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera, depth_map_camera
-from m3vsnet.runtime.colmap import SIGMA1_DEG, SIGMA2_DEG, THETA0_DEG  # MVSNet's view-selection score
+from m3vsnet.runtime.cameras import Camera, depth_map_camera, look_at
+from m3vsnet.runtime.colmap import triangulation_score  # MVSNet's view-selection score
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.cameras import look_at
 
 KINDS = ("object", "heightfield", "relief")
 #: The depth range of every synthetic camera (DTU's): ``DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX``.
@@ -918,13 +917,7 @@ def view_selection(cams: list[Camera], depths: list[np.ndarray], max_sources: in
             seen[inside] = np.abs(found - z[inside]) <= consistency * z[inside]
             if not seen.any():
                 continue
-            ray_ref = cam.center - points[seen]
-            ray_src = src_cam.center - points[seen]
-            cos = np.einsum("ij,ij->i", ray_ref, ray_src) / (np.linalg.norm(ray_ref, axis=1)
-                                                               * np.linalg.norm(ray_src, axis=1))
-            theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-            sigma = np.where(theta <= THETA0_DEG, SIGMA1_DEG, SIGMA2_DEG)
-            score = float(np.sum(np.exp(-((theta - THETA0_DEG) ** 2) / (2 * sigma ** 2))))
+            score = triangulation_score(cam.center - points[seen], src_cam.center - points[seen])
             if score > 0:
                 scores.append((src, score))
         scores.sort(key=lambda item: -item[1])

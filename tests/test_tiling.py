@@ -17,7 +17,7 @@ import pytest
 from torchless import run_cli_without_torch
 
 from m3vsnet.runtime.cameras import crop_camera
-from m3vsnet.runtime.costvolume import SourceFeatures, Window, reference_volume, variance_volume
+from m3vsnet.runtime.costvolume import MIN_CAMERA_DEPTH, SourceFeatures, Window, variance_volume
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import read_image
 from m3vsnet.runtime.inference import DepthEstimator, network_inputs
@@ -27,6 +27,43 @@ from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.runtime.scene import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 from m3vsnet.runtime.tiling import DEFAULT_MARGIN, plan_tiles, window_size
+
+
+def reference_volume(ref_features: np.ndarray, src_features: list[np.ndarray], proj_matrices: np.ndarray,
+                     depth_values: np.ndarray) -> np.ndarray:
+    """The variance volume ``(1, C, D, h, w)`` computed the plain way (float64, every plane of every
+    source warped for the whole map first, explicit bounds tests per tap)."""
+    channels, height, width = ref_features.shape
+    depth_values = np.asarray(depth_values, np.float64).reshape(-1)
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    warped_all = []
+    for features, proj in zip(src_features, np.asarray(proj_matrices, np.float64).reshape(-1, 4, 4)):
+        features = np.asarray(features, np.float64)
+        planes = []
+        for depth in depth_values:
+            points = proj[:3, :3] @ pixels * depth + proj[:3, 3:4]
+            z = points[2]
+            ok = z > MIN_CAMERA_DEPTH
+            x = np.where(ok, points[0] / np.where(ok, z, 1), -10)
+            y = np.where(ok, points[1] / np.where(ok, z, 1), -10)
+            x0, y0 = np.floor(x), np.floor(y)
+            sample = np.zeros((channels, x.size))
+            for dx in (0, 1):
+                for dy in (0, 1):
+                    xi, yi = x0 + dx, y0 + dy
+                    weight = (1 - np.abs(x - xi)) * (1 - np.abs(y - yi))
+                    inside = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
+                    xi_c = np.clip(xi, 0, width - 1).astype(int)
+                    yi_c = np.clip(yi, 0, height - 1).astype(int)
+                    sample += features[:, yi_c, xi_c] * np.where(inside, weight, 0)
+            planes.append(sample.reshape(channels, height, width))
+        warped_all.append(np.stack(planes, axis=1))
+    ref = np.asarray(ref_features, np.float64)[:, None]
+    stack = [np.broadcast_to(ref, warped_all[0].shape)] + warped_all
+    mean = sum(stack) / len(stack)
+    mean_sq = sum(f * f for f in stack) / len(stack)
+    return (mean_sq - mean * mean)[None].astype(np.float32)
 
 
 def rig_inputs(width=160, height=128, depth_num=24, seed=2):

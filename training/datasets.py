@@ -33,7 +33,7 @@ from m3vsnet.runtime.dtu import DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTUTrainingLay
     load_dtu_training
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.preprocess import crop_view, prepare_view, resize_view
+from m3vsnet.runtime.preprocess import cover_view, crop_view, prepare_view
 from m3vsnet.runtime.scene import Scene, is_mvsnet_scene, load_scene
 
 log = logging.getLogger("m3vsnet")
@@ -94,13 +94,7 @@ def native_crops(images: list[np.ndarray], cams: list[Camera], width: int, heigh
     the image), so that the sources see what the reference crop sees.  A view smaller than the
     window is first scaled up to cover it.
     """
-    views = []
-    for image, cam in zip(images, cams):
-        h, w = image.shape[:2]
-        if w < width or h < height:
-            scale = max(width / w, height / h)
-            image, cam = resize_view(image, cam, max(width, round(w * scale)), max(height, round(h * scale)))
-        views.append((image, cam))
+    views = [cover_view(image, cam, width, height, grow_only=True) for image, cam in zip(images, cams)]
     ref_image, ref_cam = views[0]
     h, w = ref_image.shape[:2]
     x0, y0 = origin if origin is not None else ((w - width) // 2, (h - height) // 2)
