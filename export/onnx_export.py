@@ -15,8 +15,8 @@ softmax, soft-argmin, confidence, normal-depth refinement).  Its contract
   (file name and sha256), ``inputs``/``outputs`` (docs), ``exporter``, ``opset``, ``verification``;
 * the runtime's two stages, the same weights cut around the cost volume
   (:data:`m3vsnet.runtime.model.STAGES`: features of all views; a variance-volume window to the
-  outputs), as ONNX graphs in the metadata entries ``stage_features`` and ``stage_head`` (base64),
-  so that the one file still carries everything.
+  outputs, in the fast form of :mod:`m3vsnet.export.fast_head`), as ONNX graphs in the metadata
+  entries ``stage_features`` and ``stage_head`` (base64), so that the one file still carries everything.
 
 Before the file is written, the model runs in onnxruntime on a synthetic scene's views at two
 sizes (and two numbers of views) and is compared with PyTorch: the whole graph, the staged path
@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from m3vsnet.export.fast_head import FastHead
 from m3vsnet.runtime.atomic import atomic_path
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
@@ -108,18 +109,6 @@ class _FeatureStage(torch.nn.Module):
 
     def forward(self, images):
         return self.model.features_and_guides(images)
-
-
-class _HeadStage(torch.nn.Module):
-    """Stage 2: a variance volume (one window of the depth map) -> depth, depth_initial, confidence."""
-
-    def __init__(self, model: torch.nn.Module):
-        super().__init__()
-        self.model = model
-
-    def forward(self, variance, depth_values, inv_intrinsics, guide):
-        out = self.model.depth_from_variance(variance, depth_values, inv_intrinsics, guide)
-        return out["depth"], out["depth_initial"], out["confidence"]
 
 
 class _InferenceGraph(torch.nn.Module):
@@ -254,7 +243,9 @@ def graph_specs(model: torch.nn.Module, depth_num: int) -> dict[str, GraphSpec]:
     images, proj, depth_values, inv_k = example
     with torch.inference_mode():
         features, guides = model.features_and_guides(images[0])
-    variance = torch.rand(1, features.shape[1], depth_num, *features.shape[-2:], generator=torch.Generator().manual_seed(1))
+    variance = torch.rand(depth_num + 2, *features.shape[-2:], features.shape[1],
+                          generator=torch.Generator().manual_seed(1))
+    variance[[0, -1]] = 0.0
     map_axes = {1: "height_4", 2: "width_4"}
     return {
         "network": GraphSpec(_InferenceGraph(model).eval(), example, INPUT_NAMES, OUTPUT_NAMES,
@@ -264,9 +255,9 @@ def graph_specs(model: torch.nn.Module, depth_num: int) -> dict[str, GraphSpec]:
                               {"images": {0: "views", 2: "height", 3: "width"},
                                "features": {0: "views", 2: "height_4", 3: "width_4"},
                                "guides": {0: "views", 2: "height_4", 3: "width_4"}}),
-        "head": GraphSpec(_HeadStage(model).eval(), (variance, depth_values, inv_k, guides[:1]),
+        "head": GraphSpec(FastHead(model).eval(), (variance, depth_values, inv_k, guides[:1]),
                           STAGES["head"][0], STAGES["head"][1],
-                          {"variance": {3: "height_4", 4: "width_4"}, "guide": {2: "height_4", 3: "width_4"},
+                          {"variance": {1: "height_4", 2: "width_4"}, "guide": {2: "height_4", 3: "width_4"},
                            **{name: map_axes for name in OUTPUT_NAMES}}),
     }
 

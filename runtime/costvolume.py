@@ -9,9 +9,13 @@ run on spatial windows (tiles) of it and so that no graph has to sample bilinear
   at the depth map's scale), and the source features are sampled there bilinearly with the
   semantics of ``torch.nn.functional.grid_sample(align_corners=True, padding_mode="zeros")``
   (pixel centres at integers; taps outside the map read 0; points at or behind the source camera read 0),
-  as gathers of the four neighbours' feature rows with weights computed once per plane;
-* the variance is accumulated per plane, source by source, in the cache:
-  ``mean(f^2) - mean(f)^2`` over the reference and the ``N - 1`` warped sources.
+  as one sparse product per plane and block of pixels: the four bilinear weights of every sample
+  times the source's feature rows (SciPy's CSR kernel gathers and sums in one pass, 2.4x faster
+  than a NumPy gather followed by the weighted sum);
+* the variance is accumulated per plane, source by source, in the cache, straight into the plane's
+  place in the volume: ``mean(f^2) - mean(f)^2`` over the reference and the ``N - 1`` warped sources;
+* the volume is depth-major and channels-last, ``(D, h, w, C)``: each plane is one channels-last
+  image for the head stage's per-plane convolutions (:mod:`m3vsnet.export.fast_head`).
 
 :func:`variance_volume` is the whole computation for one window (the tests hold a plain float64
 reference and compare it with the network's own ``grid_sample`` warp).
@@ -19,10 +23,12 @@ reference and compare it with the network's own ``grid_sample`` warp).
 
 from __future__ import annotations
 
+import functools
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 
 #: Points closer to the source camera than this (in depth units) are treated as behind it (as in the network).
 MIN_CAMERA_DEPTH = 1e-6
@@ -44,27 +50,23 @@ class Window:
 
 
 class SourceFeatures:
-    """One source's feature map ``(C, h, w)`` laid out for bilinear gathers: channels last, with a
-    zero border (one pixel before, two after, so taps off the map read zeros), and each pixel's row
-    holding its four bilinear taps ``(i, i + 1, i + row, i + row + 1)``: one gather per sample."""
+    """One source's feature map ``(C, h, w)`` laid out for bilinear sampling: one row of ``C`` values
+    per pixel, channels last, behind a zero border (one pixel before, two after) so that taps off the
+    map read zeros.  Sampling is a sparse product: an interpolation matrix with the four bilinear
+    weights of each sample in its row, times the rows (:meth:`bilinear`)."""
 
     def __init__(self, features: np.ndarray):
         channels, height, width = features.shape
         padded = np.zeros((height + 3, width + 3, channels), np.float32)
         padded[1:height + 1, 1:width + 1] = features.transpose(1, 2, 0)
-        rows = padded.reshape(-1, channels)
-        self.row_stride = stride = width + 3
-        self.taps = np.zeros((len(rows), 4, channels), np.float32)
-        for k, offset in enumerate((0, 1, stride, stride + 1)):
-            self.taps[:len(rows) - offset, k] = rows[offset:]
+        self.rows = padded.reshape(-1, channels)
+        self.row_stride = width + 3
         self.height, self.width, self.channels = height, width, channels
+        self._taps = np.array([0, 1, self.row_stride, self.row_stride + 1], np.int32)
 
-    def sample(self, x: np.ndarray, y: np.ndarray, out: np.ndarray | None = None,
-               gathered: np.ndarray | None = None) -> np.ndarray:
-        """Bilinear samples ``(P, C)`` at finite pixel coordinates ``x``, ``y`` ``(P,)`` (float32).
-
-        ``out`` ``(P, C)`` and ``gathered`` ``(P, 4, C)`` (float32) may be given to avoid allocations.
-        """
+    def bilinear(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0) -> scipy.sparse.csr_array:
+        """The ``(P, rows)`` matrix of bilinear weights (times ``scale``) at finite pixel coordinates
+        ``x``, ``y`` ``(P,)``."""
         x = np.clip(x, -1.0, self.width, dtype=np.float32)
         y = np.clip(y, -1.0, self.height, dtype=np.float32)
         x0 = np.floor(x)
@@ -73,13 +75,35 @@ class SourceFeatures:
         fy = y - y0
         gx = 1 - fx
         gy = 1 - fy
-        weights = np.stack([gx * gy, fx * gy, gx * fy, fx * fy], axis=1)
-        base = (y0.astype(np.intp) + 1) * self.row_stride + (x0.astype(np.intp) + 1)
-        gathered = np.empty((x.size, 4, self.channels), np.float32) if gathered is None else gathered
-        np.take(self.taps, base, axis=0, out=gathered)
-        if out is None:
-            out = np.empty((x.size, self.channels), np.float32)
-        return np.einsum("pk,pkc->pc", weights, gathered, out=out)
+        if scale != 1.0:
+            fy *= np.float32(scale)
+            gy *= np.float32(scale)
+        count = len(x)
+        weights = np.empty((count, 4), np.float32)
+        np.multiply(gx, gy, out=weights[:, 0])
+        np.multiply(fx, gy, out=weights[:, 1])
+        np.multiply(gx, fy, out=weights[:, 2])
+        np.multiply(fx, fy, out=weights[:, 3])
+        y0 += 1
+        y0 *= self.row_stride
+        y0 += x0
+        base = y0.astype(np.int32)
+        base += 1
+        indices = base[:, None] + self._taps
+        return scipy.sparse.csr_array((weights.ravel(), indices.ravel(), _row_starts(count)),
+                                      shape=(count, len(self.rows)))
+
+    def sample(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """Bilinear samples ``(P, C)`` (float32, times ``scale``) at finite pixel coordinates ``x``, ``y`` ``(P,)``."""
+        return self.bilinear(x, y, scale) @ self.rows
+
+
+@functools.lru_cache(maxsize=8)
+def _row_starts(count: int) -> np.ndarray:
+    """``indptr`` of a CSR matrix of ``count`` rows with 4 entries each."""
+    starts = np.arange(0, 4 * count + 1, 4, dtype=np.int32)
+    starts.flags.writeable = False
+    return starts
 
 
 def _plane_coordinates(proj: np.ndarray, rays: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
@@ -94,19 +118,23 @@ def _plane_coordinates(proj: np.ndarray, rays: np.ndarray, depth: float) -> tupl
     return x, y
 
 
-#: Reference pixels per block of the plane loop (its (P, C) buffers stay in the cache).
-BLOCK_PIXELS = 2048
+#: Reference pixels per block of the plane loop.
+BLOCK_PIXELS = 32768
+#: Planes sampled from one source before the next: alternating sources plane by plane evicts each
+#: one's feature rows from the cache (2-3x slower sampling measured at 640x512).
+SOURCE_RUN = 8
 
 
 def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | list[SourceFeatures],
                     proj_matrices: np.ndarray, depth_values: np.ndarray, window: Window | None = None,
                     threads: int = 1, buffer: np.ndarray | None = None) -> np.ndarray:
-    """The variance volume ``(1, C, D, height, width)`` (float32) of ``window`` of the depth map.
+    """The variance volume ``(D, height, width, C)`` (float32; depth-major, channels last) of ``window``
+    of the depth map.
 
     ``ref_features`` ``(C, h, w)``; ``src_features`` one ``(C, h, w)`` map (or prepared
     :class:`SourceFeatures`) per source; ``proj_matrices`` ``(N-1, 4, 4)`` at the depth map's scale;
     ``depth_values`` ``(D,)``; ``window`` defaults to the whole map.  ``threads`` > 1 splits the
-    planes over threads (NumPy releases the GIL in the gathers and arithmetic).  ``buffer``, a flat
+    planes over threads (NumPy and SciPy's sparse product release the GIL).  ``buffer``, a flat
     float32 array of at least the volume's size, is written into instead of new memory: reusing it
     saves the first-touch page faults of a fresh volume (0.5 s for 500 MB on the test machine).
     """
@@ -118,43 +146,51 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
         raise ValueError(f"{len(sources)} source feature maps but {len(proj_matrices)} projection matrices")
     depth_values = np.asarray(depth_values, np.float32).reshape(-1)
     rows, cols = window.slices
-    ref = np.ascontiguousarray(ref_features[:, rows, cols].reshape(channels, -1).T)  # (P, C)
+    # every view's features are scaled by 1/sqrt(N): their squares sum to mean(f^2) directly
+    views = len(sources) + 1
+    scale = float(np.float32(1.0 / np.sqrt(views)))
+    ref = np.ascontiguousarray(ref_features[:, rows, cols].reshape(channels, -1).T) * np.float32(scale)  # (P, C)
     ref_sq = ref * ref
     v, u = np.mgrid[window.y0:window.y0 + window.height, window.x0:window.x0 + window.width].astype(np.float32)
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size, np.float32)])           # (3, P)
     rays = [np.ascontiguousarray(m[:3, :3] @ pixels) for m in proj_matrices]
-    inv_views = np.float32(1.0 / (len(sources) + 1))
-    shape = (1, channels, len(depth_values), window.height, window.width)
+    inv_views = np.float32(1.0 / views)
+    shape = (len(depth_values), window.height, window.width, channels)
     size = int(np.prod(shape))
     if buffer is not None and buffer.dtype == np.float32 and buffer.ndim == 1 and buffer.size >= size:
         volume = buffer[:size].reshape(shape)
     else:
         volume = np.empty(shape, np.float32)
-    flat = volume.reshape(channels, len(depth_values), -1)
+    planes_flat = volume.reshape(len(depth_values), -1, channels)
     blocks = [slice(b, min(b + BLOCK_PIXELS, u.size)) for b in range(0, u.size, BLOCK_PIXELS)]
 
     def planes(indices: range) -> None:
-        size = min(BLOCK_PIXELS, u.size)
-        total, total_sq, warped = (np.empty((size, channels), np.float32) for _ in range(3))
-        gathered = np.empty((size, 4, channels), np.float32)
-        for d in indices:
-            depth = float(depth_values[d])
+        block_size = min(BLOCK_PIXELS, u.size)
+        squares = np.empty((SOURCE_RUN, block_size, channels), np.float32)
+        for run in range(indices.start, indices.stop, SOURCE_RUN):
+            run_planes = range(run, min(run + SOURCE_RUN, indices.stop))
             for block in blocks:
                 n = block.stop - block.start
-                t, t2, w, g = total[:n], total_sq[:n], warped[:n], gathered[:n]
-                t[:] = ref[block]
-                t2[:] = ref_sq[block]
-                for source, proj, ray in zip(sources, proj_matrices, rays):
-                    x, y = _plane_coordinates(proj, ray[:, block], depth)
-                    source.sample(x, y, w, g)
-                    t += w
-                    w *= w
-                    t2 += w
-                t *= inv_views
-                t2 *= inv_views
-                t *= t
-                t2 -= t
-                flat[:, d, block] = t2.T
+                # source by source over a run of planes: one source's feature rows stay in the cache
+                for index, (source, proj, ray) in enumerate(zip(sources, proj_matrices, rays)):
+                    for k, d in enumerate(run_planes):
+                        total = planes_flat[d, block]      # the sum, then the variance, in place
+                        total_sq = squares[k, :n]
+                        x, y = _plane_coordinates(proj, ray[:, block], float(depth_values[d]))
+                        warped = source.sample(x, y, scale)
+                        if index == 0:
+                            np.add(ref[block], warped, out=total)
+                            warped *= warped
+                            np.add(ref_sq[block], warped, out=total_sq)
+                        else:
+                            total += warped
+                            warped *= warped
+                            total_sq += warped
+                for k, d in enumerate(run_planes):
+                    total = planes_flat[d, block]
+                    total *= total                      # (sum f / sqrt N)^2 / N = mean(f)^2
+                    total *= inv_views
+                    np.subtract(squares[k, :n], total, out=total)
 
     count = len(depth_values)
     if threads <= 1 or count < 2:

@@ -14,12 +14,13 @@ The model contract (written by :mod:`m3vsnet.export`, read here):
   these: the feature stage on all views, the variance volume in NumPy
   (:mod:`m3vsnet.runtime.costvolume`, no GridSample), then the head on one window of the depth map
   at a time (:mod:`m3vsnet.runtime.tiling`), which bounds the memory at any resolution.  A model
-  without them (older exports) runs whole, through the main graph.
+  without them, or with the head of an earlier export, runs whole, through the main graph.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
+
+log = logging.getLogger("m3vsnet")
 
 #: The model bundled with the package (absent until a trained model is shipped).
 BUNDLED_MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -43,13 +46,17 @@ REQUIRED_INPUTS = INPUT_NAMES[:3]
 OUTPUT_NAMES = ("depth", "depth_initial", "confidence")
 #: The runtime's two stages: name -> (inputs, outputs).  ``features``: views ``(V, 3, H, W)``
 #: normalised -> ``features`` ``(V, 32, H/4, W/4)`` and ``guides`` (each image in [0, 1] on the depth
-#: map's grid, ``(V, 3, H/4, W/4)``).  ``head``: ``variance`` ``(1, 32, D, h, w)`` of a window of the
-#: depth map, ``depth_values`` ``(1, D)``, ``inv_intrinsics`` ``(1, 3, 3)`` of that window's camera and
-#: the reference's ``guide`` over it ``(1, 3, h, w)`` -> the three outputs over the window (h, w multiples of 8).
+#: map's grid, ``(V, 3, H/4, W/4)``).  ``head``: ``variance`` ``(D + 2, h, w, 32)``, a window of the
+#: depth map's variance volume, depth-major and channels last, with one zero plane at each end (the
+#: first 3D convolution's padding), ``depth_values`` ``(1, D)``, ``inv_intrinsics`` ``(1, 3, 3)`` of
+#: that window's camera and the reference's ``guide`` over it ``(1, 3, h, w)`` -> the three outputs over
+#: the window (h, w multiples of 8).
 STAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "features": (("images",), ("features", "guides")),
     "head": (("variance", "depth_values", "inv_intrinsics", "guide"), OUTPUT_NAMES),
 }
+#: Rank of the head's ``variance`` input in this layout (earlier exports took ``(1, 32, D, h, w)``).
+HEAD_VARIANCE_RANK = 4
 REQUIRED_METADATA = ("m3vsnet_version", "depth_num", "num_views", "image_mean", "image_std",
                      "size_multiple", "depth_scale")
 
@@ -169,6 +176,8 @@ class DepthModel:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
         options.enable_cpu_mem_arena = arena
+        # no busy-waiting threads after a run: NumPy builds the cost volume between the stages
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
 
     def _load_stages(self, props: dict[str, str]) -> dict | None:
@@ -192,6 +201,12 @@ class DepthModel:
                 raise InputError(f"the model's {name} stage lacks {missing}", self.path)
             stages[name] = (session, [n for n in inputs if n in known], list(outputs))
             if name == "head":
+                variance = next(i for i in session.get_inputs() if i.name == "variance")
+                if len(variance.shape) != HEAD_VARIANCE_RANK:
+                    log.warning("%s carries the stages of an earlier export; it runs as one graph (memory grows "
+                                "with the resolution, no tiles): export it again for the staged, tiled path",
+                                self.path)
+                    return None
                 self._head_graph = graph  # for the tiled session, made when first needed
         return stages
 
@@ -208,7 +223,8 @@ class DepthModel:
 
     def run_head(self, variance: np.ndarray, depth_values: np.ndarray, inv_intrinsics: np.ndarray,
                  guide: np.ndarray, tiled: bool = False) -> dict[str, np.ndarray]:
-        """The head stage on one window's variance volume; ``{"depth", "depth_initial", "confidence"}``.
+        """The head stage on one window's variance volume ``(D + 2, h, w, C)`` (zero end planes, see
+        :data:`STAGES`); ``{"depth", "depth_initial", "confidence"}``.
 
         ``tiled`` runs it in a session without onnxruntime's arena (created on first use), so that a
         memory-bounded run holds no more than the window it computes.

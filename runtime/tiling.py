@@ -117,20 +117,24 @@ def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values
     sources = [SourceFeatures(f) for f in features[1:]]
     values = np.asarray(depth_values, np.float32).reshape(1, -1)
     outputs = {name: np.zeros((1, height, width), np.float32) for name in ("depth", "depth_initial", "confidence")}
-    largest = max(piece.window.width * piece.window.height for piece in tiles) * channels * values.shape[1]
+    plane = tiles[0].window.width * tiles[0].window.height * channels    # one window size for all tiles
+    depth_num = values.shape[1]
+    size = (depth_num + 2) * plane
     buffers = {} if buffers is None else buffers
-    if buffers.get("volume") is None or buffers["volume"].size < largest or buffers["volume"].size > 2 * largest:
+    if buffers.get("volume") is None or buffers["volume"].size < size or buffers["volume"].size > 2 * size:
         buffers["volume"] = None  # free the old one before the new one is allocated
-        buffers["volume"] = np.empty(largest, np.float32)
+        buffers["volume"] = np.empty(size, np.float32)
+    padded = buffers["volume"][:size]
+    padded[:plane] = 0.0                       # planes -1 and D: the first convolution's padding
+    padded[-plane:] = 0.0
     for piece in tiles:
         window = piece.window
-        variance = variance_volume(features[0], sources, proj_matrices[0], values[0], window, threads,
-                                   buffers["volume"])
+        variance_volume(features[0], sources, proj_matrices[0], values[0], window, threads, padded[plane:-plane])
         rows, cols = window.slices
         guide = np.ascontiguousarray(guides[:1, :, rows, cols])
+        variance = padded.reshape(depth_num + 2, window.height, window.width, channels)
         out = model.run_head(variance, values, window_inverse_intrinsics(intrinsic, window), guide,
                              tiled=len(tiles) > 1)
-        del variance
         core_rows, core_cols = piece.core_in_window
         dest_rows, dest_cols = piece.core.slices
         for name, value in out.items():

@@ -1,6 +1,6 @@
 """The runtime's staged path: the NumPy cost volume against grid_sample, tiles against the whole map.
 
-* :func:`variance_volume` (gathers, per-plane accumulation) equals a plain float64 reference and the
+* :func:`variance_volume` (sparse bilinear products, per-plane accumulation) equals a plain float64 reference and the
   network's own ``grid_sample`` warp, including taps off the map and planes behind a source camera;
 * tiles partition the depth map and their windows keep the U-Net's grid;
 * the bundled model in tiles equals the bundled model untiled (synthetic scene and a crop of the real
@@ -88,8 +88,9 @@ def test_variance_volume_matches_the_reference_and_grid_sample():
     proj3 = np.concatenate([proj, behind[None]])
     feats3 = np.concatenate([features, features[1:2] * 0.5])
     fast = variance_volume(feats3[0], list(feats3[1:]), proj3, depth_values)
+    assert fast.shape == (len(depth_values), 32, 40, 32)            # depth-major, channels last
+    fast = fast.transpose(3, 0, 1, 2)[None]
     reference = reference_volume(feats3[0], list(feats3[1:]), proj3, depth_values)
-    assert fast.shape == (1, 32, len(depth_values), 32, 40)
     assert np.max(np.abs(fast - reference)) < 1e-4 * np.max(np.abs(reference))
 
     f = torch.from_numpy(feats3)
@@ -109,7 +110,7 @@ def test_windows_and_threads_give_the_same_volume():
     window = Window(8, 16, 24, 8)
     part = variance_volume(features[0], sources, proj, depth_values, window, threads=2)
     rows, cols = window.slices
-    np.testing.assert_array_equal(part[0], whole[0][:, :, rows, cols])
+    np.testing.assert_array_equal(part, whole[:, rows, cols])
     with pytest.raises(ValueError, match="source feature maps"):
         variance_volume(features[0], sources, proj[:1], depth_values)
 

@@ -228,6 +228,13 @@ def refine_depth(depth: torch.Tensor, inv_intrinsics: torch.Tensor, image01: tor
 
 
 # --- the network -------------------------------------------------------------------------------
+def _volume_in_place() -> bool:
+    """Whether the cost volume may be accumulated in place, source by source: in inference mode (no
+    autograd), and not while a graph is traced for export (whose number of views stays dynamic)."""
+    return (torch.is_inference_mode_enabled() and not torch.jit.is_tracing()
+            and not torch.compiler.is_compiling())
+
+
 def depth_confidence(prob_volume: torch.Tensor) -> torch.Tensor:
     """MVSNet confidence: probability summed over hypotheses ``k-1 .. k+2``, ``k`` = floor of the expected index.
 
@@ -280,13 +287,23 @@ class M3VSNet(nn.Module):
         depth_num = depth_values.shape[1]
 
         ref_volume = features[:, 0].unsqueeze(2).expand(batch, channels, depth_num, fh, fw)
-        sources = features[:, 1:].reshape(-1, channels, fh, fw)
-        src_depths = depth_values.unsqueeze(1).expand(batch, views - 1, depth_num).reshape(-1, depth_num)
-        warped = homography_warp(sources, proj_matrices.reshape(-1, 4, 4), src_depths)
-        warped = warped.view(batch, views - 1, channels, depth_num, fh, fw)
-        mean = (ref_volume + warped.sum(dim=1)) / views
-        mean_sq = (ref_volume * ref_volume + (warped * warped).sum(dim=1)) / views
-        variance = mean_sq - mean * mean
+        if _volume_in_place():
+            # the published code's inference path: one source at a time, accumulated in place
+            volume_sum, volume_sq_sum = ref_volume.clone(), ref_volume.pow(2)
+            for index in range(1, views):
+                warped = homography_warp(features[:, index], proj_matrices[:, index - 1], depth_values)
+                volume_sum += warped
+                volume_sq_sum += warped.pow_(2)
+                del warped
+            variance = volume_sq_sum.div_(views).sub_(volume_sum.div_(views).pow_(2))
+        else:
+            sources = features[:, 1:].reshape(-1, channels, fh, fw)
+            src_depths = depth_values.unsqueeze(1).expand(batch, views - 1, depth_num).reshape(-1, depth_num)
+            warped = homography_warp(sources, proj_matrices.reshape(-1, 4, 4), src_depths)
+            warped = warped.view(batch, views - 1, channels, depth_num, fh, fw)
+            mean = (ref_volume + warped.sum(dim=1)) / views
+            mean_sq = (ref_volume * ref_volume + (warped * warped).sum(dim=1)) / views
+            variance = mean_sq - mean * mean
         guide = guides.view(batch, views, 3, fh, fw)[:, 0]
         return self.depth_from_variance(variance, depth_values, inv_intrinsics, guide)
 
@@ -303,8 +320,13 @@ class M3VSNet(nn.Module):
         """The variance volume ``(B, 32, D, h, w)`` to ``depth``, ``depth_initial`` and ``confidence``
         ``(B, h, w)``: 3D U-Net, softmax, soft-argmin, confidence, normal-depth refinement (with the
         reference's ``guide`` ``(B, 3, h, w)`` and the inverse of the depth map's K)."""
+        return self.depth_from_logits(self.cost_regularization(variance), depth_values, inv_intrinsics, guide)
+
+    def depth_from_logits(self, logits: torch.Tensor, depth_values: torch.Tensor, inv_intrinsics: torch.Tensor,
+                          guide: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The 3D U-Net's logits ``(B, D, h, w)`` to the outputs of :meth:`depth_from_variance`."""
         batch, depth_num = depth_values.shape
-        prob_volume = F.softmax(self.cost_regularization(variance), dim=1)
+        prob_volume = F.softmax(logits, dim=1)
         depth_initial = (prob_volume * depth_values.view(batch, depth_num, 1, 1)).sum(dim=1)
         confidence = depth_confidence(prob_volume.detach())
         if self.normal_depth:
