@@ -17,6 +17,7 @@ because onnxruntime's CPU kernels differ a lot in speed (measured at 640x512, D=
 * **depth-major output layer.** The last convolution (8 -> 1 channel) runs per plane like the first.
   The full-resolution decoder output is interleaved straight into that layout, and the logits come
   out as ``(D, h, w)``.
+* **softmax written out** (max, exp, sum, divide), see :func:`softmax_over_depth`.
 
 The middle of the U-Net (``conv1`` .. ``conv6``) is the network's own modules.
 """
@@ -83,15 +84,17 @@ class SubPixelDeconv3d(nn.Module):
     """A stride-2 3x3x3 transposed convolution + BatchNorm + ReLU (:class:`DeconvBnReLU3D`) as a 2x2x2
     convolution at the input's resolution, one set of output channels per output parity, interleaved.
 
-    ``depth_major`` returns the doubled grid as ``(2D, C_out, 2h, 2w)`` (batch 1) instead of
-    ``(B, C_out, 2D, 2h, 2w)``.
+    One volume (batch 1); ``depth_major`` returns the doubled grid as ``(2D, C_out, 2h, 2w)`` instead of
+    ``(1, C_out, 2D, 2h, 2w)``.
     """
 
     def __init__(self, layer: nn.Sequential, depth_major: bool = False):
         super().__init__()
         weight, bias = fold_batchnorm(layer, transposed=True)        # (C_in, C_out, 3, 3, 3)
         in_channels, out_channels = weight.shape[:2]
-        parities = torch.zeros(2, 2, 2, out_channels, in_channels, 2, 2, 2)
+        # output channel ((pd * C_out + o) * 2 + py) * 2 + px: the depth parity outermost, the (y, x)
+        # parities innermost, as DepthToSpace (pixel_shuffle) takes them
+        parities = torch.zeros(2, out_channels, 2, 2, in_channels, 2, 2, 2)
         for pd in range(2):
             for py in range(2):
                 for px in range(2):
@@ -101,21 +104,23 @@ class SubPixelDeconv3d(nn.Module):
                                 kd, ky, kx = (TRANSPOSED_TAPS[pd, td], TRANSPOSED_TAPS[py, ty],
                                               TRANSPOSED_TAPS[px, tx])
                                 if None not in (kd, ky, kx):
-                                    parities[pd, py, px, :, :, td, ty, tx] = weight[:, :, kd, ky, kx].T
+                                    parities[pd, :, py, px, :, td, ty, tx] = weight[:, :, kd, ky, kx].T
         self.out_channels, self.depth_major = out_channels, depth_major
         self.parities = nn.Conv3d(in_channels, 8 * out_channels, 2)
         self.parities.weight.data = parities.reshape(8 * out_channels, in_channels, 2, 2, 2)
-        self.parities.bias.data = bias.repeat(8)
+        self.parities.bias.data = bias.view(1, -1, 1, 1).expand(2, out_channels, 2, 2).reshape(-1).clone()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         batch, _, depth, height, width = x.shape
+        if batch != 1:
+            raise ValueError(f"SubPixelDeconv3d takes one volume, not a batch of {batch}")
         y = F.relu(self.parities(F.pad(x, (0, 1, 0, 1, 0, 1))))     # x[m + 1] past the end reads 0
-        y = y.view(batch, 2, 2, 2, self.out_channels, depth, height, width)
-        if self.depth_major:  # (d, pd, c, h, py, w, px): planes 2d + pd, each (c, 2h, 2w)
-            y = y.permute(0, 5, 1, 4, 6, 2, 7, 3)
-            return y.reshape(2 * depth, self.out_channels, 2 * height, 2 * width)
-        y = y.permute(0, 4, 5, 1, 6, 2, 7, 3)
-        return y.reshape(batch, self.out_channels, 2 * depth, 2 * height, 2 * width)
+        # (y, x) parities into the grid: rows d * h + i of plane parity pd become d * 2h + 2i + py
+        y = F.pixel_shuffle(y.view(2, 4 * self.out_channels, depth * height, width), 2)
+        y = y.view(2, self.out_channels, depth, 2 * height, 2 * width)            # (pd, c, d, 2h, 2w)
+        if self.depth_major:  # planes 2d + pd, each (c, 2h, 2w)
+            return y.permute(2, 0, 1, 3, 4).reshape(2 * depth, self.out_channels, 2 * height, 2 * width)
+        return y.permute(1, 2, 0, 3, 4).reshape(1, self.out_channels, 2 * depth, 2 * height, 2 * width)
 
 
 class FastHead(nn.Module):
@@ -148,5 +153,13 @@ class FastHead(nn.Module):
         return self.prob(x).squeeze(1).unsqueeze(0)
 
     def forward(self, variance, depth_values, inv_intrinsics, guide):
-        out = self.model.depth_from_logits(self.logits(variance), depth_values, inv_intrinsics, guide)
+        out = self.model.depth_from_probabilities(softmax_over_depth(self.logits(variance)), depth_values,
+                                                  inv_intrinsics, guide)
         return out["depth"], out["depth_initial"], out["confidence"]
+
+
+def softmax_over_depth(logits: torch.Tensor) -> torch.Tensor:
+    """Softmax over dim 1 of ``(B, D, h, w)`` written out: onnxruntime's Softmax on a non-last axis
+    transposes the volume there and back (45 ms against 16 at 640x512, D=192)."""
+    exp = torch.exp(logits - logits.amax(dim=1, keepdim=True))
+    return exp / exp.sum(dim=1, keepdim=True)

@@ -7,9 +7,11 @@ Its coefficients were measured with ``bench/bench_runtime.py`` and rounded up, s
 on the safe side:
 
 * the whole graph (a model without stages): peak RSS at 320x256 and 640x512, D=192, N=3: 1.1 and 4.2 GB;
-* the staged path (:mod:`m3vsnet.runtime.tiling`): at 640x512 untiled 2.2 GB (about 440 bytes per
-  voxel: the head keeps onnxruntime's arena when it runs whole), in tiles about 310 bytes per window
-  voxel (the head without the arena), plus about 55 bytes per pixel and view.
+* the staged path (:mod:`m3vsnet.runtime.tiling`): at 320x256 and 640x512 untiled 0.97 and 3.2 GB
+  (about 750 bytes per voxel: the head keeps onnxruntime's arena when it runs whole); in tiles
+  (640x512 in windows of 96x96 and 128x96, 1280x1024 in 160x160) 390-500 bytes per window voxel (the
+  head without the arena; at its first convolution the variance volume, its blocked copy and the
+  24-channel output are alive together), plus about 55 bytes per pixel and view.
   Only one window's volume exists at a time, so :func:`choose_tile` picks the grid of tiles whose
   windows fit the budget with the least total work: memory is bounded at any resolution.
 """
@@ -31,10 +33,10 @@ BYTES_PER_VOXEL = 1000.0
 #: Bytes per input pixel and view (N * H * W): images, 2D features at 1 .. 1/8 scale.
 BYTES_PER_PIXEL_VIEW = 420.0
 #: Bytes per voxel of the staged path run whole: variance volume (128) + the head's activations in
-#: onnxruntime's arena (measured 440 at 640x512).
-STAGED_BYTES_PER_VOXEL = 480.0
-#: Bytes per window voxel of the staged path in tiles, whose head runs without the arena (measured 310).
-TILED_BYTES_PER_VOXEL = 350.0
+#: onnxruntime's arena (measured 750 between 320x256 and 640x512).
+STAGED_BYTES_PER_VOXEL = 800.0
+#: Bytes per window voxel of the staged path in tiles, whose head runs without the arena (measured 390-500).
+TILED_BYTES_PER_VOXEL = 500.0
 #: Bytes per input pixel and view of the staged path: images, the feature stage, padded features.
 STAGED_BYTES_PER_PIXEL_VIEW = 100.0
 #: Fixed cost: onnxruntime, the model's weights, Python, NumPy, OpenCV.
@@ -87,7 +89,7 @@ def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget:
     if estimate_view_memory(width, height, depth_num, num_views, depth_scale, staged=True).bytes <= budget:
         return None
     map_w, map_h = width // depth_scale, height // depth_scale
-    best, best_area = None, math.inf
+    best, best_area, least = None, math.inf, math.inf
     for nx in range(1, max_tiles + 1):
         for ny in range(1, max_tiles + 1):
             tile = (WINDOW_MULTIPLE * math.ceil(map_w / nx / WINDOW_MULTIPLE),
@@ -95,17 +97,16 @@ def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget:
             if (nx, ny) == (1, 1) or (tile[0] * (nx - 1) >= map_w) or (tile[1] * (ny - 1) >= map_h):
                 continue  # untiled (checked above), or a grid that rounds to fewer tiles
             window = window_size(map_w, map_h, tile, margin)
-            if estimate_view_memory(width, height, depth_num, num_views, depth_scale, window,
-                                    staged=True).bytes > budget:
+            needed = estimate_view_memory(width, height, depth_num, num_views, depth_scale, window, staged=True).bytes
+            least = min(least, needed)
+            if needed > budget:
                 continue
             area = math.ceil(map_w / tile[0]) * math.ceil(map_h / tile[1]) * window[0] * window[1]
             if area < best_area:
                 best, best_area = tile, area
     if best is None:
-        smallest = estimate_view_memory(width, height, depth_num, num_views, depth_scale,
-                                        window_size(map_w, map_h, WINDOW_MULTIPLE, margin), staged=True)
         raise InputError(f"a {width}x{height} view with D={depth_num} and N={num_views} needs about "
-                         f"{smallest.gib:.1f} GiB even in the smallest tiles, but only {budget / GIB:.1f} GiB "
+                         f"{least / GIB:.1f} GiB even in the smallest tiles, but only {budget / GIB:.1f} GiB "
                          f"may be used; free memory, raise --max-memory or use a smaller --max-side")
     return best
 

@@ -147,7 +147,7 @@ def test_the_tile_follows_the_memory_budget():
     untiled = estimate_view_memory(1600, 1184, 192, 3, staged=True)
     assert choose_tile(1600, 1184, 192, 3, untiled.bytes, DEFAULT_MARGIN) is None
     previous = 0
-    for gib in (6.0, 4.0, 2.0, 1.5):
+    for gib in (6.0, 4.0, 3.0, 2.0):
         tile = choose_tile(1600, 1184, 192, 3, int(gib * GIB), DEFAULT_MARGIN)
         assert tile[0] % 8 == 0 and tile[1] % 8 == 0
         window = window_size(400, 296, tile)

@@ -325,8 +325,12 @@ class M3VSNet(nn.Module):
     def depth_from_logits(self, logits: torch.Tensor, depth_values: torch.Tensor, inv_intrinsics: torch.Tensor,
                           guide: torch.Tensor) -> dict[str, torch.Tensor]:
         """The 3D U-Net's logits ``(B, D, h, w)`` to the outputs of :meth:`depth_from_variance`."""
+        return self.depth_from_probabilities(F.softmax(logits, dim=1), depth_values, inv_intrinsics, guide)
+
+    def depth_from_probabilities(self, prob_volume: torch.Tensor, depth_values: torch.Tensor,
+                                 inv_intrinsics: torch.Tensor, guide: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The probability volume ``(B, D, h, w)`` (softmax over D) to the outputs of :meth:`depth_from_variance`."""
         batch, depth_num = depth_values.shape
-        prob_volume = F.softmax(logits, dim=1)
         depth_initial = (prob_volume * depth_values.view(batch, depth_num, 1, 1)).sum(dim=1)
         confidence = depth_confidence(prob_volume.detach())
         if self.normal_depth:
