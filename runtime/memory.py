@@ -7,9 +7,9 @@ Its coefficients were measured with ``bench/bench_runtime.py`` and rounded up, s
 on the safe side:
 
 * the whole graph (a model without stages): peak RSS at 320x256 and 640x512, D=192, N=3: 1.1 and 4.2 GB;
-* the staged path (:mod:`m3vsnet.runtime.tiling`): at 320x256 and 640x512 untiled 0.97 and 3.2 GB
-  (about 750 bytes per voxel: the head keeps onnxruntime's arena when it runs whole); in tiles
-  (640x512 in windows of 96x96 and 128x96, 1280x1024 in 160x160) 390-500 bytes per window voxel (the
+* the staged path (:mod:`m3vsnet.runtime.tiling`): at 320x256 and 640x512 untiled 0.69 and 2.14 GB
+  (about 490 bytes per voxel: the head keeps onnxruntime's arena when it runs whole); in tiles
+  (640x512 in windows of 96x96 and 128x96, 1280x1024 in 160x160) 410-430 bytes per window voxel (the
   head without the arena; at its first convolution the variance volume, its blocked copy and the
   24-channel output are alive together), plus about 55 bytes per pixel and view.
   Only one window's volume exists at a time, so :func:`choose_tile` picks the grid of tiles whose
@@ -33,10 +33,10 @@ BYTES_PER_VOXEL = 1000.0
 #: Bytes per input pixel and view (N * H * W): images, 2D features at 1 .. 1/8 scale.
 BYTES_PER_PIXEL_VIEW = 420.0
 #: Bytes per voxel of the staged path run whole: variance volume (128) + the head's activations in
-#: onnxruntime's arena (measured 750 between 320x256 and 640x512).
-STAGED_BYTES_PER_VOXEL = 800.0
-#: Bytes per window voxel of the staged path in tiles, whose head runs without the arena (measured 390-500).
-TILED_BYTES_PER_VOXEL = 500.0
+#: onnxruntime's arena (measured 490 between 320x256 and 640x512).
+STAGED_BYTES_PER_VOXEL = 520.0
+#: Bytes per window voxel of the staged path in tiles, whose head runs without the arena (measured 410-430).
+TILED_BYTES_PER_VOXEL = 450.0
 #: Bytes per input pixel and view of the staged path: images, the feature stage, padded features.
 STAGED_BYTES_PER_PIXEL_VIEW = 100.0
 #: Fixed cost: onnxruntime, the model's weights, Python, NumPy, OpenCV.

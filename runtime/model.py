@@ -176,6 +176,9 @@ class DepthModel:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
         options.enable_cpu_mem_arena = arena
+        # no memory pattern: it plans one block for a run's tensors from the first run and allocates it on
+        # the second (measured on the head at 640x512: 1.2 GB more peak and the second view's page faults)
+        options.enable_mem_pattern = False
         # no busy-waiting threads after a run: NumPy builds the cost volume between the stages
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
