@@ -2,7 +2,8 @@
 
 Backends, each (backend, size) in its own subprocess so that peak RSS (``ru_maxrss``) is its own:
 
-* ``eager``: the PyTorch network, ``torch.inference_mode()`` (BatchNorm/ReLU in place as written);
+* ``eager``: the PyTorch network, ``torch.inference_mode()``: BatchNorm/ReLU in place as written, and
+  the cost volume accumulated in place source by source, as the published code's inference does;
 * ``whole``: onnxruntime running the exported model's whole graph (GridSample warp), when it fits;
 * ``runtime``: the runtime's default path: feature stage, NumPy cost volume, head stage, in tiles
   chosen by the memory budget (``--max-memory``, default what is available);
@@ -16,7 +17,7 @@ matrix-product peak measured in the same run, and the depth differences (runtime
 untiled).
 
     python bench/bench_runtime.py --checkpoint training/configs/default_model.pt \\
-        --sizes 640x512,1600x1184 --max-memory 4.5
+        --model runtime/models/m3vsnet_d192.onnx --sizes 640x512,1600x1184 --max-memory 4.5 --rounds 3
 
 The machine may be shared: compare the columns of one run (ratios), not runs of different days.
 """
@@ -142,7 +143,10 @@ def main() -> None:
     parser.add_argument("--depth-num", type=int, default=192)
     parser.add_argument("--views", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="threads for every backend (default: physical cores)")
-    parser.add_argument("--repeats", type=int, default=1, help="timed runs after one warm-up (median reported)")
+    parser.add_argument("--repeats", type=int, default=1, help="timed runs after one warm-up, per process")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="processes per backend, run in turn with the others' so that the machine's slow spells "
+                             "fall on all of them (the median over rounds is reported, and each round's ratio)")
     parser.add_argument("--checkpoint", default=None, help="checkpoint to use (default: random weights)")
     parser.add_argument("--model", default=None, help="exported model of that checkpoint (default: export it)")
     parser.add_argument("--max-memory", type=float, default=None, help="the runtime's memory budget in GiB")
@@ -186,8 +190,10 @@ def main() -> None:
     backends = [b for b in args.backends.split(",") if b]
     rows = []
     for size in args.sizes.split(","):
-        result = {}
-        for backend in backends:
+        result, times = {}, {}
+        for round_index, backend in ((r, b) for r in range(args.rounds) for b in backends):
+            if round_index > 0 and (backend == "untiled" or "error" in result.get(backend, {})):
+                continue  # only the depth of the untiled run is used; a refused backend stays refused
             depth_out = work / f"{backend}_{size}.npy"
             cmd = [sys.executable, __file__, "--worker", backend, "--size", size, "--depth-num", str(args.depth_num),
                    "--views", str(args.views), "--threads", str(args.threads), "--repeats", str(args.repeats),
@@ -204,7 +210,11 @@ def main() -> None:
             else:
                 result[backend] = json.loads(proc.stdout.strip().splitlines()[-1])
                 result[backend]["depth"] = np.load(depth_out)
+                times.setdefault(backend, []).append(result[backend]["seconds"])
             print(f"{size} {backend}: {result[backend].get('seconds', result[backend].get('error'))}", file=sys.stderr)
+        for backend, values in times.items():
+            result[backend]["seconds"] = float(np.median(values))
+            result[backend]["rounds"] = values
         rows.append((size, result))
 
     source = Path(args.scene).name if args.scene else "a synthetic scene"
@@ -235,6 +245,11 @@ def main() -> None:
         tile = rt.get("tile", "-") if "seconds" in rt else "-"
         print(f"| {size} | {seconds(eager)} | {seconds(whole)} | {seconds(rt)} | {ratio} | {gb(eager)} | {gb(whole)} | "
               f"{gb(rt)} | {tile if tile is not None else 'none'} | {rate} | {rel(rt, eager)} | {rel(rt, untiled)} |")
+    for size, result in rows:
+        eager, rt = result.get("eager", {}), result.get("runtime", {})
+        if len(eager.get("rounds", [])) > 1 and len(rt.get("rounds", [])) == len(eager["rounds"]):
+            ratios = ", ".join(f"{r / e:.2f}" for r, e in zip(rt["rounds"], eager["rounds"]))
+            print(f"\n{size}: runtime / eager per round: {ratios}")
 
 
 if __name__ == "__main__":

@@ -1,25 +1,28 @@
 """The runtime's head stage: the network's 3D U-Net and outputs, rewritten for onnxruntime's fast kernels.
 
 The same function as :meth:`M3VSNet.depth_from_variance <m3vsnet.training.network.M3VSNet.depth_from_variance>`
-(the export checks the two against each other), with the same weights in three rewritten forms,
-because onnxruntime's CPU kernels differ a lot in speed (measured at 640x512, D=192, 2 threads):
+(the export checks the two against each other; ``tests/test_fast_head.py`` checks each layer), with the
+same weights in rewritten forms, because onnxruntime's CPU kernels differ a lot in speed (measured at
+640x512, D=192, 2 threads, on the project's 2-core machine):
 
-* **depth-major volume.** The variance volume comes as ``(D, h, w, C)``: each depth plane is one
-  channels-last image, as :mod:`m3vsnet.runtime.costvolume` writes it.  The first 3D convolution
-  (32 -> 8 channels, 2/3 of the network's work) runs as one 2D convolution per plane, 32 -> 3 x 8
-  channels (one set of 8 per depth tap), and the taps are summed across neighbouring planes.  Its
-  BatchNorm is folded into the weights.  onnxruntime runs the 2D convolution with its blocked
-  direct kernels at about 140 GFLOP/s, against about 75 for its im2col 3D convolution.
+* **depth-major volume.** The variance volume comes as ``(D + 2, h, w, C)``: each depth plane is one
+  channels-last image, as :mod:`m3vsnet.runtime.costvolume` writes it, with a zero plane at each end
+  (the first convolution's depth padding, written once by the runtime instead of the graph copying
+  the volume to add it).  The first 3D convolution (32 -> 8 channels, 2/3 of the network's work) runs
+  as one 2D convolution per plane, 32 -> 3 x 8 channels (one set of 8 per depth tap), and the taps are
+  summed across neighbouring planes; its BatchNorm is folded into the weights.  onnxruntime runs the
+  2D convolution with its blocked direct kernels at about 140 GFLOP/s, against about 75 for its
+  im2col 3D convolution (and 57 for PyTorch's).
 * **sub-pixel transposed convolutions.** Each stride-2 3x3x3 transposed convolution (BatchNorm folded)
   is one 2x2x2 convolution at the input's resolution with 8 x C_out channels, one set per output
-  parity, then interleaved into the doubled grid.  Its 3.4 GFLOP at full resolution took 360 ms as
-  onnxruntime's ConvTranspose and about 170 ms this way.
-* **depth-major output layer.** The last convolution (8 -> 1 channel) runs per plane like the first.
-  The full-resolution decoder output is interleaved straight into that layout, and the logits come
-  out as ``(D, h, w)``.
-* **softmax written out** (max, exp, sum, divide), see :func:`softmax_over_depth`.
+  parity, then interleaved into the doubled grid by DepthToSpace.  The last one (3.4 GFLOP at full
+  resolution) took 360 ms as onnxruntime's ConvTranspose, about 130 ms this way.
+* **depth-major output layer.** The last convolution (8 -> 1 channel) runs per plane like the first;
+  the full-resolution decoder output is interleaved straight into that layout.
+* **softmax written out** (max, exp, sum, divide): :func:`softmax_over_depth`.
 
-The middle of the U-Net (``conv1`` .. ``conv6``) is the network's own modules.
+The middle of the U-Net (``conv1`` .. ``conv6``) is the network's own modules (onnxruntime fuses their
+BatchNorm and ReLU itself).
 """
 
 from __future__ import annotations

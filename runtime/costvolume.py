@@ -12,8 +12,11 @@ run on spatial windows (tiles) of it and so that no graph has to sample bilinear
   as one sparse product per plane and block of pixels: the four bilinear weights of every sample
   times the source's feature rows (SciPy's CSR kernel gathers and sums in one pass, 2.4x faster
   than a NumPy gather followed by the weighted sum);
-* the variance is accumulated per plane, source by source, in the cache, straight into the plane's
-  place in the volume: ``mean(f^2) - mean(f)^2`` over the reference and the ``N - 1`` warped sources;
+* one source is sampled for a run of :data:`SOURCE_RUN` planes before the next, so its feature rows
+  stay in the cache (alternating sources plane by plane made the sampling 2-3x slower);
+* the variance is accumulated straight into each plane's place in the volume, with every view's
+  features scaled by ``1/sqrt(N)``: ``sum (f/sqrt N)^2 - (sum f/sqrt N)^2 / N = mean(f^2) - mean(f)^2``
+  over the reference and the ``N - 1`` warped sources;
 * the volume is depth-major and channels-last, ``(D, h, w, C)``: each plane is one channels-last
   image for the head stage's per-plane convolutions (:mod:`m3vsnet.export.fast_head`).
 

@@ -7,11 +7,11 @@ Its coefficients were measured with ``bench/bench_runtime.py`` and rounded up, s
 on the safe side:
 
 * the whole graph (a model without stages): peak RSS at 320x256 and 640x512, D=192, N=3: 1.1 and 4.2 GB;
-* the staged path (:mod:`m3vsnet.runtime.tiling`): at 320x256 and 640x512 untiled 0.69 and 2.14 GB
-  (about 490 bytes per voxel: the head keeps onnxruntime's arena when it runs whole); in tiles
-  (640x512 in windows of 96x96 and 128x96, 1280x1024 in 160x160) 410-430 bytes per window voxel (the
-  head without the arena; at its first convolution the variance volume, its blocked copy and the
-  24-channel output are alive together), plus about 55 bytes per pixel and view.
+* the staged path (:mod:`m3vsnet.runtime.tiling`, the head with onnxruntime's arena): peak RSS at
+  320x256 and 640x512 untiled 0.69 and 2.14 GB, and at 1600x1184 in windows of 232x184 5.3 GB: after
+  the fixed cost and 100 bytes per pixel and view, 310, 430 and 540 bytes per window voxel (at the
+  head's first convolution the variance volume, its blocked copy and the 24-channel output are alive
+  together).
   Only one window's volume exists at a time, so :func:`choose_tile` picks the grid of tiles whose
   windows fit the budget with the least total work: memory is bounded at any resolution.
 """
@@ -32,11 +32,9 @@ GIB = 1024 ** 3
 BYTES_PER_VOXEL = 1000.0
 #: Bytes per input pixel and view (N * H * W): images, 2D features at 1 .. 1/8 scale.
 BYTES_PER_PIXEL_VIEW = 420.0
-#: Bytes per voxel of the staged path run whole: variance volume (128) + the head's activations in
-#: onnxruntime's arena (measured 490 between 320x256 and 640x512).
-STAGED_BYTES_PER_VOXEL = 520.0
-#: Bytes per window voxel of the staged path in tiles, whose head runs without the arena (measured 410-430).
-TILED_BYTES_PER_VOXEL = 450.0
+#: Bytes per window voxel of the staged path: variance volume (128) + the head's activations in
+#: onnxruntime's arena (measured 310-540, larger windows higher).
+STAGED_BYTES_PER_VOXEL = 580.0
 #: Bytes per input pixel and view of the staged path: images, the feature stage, padded features.
 STAGED_BYTES_PER_PIXEL_VIEW = 100.0
 #: Fixed cost: onnxruntime, the model's weights, Python, NumPy, OpenCV.
@@ -65,7 +63,7 @@ def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int
     """Peak memory of running one ``width x height`` view with ``depth_num`` planes and ``num_views`` views.
 
     ``staged``: through the model's stages, whose cost volume is one ``window`` = ``(w, h)`` of the
-    depth map at a time (default: the whole map, run with onnxruntime's arena); else the whole graph.
+    depth map at a time (default: the whole map); else the whole graph.
     """
     map_w, map_h = width // depth_scale, height // depth_scale
     pixels = num_views * width * height
@@ -73,9 +71,7 @@ def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int
         total = BASE_BYTES + BYTES_PER_VOXEL * depth_num * map_w * map_h + BYTES_PER_PIXEL_VIEW * pixels
     else:
         win_w, win_h = window if window is not None else (map_w, map_h)
-        whole = win_w >= map_w and win_h >= map_h
-        per_voxel = STAGED_BYTES_PER_VOXEL if whole else TILED_BYTES_PER_VOXEL
-        total = (BASE_BYTES + per_voxel * depth_num * min(win_w, map_w) * min(win_h, map_h)
+        total = (BASE_BYTES + STAGED_BYTES_PER_VOXEL * depth_num * min(win_w, map_w) * min(win_h, map_h)
                  + STAGED_BYTES_PER_PIXEL_VIEW * pixels)
     return MemoryEstimate(width, height, depth_num, num_views, int(total))
 

@@ -164,8 +164,10 @@ class DepthModel:
 
         The whole graph runs without onnxruntime's memory arena: it keeps freed cost-volume buffers and
         fragments (measured at 640x512 D=192: the peak doubled on the second view, 8.5 GB vs 4.2 GB).
-        The head stage run whole keeps it (``arena``): its buffers are reused from view to view instead
-        of faulting fresh pages in each time (1.3x faster); in tiles it runs without (bounded memory).
+        The head stage keeps it (``arena``): its buffers are reused from window to window and view to
+        view instead of faulting fresh pages in each time (a 1600x1184 view in 4 tiles: 16.8 s against
+        26.3 s without); every window of a view has one size, and a new size gets a new session
+        (:meth:`run_head`), so the arena holds one window's buffers.
         """
         import onnxruntime as ort
 
@@ -210,7 +212,8 @@ class DepthModel:
                                 "with the resolution, no tiles): export it again for the staged, tiled path",
                                 self.path)
                     return None
-                self._head_graph = graph  # for the tiled session, made when first needed
+                self._head_graph = graph  # for a new session when the window size changes
+                self._head_shape: tuple | None = None
         return stages
 
     @property
@@ -225,21 +228,20 @@ class DepthModel:
         return features, guides
 
     def run_head(self, variance: np.ndarray, depth_values: np.ndarray, inv_intrinsics: np.ndarray,
-                 guide: np.ndarray, tiled: bool = False) -> dict[str, np.ndarray]:
+                 guide: np.ndarray) -> dict[str, np.ndarray]:
         """The head stage on one window's variance volume ``(D + 2, h, w, C)`` (zero end planes, see
         :data:`STAGES`); ``{"depth", "depth_initial", "confidence"}``.
 
-        ``tiled`` runs it in a session without onnxruntime's arena (created on first use), so that a
-        memory-bounded run holds no more than the window it computes.
+        A window of another size than the last one's gets a fresh session, so that the arena does not
+        keep the buffers of a larger window through a memory-bounded run of smaller ones.
         """
         session, inputs, outputs = self.stages["head"]
-        if tiled:
-            if "head_tiled" not in self.stages:
-                self.stages["head_tiled"] = (self._session(self._head_graph), inputs, outputs)
-                # a fresh arena session in place of one that may hold a whole view's buffers
-                self.stages["head"] = (self._session(self._head_graph, arena=True), inputs, outputs)
-                del session
-            session = self.stages["head_tiled"][0]
+        if self._head_shape is not None and variance.shape != self._head_shape:
+            self.stages["head"] = None
+            del session  # the old arena is freed before the new session allocates
+            session = self._session(self._head_graph, arena=True)
+            self.stages["head"] = (session, inputs, outputs)
+        self._head_shape = variance.shape
         feeds = {"variance": variance, "depth_values": depth_values, "inv_intrinsics": inv_intrinsics, "guide": guide}
         values = session.run(outputs, {name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in inputs})
         return dict(zip(outputs, values))

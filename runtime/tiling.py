@@ -133,8 +133,7 @@ def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values
         rows, cols = window.slices
         guide = np.ascontiguousarray(guides[:1, :, rows, cols])
         variance = padded.reshape(depth_num + 2, window.height, window.width, channels)
-        out = model.run_head(variance, values, window_inverse_intrinsics(intrinsic, window), guide,
-                             tiled=len(tiles) > 1)
+        out = model.run_head(variance, values, window_inverse_intrinsics(intrinsic, window), guide)
         core_rows, core_cols = piece.core_in_window
         dest_rows, dest_cols = piece.core.slices
         for name, value in out.items():

@@ -157,7 +157,7 @@ def test_the_tile_follows_the_memory_budget():
         assert count >= previous
         previous = count
     # the 5 GB target of a full DTU view is met with a few big tiles, far above the smallest
-    assert len(plan_tiles(400, 296, choose_tile(1600, 1184, 192, 3, 5 * 10 ** 9, DEFAULT_MARGIN))) <= 6
+    assert len(plan_tiles(400, 296, choose_tile(1600, 1184, 192, 3, 5 * 10 ** 9, DEFAULT_MARGIN))) <= 8
     with pytest.raises(InputError, match="even in the smallest tiles"):
         choose_tile(1600, 1184, 192, 3, int(0.5 * GIB), DEFAULT_MARGIN)
 
@@ -240,3 +240,39 @@ def test_a_damaged_stage_is_a_clear_error(tmp_path):
     with pytest.raises(InputError, match="head stage cannot be loaded") as error:
         DepthModel(damaged)
     assert str(damaged) in str(error.value)
+
+
+def test_a_head_of_an_earlier_layout_runs_the_whole_graph(tmp_path, caplog):
+    """A model whose head stage takes the earlier (1, 32, D, h, w) volume is not fed the new layout: it
+    runs as one graph (same depth as the staged path) and says that a new export would tile."""
+    onnx = pytest.importorskip("onnx")
+    import base64
+
+    from onnx import TensorProto, helper
+
+    from m3vsnet.export.onnx_export import synthetic_views
+
+    proto = onnx.load(str(DEMO_MODEL_PATH))
+    dims = ["d", "h", "w"]
+    old_head = helper.make_model(helper.make_graph(
+        [helper.make_node("ReduceMean", ["variance"], [name], keepdims=0) for name in ("depth", "depth_initial",
+                                                                                      "confidence")],
+        "old_head",
+        [helper.make_tensor_value_info("variance", TensorProto.FLOAT, [1, 32, *dims]),
+         helper.make_tensor_value_info("depth_values", TensorProto.FLOAT, [1, "d"])],
+        [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in ("depth", "depth_initial",
+                                                                                  "confidence")]),
+        opset_imports=[helper.make_opsetid("", 13)])
+    for entry in proto.metadata_props:
+        if entry.key == "stage_head":
+            entry.value = base64.b64encode(old_head.SerializeToString()).decode("ascii")
+    earlier = tmp_path / "earlier.onnx"
+    onnx.save(proto, str(earlier))
+    with caplog.at_level("WARNING", logger="m3vsnet"):
+        model = DepthModel(earlier, threads=1)
+    assert not model.has_stages
+    assert "export it again" in caplog.text
+    images, cams = synthetic_views(160, 128, 3, seed=4)
+    feeds = network_inputs(images, cams, cams[0].depth_hypotheses(48), model.info.image_mean, model.info.image_std)
+    staged = DepthModel(DEMO_MODEL_PATH, threads=1).run(**feeds)["depth"]
+    np.testing.assert_allclose(model.run(**feeds)["depth"], staged, rtol=1e-4)
