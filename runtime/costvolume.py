@@ -87,10 +87,10 @@ class SourceFeatures:
         np.multiply(fx, gy, out=weights[:, 1])
         np.multiply(gx, fy, out=weights[:, 2])
         np.multiply(fx, fy, out=weights[:, 3])
-        y0 += 1
-        y0 *= self.row_stride
-        y0 += x0
-        base = y0.astype(np.int32)
+        base = y0.astype(np.int32)                 # integer arithmetic: exact for any map size
+        base += 1
+        base *= self.row_stride
+        base += x0.astype(np.int32)
         base += 1
         indices = base[:, None] + self._taps
         return scipy.sparse.csr_array((weights.ravel(), indices.ravel(), _row_starts(count)),
