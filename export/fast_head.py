@@ -27,6 +27,8 @@ BatchNorm and ReLU itself).
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -98,16 +100,10 @@ class SubPixelDeconv3d(nn.Module):
         # output channel ((pd * C_out + o) * 2 + py) * 2 + px: the depth parity outermost, the (y, x)
         # parities innermost, as DepthToSpace (pixel_shuffle) takes them
         parities = torch.zeros(2, out_channels, 2, 2, in_channels, 2, 2, 2)
-        for pd in range(2):
-            for py in range(2):
-                for px in range(2):
-                    for td in range(2):
-                        for ty in range(2):
-                            for tx in range(2):
-                                kd, ky, kx = (TRANSPOSED_TAPS[pd, td], TRANSPOSED_TAPS[py, ty],
-                                              TRANSPOSED_TAPS[px, tx])
-                                if None not in (kd, ky, kx):
-                                    parities[pd, :, py, px, :, td, ty, tx] = weight[:, :, kd, ky, kx].T
+        for pd, py, px, td, ty, tx in itertools.product(range(2), repeat=6):  # output parity, input tap
+            kd, ky, kx = TRANSPOSED_TAPS[pd, td], TRANSPOSED_TAPS[py, ty], TRANSPOSED_TAPS[px, tx]
+            if None not in (kd, ky, kx):
+                parities[pd, :, py, px, :, td, ty, tx] = weight[:, :, kd, ky, kx].T
         self.out_channels, self.depth_major = out_channels, depth_major
         self.parities = nn.Conv3d(in_channels, 8 * out_channels, 2)
         self.parities.weight.data = parities.reshape(8 * out_channels, in_channels, 2, 2, 2)
