@@ -84,7 +84,7 @@ def conv_flops(network, inputs) -> float:
 def worker(args: argparse.Namespace) -> None:
     """One backend at one size: prints a JSON line with seconds per view, peak RSS and the depth."""
     from m3vsnet.runtime.inference import network_inputs
-    from m3vsnet.runtime.memory import peak_rss
+    from m3vsnet.runtime.memory import check_memory, estimate_view_memory, memory_budget, peak_rss
 
     width, height = args.size
     images, cams = views_at(width, height, args.views, args.scene)
@@ -107,9 +107,10 @@ def worker(args: argparse.Namespace) -> None:
         from m3vsnet.runtime.inference import DepthEstimator
 
         estimator = DepthEstimator(args.model, threads=args.threads, max_memory=args.max_memory)
-        if args.worker == "whole":
-            estimator.model.stages = None  # the whole graph, with its own memory check
-        tile = None if args.worker == "untiled" else estimator.plan_tile(width, height, args.views)
+        if args.worker == "whole":  # refused (an error line) when the whole graph would not fit
+            check_memory(estimate_view_memory(width, height, args.depth_num, args.views),
+                         memory_budget(args.max_memory))
+        tile = None if args.worker in ("untiled", "whole") else estimator.plan_tile(width, height, args.views)
         extra["tile"] = tile
         whole = args.worker == "whole"
         run = lambda: estimator.model.run(**feeds, tile=tile, whole=whole)["depth"]  # noqa: E731

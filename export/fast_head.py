@@ -137,11 +137,10 @@ class FastHead(nn.Module):
         self.conv9 = SubPixelDeconv3d(reg.conv9)
         self.conv11 = SubPixelDeconv3d(reg.conv11, depth_major=True)
         self.prob = PlaneConv3d(reg.prob.weight.detach(), reg.prob.bias.detach(), relu=False)
-        self.middle = reg  # conv1 .. conv6 are used as they are
 
     def logits(self, variance: torch.Tensor) -> torch.Tensor:
         """``(D + 2, h, w, C)`` -> the U-Net's logits ``(1, D, h, w)``."""
-        reg = self.middle
+        reg = self.model.cost_regularization  # conv1 .. conv6 are used as they are
         conv0 = self.conv0(variance.permute(0, 3, 1, 2))                 # (D, 8, h, w)
         conv2 = reg.conv2(reg.conv1(conv0.permute(1, 0, 2, 3).unsqueeze(0)))
         conv4 = reg.conv4(reg.conv3(conv2))

@@ -203,12 +203,17 @@ def resize_camera(cam: Camera, sx: float, sy: float | None = None) -> Camera:
     return replace(cam, intrinsic=k)
 
 
-def crop_camera(cam: Camera, x0: float, y0: float) -> Camera:
-    """The camera of the image cropped so that pixel ``(x0, y0)`` becomes ``(0, 0)``."""
-    k = cam.intrinsic.copy()
+def crop_intrinsic(intrinsic: np.ndarray, x0: float, y0: float) -> np.ndarray:
+    """``K`` of the image cropped so that pixel ``(x0, y0)`` becomes ``(0, 0)`` (a new array)."""
+    k = np.array(intrinsic, dtype=np.float64)
     k[0, 2] -= x0
     k[1, 2] -= y0
-    return replace(cam, intrinsic=k)
+    return k
+
+
+def crop_camera(cam: Camera, x0: float, y0: float) -> Camera:
+    """The camera of the image cropped so that pixel ``(x0, y0)`` becomes ``(0, 0)``."""
+    return replace(cam, intrinsic=crop_intrinsic(cam.intrinsic, x0, y0))
 
 
 def depth_map_camera(cam: Camera, factor: int = 4) -> Camera:

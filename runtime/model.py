@@ -156,6 +156,8 @@ class DepthModel:
         props = dict(self.session.get_modelmeta().custom_metadata_map)
         self.info = parse_metadata(props, self.path)
         self._check_signature()
+        self._head_graph: bytes | None = None   # the head stage, for a new session when the window size changes
+        self._head_shape: tuple | None = None   # the variance shape the head session last ran
         self.stages = self._load_stages(props)
         self._buffers: dict = {}  # the staged path's volume memory, reused from view to view
 
@@ -212,8 +214,7 @@ class DepthModel:
                                 "with the resolution, no tiles): export it again for the staged, tiled path",
                                 self.path)
                     return None
-                self._head_graph = graph  # for a new session when the window size changes
-                self._head_shape: tuple | None = None
+                self._head_graph = graph
         return stages
 
     @property

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from m3vsnet.runtime.cameras import crop_intrinsic
 from m3vsnet.runtime.costvolume import SourceFeatures, Window, variance_volume
 
 #: Pixels of the depth map added around each tile (see the module docstring); a multiple of 8.
@@ -95,10 +96,7 @@ def plan_tiles(width: int, height: int, tile: int | tuple[int, int] | None,
 
 def window_inverse_intrinsics(intrinsic: np.ndarray, window: Window) -> np.ndarray:
     """``inv(K)`` of the depth map's camera cropped to ``window`` (``(1, 3, 3)`` float32)."""
-    k = np.asarray(intrinsic, np.float64).copy()
-    k[0, 2] -= window.x0
-    k[1, 2] -= window.y0
-    return np.linalg.inv(k).astype(np.float32)[None]
+    return np.linalg.inv(crop_intrinsic(intrinsic, window.x0, window.y0)).astype(np.float32)[None]
 
 
 def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values: np.ndarray,

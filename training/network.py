@@ -320,12 +320,8 @@ class M3VSNet(nn.Module):
         """The variance volume ``(B, 32, D, h, w)`` to ``depth``, ``depth_initial`` and ``confidence``
         ``(B, h, w)``: 3D U-Net, softmax, soft-argmin, confidence, normal-depth refinement (with the
         reference's ``guide`` ``(B, 3, h, w)`` and the inverse of the depth map's K)."""
-        return self.depth_from_logits(self.cost_regularization(variance), depth_values, inv_intrinsics, guide)
-
-    def depth_from_logits(self, logits: torch.Tensor, depth_values: torch.Tensor, inv_intrinsics: torch.Tensor,
-                          guide: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The 3D U-Net's logits ``(B, D, h, w)`` to the outputs of :meth:`depth_from_variance`."""
-        return self.depth_from_probabilities(F.softmax(logits, dim=1), depth_values, inv_intrinsics, guide)
+        prob_volume = F.softmax(self.cost_regularization(variance), dim=1)
+        return self.depth_from_probabilities(prob_volume, depth_values, inv_intrinsics, guide)
 
     def depth_from_probabilities(self, prob_volume: torch.Tensor, depth_values: torch.Tensor,
                                  inv_intrinsics: torch.Tensor, guide: torch.Tensor) -> dict[str, torch.Tensor]:
