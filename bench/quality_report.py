@@ -26,7 +26,6 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -76,8 +75,7 @@ def synthetic_scene(root: Path, seed: int, size: tuple[int, int], num_views: int
 def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
     """An MVSNet-layout scene of the DTU two-view sample: its 640x512 images, its cameras with the
     intrinsics brought from the 160x128 depth maps to the images (first two rows times 4), the
-    2-number depth line ``425 2.5`` completed as MVSNet's training default of 192 planes
-    (``425 2.5 192 902.5``, as the sample's README says), so that any D spans 425..902.5 mm;
+    2-number depth line ``425 2.5`` kept (any D spans 425..902.5 mm: ``Camera.resolved_depth_max``);
     pair.txt 0 <-> 1.  Returns the scene and the GT depth per view."""
     from m3vsnet.runtime.camfile import read_cam, write_cam
     from m3vsnet.runtime.cameras import scale_camera
@@ -90,7 +88,6 @@ def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
     for view, (image, cam, _) in names.items():
         shutil.copyfile(sample / image, out / "images" / f"{view:08d}.png")
         camera = scale_camera(read_cam(sample / cam), 4.0)
-        camera = replace(camera, depth_num=192, depth_max=camera.resolved_depth_max(192))
         write_cam(out / "cams" / f"{view:08d}_cam.txt", camera)
     write_pairs(out / "pair.txt", {0: [(1, 1.0)], 1: [(0, 1.0)]})
     return out, {view: sample / depth for view, (_, _, depth) in names.items()}

@@ -32,6 +32,9 @@ from m3vsnet.runtime.errors import InputError
 PRINCIPAL_POINT_TOLERANCE = 0.5
 #: Largest |R R^T - I| entry accepted for a rotation.
 ORTHONORMAL_TOLERANCE = 1e-3
+#: Plane count a ``DEPTH_MIN DEPTH_INTERVAL`` cam line refers to when it gives no DEPTH_NUM (MVSNet's D):
+#: the range it describes is ``min .. min + interval * (192 - 1)``.
+REFERENCE_DEPTH_NUM = 192
 
 
 @dataclass(frozen=True)
@@ -92,28 +95,25 @@ class Camera:
         return (cam - self.translation) @ self.rotation
 
     # --- depth range ----------------------------------------------------------------------
-    def resolved_depth_max(self, depth_num: int | None = None) -> float:
-        """The far end of the range: ``depth_max`` if given, else ``min + interval * (D - 1)``."""
+    def resolved_depth_max(self) -> float:
+        """The far end of the range, one rule for training and inference: ``DEPTH_MAX`` if the cam
+        file gives it, else ``DEPTH_MIN + DEPTH_INTERVAL * (planes - 1)`` with the file's
+        ``DEPTH_NUM`` or, when it gives none, MVSNet's :data:`REFERENCE_DEPTH_NUM` planes."""
         if self.depth_max is not None:
             return float(self.depth_max)
-        num = depth_num or self.depth_num
-        if num is None:
-            raise InputError("the cam file gives neither DEPTH_NUM nor DEPTH_MAX; pass the number of hypotheses")
-        return float(self.depth_min + self.depth_interval * (num - 1))
+        planes = self.depth_num or REFERENCE_DEPTH_NUM
+        return float(self.depth_min + self.depth_interval * (planes - 1))
 
     def depth_hypotheses(self, depth_num: int, inverse: bool = False) -> np.ndarray:
         """``depth_num`` depth hypotheses over this camera's range (float32, increasing).
 
-        A 2-number line (``DEPTH_MIN DEPTH_INTERVAL``) gives ``min + interval * i``; when a
-        ``DEPTH_MAX`` is known the range ``min..max`` is spread over ``depth_num`` planes.
+        The range is ``DEPTH_MIN .. resolved_depth_max()``, whatever the model's D: a D=48 model on
+        DTU's ``425 2.5`` cams spans 425..902.5 mm with 10 mm steps, as a D=192 one does with 2.5 mm.
         ``inverse=True`` samples uniformly in inverse depth (for open scenes).
         """
         if depth_num < 2:
             raise InputError(f"the number of depth hypotheses must be at least 2, not {depth_num}")
-        near = float(self.depth_min)
-        if self.depth_max is None and not inverse:
-            return (near + self.depth_interval * np.arange(depth_num)).astype(np.float32)
-        far = self.resolved_depth_max(depth_num)
+        near, far = float(self.depth_min), self.resolved_depth_max()
         if inverse:
             return (1.0 / np.linspace(1.0 / near, 1.0 / far, depth_num)).astype(np.float32)
         return np.linspace(near, far, depth_num).astype(np.float32)

@@ -213,22 +213,46 @@ def test_neighbour_weights_are_eight_distinct_maps():
     assert w[west] > 10 * w[east]
 
 
-def test_image_edges_keep_depth_discontinuities_in_the_refinement():
-    """Two planes meeting at an image edge: the gradient weights stop the far plane bleeding in."""
-    height, width = 24, 32
-    near = plane_depth(np.array([0.0, 0.0, -1.0]), -500.0, height, width)
-    far = plane_depth(np.array([0.0, 0.0, -1.0]), -700.0, height, width)
-    depth = torch.cat([near[..., :16], far[..., 16:]], dim=-1)
-    image = torch.zeros(1, 3, height, width, dtype=torch.float64)
-    image[..., 16:] = 1.0
+def test_weights_respond_to_image_edges_at_the_papers_alpha():
+    """alpha1 = 0.1 on 0..255 intensities: a 10 % step (25 grey levels) cuts a neighbour's weight 13-fold."""
+    edge = torch.zeros(1, 3, 8, 8)
+    edge[..., 4:] = 0.1
+    w = network.neighbour_weights(edge, alpha=0.1)[0, :, 4, 3]
+    east, west = network.NEIGHBOUR_OFFSETS.index((1, 0)), network.NEIGHBOUR_OFFSETS.index((-1, 0))
+    assert w[west] > 10 * w[east]
+    assert torch.isfinite(network.neighbour_weights(torch.rand(1, 3, 8, 8), alpha=50.0)).all()  # no underflow
+
+
+def _two_planes(normal_near, normal_far, height=24, width=32):
+    near = plane_depth(np.asarray(normal_near, float) / np.linalg.norm(normal_near), -500.0, height, width)
+    far = plane_depth(np.asarray(normal_far, float) / np.linalg.norm(normal_far), -700.0, height, width)
+    return torch.cat([near[..., :16], far[..., 16:]], dim=-1)
+
+
+@pytest.mark.parametrize("image_edge", [True, False], ids=["image-edge", "textureless"])
+@pytest.mark.parametrize("alpha", [0.1, 0.0])
+@pytest.mark.parametrize("slanted", [False, True], ids=["fronto", "slanted"])
+def test_refinement_keeps_a_depth_step_in_every_column(image_edge, alpha, slanted):
+    """Two planes (500 and 700 mm) meeting at column 16: every column of the refined map is its plane's
+    depth, with the paper's alpha1 = 0.1 or none, with or without an image edge at the step."""
+    normals = ([0.2, -0.1, -1.0], [-0.3, 0.2, -1.0]) if slanted else ([0.0, 0.0, -1.0], [0.0, 0.0, -1.0])
+    depth = _two_planes(*normals)
+    image = torch.zeros(1, 3, *depth.shape[-2:], dtype=torch.float64)
+    if image_edge:
+        image[..., 16:] = 1.0
     inv_k = torch.linalg.inv(K_SMALL)[None]
-    edge_aware, _ = network.refine_depth(depth, inv_k, image, alpha=20.0)
-    uniform, _ = network.refine_depth(depth, inv_k, image, alpha=0.0)
-    # the two columns touching the edge: with the weights the other plane's predictions drop out
-    error_edge_aware = (edge_aware - depth).abs()[..., 15:17]
-    error_uniform = (uniform - depth).abs()[..., 15:17]
-    assert error_edge_aware.max() < 1e-3
-    assert error_uniform.min() > 10.0     # without the weights the step is blurred by tens of mm
-    # far from the edge both reproduce the planes
-    torch.testing.assert_close(edge_aware[..., :13], depth[..., :13])
-    torch.testing.assert_close(uniform[..., 19:], depth[..., 19:])
+    refined, _ = network.refine_depth(depth, inv_k, image, alpha=alpha)
+    error_per_column = (refined - depth).abs().amax(dim=(0, 1))
+    assert error_per_column.max() < 1e-6, error_per_column
+
+
+def test_refinement_smooths_noise_within_a_surface():
+    """On one plane with noise, the refinement pulls a depth spike toward its neighbours' plane."""
+    depth = plane_depth(np.array([0.1, -0.2, -1.0]) / np.linalg.norm([0.1, -0.2, -1.0]), -600.0, 24, 32)
+    spiked = depth.clone()
+    spiked[0, 12, 12] += 6.0                             # 1 % off: within the surface, not an edge
+    inv_k = torch.linalg.inv(K_SMALL)[None]
+    refined, _ = network.refine_depth(spiked, inv_k, torch.zeros(1, 3, 24, 32, dtype=torch.float64), alpha=0.1)
+    # a quarter of the spike is left (the neighbours' normals see it too); its 8 neighbours stay close
+    assert abs(float(refined[0, 12, 12] - depth[0, 12, 12])) < 2.0
+    assert float((refined - depth)[0, 11:14, 11:14].abs().max()) < 2.0

@@ -25,7 +25,7 @@ from m3vsnet.runtime.pfm import write_pfm
 from m3vsnet.training.checkpoint import build_model_from_checkpoint, load_checkpoint, save_checkpoint
 from m3vsnet.training.config import TrainConfig, add_config_arguments, config_overrides, merge_config
 from m3vsnet.training.datasets import DTUTrainingDataset, MVSNetScenesDataset, depth_hypotheses, detect_data_kind
-from m3vsnet.training.train import train
+from m3vsnet.training.train import learning_rate, train
 from m3vsnet.runtime.cameras import look_at
 
 REPO = Path(__file__).resolve().parents[1]
@@ -131,6 +131,20 @@ def test_two_number_depth_line_spreads_its_range_over_any_d():
     np.testing.assert_allclose(depth_hypotheses(cam, 192), 425.0 + 2.5 * np.arange(192), rtol=1e-6)
     np.testing.assert_allclose(depth_hypotheses(cam, 16)[[0, -1]], [425.0, 902.5], rtol=1e-6)
     np.testing.assert_allclose(depth_hypotheses(cam, 8, 425.0, 935.0)[[0, -1]], [425.0, 935.0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("line,far", [((425.0, 2.5), 902.5), ((425.0, 2.5, 128), 742.5),
+                                      ((425.0, 2.5, 192, 935.0), 935.0)])
+@pytest.mark.parametrize("depth_num", [48, 192])
+def test_training_and_inference_share_one_depth_range_rule(line, far, depth_num):
+    """DEPTH_MAX, else DEPTH_MIN + interval * (DEPTH_NUM or 192 - 1), spread over the model's D, in both."""
+    cam = Camera(np.eye(4), np.eye(3), *line)
+    inference = cam.depth_hypotheses(depth_num)
+    training = depth_hypotheses(cam, depth_num)
+    np.testing.assert_array_equal(training, inference)
+    assert len(inference) == depth_num
+    np.testing.assert_allclose(inference[[0, -1]], [425.0, far], rtol=1e-6)
+    np.testing.assert_allclose(np.diff(inference), (far - 425.0) / (depth_num - 1), rtol=1e-4)
 
 
 def test_dtu_dataset_uses_all_seven_lightings(tmp_path):
@@ -293,7 +307,7 @@ def test_short_training_lowers_loss_and_depth_error(plane_scene, tmp_path):
     dominate a 30-step run (it flattens the map before the photometric terms can place it)."""
     config = small_config(plane_scene, epochs=10, smooth_loss=False, feature_loss=_vgg_available(),
                           validate=True, val_max_samples=3, val_every_epochs=5,
-                          lr_decay_epochs=5)
+                          lr_decay=1.0)
     result = train(config, tmp_path / "run", progress=False)
     assert result.step == 30 and len(result.history) == 30
     losses = [row["loss"] for row in result.history]
@@ -309,8 +323,40 @@ def test_short_training_lowers_loss_and_depth_error(plane_scene, tmp_path):
     assert {"step", "lr", "loss", "loss_photo", "loss_gradient", "loss_ssim", "loss_smooth", "loss_feature"} <= set(header)
     assert len((run / "train_log.csv").read_text().splitlines()) == 31
     assert "within_2" in (run / "validation.csv").read_text().splitlines()[0]
-    lrs = [row["lr"] for row in result.history]
-    assert lrs[0] == 1e-3 and lrs[14] == 1e-3 and lrs[15] == 5e-4 and lrs[-1] == 5e-4  # halved after epoch 5
+    assert {row["lr"] for row in result.history} == {1e-3}  # lr_decay 1: a constant rate
+
+
+def test_learning_rate_follows_the_papers_schedule(plane_scene, tmp_path):
+    """1e-3 for the first epoch, then halved, then halved every two epochs (section 4.1.1)."""
+    config = TrainConfig()
+    assert [learning_rate(config, e) for e in range(7)] == [1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4, 1.25e-4, 1.25e-4]
+    assert [learning_rate(TrainConfig(lr_decay_epochs=1), e) for e in range(3)] == [1e-3, 5e-4, 2.5e-4]
+    # the rate the optimiser really used, step by step (one step per epoch), and no epoch files when asked
+    run = train(small_config(plane_scene, width=64, height=64, depth_num=8, epochs=5, steps_per_epoch=1,
+                             epoch_checkpoints=False), tmp_path / "run", progress=False)
+    assert [row["lr"] for row in run.history] == [1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4]
+    assert not list((tmp_path / "run").glob("epoch_*.pt")) and (tmp_path / "run" / "last.pt").is_file()
+
+
+def test_init_from_starts_fresh_from_a_checkpoints_weights(plane_scene, tmp_path):
+    common = dict(width=64, height=64, depth_num=8, epochs=1, steps_per_epoch=2)
+    first = train(small_config(plane_scene, **common), tmp_path / "a", progress=False)
+    weights = load_checkpoint(first.checkpoint)["model_state"]
+    second = train(small_config(plane_scene, init_from=str(first.checkpoint), max_steps=1, lr=1e-12, **common),
+                   tmp_path / "b", progress=False)
+    state = load_checkpoint(second.checkpoint)
+    assert state["step"] == 1 and second.history[0]["lr"] == 1e-12  # a new run: step, schedule and optimiser fresh
+    for key, value in weights.items():  # at lr 1e-12 the weights are still the first run's (BN statistics move)
+        if "running_" not in key and value.is_floating_point():
+            torch.testing.assert_close(state["model_state"][key], value, rtol=1e-5, atol=1e-6)
+    with pytest.raises(InputError, match="missing"):
+        train(small_config(plane_scene, init_from=str(tmp_path / "none.pt"), **common), tmp_path / "c", progress=False)
+
+
+def test_time_limit_stops_with_a_checkpoint(plane_scene, tmp_path):
+    run = train(small_config(plane_scene, width=64, height=64, depth_num=8, epochs=50, max_minutes=1e-9),
+                tmp_path / "run", progress=False)
+    assert run.step == 1 and load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 1
 
 
 def test_resume_continues_at_the_same_step_with_the_same_losses(plane_scene, tmp_path):

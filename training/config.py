@@ -64,16 +64,20 @@ class TrainConfig:
     epochs: int = 10
     batch_size: int = 4
     lr: float = 1e-3
-    lr_decay: float = 0.5                #: multiply the learning rate by this ...
-    lr_decay_epochs: int = 2             #: ... every this many epochs
+    lr_decay: float = 0.5                #: multiply the learning rate by this after the first epoch ...
+    lr_decay_epochs: int = 2             #: ... and then every this many epochs (the paper: 1e-3, then halved every 2)
     weight_decay: float = 0.0
     max_steps: int = 0                   #: > 0: stop after this many steps in total
+    max_minutes: float = 0.0             #: > 0: stop (with a checkpoint) after this many minutes of this process
+    init_from: str = ""                  #: start from this checkpoint's weights (fresh optimiser, schedule and step)
     steps_per_epoch: int = 0             #: > 0: cap the steps of an epoch (small machines)
 
     # bookkeeping
     seed: int = 0
     workers: int = 2
     checkpoint_every: int = 500          #: write last.pt every this many steps (and at every epoch end)
+    checkpoint_minutes: float = 0.0      #: > 0: also write last.pt every this many minutes
+    epoch_checkpoints: bool = True       #: keep epoch_{e:03d}.pt at every epoch end
     log_every: int = 1                   #: CSV row every this many steps
     validate: bool = True
     val_every_epochs: int = 1            #: validate after every this many epochs (and at the end)
@@ -104,6 +108,8 @@ class TrainConfig:
             problems.append(f"lightings must be DTU lights 0..6, not {self.lightings}")
         if not any((self.photometric_loss, self.gradient_loss, self.ssim_loss, self.smooth_loss, self.feature_loss)):
             problems.append("every loss term is switched off")
+        if self.max_minutes < 0 or self.checkpoint_minutes < 0:
+            problems.append("max_minutes and checkpoint_minutes must not be negative")
         if self.checkpoint_every < 1 or self.log_every < 1 or self.val_every_epochs < 1:
             problems.append("checkpoint_every, log_every and val_every_epochs must be at least 1")
         if problems:

@@ -40,9 +40,6 @@ log = logging.getLogger("m3vsnet")
 
 #: Depth-map scale of the network (the contract's H/4, W/4).
 DEPTH_SCALE = 4
-#: Plane count a 2-number cam line (``DEPTH_MIN DEPTH_INTERVAL``) refers to when it gives none
-#: (MVSNet's D): the range it describes is ``min .. min + interval * (192 - 1)``.
-REFERENCE_DEPTH_NUM = 192
 #: How :func:`make_sample` brings views to the training size: ``None`` = whole views resized
 #: (:func:`prepare_view`); ``"random"`` / ``"centre"`` = a window at the images' own scale
 #: (:func:`native_crops`), the reference's at a random place / at the centre.
@@ -50,20 +47,14 @@ CROP_MODES = (None, "random", "centre")
 
 
 def depth_hypotheses(cam: Camera, depth_num: int, depth_min: float = 0.0, depth_max: float = 0.0) -> np.ndarray:
-    """``depth_num`` hypotheses over the camera's range (:meth:`Camera.depth_hypotheses`).
-
-    ``depth_min`` / ``depth_max`` > 0 override the cam file's ends.  A cam file with only
-    ``DEPTH_MIN DEPTH_INTERVAL`` describes the range of its own plane count (``DEPTH_NUM`` or
-    MVSNet's 192); that range is spread over ``depth_num`` planes, so a small D still covers the scene.
-    """
-    if cam.depth_max is None:
-        cam = replace(cam, depth_max=cam.resolved_depth_max(cam.depth_num or REFERENCE_DEPTH_NUM))
-    if depth_min > 0:
-        cam = replace(cam, depth_min=float(depth_min))
-    if depth_max > 0:
-        cam = replace(cam, depth_max=float(depth_max))
-    if cam.depth_max <= cam.depth_min:
-        raise InputError(f"depth range {cam.depth_min:g}..{cam.depth_max:g} is empty")
+    """``depth_num`` hypotheses over the camera's range, by the same rule as inference
+    (:meth:`Camera.depth_hypotheses`); ``depth_min`` / ``depth_max`` > 0 override the cam file's ends."""
+    if depth_min > 0 or depth_max > 0:
+        near = float(depth_min) if depth_min > 0 else float(cam.depth_min)
+        far = float(depth_max) if depth_max > 0 else cam.resolved_depth_max()
+        if far <= near:
+            raise InputError(f"depth range {near:g}..{far:g} is empty")
+        cam = replace(cam, depth_min=near, depth_max=far)
     return cam.depth_hypotheses(depth_num)
 
 

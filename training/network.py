@@ -23,6 +23,14 @@ FEATURE_KINDS = ("pyramid", "plain")
 NEIGHBOUR_OFFSETS: tuple[tuple[int, int], ...] = ((1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1))
 #: |N . ray| below this makes a neighbour's plane useless for a pixel (grazing): keep the initial depth.
 MIN_PLANE_DENOMINATOR = 1e-3
+#: A neighbour whose depth (or whose plane's prediction) differs from the pixel's by more than this
+#: fraction of it lies across a depth edge: it is left out of the pixel's normal and refined depth.
+DEPTH_EDGE_RATIO = 0.05
+#: The image range alpha1 is meant for: ``exp(-alpha1 |grad I|)`` with I on 0..255 (on [0, 1] images
+#: alpha1 = 0.1 would give weights between 0.905 and 1, which do not see edges).
+IMAGE_RANGE = 255.0
+#: Logit of a neighbour left out of the refinement's softmax (finite: no NaN when all are out).
+_LEFT_OUT = -1e4
 
 
 class ConvBnReLU(nn.Sequential):
@@ -163,32 +171,58 @@ def pixel_rays(inv_intrinsics: torch.Tensor, height: int, width: int) -> torch.T
     return (inv_intrinsics @ pixels).reshape(-1, 3, height, width)
 
 
-def normals_from_depth(depth: torch.Tensor, inv_intrinsics: torch.Tensor) -> torch.Tensor:
+def same_surface(depth: torch.Tensor, ratio: float = DEPTH_EDGE_RATIO) -> torch.Tensor:
+    """Whether each of the 8 neighbours lies on the pixel's surface: ``(B, 8, H, W)`` booleans,
+    ``|Z_k - Z_i| <= ratio * Z_i`` for a depth map ``(B, H, W)`` (unit-free, any scene scale)."""
+    depth1 = depth.unsqueeze(1)
+    return torch.cat([(_shift(depth1, du, dv) - depth1).abs() <= ratio * depth1.abs()
+                      for du, dv in NEIGHBOUR_OFFSETS], dim=1)
+
+
+def normals_from_depth(depth: torch.Tensor, inv_intrinsics: torch.Tensor,
+                       same: torch.Tensor | None = None) -> torch.Tensor:
     """Unit normals ``(B, 3, H, W)`` of a depth map ``(B, H, W)`` (camera frame, facing the camera).
 
     ``P_i = Z_i K^-1 p_i``; for each of the 8 consecutive neighbour pairs (a, b) around a pixel the
     cross product ``(P_a - P_i) x (P_b - P_i)``; their mean, normalised (paper eq. 2-3).  At the
     image border the missing neighbours are replicates of the pixel, so their pairs add nothing.
+    ``same`` (:func:`same_surface`) keeps only the pairs whose two neighbours lie on the pixel's
+    surface, so that a normal next to a depth edge is not tilted by the other side; a pixel with no
+    such pair keeps the mean over all pairs.
     """
     height, width = depth.shape[-2:]
     points = pixel_rays(inv_intrinsics, height, width) * depth.unsqueeze(1)
     vectors = [_shift(points, du, dv) - points for du, dv in NEIGHBOUR_OFFSETS]
     total = torch.zeros_like(points)
+    kept = torch.zeros_like(points)
+    pairs_kept = torch.zeros_like(points[:, :1])
     for index in range(len(vectors)):
-        total = total + _cross(vectors[index], vectors[(index + 1) % len(vectors)])
-    mean = total / len(vectors)
-    return mean / (torch.linalg.vector_norm(mean, dim=1, keepdim=True) + 1e-12)
+        cross = _cross(vectors[index], vectors[(index + 1) % len(vectors)])
+        total = total + cross
+        if same is not None:
+            pair = (same[:, index:index + 1] & same[:, (index + 1) % len(vectors):(index + 1) % len(vectors) + 1])
+            pair = pair.to(points.dtype)
+            kept = kept + cross * pair
+            pairs_kept = pairs_kept + pair
+    if same is not None:
+        total = torch.where(pairs_kept > 0, kept, total)
+    return total / (torch.linalg.vector_norm(total, dim=1, keepdim=True) + 1e-12)
+
+
+def neighbour_logits(image01: torch.Tensor, alpha: float) -> torch.Tensor:
+    """``-alpha |I(p + o_k) - I(p)|`` for the 8 neighbours ``(B, 8, H, W)``: the channel mean of the
+    absolute difference, on 0..255 (:data:`IMAGE_RANGE`) for an image ``(B, 3, H, W)`` in [0, 1]."""
+    return torch.cat([-alpha * IMAGE_RANGE * (_shift(image01, du, dv) - image01).abs().mean(dim=1, keepdim=True)
+                      for du, dv in NEIGHBOUR_OFFSETS], dim=1)
 
 
 def neighbour_weights(image01: torch.Tensor, alpha: float) -> torch.Tensor:
     """Normalised weights ``(B, 8, H, W)`` of the 8 neighbours from the image ``(B, 3, H, W)`` in [0, 1].
 
-    ``w_k = exp(-alpha |I(p + o_k) - I(p)|)`` (channel mean of the absolute difference toward
-    neighbour ``k``), divided by the sum over the 8 neighbours.  Each neighbour is its own map.
+    ``w_k = exp(-alpha |I(p + o_k) - I(p)|)`` (:func:`neighbour_logits`), divided by the sum over the
+    8 neighbours (a softmax, stable for any alpha).  Each neighbour is its own map.
     """
-    weights = torch.cat([torch.exp(-alpha * (_shift(image01, du, dv) - image01).abs().mean(dim=1, keepdim=True))
-                         for du, dv in NEIGHBOUR_OFFSETS], dim=1)
-    return weights / weights.sum(dim=1, keepdim=True)
+    return torch.softmax(neighbour_logits(image01, alpha), dim=1)
 
 
 def depth_candidates_from_normals(depth: torch.Tensor, normals: torch.Tensor,
@@ -219,12 +253,20 @@ def refine_depth(depth: torch.Tensor, inv_intrinsics: torch.Tensor, image01: tor
                  alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Normal-depth consistency: the refined depth ``(B, H, W)`` and the normals ``(B, 3, H, W)``.
 
-    ``image01`` is the reference image on the depth map's grid, RGB in [0, 1].
+    ``image01`` is the reference image on the depth map's grid, RGB in [0, 1].  The refined depth is
+    the image-weighted mean of the 8 neighbours' plane predictions (paper eq. 4-5), edge-preserving:
+    neighbours across a depth edge (:data:`DEPTH_EDGE_RATIO`, in depth and in their prediction) are
+    left out of the normals and of the mean, and a pixel with none left keeps its depth.
     """
-    normals = normals_from_depth(depth, inv_intrinsics)
+    same = same_surface(depth.detach())
+    normals = normals_from_depth(depth, inv_intrinsics, same)
     candidates = depth_candidates_from_normals(depth, normals, inv_intrinsics)
-    weights = neighbour_weights(image01, alpha)
-    return (weights * candidates).sum(dim=1), normals
+    depth1 = depth.unsqueeze(1).detach()
+    kept = same & ((candidates.detach() - depth1).abs() <= DEPTH_EDGE_RATIO * depth1.abs())
+    logits = torch.where(kept, neighbour_logits(image01, alpha), torch.full_like(candidates, _LEFT_OUT))
+    weights = torch.softmax(logits, dim=1)
+    refined = (weights * candidates).sum(dim=1)
+    return torch.where(kept.any(dim=1), refined, depth), normals
 
 
 # --- the network -------------------------------------------------------------------------------

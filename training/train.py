@@ -12,7 +12,9 @@ checkpoints and the validation results.  A run directory holds::
     RUN/tensorboard/         the same scalars, only when the tensorboard package is installed
 
 ``resume=True`` continues from ``RUN/last.pt`` at exactly the step it holds: model, optimiser,
-scheduler, random states and the position in the epoch's (seeded) data order.  The ground truth
+random states and the position in the epoch's (seeded) data order; the learning rate is a function
+of the epoch (:func:`learning_rate`).  ``init_from`` starts a new run from another checkpoint's
+weights (fine-tuning, :mod:`m3vsnet.training.adapt`).  The ground truth
 of a dataset is never given to the loss; it only feeds the validation metrics.
 """
 
@@ -169,6 +171,18 @@ def load_feature_vgg(config: TrainConfig):
                          "run `m3vsnet fetch-weights vgg16` (or pass --vgg-weights FILE; "
                          "--no-feature-loss trains without the feature-wise loss)", path)
     return vgg_module.VGG16Features.from_file(path)
+
+
+def learning_rate(config: TrainConfig, epoch: int) -> float:
+    """The paper's schedule: ``lr`` for the first epoch, then multiplied by ``lr_decay`` at epoch 1 and
+    every ``lr_decay_epochs`` after it (1e-3; 5e-4 for epochs 2-3; 2.5e-4 for epochs 4-5; ...)."""
+    decays = -(-epoch // config.lr_decay_epochs)  # ceil(epoch / lr_decay_epochs)
+    return config.lr * config.lr_decay ** decays
+
+
+def _set_learning_rate(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = lr
 
 
 def build_model(config: TrainConfig):
@@ -381,10 +395,11 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
         model = build_model(config).to(info.device)
         loss_fn = build_loss(config, info.device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_decay_epochs, gamma=config.lr_decay)
 
         step, epoch, epoch_step = 0, 0, 0
         last_path = out_dir / "last.pt"
+        if config.init_from and not resume:
+            load_model_state(model, load_checkpoint(config.init_from, map_location=info.device), config.init_from)
         if resume:
             if not last_path.is_file():
                 raise InputError("nothing to resume: the run folder has no last.pt", out_dir)
@@ -396,7 +411,6 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
                                  last_path)
             load_model_state(model, state, last_path)
             optimizer.load_state_dict(state["optimizer_state"])
-            scheduler.load_state_dict(state["scheduler_state"])
             step, epoch, epoch_step = int(state["step"]), int(state["epoch"]), int(state.get("epoch_step", 0))
             if "rng" in state and info.is_main:
                 set_rng_state(state["rng"])
@@ -439,8 +453,15 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
             log.info("validation at step %d: loss %.4f%s", step, result.get("loss", float("nan")), metrics)
 
         def checkpoint(path: Path) -> None:
-            save_checkpoint(path, model, optimizer, scheduler, step, epoch, config,
+            nonlocal last_saved
+            save_checkpoint(path, model, optimizer, None, step, epoch, config,
                             extra={"epoch_step": epoch_step, "rng": rng_state(), "steps_per_epoch": steps_per_epoch})
+            last_saved = time.monotonic()
+
+        began = last_saved = time.monotonic()
+
+        def out_of_time() -> bool:
+            return config.max_minutes > 0 and time.monotonic() - began >= 60.0 * config.max_minutes
 
         if info.is_main and not resume:
             run_validation(0.0)
@@ -451,6 +472,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
                    dynamic_ncols=True, desc="train", unit="step")
         finished = step >= total_steps
         while not finished and epoch < config.epochs:
+            _set_learning_rate(optimizer, learning_rate(config, epoch))
             sampler.set_epoch(epoch, epoch_step, steps_per_epoch)
             if hasattr(train_set, "set_epoch"):  # the epoch's crop windows
                 train_set.set_epoch(epoch)
@@ -494,20 +516,27 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
                         f"{n} {float(v):.3f}" for n, v in zip(names, values[1:]) if n in PROGRESS_TERMS),
                         refresh=False)
                     bar.update(1)
-                    if step % config.checkpoint_every == 0:
+                    if config.max_minutes > 0 and not config.max_steps:  # time left from the pace so far
+                        pace = (time.monotonic() - began) / max(len(history), 1)
+                        bar.total = max(step, step + int((60.0 * config.max_minutes - (time.monotonic() - began)) / pace))
+                    if step % config.checkpoint_every == 0 or (
+                            config.checkpoint_minutes > 0 and time.monotonic() - last_saved >= 60.0 * config.checkpoint_minutes):
                         checkpoint(last_path)
-                if step >= total_steps:
+                stop = out_of_time()
+                if info.active:  # every rank stops at the same step
+                    stop = bool(_all_mean(torch.tensor(float(stop), device=info.device), info) > 0)
+                if step >= total_steps or stop:
                     finished = True
                     break
             if epoch_step >= steps_per_epoch:  # the epoch is complete
                 epoch += 1
                 epoch_step = 0
-                scheduler.step()
                 if info.is_main:
                     checkpoint(last_path)
-                    checkpoint(out_dir / f"epoch_{epoch:03d}.pt")
+                    if config.epoch_checkpoints:
+                        checkpoint(out_dir / f"epoch_{epoch:03d}.pt")
                     if config.validate and (epoch % config.val_every_epochs == 0 or epoch == config.epochs
-                                            or step >= total_steps):
+                                            or finished):
                         run_validation(float(epoch))
             elif finished and info.is_main:
                 checkpoint(last_path)
