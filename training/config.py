@@ -50,6 +50,7 @@ class TrainConfig:
     feature: str = "pyramid"             #: pyramid (paper) | plain (MVSNet's 8-layer extractor)
     normal_depth: bool = True            #: normal-depth consistency (section 3.2)
     alpha1: float = 0.1                  #: image-gradient weight of the normal-depth refinement
+    bf16: bool = False                   #: bfloat16 autocast for the 2D and 3D convolutions (CPUs with AMX/AVX512-BF16, GPUs)
 
     # loss (the paper's weights; each term can be switched off)
     photometric_loss: bool = True

@@ -307,6 +307,13 @@ class M3VSNet(nn.Module):
         self.alpha1 = float(alpha1)
         self.feature = PyramidFeatureNet() if feature == "pyramid" else PlainFeatureNet()
         self.cost_regularization = CostRegularization()
+        #: Run the 2D feature network and the 3D U-Net under bfloat16 autocast (training on CPUs with
+        #: AMX / AVX512-BF16); the warp, the variance, the softmax and the refinement stay float32.
+        self.bf16 = False
+
+    def _reduced_precision(self, tensor: torch.Tensor):
+        """bfloat16 autocast on ``tensor``'s device when :attr:`bf16` is set, else a no-op context."""
+        return torch.autocast(device_type=tensor.device.type, dtype=torch.bfloat16, enabled=self.bf16)
 
     @property
     def config(self) -> dict:
@@ -355,14 +362,18 @@ class M3VSNet(nn.Module):
         """Per view ``(V, 3, H, W)`` normalised: the features ``(V, 32, H/4, W/4)`` and the refinement's
         guide, the image in [0, 1] on the depth map's grid ``(V, 3, H/4, W/4)``."""
         guides = downsample_to_depth_grid(denormalise_images(images), DEPTH_SCALE)
-        return self.feature(images), guides
+        with self._reduced_precision(images):
+            features = self.feature(images)
+        return features.float(), guides
 
     def depth_from_variance(self, variance: torch.Tensor, depth_values: torch.Tensor,
                             inv_intrinsics: torch.Tensor, guide: torch.Tensor) -> dict[str, torch.Tensor]:
         """The variance volume ``(B, 32, D, h, w)`` to ``depth``, ``depth_initial`` and ``confidence``
         ``(B, h, w)``: 3D U-Net, softmax, soft-argmin, confidence, normal-depth refinement (with the
         reference's ``guide`` ``(B, 3, h, w)`` and the inverse of the depth map's K)."""
-        prob_volume = F.softmax(self.cost_regularization(variance), dim=1)
+        with self._reduced_precision(variance):
+            logits = self.cost_regularization(variance)
+        prob_volume = F.softmax(logits.float(), dim=1)
         return self.depth_from_probabilities(prob_volume, depth_values, inv_intrinsics, guide)
 
     def depth_from_probabilities(self, prob_volume: torch.Tensor, depth_values: torch.Tensor,

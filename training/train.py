@@ -393,6 +393,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
             total_steps = min(total_steps, config.max_steps)
 
         model = build_model(config).to(info.device)
+        model.bf16 = config.bf16
         loss_fn = build_loss(config, info.device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
 
