@@ -9,6 +9,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", help="training checkpoint (m3vsnet train's .pt)")
     parser.add_argument("--depth-num", type=int, default=192, metavar="D",
                         help="number of depth hypotheses fixed in the model (a multiple of 8; default 192)")
+    parser.add_argument("--confidence-threshold", type=float, metavar="T",
+                        help="the fusion confidence threshold measured for this model (bench/calibrate_confidence.py), "
+                             "stored in its metadata: fusion's default for its runs")
     parser.add_argument("--out", required=True, help="ONNX file to write (only if it passes the parity check)")
     parser.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default="auto",
                         help="torch.onnx exporter (auto: dynamo, falling back to TorchScript)")
@@ -20,5 +23,6 @@ def run(args: argparse.Namespace) -> int:
     from m3vsnet.export.onnx_export import export_checkpoint
 
     torch.set_grad_enabled(False)
-    export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter)  # logs its report
+    export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter,  # logs its report
+                      confidence_threshold=args.confidence_threshold)
     return 0

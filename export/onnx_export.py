@@ -333,18 +333,41 @@ def _annotate(path: Path, metadata: dict[str, str]) -> None:
     onnx.save(proto, str(path), save_as_external_data=False)
 
 
+def set_confidence_threshold(path: str | os.PathLike, threshold: float | None) -> None:
+    """Store (or with ``None`` remove) the model's fusion confidence threshold in its metadata, in place
+    (written to a temporary file and renamed); every other entry and the graphs stay as they are."""
+    import onnx
+
+    if threshold is not None and not 0.0 <= threshold <= 1.0:
+        raise InputError(f"the confidence threshold must be in [0, 1], not {threshold}")
+    path = Path(path)
+    proto = onnx.load(str(path))
+    kept = [(entry.key, entry.value) for entry in proto.metadata_props if entry.key != "confidence_threshold"]
+    if threshold is not None:
+        kept.append(("confidence_threshold", f"{threshold:g}"))
+    del proto.metadata_props[:]
+    for key, value in kept:
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    with atomic_path(path) as target:
+        onnx.save(proto, str(target), save_as_external_data=False)
+
+
 def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int, checkpoint: str = "",
-                 exporter: str = "auto", verify_cases=VERIFY_CASES, tolerance: float = DEPTH_TOLERANCE
-                 ) -> ExportReport:
+                 exporter: str = "auto", verify_cases=VERIFY_CASES, tolerance: float = DEPTH_TOLERANCE,
+                 confidence_threshold: float | None = None) -> ExportReport:
     """Export ``model`` (an :class:`M3VSNet`) to ``out`` with ``depth_num`` hypotheses, verified.
 
     ``exporter``: "dynamo" (torch.export), "torchscript", or "auto" (dynamo, falling back to the
     TorchScript exporter if it fails).  Raises :class:`InputError` (and writes nothing) when the
-    exported graph does not match PyTorch within ``tolerance``.
+    exported graph does not match PyTorch within ``tolerance``.  ``confidence_threshold``: the fusion
+    threshold measured for this model (``bench/calibrate_confidence.py``), stored in the metadata.
     """
     from m3vsnet import __version__
     from m3vsnet.training.geometry import DEPTH_SCALE, IMAGE_MEAN, IMAGE_STD
 
+    if confidence_threshold is not None and not 0.0 <= confidence_threshold <= 1.0:
+        raise InputError(f"--confidence-threshold must be in [0, 1], not {confidence_threshold}")
     if depth_num < 2:
         raise InputError(f"--depth-num must be at least 2, not {depth_num}")
     if depth_num % 8:
@@ -379,6 +402,7 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
             "outputs": json.dumps(OUTPUT_DOCS),
             "exporter": used,
             "opset": str(OPSET),
+            **({"confidence_threshold": f"{confidence_threshold:g}"} if confidence_threshold is not None else {}),
             **{f"stage_{name}": _stage_blob(path) for name, path in stages.items()},
         }
         _annotate(raw, metadata)
@@ -397,8 +421,10 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
 
 
 def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, depth_num: int = 192,
-                      exporter: str = "auto", verify_cases=VERIFY_CASES) -> ExportReport:
+                      exporter: str = "auto", verify_cases=VERIFY_CASES,
+                      confidence_threshold: float | None = None) -> ExportReport:
     """``m3vsnet export``: a checkpoint to a verified ONNX model with ``depth_num`` hypotheses."""
     model = load_network(checkpoint)
     label = f"{Path(checkpoint).name} sha256:{file_sha256(checkpoint)}"
-    return export_model(model, out, depth_num, label, exporter, verify_cases)
+    return export_model(model, out, depth_num, label, exporter, verify_cases,
+                        confidence_threshold=confidence_threshold)

@@ -12,9 +12,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = FusionOptions()
     parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
                         help="a reconstruction's output folder (images/, cams/, pair.txt, depth/, [confidence/])")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="dtu",
-                        help="thresholds of a kind of scene (default dtu); the flags below override it")
-    parser.add_argument("--photometric", type=float, help=f"confidence threshold (dtu: {defaults.photometric})")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                        help="thresholds of a kind of scene (default: dtu's geometric checks with the model's own "
+                             "confidence threshold); the flags below override it")
+    parser.add_argument("--photometric", type=float,
+                        help="confidence threshold (default: the one measured for the run's model and stored in "
+                             f"it, else the preset's; dtu: {defaults.photometric})")
     parser.add_argument("--geo-pixel", type=float, help=f"reprojection error limit in pixels (dtu: {defaults.geo_pixel})")
     parser.add_argument("--geo-depth", type=float, help=f"relative depth error limit (dtu: {defaults.geo_depth})")
     parser.add_argument("--geo-views", type=int, help=f"sources that must agree (dtu: {defaults.geo_views})")
@@ -35,16 +38,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.fusion.fuse import fuse_and_write, preset_options
+    from m3vsnet.fusion.fuse import default_photometric, fuse_and_write, preset_options
 
-    options = preset_options(args.preset, photometric=args.photometric, geo_pixel=args.geo_pixel,
+    photometric = default_photometric(args.run_dir, args.preset, args.photometric)
+    options = preset_options(args.preset or "dtu", photometric=photometric, geo_pixel=args.geo_pixel,
                              geo_depth=args.geo_depth, geo_views=args.geo_views, num_sources=args.num_sources,
                              voxel_size=args.voxel_size, outlier_neighbors=args.outlier_neighbors,
                              outlier_std=args.outlier_std, normals=not args.no_normals,
                              skip_bad_views=args.skip_bad_views)
     preview = False if args.no_preview else (args.preview or True)
     cloud, stats = fuse_and_write(args.run_dir, options, out=args.out, preview=preview, progress=not args.quiet,
-                                  comment=f"preset={args.preset}")
+                                  comment=f"preset={args.preset or 'dtu'}")
     print(f"{stats['points']} points from {stats['views']} views ({stats['points_fused']} fused) "
           f"in {stats['seconds']:.2f} s -> {stats['ply']}")
     if "preview" in stats:

@@ -85,6 +85,20 @@ PRESETS: dict[str, dict] = {
 }
 
 
+def default_photometric(run_dir: str | Path, preset: str | None, photometric: float | None) -> float | None:
+    """The confidence threshold to fuse a run with: ``photometric`` if given; with no ``preset`` either,
+    the threshold measured for the run's model (recorded by inference in ``RUN/model.json``); else
+    None (the preset's)."""
+    if photometric is not None or preset is not None:
+        return photometric
+    from m3vsnet.runtime.inference import model_confidence_threshold
+
+    threshold = model_confidence_threshold(run_dir)
+    if threshold is not None:
+        log.info("fusing with the model's confidence threshold %g (--photometric or --preset to change it)", threshold)
+    return threshold
+
+
 def preset_options(name: str, **overrides) -> FusionOptions:
     """The options of a preset, with the given fields replaced (``None`` values are ignored)."""
     if name not in PRESETS:

@@ -16,7 +16,8 @@ SHOWN_SOURCES = 6
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt) or COLMAP project")
+    parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt), COLMAP project, "
+                        "or an exported .onnx model")
     parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
                         help="how to read a 2-number depth line (auto: detect DEPTH_MIN DEPTH_MAX)")
     parser.add_argument("--pair", type=Path, default=None, help="pair file (default: SCENE/pair.txt)")
@@ -135,12 +136,34 @@ def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
     return text, problems
 
 
+def describe_model(path: Path) -> str:
+    """An exported model: D, views, network, fusion threshold, where it came from and its verification."""
+    import json
+
+    from m3vsnet.runtime.model import DepthModel
+
+    info = DepthModel(path, threads=1).info
+    lines = [info.describe()]
+    if info.confidence_threshold is None:
+        lines.append("fusion confidence threshold: none stored (fusion uses its preset's, dtu: 0.8)")
+    else:
+        lines.append(f"fusion confidence threshold: {info.confidence_threshold:g} (measured on validation scenes)")
+    verification = json.loads(info.metadata.get("verification") or "{}")
+    for case in verification.get("cases", []):
+        lines.append(f"verified at {case['width']}x{case['height']} N={case['num_views']}: depth relative error "
+                     f"{case['depth_rel_error']:.1e} against PyTorch")
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.colmap import is_colmap_project
     from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.scene import is_mvsnet_scene
 
     root: Path = args.scene
+    if root.suffix.lower() == ".onnx" and root.is_file():
+        print(describe_model(root))
+        return 0
     if not root.is_dir():
         raise InputError("scene folder does not exist", root)
     if args.sources < 1:

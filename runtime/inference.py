@@ -17,6 +17,7 @@ Camera conventions: :mod:`m3vsnet.runtime.cameras`.  Nothing here imports torch.
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import os
 import sys
@@ -89,6 +90,28 @@ def output_camera(cam: Camera, depth_values: np.ndarray, depth_scale: int = 4) -
     near, far, num = float(depth_values[0]), float(depth_values[-1]), len(depth_values)
     return replace(depth_map_camera(cam, depth_scale), depth_min=near, depth_interval=(far - near) / (num - 1),
                    depth_num=num, depth_max=far)
+
+
+#: The run's record of the model that made its depth maps (fusion reads its confidence threshold).
+MODEL_RECORD = "model.json"
+
+
+def write_model_record(out_dir: Path, info) -> None:
+    """``RUN/model.json``: the model's file, D and its measured fusion confidence threshold (or null)."""
+    path = getattr(info, "path", None)
+    record = {"model": str(path) if path is not None else None, "depth_num": info.depth_num,
+              "confidence_threshold": getattr(info, "confidence_threshold", None)}
+    atomic_write_text(out_dir / MODEL_RECORD, json.dumps(record, indent=1) + "\n")
+
+
+def model_confidence_threshold(run_dir: str | os.PathLike) -> float | None:
+    """The confidence threshold recorded for the model of a run (None: none recorded, or no record)."""
+    path = Path(run_dir) / MODEL_RECORD
+    try:
+        value = json.loads(path.read_text()).get("confidence_threshold")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return float(value) if isinstance(value, (int, float)) and 0.0 <= value <= 1.0 else None
 
 
 class DepthEstimator:
@@ -302,6 +325,8 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
         estimator = DepthEstimator(options.model, options.threads, options.inverse_depth, options.max_side,
                                    options.max_memory, options.resize_mode, options.tile)
     info = estimator.info
+    if hasattr(info, "describe"):
+        log.info("model %s", info.describe())
     estimator.check_request(depth_num=options.depth_num, num_views=options.num_views)
     num_views = options.num_views or info.num_views or DEFAULT_NUM_VIEWS
     width, height = estimator.input_size(*_common_size([v.size for v in scene.views.values()]))
@@ -331,6 +356,7 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     # The run's pair.txt keeps every usable source, best first: the network used the first N-1,
     # fusion checks consistency against up to ten of them.
     out_dir.mkdir(parents=True, exist_ok=True)
+    write_model_record(out_dir, info)
     scores = {ref: dict(scene.pairs.get(ref, [])) for ref in plan}
     atomic_write_text(out_dir / "pair.txt",
                       format_pairs({ref: [(src, scores[ref].get(src, 0.0)) for src in scene.sources(ref)]

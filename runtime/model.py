@@ -77,12 +77,16 @@ class ModelInfo:
     checkpoint: str = ""
     version: str = ""
     tile: str = "none"
+    #: The fusion confidence threshold measured for this model on validation scenes (metadata
+    #: ``confidence_threshold``); None for models exported without one (fusion then uses its preset).
+    confidence_threshold: float | None = None
     metadata: dict = field(default_factory=dict, compare=False, repr=False)
 
     def describe(self) -> str:
         views = "dynamic" if self.num_views is None else str(self.num_views)
+        threshold = "" if self.confidence_threshold is None else f", fusion threshold {self.confidence_threshold:g}"
         return (f"{self.path.name}: D={self.depth_num}, views={views}, feature={self.feature}, "
-                f"normal_depth={self.normal_depth}, from {self.checkpoint or 'unknown checkpoint'}")
+                f"normal_depth={self.normal_depth}{threshold}, from {self.checkpoint or 'unknown checkpoint'}")
 
 
 def physical_cores() -> int:
@@ -114,6 +118,7 @@ def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
         std = tuple(float(v) for v in json.loads(props["image_std"]))
         size_multiple = int(props["size_multiple"])
         depth_scale = int(props["depth_scale"])
+        threshold = float(props["confidence_threshold"]) if props.get("confidence_threshold") else None
     except (ValueError, TypeError, json.JSONDecodeError) as exc:
         raise InputError(f"model metadata is malformed ({exc})", path) from None
     if len(mean) != 3 or len(std) != 3 or min(std) <= 0:
@@ -121,12 +126,14 @@ def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
     if depth_num < 2 or size_multiple < 1 or depth_scale < 1 or (num_views is not None and num_views < 2):
         raise InputError("model metadata has an impossible depth_num, num_views, size_multiple or depth_scale",
                          path)
+    if threshold is not None and not 0.0 <= threshold <= 1.0:
+        raise InputError(f"model metadata confidence_threshold must be in [0, 1], not {threshold:g}", path)
     return ModelInfo(path=path, depth_num=depth_num, num_views=num_views, image_mean=mean, image_std=std,
                      size_multiple=size_multiple, depth_scale=depth_scale,
                      feature=props.get("feature", "unknown"),
                      normal_depth=props.get("normal_depth", "true").lower() == "true",
                      checkpoint=props.get("checkpoint", ""), version=props.get("m3vsnet_version", ""),
-                     tile=props.get("tile", "none"), metadata=dict(props))
+                     tile=props.get("tile", "none"), confidence_threshold=threshold, metadata=dict(props))
 
 
 def resolve_model_path(path: str | os.PathLike | None) -> Path:
