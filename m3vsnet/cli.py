@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("m3vsnet.runtime.cli_convert", "convert a COLMAP project into an MVSNet-layout scene"),
     "synth": ("m3vsnet.runtime.cli_synth", "render a synthetic scene with exact ground truth"),
     "train": ("m3vsnet.training.cli_train", "train M3VSNet without ground truth (needs the [train] extra)"),
+    "adapt": ("m3vsnet.training.cli_adapt", "fine-tune the model on a scene's own views, without ground truth, "
+                                            "and export it (needs the [train] extra)"),
     "fetch-weights": ("m3vsnet.training.cli_fetch_weights", "get ImageNet VGG16 weights for the feature loss"),
     "export": ("m3vsnet.export.cli_export", "export a checkpoint to ONNX with a fixed number of depth hypotheses"),
 }

@@ -78,26 +78,10 @@ def demo_scene(width: int = DEMO_SIZE[0], height: int = DEMO_SIZE[1]) -> Path:
     return path
 
 
-def classify(path: Path) -> str | None:
-    """What kind of scene ``path`` is: "mvsnet", "colmap", "images" or ``None``."""
-    from m3vsnet.runtime.colmap import is_colmap_project
-    from m3vsnet.runtime.images import is_image_file
-    from m3vsnet.runtime.scene import is_mvsnet_scene
-
-    if not path.is_dir():
-        return None
-    if is_mvsnet_scene(path):
-        return "mvsnet"
-    if is_colmap_project(path):
-        return "colmap"
-    if sum(1 for p in path.iterdir() if is_image_file(p)) >= 2:
-        return "images"
-    return None
-
-
 def find_scenes(inputs: list[Path]) -> list[SceneInput]:
     """Expand the command-line inputs into scenes: each input is a scene, or a folder of scenes."""
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.inputs import classify
 
     scenes: list[SceneInput] = []
     for path in inputs:
@@ -148,12 +132,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="tile side in depth-map pixels (default: the largest that fits the memory budget)")
     parser.add_argument("--inverse-depth", action="store_true", help="sample depth hypotheses in inverse depth")
     parser.add_argument("--threads", type=int, help="onnxruntime threads (default: physical cores)")
-    parser.add_argument("--preset", default=None, help="fusion preset (dtu, tanks, eth3d, generic; default dtu)")
-    parser.add_argument("--photometric", type=float, help="fusion confidence threshold")
+    parser.add_argument("--preset", default=None, help="fusion preset (dtu, tanks, eth3d, generic; default: dtu's "
+                        "geometric checks with the model's own confidence threshold)")
+    parser.add_argument("--photometric", type=float, help="fusion confidence threshold (default: the model's, "
+                        "measured on validation scenes and stored in it; else the preset's)")
     parser.add_argument("--geo-views", type=int, help="fusion: sources that must agree")
     parser.add_argument("--voxel", type=float, dest="voxel_size", help="thin the fused cloud to this voxel size")
     parser.add_argument("--resume", action="store_true", help="skip views and scenes whose outputs are complete")
     parser.add_argument("--shard", type=parse_shard, metavar="I/N", help="run only scenes I, I+N, I+2N, ... of the batch")
+    parser.add_argument("--adapt", type=int, metavar="STEPS", default=0,
+                        help="first fine-tune the model on each scene's own views for this many steps, without "
+                             "ground truth (m3vsnet adapt; needs the [train] extra)")
+    parser.add_argument("--adapt-minutes", type=float, metavar="M", default=0.0,
+                        help="fine-tune on each scene for this many minutes instead")
+    parser.add_argument("--adapt-from", type=Path, metavar="CKPT",
+                        help="checkpoint the adaptation starts from (default: the bundled model's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -173,6 +166,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     from m3vsnet.fusion.fuse import fuse_and_write, preset_options
     from m3vsnet.runtime.atomic import atomic_write_text
     from m3vsnet.runtime.inference import InferOptions, infer_scene
+    from m3vsnet.runtime.inputs import prepare_scene
     from m3vsnet.runtime.memory import peak_rss
 
     outcome = SceneOutcome(scene.name, scene.kind)
@@ -186,27 +180,28 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
             return outcome
     started = time.perf_counter()
     times: dict[str, float] = {}
-    scene_dir = scene.path
     if scene.kind in ("colmap", "images"):
         t0 = time.perf_counter()
-        scene_dir = run_dir / "scene"
-        if scene.kind == "colmap":
-            from m3vsnet.runtime.colmap import convert_colmap
-
-            if not (args.resume and (scene_dir / "pair.txt").is_file()):
-                convert_colmap(scene.path, scene_dir, progress=not args.quiet)
-        else:
-            from m3vsnet.runtime.sfm import images_to_scene
-
-            images_to_scene(scene.path, scene_dir, resume=args.resume, progress=not args.quiet)
+        scene_dir = prepare_scene(scene.path, scene.kind, run_dir / "scene", args.resume, not args.quiet)
         times["sfm" if scene.kind == "images" else "convert"] = time.perf_counter() - t0
+    else:
+        scene_dir = scene.path
 
-    t0 = time.perf_counter()
     model = args.model
-    if model is None and scene.kind == "demo":
+    adaptation = None
+    if args.adapt or args.adapt_minutes:
+        from m3vsnet.training.adaptation import adapt
+
+        t0 = time.perf_counter()
+        adaptation = adapt(scene_dir, run_dir / "adapted" / "model.onnx", checkpoint=args.adapt_from,
+                           steps=args.adapt, minutes=args.adapt_minutes, resume=args.resume, progress=not args.quiet)
+        model = adaptation.model
+        times["adapt"] = time.perf_counter() - t0
+    elif model is None and scene.kind == "demo":
         from m3vsnet.runtime.model import DEMO_MODEL_PATH
 
         model = DEMO_MODEL_PATH
+    t0 = time.perf_counter()
     infer_options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
                                  inverse_depth=args.inverse_depth, resume=args.resume, threads=args.threads,
                                  max_memory=args.max_memory, tile=args.tile, progress=not args.quiet)
@@ -215,9 +210,11 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     log.info("%s: %s", scene.name, summary.format())
 
     t0 = time.perf_counter()
+    from m3vsnet.fusion.fuse import default_photometric
+
     preset = args.preset or "dtu"
-    photometric = args.photometric
-    if photometric is None and scene.kind == "demo":
+    photometric = default_photometric(run_dir, args.preset, args.photometric)
+    if photometric is None and args.preset is None and scene.kind == "demo":
         photometric = DEMO_PHOTOMETRIC
     fusion_options = preset_options(preset, photometric=photometric, geo_views=args.geo_views,
                                     voxel_size=args.voxel_size)
@@ -236,7 +233,8 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
               "views": outcome.views, "points": outcome.points, "seconds": {k: round(v, 3) for k, v in times.items()},
               "seconds_total": round(outcome.seconds, 3), "peak_memory_bytes": peak_rss(),
               "inference": summary.as_dict(), "fusion": {"preset": preset, **asdict(fusion_options), **fusion_stats},
-              "metrics": outcome.metrics}
+              "metrics": outcome.metrics,
+              "adaptation": adaptation.as_dict() if adaptation is not None else None}
     atomic_write_text(report_path, json.dumps(report, indent=1, default=str) + "\n")
     return outcome
 
@@ -268,9 +266,34 @@ def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
               f"coverage {100 * depth['coverage']:.1f}%")
 
 
+def check_adapt_options(args: argparse.Namespace) -> None:
+    """``--adapt`` needs torch and a checkpoint to start from (not an ONNX ``--model``): said before any work."""
+    import importlib.util
+
+    from m3vsnet.runtime.errors import InputError
+
+    if args.adapt < 0 or not args.adapt_minutes >= 0 or args.adapt_minutes == float("inf"):
+        raise InputError(f"--adapt and --adapt-minutes must be finite and >= 0, not {args.adapt} / {args.adapt_minutes}")
+    if not (args.adapt or args.adapt_minutes):
+        if args.adapt_from is not None:
+            raise InputError("--adapt-from is the starting point of --adapt STEPS or --adapt-minutes M; give one")
+        return
+    if args.model is not None:
+        raise InputError("--adapt fine-tunes a checkpoint (--adapt-from CKPT, default the bundled model's) and "
+                         "reconstructs with the result; it cannot start from an ONNX --model")
+    try:
+        has_torch = importlib.util.find_spec("torch") is not None
+    except ImportError:
+        has_torch = False
+    if not has_torch:
+        raise InputError("--adapt trains, which needs PyTorch: pip install torch==2.13.0 (the CPU build), then "
+                         "pip install 'm3vsnet[train]'")
+
+
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.errors import InputError
 
+    check_adapt_options(args)
     demo = not args.inputs
     if demo:
         scenes = [SceneInput("demo", "demo", demo_scene())]

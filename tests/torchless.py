@@ -13,7 +13,7 @@ import importlib.abc, sys
 class _NoTorch(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name.split('.')[0] in ('torch', 'torchvision', 'onnxscript'):
-            raise ImportError(f'{name} is blocked: this process must stay torch-free')
+            raise ModuleNotFoundError(f'{name} is blocked: this process must stay torch-free', name=name)
 sys.meta_path.insert(0, _NoTorch())
 """
 

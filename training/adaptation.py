@@ -1,0 +1,187 @@
+"""Self-supervised adaptation to the user's own scene (``m3vsnet adapt``, ``reconstruct --adapt``).
+
+An unsupervised network needs no ground truth to learn, so the scene to reconstruct is training
+data too: :func:`adapt` fine-tunes a checkpoint (by default the bundled model's) on the scene's own
+views with the full multi-metric loss of the recipe, on windows cut at the images' own scale
+(each view in turn the reference, its best sources from ``pair.txt``), then exports it at the
+given D with the usual verification against PyTorch.
+
+The run folder (``WORK``, by default ``OUT`` with the suffix ``.adapt``) holds the training run
+(``last.pt`` every few minutes, ``train_log.csv``, ``validation.csv``) and ``adapt.json``, the
+summary; ``resume=True`` continues it.  The loss "before" and "after" is the mean loss over fixed
+centre windows of the scene, evaluated with the starting and the adapted weights.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.errors import InputError
+
+log = logging.getLogger("m3vsnet")
+
+#: The bundled model's checkpoint (shipped with the package): the default starting point.
+BUNDLED_CHECKPOINT = Path(__file__).resolve().parent / "configs" / "default_model.pt"
+#: The recipe whose loss and network settings adaptation keeps (its data, size and schedule are replaced).
+RECIPE_CONFIG = Path(__file__).resolve().parent / "configs" / "default_model_mixed.json"
+#: Steps when neither steps nor minutes are given (about 10 minutes on two CPU cores).
+DEFAULT_STEPS = 400
+#: Window size (at the images' own scale) and learning rate of the adaptation.
+DEFAULT_SIZE = (160, 128)
+DEFAULT_LR = 1e-4
+#: Windows of the scene the before/after loss is measured on.
+LOSS_WINDOWS = 8
+SUMMARY_NAME = "adapt.json"
+
+
+@dataclass
+class AdaptResult:
+    """What an adaptation did: the exported model, its checkpoint, steps, minutes and the loss
+    on the scene's centre windows before and after."""
+
+    model: Path
+    checkpoint: Path
+    scene: Path
+    source_checkpoint: str
+    steps: int
+    minutes: float
+    loss_before: float
+    loss_after: float
+    depth_num: int
+    size: tuple[int, int]
+    export_error: float
+
+    def as_dict(self) -> dict:
+        values = asdict(self)
+        values.update(model=str(self.model), checkpoint=str(self.checkpoint), scene=str(self.scene),
+                      size=list(self.size))
+        return values
+
+    def format(self) -> str:
+        return (f"adapted {self.steps} steps in {self.minutes:.1f} min: loss on the scene "
+                f"{self.loss_before:.4f} -> {self.loss_after:.4f}; model {self.model} (D={self.depth_num})")
+
+
+def bf16_supported() -> bool:
+    """Whether this CPU has bfloat16 matrix units (AMX-BF16 or AVX512-BF16, from /proc/cpuinfo)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="ignore")
+    except OSError:
+        return False
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[1].split())
+            break
+    return bool(flags & {"amx_bf16", "avx512_bf16"})
+
+
+def _check_options(out: Path, steps: int, minutes: float, size: tuple[int, int], depth_num: int,
+                   num_views: int, lr: float) -> None:
+    if out.suffix.lower() != ".onnx":
+        raise InputError("the adapted model's file must end in .onnx", out)
+    if out.is_dir():
+        raise InputError("is a folder; give the adapted model's .onnx file", out)
+    if steps < 0 or minutes < 0 or minutes != minutes:
+        raise InputError(f"steps and minutes must not be negative (steps {steps}, minutes {minutes})")
+    width, height = size
+    if width <= 0 or height <= 0 or width % 32 or height % 32:
+        raise InputError(f"the window size must be positive multiples of 32, not {width}x{height}")
+    if depth_num < 8 or depth_num % 8:
+        raise InputError(f"the number of depth hypotheses must be a multiple of 8, not {depth_num}")
+    if num_views < 2:
+        raise InputError(f"views per sample must be at least 2 (a reference and a source), not {num_views}")
+    if not lr > 0:
+        raise InputError(f"the learning rate must be positive, not {lr}")
+
+
+def _log_column(path: Path, column: str) -> list[float]:
+    """A numeric column of one of the run's CSV logs (empty when there is no log yet)."""
+    if not path.is_file():
+        return []
+    return [float(row[column]) for row in csv.DictReader(path.open(newline="")) if row.get(column)]
+
+
+def _training_minutes(work: Path) -> float:
+    return sum(_log_column(work / "train_log.csv", "seconds")) / 60.0
+
+
+def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str | os.PathLike | None = None,
+          steps: int = 0, minutes: float = 0.0, size: tuple[int, int] = DEFAULT_SIZE, depth_num: int = 192,
+          num_views: int = 3, lr: float = DEFAULT_LR, resume: bool = False, work_dir: str | os.PathLike | None = None,
+          threads: int = 0, progress: bool = True) -> AdaptResult:
+    """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export it to ``out``.
+
+    ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first).
+    ``steps`` and/or ``minutes`` bound the training (neither: :data:`DEFAULT_STEPS`); ``size``
+    is the training window (W, H) at the images' own scale; ``depth_num`` the D of training
+    and export.  Bad input raises :class:`InputError` before any training starts.
+    """
+    import torch
+
+    from m3vsnet.export.onnx_export import export_checkpoint
+    from m3vsnet.runtime.inputs import input_scene
+    from m3vsnet.training.checkpoint import load_checkpoint
+    from m3vsnet.training.config import TrainConfig
+    from m3vsnet.training.datasets import build_dataset
+    from m3vsnet.training.train import load_feature_vgg, train
+
+    out = Path(out)
+    steps = int(steps)
+    minutes = float(minutes)
+    if not steps and not minutes:
+        steps = DEFAULT_STEPS
+    size = (int(size[0]), int(size[1]))
+    _check_options(out, steps, minutes, size, depth_num, num_views, lr)
+    work = Path(work_dir) if work_dir is not None else out.with_suffix(".adapt")
+    source = Path(checkpoint) if checkpoint is not None else BUNDLED_CHECKPOINT
+    state = load_checkpoint(source)                 # a clear error for a missing or foreign file
+    summary_path = work / SUMMARY_NAME
+    if resume and summary_path.is_file() and out.is_file():
+        done = json.loads(summary_path.read_text())
+        if done.get("complete") and done.get("target_steps") == steps and done.get("target_minutes") == minutes \
+                and done.get("source_checkpoint") == str(source) and done.get("depth_num") == depth_num:
+            log.info("adaptation already complete: %s", out)
+            return AdaptResult(out, Path(done["checkpoint"]), Path(done["scene"]), done["source_checkpoint"],
+                               done["steps"], done["minutes"], done["loss_before"], done["loss_after"],
+                               done["depth_num"], tuple(done["size"]), done["export_error"])
+    continuing = resume and (work / "last.pt").is_file()
+    if not continuing and (work / "last.pt").is_file():
+        raise InputError("holds an earlier adaptation run: pass --resume to continue it, or remove the folder", work)
+
+    config = TrainConfig.load(RECIPE_CONFIG)
+    config = TrainConfig.from_dict({
+        **config.to_dict(), **state["model_config"],
+        "width": size[0], "height": size[1], "depth_num": depth_num, "num_views": num_views, "native_crop": True,
+        "lr": lr, "lr_decay": 1.0, "epochs": 10 ** 6, "max_steps": steps, "max_minutes": minutes,
+        "init_from": str(source), "checkpoint_every": 10 ** 9, "checkpoint_minutes": 2.0,
+        "epoch_checkpoints": False, "validate": True, "val_every_epochs": 10 ** 6, "val_max_samples": LOSS_WINDOWS,
+        "val_data": "", "data_kind": "mvsnet", "workers": 0, "threads": threads,
+        "bf16": bf16_supported() and not torch.cuda.is_available(), "synthesize": 0, "seed": 0})
+    if continuing and minutes:  # the time limit counts the minutes of the earlier runs too
+        config.max_minutes = max(minutes - _training_minutes(work), 1e-6)
+    config.validate_values()
+    load_feature_vgg(config)                        # the VGG16 weights are there (a clear error if not)
+
+    scene_dir = input_scene(Path(scene), work / "scene", resume=resume, progress=progress)
+    config.data = str(scene_dir)
+    build_dataset(config.data, "mvsnet", config)    # the scene loads and has sources (before any training)
+
+    result = train(config, work, resume=continuing, progress=progress)
+    if result.checkpoint is None:
+        raise InputError("the adaptation wrote no checkpoint", work)
+    losses = _log_column(work / "validation.csv", "loss")
+    report = export_checkpoint(result.checkpoint, out, depth_num)
+    adapted = AdaptResult(out, result.checkpoint, scene_dir, str(source), result.step, round(_training_minutes(work), 3),
+                          losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"),
+                          depth_num, size, report.max_depth_error)
+    atomic_write_text(summary_path, json.dumps({**adapted.as_dict(), "complete": True, "target_steps": steps,
+                                                "target_minutes": minutes, "bf16": config.bf16}, indent=1) + "\n")
+    log.info("%s", adapted.format())
+    return adapted

@@ -1,0 +1,61 @@
+"""``m3vsnet adapt``: fine-tune a model on the scene to reconstruct, without ground truth."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``WxH`` to ``(W, H)``."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the size must look like 160x128, not {text!r}") from None
+    if width <= 0 or height <= 0 or width % 32 or height % 32:
+        raise argparse.ArgumentTypeError(f"the size must be positive multiples of 32, not {text!r}")
+    return width, height
+
+
+def _non_negative(kind):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, not {text!r}") from None
+        if not value >= 0 or value == float("inf"):
+            raise argparse.ArgumentTypeError(f"must be a finite number >= 0, not {text!r}")
+        return value
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.training.adaptation import DEFAULT_LR, DEFAULT_STEPS
+
+    parser.add_argument("scene", type=Path, help="MVSNet-layout scene, COLMAP project or folder of photos")
+    parser.add_argument("--out", type=Path, required=True, metavar="MODEL.onnx", help="the adapted, exported model")
+    parser.add_argument("--from", dest="checkpoint", type=Path, metavar="CKPT",
+                        help="checkpoint to start from (default: the bundled model's)")
+    limit = parser.add_mutually_exclusive_group()
+    limit.add_argument("--steps", type=_non_negative(int), default=0,
+                       help=f"training steps (default {DEFAULT_STEPS} when --minutes is not given)")
+    limit.add_argument("--minutes", type=_non_negative(float), default=0.0, help="train for this many minutes")
+    parser.add_argument("--size", type=parse_size, default=(160, 128), metavar="WxH",
+                        help="training window at the images' own scale (default 160x128)")
+    parser.add_argument("--depth-num", type=int, default=192, help="D of the training and the export (default 192)")
+    parser.add_argument("--views", type=int, default=3, dest="num_views",
+                        help="views per sample, reference included (default 3)")
+    parser.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"learning rate (default {DEFAULT_LR:g})")
+    parser.add_argument("--work", type=Path, help="run folder (default: OUT with the suffix .adapt)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from m3vsnet.training.adaptation import adapt
+
+    adapt(args.scene, args.out, checkpoint=args.checkpoint, steps=args.steps, minutes=args.minutes,
+                   size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
+                   resume=args.resume, work_dir=args.work, threads=args.threads, progress=not args.no_progress)
+    return 0
