@@ -6,10 +6,13 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("checkpoint", help="training checkpoint (m3vsnet train's .pt)")
-    parser.add_argument("--depth-num", type=int, default=192, metavar="D",
+    from m3vsnet.runtime.cli_types import existing_file, multiple_of, output_file
+
+    parser.add_argument("checkpoint", type=existing_file("checkpoint file"), help="training checkpoint (m3vsnet train's .pt)")
+    parser.add_argument("--depth-num", type=multiple_of(8, 8), default=192, metavar="D",
                         help="number of depth hypotheses fixed in the model (a multiple of 8; default 192)")
-    parser.add_argument("--out", required=True, help="ONNX file to write (only if it passes the parity check)")
+    parser.add_argument("--out", required=True, type=output_file,
+                        help="ONNX file to write (only if it passes the parity check)")
     parser.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default="auto",
                         help="torch.onnx exporter (auto: dynamo, falling back to TorchScript)")
 

@@ -14,29 +14,33 @@ log = logging.getLogger("m3vsnet")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.runtime.cli_types import (existing_dir, existing_file, finite_float, nonnegative_float, output_file,
+                                           positive_float)
+
     depth = parser.add_argument_group("depth maps")
-    depth.add_argument("--depth-dir", type=Path, help="folder of predicted depth maps {id:08d}.pfm")
-    depth.add_argument("--gt-dir", type=Path, help="folder of ground-truth depth maps (same names; 0 = no ground truth)")
-    depth.add_argument("--thresholds", type=float, nargs="+", default=[2.0, 4.0, 8.0],
+    depth.add_argument("--depth-dir", type=existing_dir("depth folder"), help="folder of predicted depth maps {id:08d}.pfm")
+    depth.add_argument("--gt-dir", type=existing_dir("ground-truth depth folder"), help="folder of ground-truth depth maps (same names; 0 = no ground truth)")
+    depth.add_argument("--thresholds", type=positive_float, nargs="+", default=[2.0, 4.0, 8.0],
                        help="absolute depth errors to count under (default 2 4 8, DTU millimetres)")
     cloud = parser.add_argument_group("point clouds")
-    cloud.add_argument("--cloud", type=Path, help="reconstructed point cloud (PLY)")
-    cloud.add_argument("--gt-cloud", type=Path, help="ground-truth point cloud (PLY)")
-    cloud.add_argument("--spacing", type=float, default=0.2, help="thin both clouds to this spacing (DTU: 0.2 mm; 0 = off)")
-    cloud.add_argument("--max-dist", type=float, default=20.0, help="drop distances above this (DTU: 20 mm)")
-    cloud.add_argument("--threshold", type=float, help="Tanks and Temples distance threshold for precision/recall/F")
-    cloud.add_argument("--plane", type=float, nargs=4, metavar=("A", "B", "C", "D"),
+    cloud.add_argument("--cloud", type=existing_file("point cloud file"), help="reconstructed point cloud (PLY)")
+    cloud.add_argument("--gt-cloud", type=existing_file("ground-truth point cloud file"), help="ground-truth point cloud (PLY)")
+    cloud.add_argument("--spacing", type=nonnegative_float, default=0.2, help="thin both clouds to this spacing (DTU: 0.2 mm; 0 = off)")
+    cloud.add_argument("--max-dist", type=positive_float, default=20.0,
+                       help="drop distances above this (default 20: DTU, mm)")
+    cloud.add_argument("--threshold", type=positive_float, help="Tanks and Temples distance threshold for precision/recall/F")
+    cloud.add_argument("--plane", type=finite_float, nargs=4, metavar=("A", "B", "C", "D"),
                        help="keep ground-truth points with A x + B y + C z + D > 0 for completeness")
-    cloud.add_argument("--obs-mask", type=Path, help=".npy bool array, one per reconstructed point: evaluated for accuracy")
+    cloud.add_argument("--obs-mask", type=existing_file("observability mask file"), help=".npy bool array, one per reconstructed point: evaluated for accuracy")
     cloud.add_argument("--seed", type=int, default=0, help="random order of the thinning")
     render = parser.add_argument_group("rendering")
-    render.add_argument("--render", type=Path, help="PNG of the reconstruction coloured by its error to the ground truth")
-    render.add_argument("--camera", type=Path, help="cam file to render from (needed with --render)")
-    render.add_argument("--render-scale", type=float, default=2.0,
+    render.add_argument("--render", type=output_file, help="PNG of the reconstruction coloured by its error to the ground truth")
+    render.add_argument("--camera", type=existing_file("cam file"), help="cam file to render from (needed with --render)")
+    render.add_argument("--render-scale", type=positive_float, default=2.0,
                         help="render at this multiple of the camera's image size (default 2: a 1/4 depth-map camera "
                              "gives half the input size)")
-    render.add_argument("--max-error", type=float, help="error shown red (default: --threshold, else a tenth of --max-dist)")
-    parser.add_argument("--json", type=Path, help="write all metrics to this JSON file")
+    render.add_argument("--max-error", type=positive_float, help="error shown red (default: --threshold, else a tenth of --max-dist)")
+    parser.add_argument("--json", type=output_file, help="write all metrics to this JSON file")
 
 
 def _fmt(value: float) -> str:

@@ -8,27 +8,35 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.fuse import PRESETS, FusionOptions
+    from m3vsnet.runtime.cli_types import (existing_dir, float_range, nonnegative_int, output_file, positive_float,
+                                           positive_int)
 
     defaults = FusionOptions()
-    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+    parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",
                         help="a reconstruction's output folder (images/, cams/, pair.txt, depth/, [confidence/])")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="dtu",
                         help="thresholds of a kind of scene (default dtu); the flags below override it")
-    parser.add_argument("--photometric", type=float, help=f"confidence threshold (dtu: {defaults.photometric})")
-    parser.add_argument("--geo-pixel", type=float, help=f"reprojection error limit in pixels (dtu: {defaults.geo_pixel})")
-    parser.add_argument("--geo-depth", type=float, help=f"relative depth error limit (dtu: {defaults.geo_depth})")
-    parser.add_argument("--geo-views", type=int, help=f"sources that must agree (dtu: {defaults.geo_views})")
-    parser.add_argument("--num-sources", type=int, help=f"sources per view from pair.txt (default {defaults.num_sources})")
-    parser.add_argument("--voxel", type=float, metavar="S", dest="voxel_size",
-                        help="thin the cloud to one point per voxel of size S (scene units)")
-    parser.add_argument("--outlier", type=int, metavar="K", dest="outlier_neighbors",
+    parser.add_argument("--photometric", type=float_range(0.0, 1.0, high_open=True),
+                        help=f"confidence threshold in [0, 1) (dtu: {defaults.photometric})")
+    parser.add_argument("--geo-pixel", type=positive_float,
+                        help=f"reprojection error limit in pixels (dtu: {defaults.geo_pixel})")
+    parser.add_argument("--geo-depth", type=positive_float,
+                        help=f"relative depth error limit (dtu: {defaults.geo_depth})")
+    parser.add_argument("--geo-views", type=nonnegative_int,
+                        help=f"sources that must agree (dtu: {defaults.geo_views}; at most --num-sources)")
+    parser.add_argument("--num-sources", type=positive_int,
+                        help=f"sources per view from pair.txt (default {defaults.num_sources})")
+    parser.add_argument("--voxel", type=positive_float, metavar="S", dest="voxel_size",
+                        help="thin the cloud to one point per voxel of size S (scene units; default: off)")
+    parser.add_argument("--outlier", type=nonnegative_int, metavar="K", dest="outlier_neighbors",
                         help="statistical outlier removal over K neighbours (off by default)")
-    parser.add_argument("--outlier-std", type=float, help=f"std ratio of the outlier removal (default {defaults.outlier_std})")
+    parser.add_argument("--outlier-std", type=positive_float,
+                        help=f"std ratio of the outlier removal (default {defaults.outlier_std})")
     parser.add_argument("--no-normals", action="store_true", help="do not estimate normals")
     parser.add_argument("--skip-bad-views", action="store_true",
                         help="warn and skip views with a missing, corrupt or empty depth map instead of stopping")
-    parser.add_argument("--out", type=Path, help="output PLY (default RUN_DIR/points.ply)")
-    parser.add_argument("--preview", type=Path,
+    parser.add_argument("--out", type=output_file, help="output PLY (default RUN_DIR/points.ply)")
+    parser.add_argument("--preview", type=output_file,
                         help="PNG rendering of the cloud from the first view (default RUN_DIR/preview/points.png)")
     parser.add_argument("--no-preview", action="store_true", help="write no preview rendering")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -36,12 +44,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.fusion.fuse import fuse_and_write, preset_options
+    from m3vsnet.runtime.cli_types import check_output_dir
 
     options = preset_options(args.preset, photometric=args.photometric, geo_pixel=args.geo_pixel,
                              geo_depth=args.geo_depth, geo_views=args.geo_views, num_sources=args.num_sources,
                              voxel_size=args.voxel_size, outlier_neighbors=args.outlier_neighbors,
                              outlier_std=args.outlier_std, normals=not args.no_normals,
-                             skip_bad_views=args.skip_bad_views)
+                             skip_bad_views=args.skip_bad_views).validate()
+    if args.out is None:
+        check_output_dir(args.run_dir, "RUN_DIR")  # the default PLY goes into it
     preview = False if args.no_preview else (args.preview or True)
     cloud, stats = fuse_and_write(args.run_dir, options, out=args.out, preview=preview, progress=not args.quiet,
                                   comment=f"preset={args.preset}")

@@ -58,20 +58,26 @@ class FusionOptions:
     skip_bad_views: bool = False  #: warn and skip a view with a missing/corrupt/empty depth map (batch use)
 
     def validate(self) -> "FusionOptions":
-        """Raise :class:`InputError` for thresholds that make no sense; return self."""
+        """Raise :class:`InputError` (naming the command-line option) for thresholds that make no sense."""
         if not 0 <= self.photometric < 1:
-            raise InputError(f"photometric threshold must be in [0, 1), not {self.photometric:g}")
-        if self.geo_pixel <= 0 or self.geo_depth <= 0:
-            raise InputError("geo_pixel and geo_depth must be positive")
+            raise InputError(f"--photometric must be in [0, 1), not {self.photometric:g}")
+        if not (self.geo_pixel > 0 and np.isfinite(self.geo_pixel)):
+            raise InputError(f"--geo-pixel must be positive, not {self.geo_pixel:g}")
+        if not (self.geo_depth > 0 and np.isfinite(self.geo_depth)):
+            raise InputError(f"--geo-depth must be positive, not {self.geo_depth:g}")
         if self.geo_views < 0 or self.num_sources < 0:
-            raise InputError("geo_views and num_sources must not be negative")
+            raise InputError("--geo-views and --num-sources must not be negative")
         if self.geo_views > self.num_sources:
-            raise InputError(f"geo_views ({self.geo_views}) cannot exceed num_sources ({self.num_sources})")
-        if self.voxel_size is not None and self.voxel_size <= 0:
-            raise InputError("voxel size must be positive")
-        if self.outlier_neighbors < 0 or self.outlier_std <= 0:
-            raise InputError("outlier removal needs neighbours >= 0 and a positive std ratio")
+            raise InputError(f"--geo-views {self.geo_views} cannot exceed --num-sources {self.num_sources}")
+        if self.voxel_size is not None and not (self.voxel_size > 0 and np.isfinite(self.voxel_size)):
+            raise InputError(f"--voxel must be positive, not {self.voxel_size:g}")
+        if self.outlier_neighbors < 0 or not (self.outlier_std > 0 and np.isfinite(self.outlier_std)):
+            raise InputError("outlier removal needs --outlier K >= 0 and a positive --outlier-std")
         return self
+
+    def settings(self) -> dict:
+        """The options that decide the cloud (what a resumed run compares), as plain JSON values."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "skip_bad_views"}
 
 
 #: Published settings per kind of scene (REFERENCE.md): DTU 0.8 / >= 3 (MVSNet-pytorch, M3VSNet);
@@ -436,6 +442,20 @@ def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress
     return fuse_views(views, pairs, options, progress)
 
 
+def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:
+    """Which filter left a cloud empty, in words a user can act on."""
+    per_view = stats.get("per_view", {}).values()
+    if not any(v["valid"] for v in per_view):
+        return "no depth map has a valid pixel"
+    if not any(v["photometric"] for v in per_view):
+        return (f"the confidence threshold (--photometric {options.photometric:g}) kept no pixel; "
+                f"try a lower one")
+    if stats.get("points_fused", 0):
+        return "the voxel thinning or outlier removal removed every point"
+    return (f"no pixel agreed with --geo-views {options.geo_views} sources within --geo-pixel "
+            f"{options.geo_pixel:g} and --geo-depth {options.geo_depth:g}")
+
+
 def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, out: str | Path | None = None,
                    preview: str | Path | None | bool = True, progress: bool = True,
                    comment: str | None = None) -> tuple[FusedCloud, dict]:
@@ -452,6 +472,8 @@ def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, ou
     options = (options or FusionOptions()).validate()
     views, pairs = load_run(run_dir, options)
     cloud = fuse_views(views, pairs, options, progress)
+    if len(cloud) == 0:
+        raise InputError(f"fusion kept no point: {empty_cloud_reason(cloud.stats, options)}", run_dir)
     out = Path(out) if out is not None else run_dir / "points.ply"
     thresholds = (f"photometric={options.photometric:g} geo_pixel={options.geo_pixel:g} "
                   f"geo_depth={options.geo_depth:g} geo_views={options.geo_views}")

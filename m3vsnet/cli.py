@@ -34,7 +34,9 @@ TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU bu
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
+    from m3vsnet.runtime.cli_types import OneLineParser
+
+    parser = OneLineParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
                                      "(M3VSNet): training, ONNX export, torch-free inference and fusion.")
     parser.add_argument("--version", action="version", version=f"m3vsnet {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
@@ -69,14 +71,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f"m3vsnet {args.command}: error: {TORCH_HINT} (missing module {err.name!r})", file=sys.stderr)
             return 2
         raise
-    except KeyboardInterrupt:
-        print(f"m3vsnet {args.command}: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:  # output piped into e.g. `head`: not an error of ours
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as err:
+        # A file system fault the checks up front could not foresee (disk full, a folder made read-only
+        # mid-run): one line naming the file, not a traceback.
+        if err.filename is None or err.strerror is None:
+            raise
+        print(f"m3vsnet {args.command}: error: {err.filename}: {err.strerror}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"m3vsnet {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -103,6 +103,9 @@ def find_scenes(inputs: list[Path]) -> list[SceneInput]:
     for path in inputs:
         if not path.exists():
             raise InputError("input does not exist", path)
+        if not path.is_dir():
+            raise InputError("is a file; an input is a scene folder (MVSNet layout, COLMAP project, folder of "
+                             "images) or a folder of scenes", path)
         kind = classify(path)
         if kind is not None:
             scenes.append(SceneInput(path.name, kind, path))
@@ -134,25 +137,45 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("inputs", nargs="*", type=Path, metavar="INPUT",
+    from m3vsnet.fusion.fuse import PRESETS, FusionOptions
+    from m3vsnet.runtime.cli_infer import view_list
+    from m3vsnet.runtime.cli_types import (existing_file, existing_path, float_range, int_range, output_dir,
+                                           positive_float, positive_int)
+
+    dtu = FusionOptions(**PRESETS["dtu"])
+    parser.add_argument("inputs", nargs="*", type=existing_path, metavar="INPUT",
                         help="MVSNet-layout scenes, COLMAP projects, folders of images, or folders of these; "
                              "none: the built-in demo")
-    parser.add_argument("--out", type=Path, help="output folder (default ./m3vsnet-out, or ./m3vsnet-demo for the demo)")
-    parser.add_argument("--model", type=Path, help="ONNX model (default: the bundled model)")
-    parser.add_argument("--views", type=int, dest="num_views", help="views per depth map, reference included "
-                        "(default: the model's, or 3)")
-    parser.add_argument("--max-side", type=int, help="shrink images so the longer side is at most this")
-    parser.add_argument("--max-memory", type=float, metavar="GIB",
-                        help="memory budget per view in GiB (the cost volume is processed in tiles that fit it)")
-    parser.add_argument("--tile", type=int, metavar="PIXELS",
+    parser.add_argument("--out", type=output_dir,
+                        help="output folder (default ./m3vsnet-out, or ./m3vsnet-demo for the demo)")
+    parser.add_argument("--model", type=existing_file("ONNX model file"),
+                        help="ONNX model (default: the bundled model)")
+    parser.add_argument("--views", type=int_range(2), dest="num_views", metavar="N",
+                        help="views per depth map, reference and sources together (default: the model's, or 3); "
+                             "--only limits which of the scene's views are reference views")
+    parser.add_argument("--only", type=view_list, metavar="IDS",
+                        help="comma-separated reference view ids to compute (default: every view)")
+    parser.add_argument("--max-side", type=int_range(32), metavar="S",
+                        help="shrink images so the longer side is at most S pixels (at least 32)")
+    parser.add_argument("--max-memory", type=positive_float, metavar="GIB",
+                        help="memory budget per view in GiB (default: half of the available memory, at most "
+                             "4 GiB); the cost volume is processed in tiles that fit it")
+    parser.add_argument("--tile", type=int_range(8), metavar="PIXELS",
                         help="tile side in depth-map pixels (default: the largest that fits the memory budget)")
     parser.add_argument("--inverse-depth", action="store_true", help="sample depth hypotheses in inverse depth")
-    parser.add_argument("--threads", type=int, help="onnxruntime threads (default: physical cores)")
-    parser.add_argument("--preset", default=None, help="fusion preset (dtu, tanks, eth3d, generic; default dtu)")
-    parser.add_argument("--photometric", type=float, help="fusion confidence threshold")
-    parser.add_argument("--geo-views", type=int, help="fusion: sources that must agree")
-    parser.add_argument("--voxel", type=float, dest="voxel_size", help="thin the fused cloud to this voxel size")
-    parser.add_argument("--resume", action="store_true", help="skip views and scenes whose outputs are complete")
+    parser.add_argument("--threads", type=positive_int, help="onnxruntime threads (default: physical cores)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                        help="fusion thresholds of a kind of scene (default dtu)")
+    parser.add_argument("--photometric", type=float_range(0.0, 1.0, high_open=True),
+                        help=f"fusion confidence threshold in [0, 1) (default: the preset's, dtu {dtu.photometric}; "
+                             f"the demo {DEMO_PHOTOMETRIC})")
+    parser.add_argument("--geo-views", type=int_range(0, dtu.num_sources),
+                        help=f"fusion: sources that must agree (default: the preset's, dtu {dtu.geo_views})")
+    parser.add_argument("--voxel", type=positive_float, dest="voxel_size",
+                        help="thin the fused cloud to this voxel size (default: off)")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep what is complete and was made with the same settings; redo what the changed "
+                             "settings change (fusion only, or inference too)")
     parser.add_argument("--shard", type=parse_shard, metavar="I/N", help="run only scenes I, I+N, I+2N, ... of the batch")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -168,9 +191,34 @@ def evaluate_demo(cloud, scene_dir: Path, run_dir: Path) -> dict:
     return {"cloud": cloud_metrics.as_dict(), "depth": depth_metrics}
 
 
+def fusion_options_of(args: argparse.Namespace, demo: bool):
+    """The fusion options of the run (validated: a bad combination fails before any scene starts)."""
+    from m3vsnet.fusion.fuse import preset_options
+
+    photometric = args.photometric
+    if photometric is None and demo:
+        photometric = DEMO_PHOTOMETRIC
+    return preset_options(args.preset or "dtu", photometric=photometric, geo_views=args.geo_views,
+                          voxel_size=args.voxel_size).validate()
+
+
+def _previous_report(path: Path) -> dict | None:
+    try:
+        report = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return report if isinstance(report, dict) else None
+
+
 def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespace) -> SceneOutcome:
-    """All stages for one scene; raises on failure (the batch loop reports it)."""
-    from m3vsnet.fusion.fuse import fuse_and_write, preset_options
+    """All stages for one scene; raises on failure (the batch loop reports it).
+
+    With ``--resume`` every stage keeps what is complete and was made with the same settings: inference
+    redoes the views whose model, D, views or input size changed (:func:`infer_scene`), fusion runs
+    again when any view was computed or a fusion option changed, and a scene where nothing changed is
+    skipped.
+    """
+    from m3vsnet.fusion.fuse import fuse_and_write
     from m3vsnet.runtime.atomic import atomic_write_text
     from m3vsnet.runtime.inference import InferOptions, infer_scene
     from m3vsnet.runtime.memory import peak_rss
@@ -178,12 +226,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     outcome = SceneOutcome(scene.name, scene.kind)
     run_dir = out_root / scene.name
     report_path = run_dir / "report.json"
-    if args.resume and report_path.is_file() and (run_dir / "points.ply").is_file():
-        previous = json.loads(report_path.read_text())
-        if previous.get("complete"):
-            outcome.status, outcome.views, outcome.points = "skipped", previous["views"], previous["points"]
-            outcome.metrics = previous.get("metrics", {})
-            return outcome
+    previous = _previous_report(report_path) if args.resume else None
     started = time.perf_counter()
     times: dict[str, float] = {}
     scene_dir = scene.path
@@ -194,6 +237,10 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
             from m3vsnet.runtime.colmap import convert_colmap
 
             if not (args.resume and (scene_dir / "pair.txt").is_file()):
+                if scene_dir.exists():  # our own conversion, left half-done or to be made again
+                    import shutil
+
+                    shutil.rmtree(scene_dir)
                 convert_colmap(scene.path, scene_dir, progress=not args.quiet)
         else:
             from m3vsnet.runtime.sfm import images_to_scene
@@ -208,23 +255,35 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
 
         model = DEMO_MODEL_PATH
     infer_options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
-                                 inverse_depth=args.inverse_depth, resume=args.resume, threads=args.threads,
-                                 max_memory=args.max_memory, tile=args.tile, progress=not args.quiet)
+                                 inverse_depth=args.inverse_depth, resume=args.resume, views=args.only,
+                                 threads=args.threads, max_memory=args.max_memory, tile=args.tile,
+                                 progress=not args.quiet)
     summary = infer_scene(scene_dir, run_dir, infer_options)
     times["infer"] = time.perf_counter() - t0
     log.info("%s: %s", scene.name, summary.format())
 
-    t0 = time.perf_counter()
     preset = args.preset or "dtu"
-    photometric = args.photometric
-    if photometric is None and scene.kind == "demo":
-        photometric = DEMO_PHOTOMETRIC
-    fusion_options = preset_options(preset, photometric=photometric, geo_views=args.geo_views,
-                                    voxel_size=args.voxel_size)
+    fusion_options = fusion_options_of(args, scene.kind == "demo")
+    fusion_settings = {"preset": preset, **fusion_options.settings()}
+    views = sorted(summary.views_done + summary.views_skipped)
+    outcome.views = len(views)
+    if previous is not None and previous.get("complete") and (run_dir / "points.ply").is_file():
+        before = previous.get("settings", {}).get("fusion")
+        previous_views = sorted(previous.get("inference", {}).get("views_done", [])
+                                + previous.get("inference", {}).get("views_skipped", []))
+        if not summary.views_done and previous_views == views and before == fusion_settings:
+            outcome.status, outcome.points = "skipped", previous["points"]
+            outcome.metrics = previous.get("metrics", {})
+            return outcome
+        if not summary.views_done and before is not None and before != fusion_settings:
+            changed = [f"{k} {before.get(k)} -> {v}" for k, v in fusion_settings.items() if before.get(k) != v]
+            log.info("%s: fusion settings changed (%s): fusing again, depth maps kept", scene.name,
+                     "; ".join(changed))
+
+    t0 = time.perf_counter()
     cloud, fusion_stats = fuse_and_write(run_dir, fusion_options, progress=not args.quiet, comment=f"preset={preset}")
     times["fuse"] = time.perf_counter() - t0
 
-    outcome.views = len(summary.views_done) + len(summary.views_skipped)
     outcome.points = len(cloud)
     if scene.kind == "demo":
         t0 = time.perf_counter()
@@ -232,13 +291,27 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
         times["evaluate"] = time.perf_counter() - t0
     outcome.seconds = time.perf_counter() - started
     outcome.status = "done"
-    report = {"complete": True, "scene": scene.name, "input": str(scene.path), "kind": scene.kind,
+    report = {"complete": True, "status": "done", "scene": scene.name, "input": str(scene.path), "kind": scene.kind,
               "views": outcome.views, "points": outcome.points, "seconds": {k: round(v, 3) for k, v in times.items()},
               "seconds_total": round(outcome.seconds, 3), "peak_memory_bytes": peak_rss(),
+              "memory_budget_bytes": summary.memory_budget,
+              "settings": {"inference": summary.settings, "fusion": fusion_settings},
               "inference": summary.as_dict(), "fusion": {"preset": preset, **asdict(fusion_options), **fusion_stats},
               "metrics": outcome.metrics}
     atomic_write_text(report_path, json.dumps(report, indent=1, default=str) + "\n")
     return outcome
+
+
+def write_failure_report(outcome: SceneOutcome, scene: SceneInput, out_root: Path) -> None:
+    """``report.json`` of a failed scene: not complete, with the reason (a resumed run retries it)."""
+    from m3vsnet.runtime.atomic import atomic_write_text
+
+    run_dir = out_root / scene.name
+    if not run_dir.is_dir():
+        return
+    report = {"complete": False, "status": "failed", "scene": scene.name, "input": str(scene.path),
+              "kind": scene.kind, "error": outcome.error}
+    atomic_write_text(run_dir / "report.json", json.dumps(report, indent=1) + "\n")
 
 
 def print_summary(outcomes: list[SceneOutcome], out_root: Path) -> None:
@@ -269,9 +342,13 @@ def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from m3vsnet.runtime.cli_types import check_output_dir
     from m3vsnet.runtime.errors import InputError
 
     demo = not args.inputs
+    out_root = args.out or Path("m3vsnet-demo" if demo else "m3vsnet-out")
+    check_output_dir(out_root, "--out")
+    fusion_options_of(args, demo)  # a bad combination of fusion options fails here, before any work
     if demo:
         scenes = [SceneInput("demo", "demo", demo_scene())]
     else:
@@ -280,7 +357,10 @@ def run(args: argparse.Namespace) -> int:
         index, count = args.shard
         scenes = [s for i, s in enumerate(scenes) if i % count == index]
         log.info("shard %d/%d: %d scenes", index, count, len(scenes))
-    out_root = args.out or Path("m3vsnet-demo" if demo else "m3vsnet-out")
+    for scene in scenes:
+        if (out_root / scene.name).exists() and not (out_root / scene.name).is_dir():
+            raise InputError(f"is a file, but scene {scene.name}'s outputs go into a folder of this name",
+                             out_root / scene.name)
     out_root.mkdir(parents=True, exist_ok=True)
 
     outcomes = []
@@ -293,12 +373,13 @@ def run(args: argparse.Namespace) -> int:
                 raise
             log.error("%s: failed: %s", scene.name, err)
             outcome = SceneOutcome(scene.name, scene.kind, status="failed", error=str(err))
+            write_failure_report(outcome, scene, out_root)
         outcomes.append(outcome)
     print_summary(outcomes, out_root)
     if demo:
         print_demo(outcomes[0], out_root)
     failed = [o for o in outcomes if o.status == "failed"]
-    if failed:
+    if failed:  # every failure is bad input (anything else is a bug and raises): exit status 2
         print(f"{len(failed)} of {len(outcomes)} scenes failed: {', '.join(o.name for o in failed)}", file=sys.stderr)
-        return 1
+        return 2
     return 0

@@ -7,18 +7,26 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("colmap_dir", type=Path, help="COLMAP project (images/ and sparse/ or sparse/0/) "
-                        "or a sparse model folder")
-    parser.add_argument("out", type=Path, help="output scene folder (images/, cams/, pair.txt)")
-    parser.add_argument("--images", type=Path, default=None,
+    from m3vsnet.runtime.cli_types import existing_dir, float_range, fraction, int_range, new_output_dir, positive_int
+
+    parser.add_argument("colmap_dir", type=existing_dir("COLMAP project folder"),
+                        help="COLMAP project (images/ and sparse/ or sparse/0/) or a sparse model folder")
+    parser.add_argument("out", type=new_output_dir,
+                        help="output scene folder, new or empty (images/, cams/, pair.txt are written into it)")
+    parser.add_argument("--images", type=existing_dir("images folder"), default=None,
                         help="folder of the images named in the model (default: the project's images/)")
-    parser.add_argument("--max-sources", type=int, default=10, help="source views kept per view in pair.txt")
-    parser.add_argument("--depth-num", type=int, default=192, help="DEPTH_NUM written to the cam files")
-    parser.add_argument("--margin", type=float, default=0.25,
-                        help="depth range = [p1 * (1 - margin), p99 * (1 + margin)] of each view's sparse points")
-    parser.add_argument("--alpha", type=float, default=0.0,
-                        help="undistortion: 0 keeps only valid pixels, 1 keeps every source pixel")
-    parser.add_argument("--image-format", choices=("jpg", "png"), default="jpg")
+    parser.add_argument("--max-sources", type=positive_int, default=10,
+                        help="source views kept per view in pair.txt (default 10)")
+    parser.add_argument("--depth-num", type=int_range(2), default=192,
+                        help="DEPTH_NUM written to the cam files (default 192)")
+    parser.add_argument("--margin", type=float_range(0.0, 1.0, high_open=True), default=0.25,
+                        help="depth range = [p1 * (1 - margin), p99 * (1 + margin)] of each view's sparse points, "
+                             "margin in [0, 1) (default 0.25)")
+    parser.add_argument("--alpha", type=fraction, default=0.0,
+                        help="undistortion in [0, 1]: 0 keeps only valid pixels, 1 keeps every source pixel "
+                             "(default 0)")
+    parser.add_argument("--image-format", choices=("jpg", "png"), default="jpg",
+                        help="format of the written images (default jpg)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,10 +34,6 @@ def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.scene import load_scene
 
-    if args.max_sources < 1:
-        raise InputError(f"--max-sources must be at least 1, not {args.max_sources}")
-    if not 0.0 <= args.margin < 1.0:
-        raise InputError(f"--margin must be in [0, 1), not {args.margin:g}")
     out = convert_colmap(args.colmap_dir, args.out, images_dir=args.images, max_sources=args.max_sources,
                          depth_num=args.depth_num, margin=args.margin, alpha=args.alpha,
                          image_format=args.image_format)

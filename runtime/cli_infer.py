@@ -11,47 +11,62 @@ import json
 import sys
 
 
-def _view_list(text: str) -> list[int]:
+def view_list(text: str) -> list[int]:
+    """``"0,3,5"`` to ``[0, 3, 5]``: distinct view ids of at least 0, at least one."""
     try:
-        return [int(part) for part in text.split(",") if part.strip()]
+        ids = [int(part) for part in text.split(",") if part.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--only expects comma-separated view ids, not {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expects comma-separated view ids, not {text!r}") from None
+    if not ids:
+        raise argparse.ArgumentTypeError("expects at least one view id")
+    if min(ids) < 0:
+        raise argparse.ArgumentTypeError(f"view ids are at least 0, not {min(ids)}")
+    return list(dict.fromkeys(ids))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scene", help="MVSNet-layout scene folder (images/, cams/, pair.txt)")
-    parser.add_argument("--model", default=None, help="exported ONNX model (default: the bundled model)")
+    from m3vsnet.runtime.cli_types import (existing_dir, existing_file, int_range, odd_positive_int, output_dir,
+                                           positive_float, positive_int)
+
+    parser.add_argument("scene", type=existing_dir("scene folder"),
+                        help="MVSNet-layout scene folder (images/, cams/, pair.txt)")
+    parser.add_argument("--model", default=None, type=existing_file("ONNX model file"),
+                        help="exported ONNX model (default: the bundled model)")
     parser.add_argument("--method", choices=("model", "planesweep"), default="model",
                         help="depth from the learned model (default) or from the classical plane-sweep "
                              "baseline (NCC, winner-take-all; needs no model)")
-    parser.add_argument("--out", required=True, help="output folder (depth/, confidence/, cams/, images/, "
-                                                     "preview/, pair.txt are written into it)")
-    parser.add_argument("--views", type=int, default=None, metavar="N",
+    parser.add_argument("--out", required=True, type=output_dir,
+                        help="output folder (depth/, confidence/, cams/, images/, preview/, pair.txt, "
+                             "settings.json are written into it)")
+    parser.add_argument("--views", type=int_range(2), default=None, metavar="N",
                         help="views per depth map, reference included (default: the model's, or 3)")
-    parser.add_argument("--depth-num", type=int, default=None, metavar="D",
+    parser.add_argument("--depth-num", type=int_range(2), default=None, metavar="D",
                         help="expected number of depth hypotheses (an error if the model has another); "
                              "with --method planesweep: the number of planes (default 192)")
-    parser.add_argument("--max-side", type=int, default=None, metavar="S",
-                        help="shrink images so that their longer side is at most S pixels")
+    parser.add_argument("--max-side", type=int_range(32), default=None, metavar="S",
+                        help="shrink images so that their longer side is at most S pixels (at least 32)")
     parser.add_argument("--inverse-depth", action="store_true",
                         help="sample the depth range uniformly in inverse depth (open scenes)")
     parser.add_argument("--resize", action="store_true",
                         help="resize to a multiple of 32 instead of cropping the remainder")
     parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
-                        help="how to read a 2-number depth line of the cam files")
-    parser.add_argument("--only", type=_view_list, default=None, metavar="IDS",
+                        help="how to read a 2-number depth line of the cam files (default auto)")
+    parser.add_argument("--only", type=view_list, default=None, metavar="IDS",
                         help="comma-separated reference view ids to run (default: all)")
-    parser.add_argument("--resume", action="store_true", help="skip views whose outputs are complete")
-    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: physical cores)")
-    parser.add_argument("--max-memory", type=float, default=None, metavar="GIB",
-                        help="memory budget of a view in GiB (default: what is available); the cost volume "
-                             "is processed in tiles that fit it")
-    parser.add_argument("--tile", type=int, default=None, metavar="PIXELS",
-                        help="tile side in depth-map pixels (1/4 of the input; default: the largest that fits "
-                             "--max-memory, untiled when the whole view fits)")
-    parser.add_argument("--window", type=int, default=None, metavar="W",
+    parser.add_argument("--resume", action="store_true",
+                        help="skip views whose outputs are complete and were made with the same settings "
+                             "(other settings: every view is redone)")
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help="onnxruntime threads (default: physical cores)")
+    parser.add_argument("--max-memory", type=positive_float, default=None, metavar="GIB",
+                        help="memory budget of a view in GiB (default: half of the available memory, at most "
+                             "4 GiB); the cost volume is processed in tiles that fit it")
+    parser.add_argument("--tile", type=int_range(8), default=None, metavar="PIXELS",
+                        help="tile side in depth-map pixels (1/4 of the input, at least 8; default: the largest "
+                             "that fits --max-memory, untiled when the whole view fits)")
+    parser.add_argument("--window", type=odd_positive_int, default=None, metavar="W",
                         help="--method planesweep: side of the NCC window in depth-map pixels (odd, default 5)")
-    parser.add_argument("--best-k", type=int, default=None, metavar="K",
+    parser.add_argument("--best-k", type=positive_int, default=None, metavar="K",
                         help="--method planesweep: average the best K sources' NCC (default: all sources)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -72,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         if args.model is not None:
             raise InputError("--model is not used by --method planesweep", args.model)
         if args.tile is not None:
-            raise InputError("--tile belongs to the network (--method m3vsnet)")
+            raise InputError("--tile belongs to the network (--method model)")
         estimator = PlaneSweepEstimator(depth_num=args.depth_num or 192, window=args.window or DEFAULT_WINDOW,
                                         best_k=args.best_k, inverse_depth=args.inverse_depth,
                                         max_side=args.max_side, max_memory=args.max_memory,

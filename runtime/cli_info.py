@@ -16,11 +16,16 @@ SHOWN_SOURCES = 6
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt) or COLMAP project")
+    from m3vsnet.runtime.cli_types import existing_dir, existing_file, positive_int
+
+    parser.add_argument("scene", type=existing_dir("scene folder"),
+                        help="MVSNet-layout scene (images/, cams/, pair.txt) or COLMAP project")
     parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
-                        help="how to read a 2-number depth line (auto: detect DEPTH_MIN DEPTH_MAX)")
-    parser.add_argument("--pair", type=Path, default=None, help="pair file (default: SCENE/pair.txt)")
-    parser.add_argument("--sources", type=int, default=10, help="source views a run would use per view")
+                        help="how to read a 2-number depth line (default auto: detect DEPTH_MIN DEPTH_MAX)")
+    parser.add_argument("--pair", type=existing_file("pair file"), default=None,
+                        help="pair file (default: SCENE/pair.txt)")
+    parser.add_argument("--sources", type=positive_int, default=10,
+                        help="source views a run would use per view (default 10)")
 
 
 def format_table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:
@@ -142,9 +147,7 @@ def run(args: argparse.Namespace) -> int:
 
     root: Path = args.scene
     if not root.is_dir():
-        raise InputError("scene folder does not exist", root)
-    if args.sources < 1:
-        raise InputError(f"--sources must be at least 1, not {args.sources}")
+        raise InputError("is a file, not a scene folder" if root.exists() else "scene folder does not exist", root)
     if is_mvsnet_scene(root):
         text, problems = describe_mvsnet(root, args.depth_line, args.pair, args.sources)
     elif is_colmap_project(root):

@@ -17,8 +17,10 @@ KINDS = ("object", "heightfield", "relief")  # kept equal to synthetic.KINDS by 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("out", type=Path, help="output folder (new, empty, or a synthetic scene to replace)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed: the same seed gives the same scene "
+    from m3vsnet.runtime.cli_types import nonnegative_int, output_dir
+
+    parser.add_argument("out", type=output_dir, help="output folder (new, empty, or a synthetic scene to replace)")
+    parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed: the same seed gives the same scene "
                                                           "(default: 0)")
     parser.add_argument("--kind", choices=KINDS, default=None,
                         help="geometry: an object on a ground plane, a height field or a wall with relief "

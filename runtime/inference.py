@@ -17,6 +17,7 @@ Camera conventions: :mod:`m3vsnet.runtime.cameras`.  Nothing here imports torch.
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import os
 import sys
@@ -115,6 +116,13 @@ class DepthEstimator:
         """:class:`InputError` when ``depth_num`` or ``num_views`` do not suit the model."""
         self.model.check_request(depth_num=depth_num, num_views=num_views)
 
+    def settings(self) -> dict:
+        """What decides this estimator's depth maps (a run records it; a resumed run compares it):
+        the model file by path and content hash, D, the depth sampling and the resize mode."""
+        return {"method": "model", "model": str(self.model.path), "model_sha256": file_sha256(self.model.path),
+                "depth_num": self.info.depth_num, "inverse_depth": self.inverse_depth,
+                "resize_mode": self.resize_mode}
+
     def input_size(self, width: int, height: int) -> tuple[int, int]:
         """The network input size for an image of ``width x height`` (``max_side``, multiple of 32)."""
         return network_size(width, height, self.max_side, self.info.size_multiple)
@@ -175,6 +183,12 @@ class DepthEstimator:
         start = time.perf_counter()
         out = self.model.run(**feeds, tile=tile)
         seconds = time.perf_counter() - start
+        expected = (height // self.info.depth_scale, width // self.info.depth_scale)
+        for name in ("depth", "confidence", "depth_initial"):
+            shape = tuple(np.shape(out[name]))
+            if shape != (1, *expected):
+                raise InputError(f"the model's {name} output is {shape}, not (1, {expected[0]}, {expected[1]}) for a "
+                                 f"{width}x{height} input: not an M3VSNet depth model", self.model.path)
         return DepthResult(depth=out["depth"][0], confidence=out["confidence"][0],
                            camera=output_camera(cams[0], values, self.info.depth_scale),
                            depth_initial=out["depth_initial"][0], image=images[0], depth_values=values,
@@ -217,7 +231,10 @@ class InferSummary:
     seconds_read: float = 0.0
     seconds_write: float = 0.0
     peak_memory: int = 0
+    memory_budget: int = 0               # bytes a view may use (--max-memory, else the default budget)
     tile: tuple[int, int] | None = None  # tile (w, h) of the network's cost volume (None = untiled)
+    redone: str | None = None            # why views complete on disk were computed again (changed settings)
+    settings: dict = field(default_factory=dict)  # what the depth maps were made with (settings.json)
 
     @property
     def seconds_per_view(self) -> float:
@@ -230,7 +247,8 @@ class InferSummary:
                 "seconds_total": round(self.seconds_total, 3), "seconds_network": round(self.seconds_network, 3),
                 "seconds_read": round(self.seconds_read, 3), "seconds_write": round(self.seconds_write, 3),
                 "seconds_per_view": round(self.seconds_per_view, 3), "peak_memory_bytes": self.peak_memory,
-                "tile": list(self.tile) if self.tile else None}
+                "memory_budget_bytes": self.memory_budget, "tile": list(self.tile) if self.tile else None,
+                "redone": self.redone}
 
     def format(self) -> str:
         width, height = self.input_size
@@ -240,7 +258,8 @@ class InferSummary:
                 + (f", tiles of {self.tile[0]}x{self.tile[1]}" if self.tile else "") + "; "
                 f"{self.seconds_per_view:.2f} s/view in the network, total {self.seconds_total:.1f} s "
                 f"(read {self.seconds_read:.1f}, network {self.seconds_network:.1f}, write {self.seconds_write:.1f}); "
-                f"peak memory {self.peak_memory / 1024 ** 3:.2f} GiB -> {self.out_dir}")
+                f"peak memory {self.peak_memory / 1024 ** 3:.2f} GiB (budget {self.memory_budget / 1024 ** 3:.1f} GiB) "
+                f"-> {self.out_dir}")
 
 
 def view_outputs(out_dir: Path, view_id: int) -> dict[str, Path]:
@@ -251,6 +270,75 @@ def view_outputs(out_dir: Path, view_id: int) -> dict[str, Path]:
             "preview_depth": out_dir / "preview" / f"{name}_depth.png",
             "preview_confidence": out_dir / "preview" / f"{name}_confidence.png",
             "depth": out_dir / "depth" / f"{name}.pfm"}
+
+
+#: The file beside a run's outputs recording what its depth maps were made with.
+SETTINGS_FILE = "settings.json"
+#: The run's output subfolders (where interrupted writes may have left hidden temporary files).
+OUTPUT_FOLDERS = ("images", "cams", "depth", "confidence", "preview")
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's content (a model of a few MB hashes in milliseconds)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_settings(out_dir: Path) -> dict | None:
+    """The inference settings a run folder records (None when it records none or the file is unreadable)."""
+    import json
+
+    try:
+        recorded = json.loads((out_dir / SETTINGS_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return recorded.get("inference") if isinstance(recorded, dict) else None
+
+
+def settings_differences(old: dict, new: dict) -> list[str]:
+    """``"key old -> new"`` for every setting that differs (the model by content, not only by path)."""
+    differences = []
+    for key in sorted(set(old) | set(new)):
+        if key == "model" and old.get("model_sha256") == new.get("model_sha256"):
+            continue  # the same model file, moved or copied
+        if old.get(key) != new.get(key):
+            before, after = old.get(key), new.get(key)
+            if key == "model_sha256":
+                before, after = str(before)[:12], str(after)[:12]
+            if isinstance(before, list):
+                before = "x".join(map(str, before))
+            if isinstance(after, list):
+                after = "x".join(map(str, after))
+            differences.append(f"{key} {before} -> {after}")
+    return differences
+
+
+def complete_views(out_dir: Path) -> list[int]:
+    """Ids of the views whose every output exists in a run folder."""
+    depth_dir = out_dir / "depth"
+    if not depth_dir.is_dir():
+        return []
+    ids = sorted(int(p.stem) for p in depth_dir.glob("*.pfm") if p.stem.isdigit() and not p.name.startswith("."))
+    return [i for i in ids if all(p.is_file() for p in view_outputs(out_dir, i).values())]
+
+
+def remove_stale_temporaries(out_dir: Path) -> int:
+    """Remove the hidden temporary files an interrupted run (kill -9) left in a run's folders; returns
+    how many.  Only names of :func:`m3vsnet.runtime.atomic.atomic_path`'s form (``.NAME.XXXX.ext``)."""
+    removed = 0
+    for folder in (out_dir, *(out_dir / name for name in OUTPUT_FOLDERS)):
+        if not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            if path.name.startswith(".") and path.name.count(".") >= 3 and path.is_file():
+                path.unlink()
+                removed += 1
+    return removed
 
 
 def colour_depth(depth: np.ndarray, near: float, far: float) -> np.ndarray:
@@ -306,7 +394,7 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     num_views = options.num_views or info.num_views or DEFAULT_NUM_VIEWS
     width, height = estimator.input_size(*_common_size([v.size for v in scene.views.values()]))
     summary = InferSummary(out_dir=out_dir, input_size=(width, height), depth_num=info.depth_num,
-                           num_views=num_views)
+                           num_views=num_views, memory_budget=memory_budget(options.max_memory))
 
     refs = options.views if options.views is not None else scene.view_ids
     unknown = [ref for ref in refs if ref not in scene.views]
@@ -326,11 +414,40 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     summary.tile = estimator.plan_tile(width, height, num_views, scene.root)  # refuses what cannot fit
     if summary.tile is not None:
         log.info("%s: the cost volume runs in tiles of %dx%d depth-map pixels (+%d of context) to fit %.1f GiB",
-                 scene.root, *summary.tile, DEFAULT_MARGIN, memory_budget(options.max_memory) / 1024 ** 3)
+                 scene.root, *summary.tile, DEFAULT_MARGIN, summary.memory_budget / 1024 ** 3)
+
+    # What the depth maps are made with; views on disk made otherwise are never kept as they are.
+    settings = {**estimator.settings(), "num_views": num_views, "input_size": [width, height],
+                "depth_line": options.depth_line}
+    summary.settings = settings
+    on_disk = complete_views(out_dir)
+    recorded = read_settings(out_dir)
+    stale: list[int] = []
+    if on_disk and recorded is not None:
+        differences = settings_differences(recorded, settings)
+        if differences:
+            stale = on_disk
+            outside = [v for v in on_disk if v not in plan]
+            if outside:
+                raise InputError(f"views {outside} were made with other settings ({'; '.join(differences)}); "
+                                 f"run every view again (no --only) or give another --out", out_dir)
+            summary.redone = "; ".join(differences)
+            if options.resume:
+                log.warning("%s: made with other settings (%s): every view is computed again", out_dir,
+                            summary.redone)
+    elif on_disk and options.resume:
+        log.warning("%s: no %s records what its %d views were made with; they are kept as they are", out_dir,
+                    SETTINGS_FILE, len(on_disk))
 
     # The run's pair.txt keeps every usable source, best first: the network used the first N-1,
     # fusion checks consistency against up to ten of them.
     out_dir.mkdir(parents=True, exist_ok=True)
+    removed = remove_stale_temporaries(out_dir)
+    if removed:
+        log.info("%s: removed %d temporary files of an interrupted run", out_dir, removed)
+    for view_id in stale:  # a view made with the old settings must not look complete once they are recorded
+        view_outputs(out_dir, view_id)["depth"].unlink()
+    atomic_write_text(out_dir / SETTINGS_FILE, json.dumps({"inference": settings}, indent=1) + "\n")
     scores = {ref: dict(scene.pairs.get(ref, [])) for ref in plan}
     atomic_write_text(out_dir / "pair.txt",
                       format_pairs({ref: [(src, scores[ref].get(src, 0.0)) for src in scene.sources(ref)]

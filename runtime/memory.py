@@ -39,8 +39,12 @@ STAGED_BYTES_PER_VOXEL = 580.0
 STAGED_BYTES_PER_PIXEL_VIEW = 100.0
 #: Fixed cost: onnxruntime, the model's weights, Python, NumPy, OpenCV.
 BASE_BYTES = 350 * 1024 ** 2
-#: Share of the available memory a view may plan to use.
+#: Share of the available memory a view may plan to use when --max-memory asks for more.
 SAFETY = 0.85
+#: The default budget: this share of the available memory ...
+DEFAULT_SHARE = 0.5
+#: ... and never more than this (bytes).
+DEFAULT_CAP = 4 * GIB
 
 
 @dataclass(frozen=True)
@@ -126,13 +130,19 @@ def available_memory() -> int:
 
 
 def memory_budget(max_memory: float | None = None) -> int:
-    """Bytes a view may use: ``SAFETY`` of what is available, capped by ``max_memory`` (GiB) when given."""
-    budget = int(available_memory() * SAFETY)
-    if max_memory is not None:
-        if max_memory <= 0:
-            raise InputError(f"--max-memory must be positive, not {max_memory:g}")
-        budget = min(budget, int(max_memory * GIB))
-    return budget
+    """Bytes a view may use.
+
+    Default: :data:`DEFAULT_SHARE` of what is available now, at most :data:`DEFAULT_CAP` (the machine is
+    shared with other work; smaller tiles cost little: a 1600x1184 view in 8 tiles instead of 4 takes a
+    few percent longer).  With ``max_memory`` (GiB): that, but never more than ``SAFETY`` of what is
+    available.
+    """
+    available = available_memory()
+    if max_memory is None:
+        return int(min(available * DEFAULT_SHARE, DEFAULT_CAP))
+    if not (max_memory > 0 and math.isfinite(max_memory)):
+        raise InputError(f"--max-memory must be a positive number of GiB, not {max_memory:g}")
+    return min(int(available * SAFETY), int(max_memory * GIB))
 
 
 def peak_rss() -> int:

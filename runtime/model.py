@@ -129,6 +129,20 @@ def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
                      tile=props.get("tile", "none"), metadata=dict(props))
 
 
+def check_output_ranks(session, path: Path, what: str) -> None:
+    """:class:`InputError` unless the depth, depth_initial and confidence outputs are maps ``(1, h, w)``.
+
+    A graph of another kind with copied metadata is refused at load, before any view is written.
+    """
+    for output in session.get_outputs():
+        if output.name not in OUTPUT_NAMES or output.shape is None:
+            continue
+        shape = list(output.shape)
+        if len(shape) != 3 or shape[0] not in (1, None) and not isinstance(shape[0], str):
+            raise InputError(f"the {what}'s {output.name} output has shape {shape}, not (1, H/4, W/4): "
+                             f"not an M3VSNet depth model", path)
+
+
 def resolve_model_path(path: str | os.PathLike | None) -> Path:
     """``path``, or the bundled default model; :class:`InputError` when the file is absent."""
     if path is None:
@@ -137,6 +151,8 @@ def resolve_model_path(path: str | os.PathLike | None) -> Path:
                              "(make one with `m3vsnet export CHECKPOINT --out MODEL.onnx`)", DEFAULT_MODEL_PATH)
         return DEFAULT_MODEL_PATH
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder, not an ONNX model file", path)
     if not path.is_file():
         raise InputError("model file is missing", path)
     return path
@@ -206,6 +222,8 @@ class DepthModel:
             missing = [n for n in outputs if n not in produced] + [n for n in inputs[:2] if n not in known]
             if missing:
                 raise InputError(f"the model's {name} stage lacks {missing}", self.path)
+            if name == "head":
+                check_output_ranks(session, self.path, "head stage")
             stages[name] = (session, [n for n in inputs if n in known], list(outputs))
             if name == "head":
                 variance = next(i for i in session.get_inputs() if i.name == "variance")
@@ -254,6 +272,7 @@ class DepthModel:
         missing = [n for n in REQUIRED_INPUTS if n not in inputs] + [n for n in OUTPUT_NAMES if n not in outputs]
         if missing:
             raise InputError(f"model lacks the inputs/outputs {missing} of an M3VSNet model", self.path)
+        check_output_ranks(self.session, self.path, "model")
         depth_dim = inputs["depth_values"].shape[1]
         if isinstance(depth_dim, int) and depth_dim != self.info.depth_num:
             raise InputError(f"model metadata says D={self.info.depth_num} but its depth_values input takes "

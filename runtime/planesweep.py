@@ -266,6 +266,13 @@ class PlaneSweepEstimator(DepthEstimator):
         self.max_memory = max_memory
         self.resize_mode = resize_mode
 
+    def settings(self) -> dict:
+        """What decides the baseline's depth maps (recorded by a run, compared on resume)."""
+        return {"method": "planesweep", "depth_num": self.info.depth_num, "window": self.window,
+                "best_k": self.best_k, "refine": self.refine, "confidence": self.confidence,
+                "temperature": self.temperature, "scale": self.info.depth_scale,
+                "inverse_depth": self.inverse_depth, "resize_mode": self.resize_mode}
+
     def check_request(self, depth_num: int | None = None, num_views: int | None = None) -> None:
         """:class:`InputError` when fewer than 2 views are asked for (any ``depth_num`` is set at construction)."""
         if depth_num is not None and depth_num != self.info.depth_num:

@@ -42,7 +42,7 @@ def test_a_bad_scene_is_reported_by_name_and_the_batch_finishes(scene_dir, tmp_p
 
     status = reconstruct(str(batch), "--out", str(tmp_path / "out"))
     captured = capsys.readouterr()
-    assert status == 1
+    assert status == 2  # bad input: the README's exit status
     table = captured.out  # the summary table names each failure's file and fault
     assert "00000002.png: image file is unreadable or corrupt" in table
     assert "00000003_cam.txt: cam file is missing" in table

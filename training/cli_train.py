@@ -11,6 +11,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.runtime.cli_types import existing_file, output_dir
     from m3vsnet.training.config import DATA_KINDS, add_config_arguments
 
     parser.add_argument("--data", required=False, metavar="PATH",
@@ -19,8 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="what --data is (default: detected; 'synthetic' = scenes with gt/ from m3vsnet synth)")
     parser.add_argument("--val-data", default=None, metavar="PATH",
                         help="validation data (default: DTU's validation scans, else a spread of the training views)")
-    parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder: checkpoints, logs, config.json")
-    parser.add_argument("--config", metavar="CFG_JSON", help="a TrainConfig JSON file (the command line overrides it)")
+    parser.add_argument("--out", required=True, type=output_dir, metavar="RUN_DIR",
+                        help="run folder: checkpoints, logs, config.json")
+    parser.add_argument("--config", type=existing_file("config file"), metavar="CFG_JSON",
+                        help="a TrainConfig JSON file (the command line overrides it)")
     parser.add_argument("--resume", action="store_true",
                         help="continue RUN_DIR/last.pt at its exact step (its config.json, then --config, then flags)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
