@@ -29,7 +29,7 @@ import numpy as np
 from m3vsnet.fusion.consistency import clean_depth, filter_depth_map, valid_depth_mask
 from m3vsnet.fusion.ply import PointCloud
 from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.cameras import Camera, scale_camera
+from m3vsnet.runtime.cameras import Camera, principal_point_outliers, scale_camera
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import read_image
 from m3vsnet.runtime.pairfile import read_pairs, select_sources
@@ -167,6 +167,16 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
         raise InputError("depth/ holds no depth maps ({id:08d}.pfm)", depth_dir)
     confidence_dir = run_dir / "confidence"
     views: dict[int, DepthView] = {}
+    cams_dir = run_dir / "cams"
+    with_cams = sorted(int(p.name[:8]) for p in cams_dir.glob("*_cam.txt")
+                       if p.name[:8].isdigit() and not p.name.startswith(".")) if cams_dir.is_dir() else []
+    missing = [view_id for view_id in with_cams if view_id not in ids]
+    if missing:
+        where = depth_dir / f"{missing[0]:08d}.pfm"
+        if not options.skip_bad_views:
+            raise InputError(f"depth map is missing (views without one: {missing}; their cam files exist); "
+                             f"pass --skip-bad-views to fuse without them", where)
+        log.warning("skipping views %s: no depth map (%s)", missing, where)
     for view_id in ids:
         depth_path = depth_dir / f"{view_id:08d}.pfm"
         cam_path = run_dir / "cams" / f"{view_id:08d}_cam.txt"
@@ -194,6 +204,13 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
             log.warning("skipping view %d: %s", view_id, err)
             continue
         views[view_id] = DepthView(view_id, depth, cam, confidence, image_path)
+    sizes = {i: (v.camera, (v.depth.shape[1], v.depth.shape[0])) for i, v in views.items()}
+    for view_id, message in principal_point_outliers(sizes).items():
+        err = InputError(message.replace(" image", " depth map"), depth_dir / f"{view_id:08d}.pfm")
+        if not options.skip_bad_views:
+            raise err
+        log.warning("skipping view %d: %s", view_id, err)
+        del views[view_id]
     if not views:
         raise InputError("no usable depth map", depth_dir)
     return views, pairs

@@ -54,7 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     from m3vsnet.runtime.errors import InputError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as stop:  # a bad option (one line printed, status 2), or --help / --version (0)
+        return stop.code if isinstance(stop.code, int) else 0
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s: %(message)s" if args.verbose else "%(message)s")
     logging.getLogger("m3vsnet").setLevel(logging.DEBUG if args.verbose else logging.INFO)

@@ -30,6 +30,10 @@ from m3vsnet.runtime.errors import InputError
 
 #: How far (in image sizes) the principal point may lie outside its image before it is an error.
 PRINCIPAL_POINT_TOLERANCE = 0.5
+#: How far (a share of the image's width or height) a view's principal point may sit from where the
+#: other views of the scene have theirs (relative to their images) before its image is taken not to
+#: match its camera (an image resized after calibration: a half-size image puts it at the corner).
+PRINCIPAL_POINT_SPREAD = 0.2
 #: Largest |R R^T - I| entry accepted for a rotation.
 ORTHONORMAL_TOLERANCE = 1e-3
 
@@ -229,3 +233,21 @@ def relative_projections(ref: Camera, sources: list[Camera]) -> np.ndarray:
     """
     ref_inv = np.linalg.inv(ref.projection)
     return np.stack([src.projection @ ref_inv for src in sources]).astype(np.float32)
+
+
+def principal_point_outliers(views: dict[int, tuple[Camera, tuple[int, int]]]) -> dict[int, str]:
+    """Views whose principal point, relative to their image ``(width, height)``, is far from the other
+    views' (:data:`PRINCIPAL_POINT_SPREAD`): id -> the fault in words.  Needs three views or more
+    (with fewer there is no majority to agree)."""
+    if len(views) < 3:
+        return {}
+    relative = {i: (cam.intrinsic[0, 2] / size[0], cam.intrinsic[1, 2] / size[1]) for i, (cam, size) in views.items()}
+    centre = np.median(np.array(list(relative.values())), axis=0)
+    found = {}
+    for i, (rx, ry) in relative.items():
+        if max(abs(rx - centre[0]), abs(ry - centre[1])) > PRINCIPAL_POINT_SPREAD:
+            cam, (width, height) = views[i]
+            found[i] = (f"the camera's principal point ({cam.intrinsic[0, 2]:.1f}, {cam.intrinsic[1, 2]:.1f}) lies at "
+                        f"({rx:.2f}, {ry:.2f}) of the {width}x{height} image, the other views' at ({centre[0]:.2f}, "
+                        f"{centre[1]:.2f}) of theirs: the size does not match the camera (resized after calibration?)")
+    return found

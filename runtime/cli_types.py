@@ -144,7 +144,7 @@ def existing_file(what: str = "file") -> Callable[[str], Path]:
             raise argparse.ArgumentTypeError(f"{path}: is a folder, not {_a(what)}")
         if path.exists():
             raise argparse.ArgumentTypeError(f"{path}: is not a regular file ({what})")
-        raise argparse.ArgumentTypeError(f"{path}: {what} does not exist")
+        raise argparse.ArgumentTypeError(f"{path}: {what} is missing")
 
     return _typed(what, convert)
 

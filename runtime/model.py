@@ -138,7 +138,7 @@ def check_output_ranks(session, path: Path, what: str) -> None:
         if output.name not in OUTPUT_NAMES or output.shape is None:
             continue
         shape = list(output.shape)
-        if len(shape) != 3 or shape[0] not in (1, None) and not isinstance(shape[0], str):
+        if shape and (len(shape) != 3 or (isinstance(shape[0], int) and shape[0] != 1)):
             raise InputError(f"the {what}'s {output.name} output has shape {shape}, not (1, H/4, W/4): "
                              f"not an M3VSNet depth model", path)
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.cameras import Camera, principal_point_outliers
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import IMAGE_SUFFIXES, read_image
 from m3vsnet.runtime.pairfile import Pairs, read_pairs, select_sources
@@ -118,6 +118,9 @@ def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
             fault(err)
             continue
         views[view_id] = View(view_id, image_path, cam, (width, height))
+
+    for view_id, message in principal_point_outliers({i: (v.cam, v.size) for i, v in views.items()}).items():
+        fault(InputError(message, views.pop(view_id).image_path))
 
     pair_file = Path(pair_path) if pair_path is not None else root / "pair.txt"
     pairs: Pairs = {}

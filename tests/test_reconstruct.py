@@ -91,9 +91,7 @@ def test_shards_split_a_batch(scene_dir, tmp_path):
 
 
 def test_bad_shard_is_a_clean_error(scene_dir, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        reconstruct(str(scene_dir), "--shard", "2/2")
-    assert exit_info.value.code == 2
+    assert reconstruct(str(scene_dir), "--shard", "2/2") == 2
     assert "0 <= I < N" in capsys.readouterr().err
 
 

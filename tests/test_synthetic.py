@@ -403,9 +403,7 @@ def test_cli_rejects_a_file_as_output_and_unknown_kinds(tmp_path, capsys):
     target.write_text("x")
     assert main(["synth", str(target), "--width", "64", "--height", "48", "--views", "3"]) == 2
     assert str(target) in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exit_info:
-        main(["synth", str(tmp_path / "s"), "--kind", "banana"])
-    assert exit_info.value.code == 2
+    assert main(["synth", str(tmp_path / "s"), "--kind", "banana"]) == 2
     assert "invalid choice" in capsys.readouterr().err
 
 
