@@ -31,7 +31,7 @@ from m3vsnet.fusion.ply import PointCloud
 from m3vsnet.runtime.camfile import read_cam
 from m3vsnet.runtime.cameras import Camera, principal_point_outliers, scale_camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image
+from m3vsnet.runtime.images import read_image, stored_size
 from m3vsnet.runtime.pairfile import read_pairs, select_sources
 from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.runtime.scene import find_image
@@ -150,7 +150,7 @@ def depth_camera_for(cam: Camera, depth_shape: tuple[int, int], image_shape: tup
 
 
 def _image_shape(path: Path | None) -> tuple[int, int] | None:
-    return None if path is None else _full_size(path)
+    return None if path is None else stored_size(path)
 
 
 def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, DepthView], dict]:
@@ -334,29 +334,13 @@ def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
     return np.ascontiguousarray(bgr[..., ::-1]), factor
 
 
-def _full_size(path: Path) -> tuple[int, int]:
-    """``(height, width)`` of an image from its JPEG or PNG header, else by decoding it."""
-    with open(path, "rb") as handle:
-        head = handle.read(64 * 1024)
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
-    if head[:2] == b"\xff\xd8":
-        at = 2
-        while at + 9 < len(head) and head[at] == 0xFF:
-            marker, length = head[at + 1], int.from_bytes(head[at + 2:at + 4], "big")
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                return int.from_bytes(head[at + 5:at + 7], "big"), int.from_bytes(head[at + 7:at + 9], "big")
-            at += 2 + length
-    return read_image(path).shape[:2]
-
-
 def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Colours ``(N, 3)`` of depth-map pixels from the view's image of any size.
 
     The image's pixel is the depth map's ``(u, v)`` times the size ratio (runtime/cameras.py); a
     reduced decode at 1/f puts full-size ``x`` at ``(x - (f - 1) / 2) / f``.
     """
-    full_height, full_width = _full_size(image_path)
+    full_height, full_width = stored_size(image_path)
     ratio_x, ratio_y = full_width / depth_shape[1], full_height / depth_shape[0]
     image, factor = read_image_reduced(image_path, min(ratio_x, ratio_y))
     offset = (factor - 1) / 2.0

@@ -105,6 +105,7 @@ def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
     """The description of a COLMAP project (what ``convert`` would write) and its problems."""
     from m3vsnet.runtime.colmap import find_images_dir, plan_views, read_model
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.images import stored_size
 
     model = read_model(root)
     views = plan_views(model)
@@ -117,6 +118,16 @@ def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
         image_file = images_dir / view.image.name
         if images_dir.is_dir() and not image_file.is_file():
             problems.append(InputError("image file named by the COLMAP model is missing", image_file))
+        elif image_file.is_file():
+            try:
+                height, width = stored_size(image_file)
+            except InputError as err:
+                problems.append(err)
+            else:
+                if (width, height) != (view.camera.width, view.camera.height):
+                    problems.append(InputError(f"the image is {width}x{height} but its COLMAP camera "
+                                               f"{view.camera.camera_id} is {view.camera.width}x{view.camera.height}",
+                                               image_file))
         for message in view.problems:
             problems.append(InputError(f"image {view.image.image_id} ({view.image.name}) {message}",
                                        model.path / f"images.{'bin' if model.format == 'binary' else 'txt'}"))

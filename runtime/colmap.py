@@ -430,6 +430,12 @@ def find_model_dir(project: str | os.PathLike) -> Path:
     for candidate in (project, project / "sparse" / "0", project / "sparse"):
         if _has_model(candidate):
             return candidate
+    for candidate in (project, project / "sparse" / "0", project / "sparse"):
+        present = sorted(p.name for p in candidate.glob("*") if p.stem in ("images", "points3D")
+                         and p.suffix in (".bin", ".txt")) if candidate.is_dir() else []
+        if present:
+            raise InputError(f"the COLMAP sparse model has {', '.join(present)} but no cameras.bin or cameras.txt",
+                             candidate)
     sparse = project / "sparse"
     if sparse.is_dir():
         models = sorted(p for p in sparse.iterdir() if p.is_dir() and _has_model(p))
@@ -737,17 +743,22 @@ def find_images_dir(project: Path, model_dir: Path) -> Path:
 
 def convert_colmap(project_dir: str | os.PathLike, out_dir: str | os.PathLike, images_dir: str | os.PathLike | None = None,
                    max_sources: int = 10, depth_num: int = 192, margin: float = 0.25, alpha: float = 0.0,
-                   image_format: str = "jpg", progress: bool = True) -> Path:
+                   image_format: str = "jpg", progress: bool = True, into_existing: bool = False) -> Path:
     """Convert a COLMAP project to an MVSNet-layout scene at ``out_dir`` (images/, cams/, pair.txt).
 
     Views are numbered in image-name order; ``out_dir/image_names.txt`` maps each id to the
     COLMAP image name.  Images are undistorted to pinhole cameras; cam files carry the 4-number
     depth line ``DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX``.  Views whose depth range cannot be
     estimated are skipped with a warning.  Every file is written atomically.
+
+    ``out_dir`` must be absent or empty: everything (images present, of their cameras' sizes) is
+    checked first, and the scene is built beside it and renamed into place, so a failed or
+    interrupted conversion leaves nothing half-built.  ``into_existing`` writes into a folder that
+    holds other things (the SfM workspace of :func:`m3vsnet.runtime.sfm.images_to_scene`).
     """
     from m3vsnet.runtime.atomic import atomic_write_text
     from m3vsnet.runtime.camfile import write_cam
-    from m3vsnet.runtime.images import read_image, write_image
+    from m3vsnet.runtime.images import read_image, stored_size, write_image
     from m3vsnet.runtime.pairfile import write_pairs
 
     if depth_num < 2:
@@ -770,6 +781,25 @@ def convert_colmap(project_dir: str | os.PathLike, out_dir: str | os.PathLike, i
         raise InputError("no view of the COLMAP model can be converted", model.path)
     new_ids = {v.view_id: i for i, v in enumerate(kept)}
     out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not into_existing)):
+        raise InputError("output folder is not empty (give a new or empty folder)" if out.is_dir()
+                         else "is a file, not a folder", out)
+    for view in kept:  # everything checked before anything is written
+        image_path = images_root / view.image.name
+        if not image_path.is_file():
+            raise InputError("image file named by the COLMAP model is missing", image_path)
+        height, width = stored_size(image_path)
+        if (width, height) != (view.camera.width, view.camera.height):
+            raise InputError(f"the image is {width}x{height} but its COLMAP camera {view.camera.camera_id} is "
+                             f"{view.camera.width}x{view.camera.height}", image_path)
+    # Built beside the target and renamed at the end: an interrupted conversion leaves no half scene.
+    final = out
+    if not into_existing:
+        out = out.parent / f".{out.name}.partial"
+        if out.exists():
+            import shutil
+
+            shutil.rmtree(out)
     undistortions: dict[int, Undistortion] = {}
     pairs = {}
     iterator = kept
@@ -796,4 +826,8 @@ def convert_colmap(project_dir: str | os.PathLike, out_dir: str | os.PathLike, i
     write_pairs(out / "pair.txt", pairs)
     atomic_write_text(out / "image_names.txt",
                       "".join(f"{new_ids[v.view_id]:08d} {v.image.name}\n" for v in kept))
-    return out
+    if not into_existing:
+        if final.is_dir():
+            final.rmdir()  # empty (checked above)
+        os.replace(out, final)
+    return final

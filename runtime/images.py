@@ -44,6 +44,22 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
     return width, height
 
 
+def stored_size(path: str | os.PathLike) -> tuple[int, int]:
+    """``(height, width)`` of an image file from its JPEG or PNG header (cheap), else by decoding it."""
+    with open(path, "rb") as handle:
+        head = handle.read(64 * 1024)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    if head[:2] == b"\xff\xd8":
+        at = 2
+        while at + 9 < len(head) and head[at] == 0xFF:
+            marker, length = head[at + 1], int.from_bytes(head[at + 2:at + 4], "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                return int.from_bytes(head[at + 5:at + 7], "big"), int.from_bytes(head[at + 7:at + 9], "big")
+            at += 2 + length
+    return read_image(path).shape[:2]
+
+
 def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Write an RGB (or grayscale) uint8 image atomically; the format follows the suffix."""
     from m3vsnet.runtime.atomic import atomic_path

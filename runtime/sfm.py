@@ -351,4 +351,4 @@ def images_to_scene(
     for stale in ("pair.txt", "image_names.txt"):
         (out / stale).unlink(missing_ok=True)
     return convert_colmap(project, out, max_sources=max_sources, depth_num=depth_num, margin=margin,
-                          image_format=image_format, progress=progress)
+                          image_format=image_format, progress=progress, into_existing=True)

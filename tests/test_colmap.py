@@ -302,4 +302,5 @@ def test_convert_and_info_commands(tmp_path, capsys):
     assert "img_02.png: image file named by the COLMAP model is missing" in capsys.readouterr().err
     assert cli_main(["convert", str(project), str(tmp_path / "scene2")]) == 2
     err = capsys.readouterr().err
-    assert "img_02.png: image file is missing" in err and "Traceback" not in err
+    assert "img_02.png: image file named by the COLMAP model is missing" in err and "Traceback" not in err
+    assert not (tmp_path / "scene2").exists()  # checked before anything is written
