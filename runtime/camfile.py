@@ -8,6 +8,8 @@ twice the near depth) and says so in a warning; ``"interval"`` or ``"minmax"`` f
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import logging
 import math
 import os
@@ -19,6 +21,29 @@ from m3vsnet.runtime.cameras import Camera
 from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
+
+#: While set (:func:`collected_depth_line_notes`), cam files read as DEPTH_MIN DEPTH_MAX are listed here
+#: instead of one warning each, so that a scene says it once with the count.
+_depth_line_notes: contextvars.ContextVar[list | None] = contextvars.ContextVar("depth_line_notes", default=None)
+
+
+@contextlib.contextmanager
+def collected_depth_line_notes(folder: str | os.PathLike):
+    """Within the block, the "read as DEPTH_MIN DEPTH_MAX" warnings of the cam files read are gathered
+    and said once at its end for ``folder``, with their count and the first file."""
+    notes: list = []
+    token = _depth_line_notes.set(notes)
+    try:
+        yield notes
+    finally:
+        _depth_line_notes.reset(token)
+        if len(notes) == 1:
+            log.warning("%s: depth line %r read as DEPTH_MIN DEPTH_MAX (an interval above DEPTH_MIN is "
+                        "implausible); pass --depth-line interval to read it as an interval", *notes[0])
+        elif notes:
+            log.warning("%s: the depth lines of %d cam files (the first %s: %r) were read as DEPTH_MIN DEPTH_MAX "
+                        "(an interval above DEPTH_MIN is implausible); pass --depth-line interval to read them as "
+                        "intervals", folder, len(notes), notes[0][0], notes[0][1])
 
 DEPTH_LINE_MODES = ("auto", "interval", "minmax")
 
@@ -68,8 +93,12 @@ def parse_cam(text: str, path: str | os.PathLike | None = None, depth_line: str 
         depth_max = values[3]
     mode = depth_line
     if mode == "auto" and len(values) == 2 and second > depth_min > 0:
-        log.warning("%s: depth line %r read as DEPTH_MIN DEPTH_MAX (an interval above DEPTH_MIN is implausible); "
-                    "pass --depth-line interval to read it as an interval", path or "cam file", rest[0])
+        notes = _depth_line_notes.get()
+        if notes is not None:
+            notes.append((str(path or "cam file"), rest[0]))
+        else:
+            log.warning("%s: depth line %r read as DEPTH_MIN DEPTH_MAX (an interval above DEPTH_MIN is implausible); "
+                        "pass --depth-line interval to read it as an interval", path or "cam file", rest[0])
         mode = "minmax"
     if mode == "minmax":
         if len(values) != 2:

@@ -7,7 +7,11 @@ camera that was calibrated on the stored pixels.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
+import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -29,13 +33,41 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     except OSError as exc:
         raise InputError(f"image file is unreadable ({exc.__class__.__name__})", path) from None
     try:
-        image = cv2.imdecode(data, _READ_FLAGS) if data.size else None
+        with _decoder_messages() as messages:
+            image = cv2.imdecode(data, _READ_FLAGS) if data.size else None
     except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV accepts
         reason = str(exc).split("error:", 1)[-1].strip() or "decoder error"
         raise InputError(f"image file is unreadable or corrupt ({reason[:120]})", path) from None
     if image is None or image.size == 0:
-        raise InputError("image file is unreadable or corrupt", path)
+        reason = f" ({messages[0][:120]})" if messages else ""
+        raise InputError(f"image file is unreadable or corrupt{reason}", path)
     return np.ascontiguousarray(image[..., ::-1])
+
+
+@contextlib.contextmanager
+def _decoder_messages():
+    """Collect what the C decoders (libpng, libjpeg) print on file descriptor 2 while decoding, instead of
+    letting raw ``libpng error:`` lines reach the terminal before our one-line message."""
+    messages: list[str] = []
+    try:
+        saved = os.dup(2)
+    except OSError:  # pragma: no cover - no descriptor 2
+        yield messages
+        return
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield messages
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            for line in sink.read().decode("utf-8", "replace").splitlines():
+                # OpenCV's own lines carry a clock and a source line: "[ WARN:0@0.2] global grfmt_png.cpp:855 ..."
+                line = re.sub(r"^\[[^\]]*\]\s*(global\s+\S+\s+)?", "", line.strip())
+                if line:
+                    messages.append(line)
 
 
 def image_size(path: str | os.PathLike) -> tuple[int, int]:

@@ -18,7 +18,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from m3vsnet.runtime.camfile import read_cam
+from m3vsnet.runtime.camfile import collected_depth_line_notes, read_cam
 from m3vsnet.runtime.cameras import Camera, principal_point_outliers
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import IMAGE_SUFFIXES, read_image
@@ -102,22 +102,23 @@ def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
         raise InputError("scene has no views (no cams/*_cam.txt and no images/)", root)
 
     views: dict[int, View] = {}
-    for view_id in sorted(set(cam_ids) | set(image_ids)):
-        cam_path = cams_dir / f"{view_id:08d}_cam.txt"
-        image_path = find_image(images_dir, view_id)
-        try:
-            if image_path is None:
-                raise InputError(f"no image {view_id:08d}.jpg/.png/... for view {view_id} "
-                                 f"(its cam file exists)", images_dir)
-            cam = read_cam(cam_path, depth_line)
-            height, width = read_image(image_path).shape[:2]
-            bad = cam.problems((width, height))
-            if bad:
-                raise InputError("; ".join(bad), cam_path)
-        except InputError as err:
-            fault(err)
-            continue
-        views[view_id] = View(view_id, image_path, cam, (width, height))
+    with collected_depth_line_notes(cams_dir):  # one warning for the scene, not one per cam file
+        for view_id in sorted(set(cam_ids) | set(image_ids)):
+            cam_path = cams_dir / f"{view_id:08d}_cam.txt"
+            image_path = find_image(images_dir, view_id)
+            try:
+                if image_path is None:
+                    raise InputError(f"no image {view_id:08d}.jpg/.png/... for view {view_id} "
+                                     f"(its cam file exists)", images_dir)
+                cam = read_cam(cam_path, depth_line)
+                height, width = read_image(image_path).shape[:2]
+                bad = cam.problems((width, height))
+                if bad:
+                    raise InputError("; ".join(bad), cam_path)
+            except InputError as err:
+                fault(err)
+                continue
+            views[view_id] = View(view_id, image_path, cam, (width, height))
 
     for view_id, message in principal_point_outliers({i: (v.cam, v.size) for i, v in views.items()}).items():
         fault(InputError(message, views.pop(view_id).image_path))
