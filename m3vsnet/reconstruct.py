@@ -361,7 +361,6 @@ def run(args: argparse.Namespace) -> int:
         if (out_root / scene.name).exists() and not (out_root / scene.name).is_dir():
             raise InputError(f"is a file, but scene {scene.name}'s outputs go into a folder of this name",
                              out_root / scene.name)
-    out_root.mkdir(parents=True, exist_ok=True)
 
     outcomes = []
     for number, scene in enumerate(scenes, 1):

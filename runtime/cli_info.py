@@ -164,6 +164,10 @@ def run(args: argparse.Namespace) -> int:
     elif is_colmap_project(root):
         text, problems = describe_colmap(root, args.sources)
     else:
+        from m3vsnet.runtime.colmap import find_model_dir
+
+        if (root / "sparse").is_dir():
+            find_model_dir(root)  # says what the sparse model lacks (e.g. cameras.txt)
         raise InputError("neither an MVSNet-layout scene (images/, cams/) nor a COLMAP project (sparse/)", root)
     print(text)
     if problems:

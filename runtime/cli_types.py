@@ -167,10 +167,14 @@ def _writable_ancestor(path: Path) -> None:
         probe = parent
     if not probe.is_dir():
         raise argparse.ArgumentTypeError(f"{probe}: is a file, so {path} cannot be made a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{probe}: cannot write in this folder (permission denied)")
     try:  # a real write: os.access says yes to root on read-only and immutable folders
+        times = probe.stat()
         fd, name = tempfile.mkstemp(prefix=".m3vsnet-probe.", dir=probe)
         os.close(fd)
         os.unlink(name)
+        os.utime(probe, ns=(times.st_atime_ns, times.st_mtime_ns))  # the folder looks untouched
     except OSError as exc:
         reason = exc.strerror or exc.__class__.__name__
         raise argparse.ArgumentTypeError(f"{probe}: cannot write in this folder ({reason})") from None

@@ -396,6 +396,9 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     summary = InferSummary(out_dir=out_dir, input_size=(width, height), depth_num=info.depth_num,
                            num_views=num_views, memory_budget=memory_budget(options.max_memory))
 
+    if num_views > len(scene.views):
+        raise InputError(f"--views {num_views} asks for {num_views - 1} sources per depth map, but the scene has "
+                         f"{len(scene.views)} views", scene.root)
     refs = options.views if options.views is not None else scene.view_ids
     unknown = [ref for ref in refs if ref not in scene.views]
     if unknown:

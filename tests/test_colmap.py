@@ -304,3 +304,18 @@ def test_convert_and_info_commands(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "img_02.png: image file named by the COLMAP model is missing" in err and "Traceback" not in err
     assert not (tmp_path / "scene2").exists()  # checked before anything is written
+
+
+def test_a_camera_of_another_size_than_its_image_is_found_before_writing(tmp_path, capsys):
+    rec = build_reconstruction("PINHOLE", num_views=4, num_points=80)
+    project = write_project(tmp_path / "project", rec, "text")
+    image_path = project / "images" / "img_01.png"
+    image = cv2.imread(str(image_path))
+    cv2.imwrite(str(image_path), cv2.resize(image, (WIDTH // 2, HEIGHT // 2)))
+    assert cli_main(["info", str(project)]) == 2
+    err = capsys.readouterr().err
+    assert f"img_01.png: the image is {WIDTH // 2}x{HEIGHT // 2} but its COLMAP camera" in err
+    assert cli_main(["convert", str(project), str(tmp_path / "scene")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "img_01.png" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["project"]  # no scene, no half-built scene
