@@ -205,8 +205,8 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
             continue
         views[view_id] = DepthView(view_id, depth, cam, confidence, image_path)
     sizes = {i: (v.camera, (v.depth.shape[1], v.depth.shape[0])) for i, v in views.items()}
-    for view_id, message in principal_point_outliers(sizes).items():
-        err = InputError(message.replace(" image", " depth map"), depth_dir / f"{view_id:08d}.pfm")
+    for view_id, message in principal_point_outliers(sizes, "depth map").items():
+        err = InputError(message, depth_dir / f"{view_id:08d}.pfm")
         if not options.skip_bad_views:
             raise err
         log.warning("skipping view %d: %s", view_id, err)

@@ -235,10 +235,11 @@ def relative_projections(ref: Camera, sources: list[Camera]) -> np.ndarray:
     return np.stack([src.projection @ ref_inv for src in sources]).astype(np.float32)
 
 
-def principal_point_outliers(views: dict[int, tuple[Camera, tuple[int, int]]]) -> dict[int, str]:
-    """Views whose principal point, relative to their image ``(width, height)``, is far from the other
-    views' (:data:`PRINCIPAL_POINT_SPREAD`): id -> the fault in words.  Needs three views or more
-    (with fewer there is no majority to agree)."""
+def principal_point_outliers(views: dict[int, tuple[Camera, tuple[int, int]]],
+                             what: str = "image") -> dict[int, str]:
+    """Views whose principal point, relative to their ``what`` (image or depth map) of size
+    ``(width, height)``, is far from the other views' (:data:`PRINCIPAL_POINT_SPREAD`): id -> the fault
+    in words.  Needs three views or more (with fewer there is no majority to agree)."""
     if len(views) < 3:
         return {}
     relative = {i: (cam.intrinsic[0, 2] / size[0], cam.intrinsic[1, 2] / size[1]) for i, (cam, size) in views.items()}
@@ -248,6 +249,6 @@ def principal_point_outliers(views: dict[int, tuple[Camera, tuple[int, int]]]) -
         if max(abs(rx - centre[0]), abs(ry - centre[1])) > PRINCIPAL_POINT_SPREAD:
             cam, (width, height) = views[i]
             found[i] = (f"the camera's principal point ({cam.intrinsic[0, 2]:.1f}, {cam.intrinsic[1, 2]:.1f}) lies at "
-                        f"({rx:.2f}, {ry:.2f}) of the {width}x{height} image, the other views' at ({centre[0]:.2f}, "
+                        f"({rx:.2f}, {ry:.2f}) of the {width}x{height} {what}, the other views' at ({centre[0]:.2f}, "
                         f"{centre[1]:.2f}) of theirs: the size does not match the camera (resized after calibration?)")
     return found

@@ -291,8 +291,6 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 def read_settings(out_dir: Path) -> dict | None:
     """The inference settings a run folder records (None when it records none or the file is unreadable)."""
-    import json
-
     try:
         recorded = json.loads((out_dir / SETTINGS_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
