@@ -29,9 +29,9 @@ import numpy as np
 from m3vsnet.fusion.consistency import clean_depth, filter_depth_map, valid_depth_mask
 from m3vsnet.fusion.ply import PointCloud
 from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.cameras import Camera, scale_camera
+from m3vsnet.runtime.cameras import Camera, principal_point_outliers, scale_camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image
+from m3vsnet.runtime.images import read_image, stored_size
 from m3vsnet.runtime.pairfile import read_pairs, select_sources
 from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.runtime.scene import find_image
@@ -58,20 +58,26 @@ class FusionOptions:
     skip_bad_views: bool = False  #: warn and skip a view with a missing/corrupt/empty depth map (batch use)
 
     def validate(self) -> "FusionOptions":
-        """Raise :class:`InputError` for thresholds that make no sense; return self."""
+        """Raise :class:`InputError` (naming the command-line option) for thresholds that make no sense."""
         if not 0 <= self.photometric < 1:
-            raise InputError(f"photometric threshold must be in [0, 1), not {self.photometric:g}")
-        if self.geo_pixel <= 0 or self.geo_depth <= 0:
-            raise InputError("geo_pixel and geo_depth must be positive")
+            raise InputError(f"--photometric must be in [0, 1), not {self.photometric:g}")
+        if not (self.geo_pixel > 0 and np.isfinite(self.geo_pixel)):
+            raise InputError(f"--geo-pixel must be positive, not {self.geo_pixel:g}")
+        if not (self.geo_depth > 0 and np.isfinite(self.geo_depth)):
+            raise InputError(f"--geo-depth must be positive, not {self.geo_depth:g}")
         if self.geo_views < 0 or self.num_sources < 0:
-            raise InputError("geo_views and num_sources must not be negative")
+            raise InputError("--geo-views and --num-sources must not be negative")
         if self.geo_views > self.num_sources:
-            raise InputError(f"geo_views ({self.geo_views}) cannot exceed num_sources ({self.num_sources})")
-        if self.voxel_size is not None and self.voxel_size <= 0:
-            raise InputError("voxel size must be positive")
-        if self.outlier_neighbors < 0 or self.outlier_std <= 0:
-            raise InputError("outlier removal needs neighbours >= 0 and a positive std ratio")
+            raise InputError(f"--geo-views {self.geo_views} cannot exceed --num-sources {self.num_sources}")
+        if self.voxel_size is not None and not (self.voxel_size > 0 and np.isfinite(self.voxel_size)):
+            raise InputError(f"--voxel must be positive, not {self.voxel_size:g}")
+        if self.outlier_neighbors < 0 or not (self.outlier_std > 0 and np.isfinite(self.outlier_std)):
+            raise InputError("outlier removal needs --outlier K >= 0 and a positive --outlier-std")
         return self
+
+    def settings(self) -> dict:
+        """The options that decide the cloud (what a resumed run compares), as plain JSON values."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "skip_bad_views"}
 
 
 #: Published settings per kind of scene (REFERENCE.md): DTU 0.8 / >= 3 (MVSNet-pytorch, M3VSNet);
@@ -158,7 +164,7 @@ def depth_camera_for(cam: Camera, depth_shape: tuple[int, int], image_shape: tup
 
 
 def _image_shape(path: Path | None) -> tuple[int, int] | None:
-    return None if path is None else _full_size(path)
+    return None if path is None else stored_size(path)
 
 
 def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, DepthView], dict]:
@@ -175,6 +181,16 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
         raise InputError("depth/ holds no depth maps ({id:08d}.pfm)", depth_dir)
     confidence_dir = run_dir / "confidence"
     views: dict[int, DepthView] = {}
+    cams_dir = run_dir / "cams"
+    with_cams = sorted(int(p.name[:8]) for p in cams_dir.glob("*_cam.txt")
+                       if p.name[:8].isdigit() and not p.name.startswith(".")) if cams_dir.is_dir() else []
+    missing = [view_id for view_id in with_cams if view_id not in ids]
+    if missing:
+        where = depth_dir / f"{missing[0]:08d}.pfm"
+        if not options.skip_bad_views:
+            raise InputError(f"depth map is missing (views without one: {missing}; their cam files exist); "
+                             f"pass --skip-bad-views to fuse without them", where)
+        log.warning("skipping views %s: no depth map (%s)", missing, where)
     for view_id in ids:
         depth_path = depth_dir / f"{view_id:08d}.pfm"
         cam_path = run_dir / "cams" / f"{view_id:08d}_cam.txt"
@@ -202,6 +218,13 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
             log.warning("skipping view %d: %s", view_id, err)
             continue
         views[view_id] = DepthView(view_id, depth, cam, confidence, image_path)
+    sizes = {i: (v.camera, (v.depth.shape[1], v.depth.shape[0])) for i, v in views.items()}
+    for view_id, message in principal_point_outliers(sizes, "depth map").items():
+        err = InputError(message, depth_dir / f"{view_id:08d}.pfm")
+        if not options.skip_bad_views:
+            raise err
+        log.warning("skipping view %d: %s", view_id, err)
+        del views[view_id]
     if not views:
         raise InputError("no usable depth map", depth_dir)
     return views, pairs
@@ -325,29 +348,13 @@ def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
     return np.ascontiguousarray(bgr[..., ::-1]), factor
 
 
-def _full_size(path: Path) -> tuple[int, int]:
-    """``(height, width)`` of an image from its JPEG or PNG header, else by decoding it."""
-    with open(path, "rb") as handle:
-        head = handle.read(64 * 1024)
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
-    if head[:2] == b"\xff\xd8":
-        at = 2
-        while at + 9 < len(head) and head[at] == 0xFF:
-            marker, length = head[at + 1], int.from_bytes(head[at + 2:at + 4], "big")
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                return int.from_bytes(head[at + 5:at + 7], "big"), int.from_bytes(head[at + 7:at + 9], "big")
-            at += 2 + length
-    return read_image(path).shape[:2]
-
-
 def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Colours ``(N, 3)`` of depth-map pixels from the view's image of any size.
 
     The image's pixel is the depth map's ``(u, v)`` times the size ratio (runtime/cameras.py); a
     reduced decode at 1/f puts full-size ``x`` at ``(x - (f - 1) / 2) / f``.
     """
-    full_height, full_width = _full_size(image_path)
+    full_height, full_width = stored_size(image_path)
     ratio_x, ratio_y = full_width / depth_shape[1], full_height / depth_shape[0]
     image, factor = read_image_reduced(image_path, min(ratio_x, ratio_y))
     offset = (factor - 1) / 2.0
@@ -450,6 +457,20 @@ def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress
     return fuse_views(views, pairs, options, progress)
 
 
+def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:
+    """Which filter left a cloud empty, in words a user can act on."""
+    per_view = stats.get("per_view", {}).values()
+    if not any(v["valid"] for v in per_view):
+        return "no depth map has a valid pixel"
+    if not any(v["photometric"] for v in per_view):
+        return (f"the confidence threshold (--photometric {options.photometric:g}) kept no pixel; "
+                f"try a lower one")
+    if stats.get("points_fused", 0):
+        return "the voxel thinning or outlier removal removed every point"
+    return (f"no pixel agreed with --geo-views {options.geo_views} sources within --geo-pixel "
+            f"{options.geo_pixel:g} and --geo-depth {options.geo_depth:g}")
+
+
 def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, out: str | Path | None = None,
                    preview: str | Path | None | bool = True, progress: bool = True,
                    comment: str | None = None) -> tuple[FusedCloud, dict]:
@@ -466,6 +487,8 @@ def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, ou
     options = (options or FusionOptions()).validate()
     views, pairs = load_run(run_dir, options)
     cloud = fuse_views(views, pairs, options, progress)
+    if len(cloud) == 0:
+        raise InputError(f"fusion kept no point: {empty_cloud_reason(cloud.stats, options)}", run_dir)
     out = Path(out) if out is not None else run_dir / "points.ply"
     thresholds = (f"photometric={options.photometric:g} geo_pixel={options.geo_pixel:g} "
                   f"geo_depth={options.geo_depth:g} geo_views={options.geo_views}")

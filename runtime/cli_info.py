@@ -16,12 +16,16 @@ SHOWN_SOURCES = 6
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.runtime.cli_types import existing_file, positive_int
+
     parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt), COLMAP project, "
                         "or an exported .onnx model")
     parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
-                        help="how to read a 2-number depth line (auto: detect DEPTH_MIN DEPTH_MAX)")
-    parser.add_argument("--pair", type=Path, default=None, help="pair file (default: SCENE/pair.txt)")
-    parser.add_argument("--sources", type=int, default=10, help="source views a run would use per view")
+                        help="how to read a 2-number depth line (default auto: detect DEPTH_MIN DEPTH_MAX)")
+    parser.add_argument("--pair", type=existing_file("pair file"), default=None,
+                        help="pair file (default: SCENE/pair.txt)")
+    parser.add_argument("--sources", type=positive_int, default=10,
+                        help="source views a run would use per view (default 10)")
 
 
 def format_table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:
@@ -101,6 +105,7 @@ def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
     """The description of a COLMAP project (what ``convert`` would write) and its problems."""
     from m3vsnet.runtime.colmap import find_images_dir, plan_views, read_model
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.images import stored_size
 
     model = read_model(root)
     views = plan_views(model)
@@ -113,6 +118,16 @@ def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
         image_file = images_dir / view.image.name
         if images_dir.is_dir() and not image_file.is_file():
             problems.append(InputError("image file named by the COLMAP model is missing", image_file))
+        elif image_file.is_file():
+            try:
+                height, width = stored_size(image_file)
+            except InputError as err:
+                problems.append(err)
+            else:
+                if (width, height) != (view.camera.width, view.camera.height):
+                    problems.append(InputError(f"the image is {width}x{height} but its COLMAP camera "
+                                               f"{view.camera.camera_id} is {view.camera.width}x{view.camera.height}",
+                                               image_file))
         for message in view.problems:
             problems.append(InputError(f"image {view.image.image_id} ({view.image.name}) {message}",
                                        model.path / f"images.{'bin' if model.format == 'binary' else 'txt'}"))
@@ -165,14 +180,16 @@ def run(args: argparse.Namespace) -> int:
         print(describe_model(root))
         return 0
     if not root.is_dir():
-        raise InputError("scene folder does not exist", root)
-    if args.sources < 1:
-        raise InputError(f"--sources must be at least 1, not {args.sources}")
+        raise InputError("is a file, not a scene folder" if root.exists() else "scene folder does not exist", root)
     if is_mvsnet_scene(root):
         text, problems = describe_mvsnet(root, args.depth_line, args.pair, args.sources)
     elif is_colmap_project(root):
         text, problems = describe_colmap(root, args.sources)
     else:
+        from m3vsnet.runtime.colmap import find_model_dir
+
+        if (root / "sparse").is_dir():
+            find_model_dir(root)  # says what the sparse model lacks (e.g. cameras.txt)
         raise InputError("neither an MVSNet-layout scene (images/, cams/) nor a COLMAP project (sparse/)", root)
     print(text)
     if problems:

@@ -42,6 +42,10 @@ def prepare_scene(path: Path, kind: str, scene_dir: Path, resume: bool = False, 
         from m3vsnet.runtime.colmap import convert_colmap
 
         if not (resume and (scene_dir / "pair.txt").is_file()):
+            if scene_dir.exists():  # our own conversion, left half-done or to be made again
+                import shutil
+
+                shutil.rmtree(scene_dir)
             convert_colmap(path, scene_dir, progress=progress)
         return scene_dir
     if kind == "images":

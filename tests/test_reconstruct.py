@@ -42,7 +42,7 @@ def test_a_bad_scene_is_reported_by_name_and_the_batch_finishes(scene_dir, tmp_p
 
     status = reconstruct(str(batch), "--out", str(tmp_path / "out"))
     captured = capsys.readouterr()
-    assert status == 1
+    assert status == 2  # bad input: the README's exit status
     table = captured.out  # the summary table names each failure's file and fault
     assert "00000002.png: image file is unreadable or corrupt" in table
     assert "00000003_cam.txt: cam file is missing" in table
@@ -91,9 +91,7 @@ def test_shards_split_a_batch(scene_dir, tmp_path):
 
 
 def test_bad_shard_is_a_clean_error(scene_dir, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        reconstruct(str(scene_dir), "--shard", "2/2")
-    assert exit_info.value.code == 2
+    assert reconstruct(str(scene_dir), "--shard", "2/2") == 2
     assert "0 <= I < N" in capsys.readouterr().err
 
 

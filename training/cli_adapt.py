@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """``WxH`` to ``(W, H)``."""
+    """``WxH`` to ``(W, H)``, positive multiples of 32."""
     try:
         width, height = (int(v) for v in text.lower().split("x"))
     except ValueError:
@@ -17,37 +17,27 @@ def parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
-def _non_negative(kind):
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, not {text!r}") from None
-        if not value >= 0 or value == float("inf"):
-            raise argparse.ArgumentTypeError(f"must be a finite number >= 0, not {text!r}")
-        return value
-    return parse
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.runtime.cli_types import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
+                                           nonnegative_int, output_file, positive_float, positive_int)
     from m3vsnet.training.adaptation import DEFAULT_LR, DEFAULT_STEPS
 
-    parser.add_argument("scene", type=Path, help="MVSNet-layout scene, COLMAP project or folder of photos")
-    parser.add_argument("--out", type=Path, required=True, metavar="MODEL.onnx", help="the adapted, exported model")
-    parser.add_argument("--from", dest="checkpoint", type=Path, metavar="CKPT",
+    parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")
+    parser.add_argument("--out", type=output_file, required=True, metavar="MODEL.onnx", help="the adapted, exported model")
+    parser.add_argument("--from", dest="checkpoint", type=existing_file("checkpoint file"), metavar="CKPT",
                         help="checkpoint to start from (default: the bundled model's)")
     limit = parser.add_mutually_exclusive_group()
-    limit.add_argument("--steps", type=_non_negative(int), default=0,
+    limit.add_argument("--steps", type=nonnegative_int, default=0,
                        help=f"training steps (default {DEFAULT_STEPS} when --minutes is not given)")
-    limit.add_argument("--minutes", type=_non_negative(float), default=0.0, help="train for this many minutes")
+    limit.add_argument("--minutes", type=nonnegative_float, default=0.0, help="train for this many minutes")
     parser.add_argument("--size", type=parse_size, default=(160, 128), metavar="WxH",
                         help="training window at the images' own scale (default 160x128)")
-    parser.add_argument("--depth-num", type=int, default=192, help="D of the training and the export (default 192)")
-    parser.add_argument("--views", type=int, default=3, dest="num_views",
+    parser.add_argument("--depth-num", type=multiple_of(8, 8), default=192, help="D of the training and the export (default 192)")
+    parser.add_argument("--views", type=int_range(2), default=3, dest="num_views",
                         help="views per sample, reference included (default 3)")
-    parser.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"learning rate (default {DEFAULT_LR:g})")
+    parser.add_argument("--lr", type=positive_float, default=DEFAULT_LR, help=f"learning rate (default {DEFAULT_LR:g})")
     parser.add_argument("--work", type=Path, help="run folder (default: OUT with the suffix .adapt)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    parser.add_argument("--threads", type=positive_int, default=0, help="torch threads (default: torch's choice)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
