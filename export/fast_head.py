@@ -33,6 +33,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from m3vsnet.training.network import depth_confidence, refine_depth
+
 #: Kernel index of a stride-2, padding-1, output-padding-1, size-3 transposed convolution that takes
 #: output parity ``p`` (``0``: even output ``2m``, ``1``: odd ``2m + 1``) from input ``m + t``.
 #: Even outputs read only ``x[m]`` (kernel 1); odd outputs read ``x[m]`` (kernel 2) and ``x[m + 1]``
@@ -123,10 +125,14 @@ class SubPixelDeconv3d(nn.Module):
 
 
 class FastHead(nn.Module):
-    """``M3VSNet.depth_from_variance`` on a depth-major, channels-last variance volume with one zero plane
-    at each end, ``(D + 2, h, w, C)`` (batch 1; the first convolution's depth padding, which the runtime
-    writes once instead of the graph copying the volume to add it) -> ``(depth, depth_initial,
-    confidence)``, each ``(1, h, w)``."""
+    """``M3VSNet.depth_from_variance`` up to the refinement on a depth-major, channels-last variance volume
+    with one zero plane at each end, ``(D + 2, h, w, C)`` (batch 1; the first convolution's depth padding,
+    which the runtime writes once instead of the graph copying the volume to add it), and the depth
+    hypotheses ``(1, D)`` -> ``(depth_initial, confidence)``, each ``(1, h, w)``.
+
+    The normal-depth refinement is its own stage (:class:`RefineStage`), so that the runtime can run this
+    one in bf16 and the refinement, whose error in bf16 was ten times the U-Net's, in fp32.
+    """
 
     def __init__(self, model: nn.Module):
         super().__init__()
@@ -150,10 +156,25 @@ class FastHead(nn.Module):
         x = conv0 + self.conv11(x)                                        # depth-major (D, 8, h, w)
         return self.prob(x).squeeze(1).unsqueeze(0)
 
-    def forward(self, variance, depth_values, inv_intrinsics, guide):
-        out = self.model.depth_from_probabilities(softmax_over_depth(self.logits(variance)), depth_values,
-                                                  inv_intrinsics, guide)
-        return out["depth"], out["depth_initial"], out["confidence"]
+    def forward(self, variance, depth_values):
+        prob_volume = softmax_over_depth(self.logits(variance))
+        depth_initial = (prob_volume * depth_values.view(1, -1, 1, 1)).sum(dim=1)   # soft-argmin
+        return depth_initial, depth_confidence(prob_volume)
+
+
+class RefineStage(nn.Module):
+    """The runtime's refinement stage: ``depth_initial`` ``(1, h, w)``, the inverse of the depth map's K
+    ``(1, 3, 3)`` and the reference's guide ``(1, 3, h, w)`` -> the refined ``depth`` ``(1, h, w)``:
+    the network's own :func:`~m3vsnet.training.network.refine_depth` (a model trained without
+    normal-depth consistency has no such stage: its depth is ``depth_initial``)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, depth_initial, inv_intrinsics, guide):
+        depth, _ = refine_depth(depth_initial, inv_intrinsics, guide, self.model.alpha1)
+        return depth
 
 
 def softmax_over_depth(logits: torch.Tensor) -> torch.Tensor:

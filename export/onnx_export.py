@@ -13,10 +13,14 @@ softmax, soft-argmin, confidence, normal-depth refinement).  Its contract
 * string metadata: ``m3vsnet_version``, ``depth_num``, ``num_views``, ``image_mean``, ``image_std``,
   ``size_multiple``, ``depth_scale``, ``feature``, ``normal_depth``, ``alpha1``, ``checkpoint``
   (file name and sha256), ``inputs``/``outputs`` (docs), ``exporter``, ``opset``, ``verification``;
-* the runtime's two stages, the same weights cut around the cost volume
+* the runtime's stages, the same weights cut around the cost volume and before the refinement
   (:data:`m3vsnet.runtime.model.STAGES`: features of all views; a variance-volume window to the
-  outputs, in the fast form of :mod:`m3vsnet.export.fast_head`), as ONNX graphs in the metadata
-  entries ``stage_features`` and ``stage_head`` (base64), so that the one file still carries everything.
+  initial depth and confidence, in the fast form of :mod:`m3vsnet.export.fast_head`; the normal-depth
+  refinement of the whole map), as ONNX graphs in the metadata entries ``stage_features``,
+  ``stage_head`` and ``stage_refine`` (base64), so that the one file still carries everything;
+* ``precision_errors``: for each precision other than fp32 that this machine can run (bf16 through
+  OpenVINO on a CPU with AMX/AVX512-BF16), its depth against the fp32 staged path on the
+  verification views (:func:`measure_precisions`), which ``m3vsnet infer`` prints when it runs it.
 
 Before the file is written, the model runs in onnxruntime on a synthetic scene's views at two
 sizes (and two numbers of views) and is compared with PyTorch: the whole graph, the staged path
@@ -41,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from m3vsnet.export.fast_head import FastHead
+from m3vsnet.export.fast_head import FastHead, RefineStage
 from m3vsnet.runtime.atomic import atomic_path
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
@@ -182,7 +186,7 @@ def verify_onnx(onnx_path: str | os.PathLike, model: torch.nn.Module, depth_num:
     from m3vsnet.runtime.model import DepthModel
     from m3vsnet.training.geometry import IMAGE_MEAN, IMAGE_STD
 
-    runtime = DepthModel(onnx_path, threads=threads)
+    runtime = DepthModel(onnx_path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
     results = []
     for width, height, views in cases:
         views = views if dynamic_views else fixed_views
@@ -204,6 +208,39 @@ def verify_onnx(onnx_path: str | os.PathLike, model: torch.nn.Module, depth_num:
             case["staged_depth_rel_error"] = relative_error(staged["depth"], expected["depth"])
             case["tiled_depth_rel_error"] = relative_error(tiled["depth"], expected["depth"])
         results.append(case)
+    return results
+
+
+def measure_precisions(onnx_path: str | os.PathLike, depth_num: int, cases=VERIFY_CASES,
+                       threads: int = 1) -> dict[str, dict]:
+    """Depth of each non-exact precision this machine runs (bf16 on OpenVINO where the CPU has it)
+    against the fp32 onnxruntime staged path, on the verification views: per precision the share of
+    pixels within 0.1 % (``within_0.1pct``), the mean and largest absolute difference (``mean_abs``,
+    ``max_abs``, depth units) and the largest relative one (``max_rel``).  Empty where none runs."""
+    from m3vsnet.runtime.backends import cpu_has_bf16, openvino_installed
+    from m3vsnet.runtime.model import DepthModel
+    from m3vsnet.training.geometry import IMAGE_MEAN, IMAGE_STD
+
+    if not (openvino_installed() and cpu_has_bf16()):
+        log.info("bf16 depth error not measured: %s", "OpenVINO is not installed" if not openvino_installed()
+                 else "this CPU has no amx_bf16 or avx512_bf16")
+        return {}
+    reference = DepthModel(onnx_path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
+    results = {}
+    for precision in ("bf16",):
+        model = DepthModel(onnx_path, threads=threads, backend="openvino", precision=precision)
+        diffs, rels = [], []
+        for width, height, views in cases:
+            images, cams = synthetic_views(width, height, views)
+            feeds = network_feeds(images, cams, depth_num, IMAGE_MEAN, IMAGE_STD)
+            expected = reference.run(**feeds)["depth"].astype(np.float64)
+            actual = model.run(**feeds)["depth"].astype(np.float64)
+            diffs.append(np.abs(actual - expected).ravel())
+            rels.append(diffs[-1] / np.maximum(np.abs(expected.ravel()), 1e-6))
+        diff, rel = np.concatenate(diffs), np.concatenate(rels)
+        results[precision] = {"backend": "openvino", "within_0.1pct": float(np.mean(rel <= 1e-3)),
+                              "mean_abs": float(diff.mean()), "max_abs": float(diff.max()),
+                              "max_rel": float(rel.max()), "pixels": int(diff.size)}
     return results
 
 
@@ -238,7 +275,8 @@ class GraphSpec:
 
 
 def graph_specs(model: torch.nn.Module, depth_num: int) -> dict[str, GraphSpec]:
-    """The whole network and the runtime's two stages (:data:`m3vsnet.runtime.model.STAGES`)."""
+    """The whole network and the runtime's stages (:data:`m3vsnet.runtime.model.STAGES`; no refinement
+    stage for a model trained without normal-depth consistency)."""
     example = _example_inputs(depth_num)
     images, proj, depth_values, inv_k = example
     with torch.inference_mode():
@@ -247,7 +285,7 @@ def graph_specs(model: torch.nn.Module, depth_num: int) -> dict[str, GraphSpec]:
                           generator=torch.Generator().manual_seed(1))
     variance[[0, -1]] = 0.0
     map_axes = {1: "height_4", 2: "width_4"}
-    return {
+    specs = {
         "network": GraphSpec(_InferenceGraph(model).eval(), example, INPUT_NAMES, OUTPUT_NAMES,
                              {"images": {1: "num_views", 3: "height", 4: "width"}, "proj_matrices": {1: "num_sources"},
                               **{name: map_axes for name in OUTPUT_NAMES}}),
@@ -255,11 +293,15 @@ def graph_specs(model: torch.nn.Module, depth_num: int) -> dict[str, GraphSpec]:
                               {"images": {0: "views", 2: "height", 3: "width"},
                                "features": {0: "views", 2: "height_4", 3: "width_4"},
                                "guides": {0: "views", 2: "height_4", 3: "width_4"}}),
-        "head": GraphSpec(FastHead(model).eval(), (variance, depth_values, inv_k, guides[:1]),
-                          STAGES["head"][0], STAGES["head"][1],
-                          {"variance": {1: "height_4", 2: "width_4"}, "guide": {2: "height_4", 3: "width_4"},
-                           **{name: map_axes for name in OUTPUT_NAMES}}),
+        "head": GraphSpec(FastHead(model).eval(), (variance, depth_values), STAGES["head"][0], STAGES["head"][1],
+                          {"variance": {1: "height_4", 2: "width_4"}, **{name: map_axes for name in STAGES["head"][1]}}),
     }
+    if getattr(model, "normal_depth", True):
+        depth_initial = torch.linspace(500.0, 700.0, guides.shape[-1]).expand(1, *guides.shape[-2:]).contiguous()
+        specs["refine"] = GraphSpec(RefineStage(model).eval(), (depth_initial, inv_k, guides[:1]), STAGES["refine"][0],
+                                    STAGES["refine"][1], {"depth_initial": map_axes, "guide": {2: "height_4", 3: "width_4"},
+                                                          "depth": map_axes})
+    return specs
 
 
 def _export_dynamo(spec: GraphSpec, path: Path) -> None:
@@ -357,7 +399,7 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
         raw = Path(tmp) / "model.onnx"
         try:
             used = _export_graph(specs["network"], raw, exporter, "network")
-            stages = {name: Path(tmp) / f"{name}.onnx" for name in STAGES}
+            stages = {name: Path(tmp) / f"{name}.onnx" for name in STAGES if name in specs}
             for name, path in stages.items():
                 _export_graph(specs[name], path, used, f"{name} stage")
         except InputError as exc:
@@ -388,6 +430,9 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
             raise InputError(f"refusing to write the model: the exported depth differs from PyTorch by "
                              f"{worst:.2e} (relative) > {tolerance:.0e}; parity: {parity}", out)
         metadata["verification"] = json.dumps({"tolerance": tolerance, "cases": parity})
+        precisions = measure_precisions(raw, depth_num, verify_cases)
+        if precisions:
+            metadata["precision_errors"] = json.dumps(precisions)
         _annotate(raw, metadata)
         with atomic_path(out) as target:
             shutil.copyfile(raw, target)

@@ -134,6 +134,8 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.runtime.backends import add_backend_arguments
+
     parser.add_argument("inputs", nargs="*", type=Path, metavar="INPUT",
                         help="MVSNet-layout scenes, COLMAP projects, folders of images, or folders of these; "
                              "none: the built-in demo")
@@ -148,6 +150,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="tile side in depth-map pixels (default: the largest that fits the memory budget)")
     parser.add_argument("--inverse-depth", action="store_true", help="sample depth hypotheses in inverse depth")
     parser.add_argument("--threads", type=int, help="onnxruntime threads (default: physical cores)")
+    add_backend_arguments(parser)
     parser.add_argument("--preset", default=None, help="fusion preset (dtu, tanks, eth3d, generic; default dtu)")
     parser.add_argument("--photometric", type=float, help="fusion confidence threshold")
     parser.add_argument("--geo-views", type=int, help="fusion: sources that must agree")
@@ -209,7 +212,8 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
         model = DEMO_MODEL_PATH
     infer_options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
                                  inverse_depth=args.inverse_depth, resume=args.resume, threads=args.threads,
-                                 max_memory=args.max_memory, tile=args.tile, progress=not args.quiet)
+                                 max_memory=args.max_memory, tile=args.tile, progress=not args.quiet,
+                                 backend=args.backend, precision=args.precision)
     summary = infer_scene(scene_dir, run_dir, infer_options)
     times["infer"] = time.perf_counter() - t0
     log.info("%s: %s", scene.name, summary.format())

@@ -19,6 +19,8 @@ def _view_list(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.runtime.backends import add_backend_arguments
+
     parser.add_argument("scene", help="MVSNet-layout scene folder (images/, cams/, pair.txt)")
     parser.add_argument("--model", default=None, help="exported ONNX model (default: the bundled model)")
     parser.add_argument("--method", choices=("model", "planesweep"), default="model",
@@ -54,6 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--best-k", type=int, default=None, metavar="K",
                         help="--method planesweep: average the best K sources' NCC (default: all sources)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_backend_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
                            max_side=args.max_side, inverse_depth=args.inverse_depth, resume=args.resume,
                            views=args.only, threads=args.threads, max_memory=args.max_memory, tile=args.tile,
                            depth_line=args.depth_line, resize_mode="resize" if args.resize else "crop",
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, backend=args.backend, precision=args.precision)
     estimator = None
     if args.method == "planesweep":
         from m3vsnet.runtime.planesweep import DEFAULT_WINDOW, PlaneSweepEstimator
@@ -73,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--model is not used by --method planesweep", args.model)
         if args.tile is not None:
             raise InputError("--tile belongs to the network (--method m3vsnet)")
+        if (args.backend, args.precision) != ("auto", "auto"):
+            raise InputError("--backend and --precision belong to the network (--method model)")
         estimator = PlaneSweepEstimator(depth_num=args.depth_num or 192, window=args.window or DEFAULT_WINDOW,
                                         best_k=args.best_k, inverse_depth=args.inverse_depth,
                                         max_side=args.max_side, max_memory=args.max_memory,

@@ -100,8 +100,10 @@ class DepthEstimator:
 
     def __init__(self, model: str | os.PathLike | DepthModel | None = None, threads: int | None = None,
                  inverse_depth: bool = False, max_side: int | None = None, max_memory: float | None = None,
-                 resize_mode: str = "crop", tile: int | None = None):
-        self.model = model if isinstance(model, DepthModel) else DepthModel(model, threads)
+                 resize_mode: str = "crop", tile: int | None = None, backend: str = "auto",
+                 precision: str = "auto"):
+        self.model = (model if isinstance(model, DepthModel)
+                      else DepthModel(model, threads, backend=backend, precision=precision))
         self.info = self.model.info
         self.inverse_depth = inverse_depth
         self.max_side = max_side
@@ -110,6 +112,10 @@ class DepthEstimator:
         if tile is not None and tile < 8:
             raise InputError(f"--tile must be at least 8 depth-map pixels, not {tile}")
         self.tile = tile
+
+    def describe_run(self) -> str:
+        """What runs the network (engine, device, each stage's precision): :meth:`DepthModel.describe_run`."""
+        return self.model.describe_run()
 
     def check_request(self, depth_num: int | None = None, num_views: int | None = None) -> None:
         """:class:`InputError` when ``depth_num`` or ``num_views`` do not suit the model."""
@@ -199,6 +205,8 @@ class InferOptions:
     depth_line: str = "auto"
     resize_mode: str = "crop"
     progress: bool = True
+    backend: str = "auto"               # see m3vsnet.runtime.backends
+    precision: str = "auto"
 
 
 @dataclass
@@ -218,6 +226,7 @@ class InferSummary:
     seconds_write: float = 0.0
     peak_memory: int = 0
     tile: tuple[int, int] | None = None  # tile (w, h) of the network's cost volume (None = untiled)
+    network: str = ""                    # what ran the network (engine, precisions)
 
     @property
     def seconds_per_view(self) -> float:
@@ -230,7 +239,7 @@ class InferSummary:
                 "seconds_total": round(self.seconds_total, 3), "seconds_network": round(self.seconds_network, 3),
                 "seconds_read": round(self.seconds_read, 3), "seconds_write": round(self.seconds_write, 3),
                 "seconds_per_view": round(self.seconds_per_view, 3), "peak_memory_bytes": self.peak_memory,
-                "tile": list(self.tile) if self.tile else None}
+                "tile": list(self.tile) if self.tile else None, "network": self.network}
 
     def format(self) -> str:
         width, height = self.input_size
@@ -300,13 +309,17 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     scene = load_scene(scene_dir, depth_line=options.depth_line)
     if estimator is None:
         estimator = DepthEstimator(options.model, options.threads, options.inverse_depth, options.max_side,
-                                   options.max_memory, options.resize_mode, options.tile)
+                                   options.max_memory, options.resize_mode, options.tile, options.backend,
+                                   options.precision)
     info = estimator.info
     estimator.check_request(depth_num=options.depth_num, num_views=options.num_views)
     num_views = options.num_views or info.num_views or DEFAULT_NUM_VIEWS
     width, height = estimator.input_size(*_common_size([v.size for v in scene.views.values()]))
     summary = InferSummary(out_dir=out_dir, input_size=(width, height), depth_num=info.depth_num,
                            num_views=num_views)
+    if hasattr(estimator, "describe_run"):
+        summary.network = estimator.describe_run()
+        log.info("%s: %s", scene.name, summary.network)
 
     refs = options.views if options.views is not None else scene.view_ids
     unknown = [ref for ref in refs if ref not in scene.views]

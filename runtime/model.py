@@ -44,17 +44,23 @@ INPUT_NAMES = ("images", "proj_matrices", "depth_values", "inv_intrinsics")
 #: ``inv_intrinsics`` feeds only the normal-depth refinement: a model without it has no such input.
 REQUIRED_INPUTS = INPUT_NAMES[:3]
 OUTPUT_NAMES = ("depth", "depth_initial", "confidence")
-#: The runtime's two stages: name -> (inputs, outputs).  ``features``: views ``(V, 3, H, W)``
+#: The runtime's stages: name -> (inputs, outputs).  ``features``: views ``(V, 3, H, W)``
 #: normalised -> ``features`` ``(V, 32, H/4, W/4)`` and ``guides`` (each image in [0, 1] on the depth
 #: map's grid, ``(V, 3, H/4, W/4)``).  ``head``: ``variance`` ``(D + 2, h, w, 32)``, a window of the
 #: depth map's variance volume, depth-major and channels last, with one zero plane at each end (the
-#: first 3D convolution's padding), ``depth_values`` ``(1, D)``, ``inv_intrinsics`` ``(1, 3, 3)`` of
-#: that window's camera and the reference's ``guide`` over it ``(1, 3, h, w)`` -> the three outputs over
-#: the window (h, w multiples of 8).
+#: first 3D convolution's padding), and ``depth_values`` ``(1, D)`` -> ``depth_initial`` and
+#: ``confidence`` over the window (h, w multiples of 8).  ``refine``: the normal-depth refinement of
+#: the whole map, ``depth_initial`` ``(1, h, w)``, ``inv_intrinsics`` ``(1, 3, 3)`` of the depth map's
+#: camera and the reference's ``guide`` ``(1, 3, h, w)`` -> ``depth``; absent from a model trained
+#: without it (its depth is ``depth_initial``).  The refinement has its own stage so that it runs in
+#: fp32 whatever the head's precision (:mod:`m3vsnet.runtime.backends`).
 STAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "features": (("images",), ("features", "guides")),
-    "head": (("variance", "depth_values", "inv_intrinsics", "guide"), OUTPUT_NAMES),
+    "head": (("variance", "depth_values"), ("depth_initial", "confidence")),
+    "refine": (("depth_initial", "inv_intrinsics", "guide"), ("depth",)),
 }
+#: The head of earlier exports, with the refinement inside (still run, in fp32 only).
+HEAD_WITH_REFINEMENT = (("variance", "depth_values", "inv_intrinsics", "guide"), OUTPUT_NAMES)
 #: Rank of the head's ``variance`` input in this layout (earlier exports took ``(1, 32, D, h, w)``).
 HEAD_VARIANCE_RANK = 4
 REQUIRED_METADATA = ("m3vsnet_version", "depth_num", "num_views", "image_mean", "image_std",
@@ -143,109 +149,154 @@ def resolve_model_path(path: str | os.PathLike | None) -> Path:
 
 
 class DepthModel:
-    """An exported model with one onnxruntime session, created once and reused for every view."""
+    """An exported model with its stages on the selected engine (:mod:`m3vsnet.runtime.backends`),
+    created once and reused for every view.
 
-    def __init__(self, path: str | os.PathLike | None = None, threads: int | None = None):
+    ``backend`` (``auto``, ``onnxruntime``, ``openvino``) and ``precision`` (``auto``, ``fp32``,
+    ``bf16``) choose how the feature and head stages run (:func:`~m3vsnet.runtime.backends.select`);
+    ``selection`` says what was chosen and ``describe_run()`` what runs; ``cpu_only`` keeps it off the
+    CUDA provider.
+    """
+
+    def __init__(self, path: str | os.PathLike | None = None, threads: int | None = None,
+                 backend: str = "auto", precision: str = "auto", cpu_only: bool = False):
+        from m3vsnet.runtime.backends import OnnxRuntimeGraph, select
+
         self.path = resolve_model_path(path)
         self.threads = threads or physical_cores()
+        self.selection = select(backend, precision, cpu_only=cpu_only)
+        # The whole graph (always onnxruntime: OpenVINO's bf16 is wrong in the warp and variance) carries
+        # the metadata, runs models without stages and, on the CUDA provider, every view.
         try:
-            self.session = self._session(str(self.path))
+            self.whole = OnnxRuntimeGraph(str(self.path), self.threads, self.selection.device,
+                                          outputs=list(OUTPUT_NAMES))
         except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
             first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
             raise InputError(f"not a loadable ONNX model ({first_line[:200]})", self.path) from None
+        self.session = self.whole.session
         props = dict(self.session.get_modelmeta().custom_metadata_map)
         self.info = parse_metadata(props, self.path)
         self._check_signature()
-        self._head_graph: bytes | None = None   # the head stage, for a new session when the window size changes
-        self._head_shape: tuple | None = None   # the variance shape the head session last ran
-        self.stages = self._load_stages(props)
+        #: precision per stage as run ("fp32"/"bf16"), and notes on fallbacks (see describe_run)
+        self.stage_precision: dict[str, str] = {}
+        self.notes: list[str] = []
+        self.stages = None if self.selection.device == "cuda" else self._load_stages(props)
         self._buffers: dict = {}  # the staged path's volume memory, reused from view to view
 
-    def _session(self, model, arena: bool = False):
-        """An onnxruntime CPU session of a file name or serialized model bytes.
-
-        The whole graph runs without onnxruntime's memory arena: it keeps freed cost-volume buffers and
-        fragments (measured at 640x512 D=192: the peak doubled on the second view, 8.5 GB vs 4.2 GB).
-        The head stage keeps it (``arena``): its buffers are reused from window to window and view to
-        view instead of faulting fresh pages in each time (a 1600x1184 view in 4 tiles: 16.8 s against
-        26.3 s without); every window of a view has one size, and a new size gets a new session
-        (:meth:`run_head`), so the arena holds one window's buffers.
-        """
-        import onnxruntime as ort
-
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3
-        options.enable_cpu_mem_arena = arena
-        # no memory pattern: it plans one block for a run's tensors from the first run and allocates it on
-        # the second (measured on the head at 640x512: 1.2 GB more peak and the second view's page faults)
-        options.enable_mem_pattern = False
-        # no busy-waiting threads after a run: NumPy builds the cost volume between the stages
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])
-
     def _load_stages(self, props: dict[str, str]) -> dict | None:
-        """The stage sessions carried in the metadata (None for a model exported without them)."""
+        """The stage graphs carried in the metadata on the selected engine (None for a model exported
+        without them, or with the head of the earliest layout)."""
         import base64
 
-        if not all(f"stage_{name}" in props for name in STAGES):
+        from m3vsnet.runtime.backends import make_graph
+
+        if not all(f"stage_{name}" in props for name in ("features", "head")):
             return None
+        blobs = {}
+        for name in STAGES:
+            if f"stage_{name}" in props:
+                try:
+                    blobs[name] = base64.b64decode(props[f"stage_{name}"], validate=True)
+                except ValueError as exc:
+                    raise InputError(f"the model's {name} stage cannot be loaded ({str(exc)[:200]})", self.path) from None
+        precision = self.selection.precision
         stages = {}
-        for name, (inputs, outputs) in STAGES.items():
+        for name, graph in blobs.items():
+            stage_precision = "fp32" if name == "refine" else precision
             try:
-                graph = base64.b64decode(props[f"stage_{name}"], validate=True)
-                session = self._session(graph, arena=name == "head")
-            except Exception as exc:  # a corrupt blob (binascii.Error) or graph (onnxruntime's own types)
+                stage = make_graph(graph, self.selection, self.threads, stage_precision, arena=name == "head",
+                                   cache=4 if name == "features" else 2)
+                head_refines = name == "head" and "depth" in stage.outputs
+                if head_refines and stage_precision != "fp32":
+                    stage_precision = "fp32"
+                    stage = make_graph(graph, self.selection, self.threads, "fp32", arena=True)
+                    self.notes.append(f"the head runs in fp32, not {precision}: this export has the refinement "
+                                      "inside its head (export it again for a separate fp32 refinement stage)")
+                    log.warning("%s: %s", self.path.name, self.notes[-1])
+            except Exception as exc:  # a corrupt graph (onnxruntime's or OpenVINO's own types)
                 raise InputError(f"the model's {name} stage cannot be loaded ({str(exc).splitlines()[0][:200]})",
                                  self.path) from None
-            known = {i.name for i in session.get_inputs()}
-            produced = {o.name for o in session.get_outputs()}
-            missing = [n for n in outputs if n not in produced] + [n for n in inputs[:2] if n not in known]
+            if name == "head" and stage.input_rank("variance") != HEAD_VARIANCE_RANK:
+                log.warning("%s carries the stages of an earlier export; it runs as one graph (memory grows "
+                            "with the resolution, no tiles): export it again for the staged, tiled path", self.path)
+                self.notes.append("an earlier export's stages: the whole graph runs (fp32 onnxruntime)")
+                return None
+            inputs, outputs = HEAD_WITH_REFINEMENT if head_refines else STAGES[name]
+            missing = [n for n in outputs if n not in stage.outputs] + [n for n in inputs[:2] if n not in stage.inputs]
             if missing:
                 raise InputError(f"the model's {name} stage lacks {missing}", self.path)
-            stages[name] = (session, [n for n in inputs if n in known], list(outputs))
-            if name == "head":
-                variance = next(i for i in session.get_inputs() if i.name == "variance")
-                if len(variance.shape) != HEAD_VARIANCE_RANK:
-                    log.warning("%s carries the stages of an earlier export; it runs as one graph (memory grows "
-                                "with the resolution, no tiles): export it again for the staged, tiled path",
-                                self.path)
-                    return None
-                self._head_graph = graph
+            stage.outputs = list(outputs)
+            stages[name] = stage
+            self.stage_precision[name] = stage_precision
+        if "depth" not in stages["head"].outputs and "refine" not in stages and self.info.normal_depth:
+            raise InputError("the model's head stage leaves out the refinement but it has no refine stage", self.path)
         return stages
 
     @property
     def has_stages(self) -> bool:
-        """Whether the model carries the stages of the tiled, GridSample-free path."""
+        """Whether the model runs in stages (tiled, GridSample-free); False for a model without them and
+        on the CUDA provider, which runs the whole graph."""
         return self.stages is not None
+
+    def describe_run(self) -> str:
+        """One line: the engine, device and each stage's precision, and any fallback."""
+        from m3vsnet.runtime.backends import engine_version
+
+        sel = self.selection
+        engine = f"{sel.backend} {engine_version(sel.backend)}"
+        if not self.has_stages:
+            where = "CUDA GPU" if sel.device == "cuda" else "CPU"
+            text = f"network: whole graph, onnxruntime {engine_version('onnxruntime')} fp32 on the {where}"
+        else:
+            parts = [f"features {self.stage_precision['features']}", f"head {self.stage_precision['head']}"]
+            if "refine" in self.stages:
+                parts.append("refinement fp32")
+            elif "depth" in self.stages["head"].outputs:
+                parts[-1] += " (refinement inside)"
+            text = f"network: {engine} on the CPU, {self.threads} threads: {', '.join(parts)}; cost volume float32 NumPy"
+        text += f" ({sel.reason})" if sel.reason else ""
+        error = self.precision_error()
+        if error:
+            text += f"; {error}"
+        return text + "".join(f"; {note}" for note in self.notes)
+
+    def precision_error(self) -> str:
+        """What the export measured of the head's non-fp32 precision in use (metadata ``precision_errors``)."""
+        precision = self.stage_precision.get("head", "fp32")
+        if precision == "fp32":
+            return ""
+        try:
+            measured = json.loads(self.info.metadata.get("precision_errors", "{}")).get(precision)
+        except (json.JSONDecodeError, AttributeError):
+            measured = None
+        if not measured:
+            return f"{precision} depth error not measured at export"
+        return (f"{precision} vs fp32 at export: depth within 0.1 % on {measured['within_0.1pct'] * 100:.2f} % of "
+                f"pixels, mean abs {measured['mean_abs']:.3g}, max relative {measured['max_rel']:.2e}")
 
     def run_features(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The feature stage on views ``(V, 3, H, W)``: ``(features, guides)``."""
-        session, inputs, outputs = self.stages["features"]
-        features, guides = session.run(outputs, {inputs[0]: np.ascontiguousarray(images, dtype=np.float32)})
+        features, guides = self.stages["features"].run({"images": np.ascontiguousarray(images, dtype=np.float32)})
         return features, guides
 
     def run_head(self, variance: np.ndarray, depth_values: np.ndarray, inv_intrinsics: np.ndarray,
                  guide: np.ndarray) -> dict[str, np.ndarray]:
         """The head stage on one window's variance volume ``(D + 2, h, w, C)`` (zero end planes, see
-        :data:`STAGES`); ``{"depth", "depth_initial", "confidence"}``.
-
-        A window of another size than the last one's gets a fresh session, so that the arena does not
-        keep the buffers of a larger window through a memory-bounded run of smaller ones.
-        """
-        session, inputs, outputs = self.stages["head"]
-        if self._head_shape is not None and variance.shape != self._head_shape:
-            self.stages["head"] = None
-            del session  # the old arena is freed before the new session allocates
-            session = self._session(self._head_graph, arena=True)
-            self.stages["head"] = (session, inputs, outputs)
-        self._head_shape = variance.shape
+        :data:`STAGES`): ``{"depth_initial", "confidence"}`` (and ``"depth"`` for a head of an earlier
+        export, which refines inside; ``inv_intrinsics`` and ``guide`` of the window feed only that)."""
+        head = self.stages["head"]
         feeds = {"variance": variance, "depth_values": depth_values, "inv_intrinsics": inv_intrinsics, "guide": guide}
-        values = session.run(outputs, {name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in inputs})
-        return dict(zip(outputs, values))
+        values = head.run({name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in head.inputs})
+        return dict(zip(head.outputs, values))
+
+    def run_refine(self, depth_initial: np.ndarray, inv_intrinsics: np.ndarray, guide: np.ndarray) -> np.ndarray:
+        """The refined depth ``(1, h, w)`` of the whole map (``depth_initial`` for a model without the
+        refinement)."""
+        stage = self.stages.get("refine")
+        if stage is None:
+            return depth_initial.copy()
+        feeds = {"depth_initial": depth_initial, "inv_intrinsics": inv_intrinsics, "guide": guide}
+        return stage.run({name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in stage.inputs})[0]
 
     def _check_signature(self) -> None:
         inputs = {i.name: i for i in self.session.get_inputs()}
@@ -300,10 +351,11 @@ class DepthModel:
             intrinsic = np.linalg.inv(feeds["inv_intrinsics"][0].astype(np.float64))
             return run_tiled(self, feeds["images"], feeds["proj_matrices"], feeds["depth_values"], intrinsic, tile,
                              DEFAULT_MARGIN if margin is None else margin, self.threads, self._buffers)
-        values = self.session.run(list(OUTPUT_NAMES), {name: feeds[name] for name in self.input_names})
+        values = self.whole.run({name: feeds[name] for name in self.input_names})
         return dict(zip(OUTPUT_NAMES, values))
 
 
-def load_model(path: str | os.PathLike | None = None, threads: int | None = None) -> DepthModel:
+def load_model(path: str | os.PathLike | None = None, threads: int | None = None, backend: str = "auto",
+               precision: str = "auto") -> DepthModel:
     """Load an exported model (the bundled default when ``path`` is None)."""
-    return DepthModel(path, threads)
+    return DepthModel(path, threads, backend, precision)

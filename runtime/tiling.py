@@ -4,7 +4,8 @@ The model's feature stage runs once on all views (2D, small); then the depth map
 tiles: for each, the variance volume of a *window* (the tile grown by ``margin`` pixels of the depth
 map on every side, clipped at the map's borders) is built in NumPy
 (:func:`~m3vsnet.runtime.costvolume.variance_volume`) and the head (3D U-Net, soft-argmin,
-confidence, normal-depth refinement) runs on it; only the tile's own pixels are kept.
+confidence) runs on it; only the tile's own pixels are kept.  The normal-depth refinement then runs
+once on the whole map (its own stage, in fp32).
 
 Why the margin makes tiling exact: a depth pixel depends only on the cost volume within the head's
 receptive field, 32 pixels of the depth map by the layers (3D U-Net with three halvings, then the
@@ -136,4 +137,7 @@ def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values
         dest_rows, dest_cols = piece.core.slices
         for name, value in out.items():
             outputs[name][0, dest_rows, dest_cols] = value[0, core_rows, core_cols]
+    if "depth" not in out:  # the refinement stage, on the whole map at once (a head of an earlier export refines)
+        inverse = np.linalg.inv(intrinsic).astype(np.float32)[None]
+        outputs["depth"] = model.run_refine(outputs["depth_initial"], inverse, guides[:1])
     return outputs

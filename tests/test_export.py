@@ -84,7 +84,8 @@ def test_export_then_runtime_without_torch(scene, checkpoint, tmp_path):
                              "--out", str(model_path)], capture_output=True, text=True)
     assert export.returncode == 0, export.stderr[-3000:]
     out = tmp_path / "out"
-    infer = run_cli_without_torch("infer", scene, "--model", model_path, "--out", out, "--no-progress")
+    infer = run_cli_without_torch("infer", scene, "--model", model_path, "--out", out, "--no-progress",
+                                  "--backend", "onnxruntime", "--precision", "fp32")
     assert infer.returncode == 0, infer.stderr[-3000:]
     summary = json.loads(infer.stdout)
     assert summary["views_done"] == [0, 1, 2, 3] and summary["input_size"] == [WIDTH, HEIGHT]

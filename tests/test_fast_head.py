@@ -11,7 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 import torch.nn as nn  # noqa: E402
 
-from m3vsnet.export.fast_head import FastHead, PlaneConv3d, SubPixelDeconv3d, fold_batchnorm  # noqa: E402
+from m3vsnet.export.fast_head import FastHead, PlaneConv3d, RefineStage, SubPixelDeconv3d, fold_batchnorm  # noqa: E402
 from m3vsnet.training.network import ConvBnReLU3D, DeconvBnReLU3D, M3VSNet  # noqa: E402
 
 
@@ -71,10 +71,12 @@ def test_fast_head_equals_the_network_head():
         expected = model.depth_from_variance(variance, depth_values, torch.linalg.inv(k)[None], guide)
         planes = torch.zeros(depth_num + 2, height, width, 32)       # depth-major, zero end planes
         planes[1:-1] = variance[0].permute(1, 2, 3, 0)
-        actual = FastHead(model).eval()(planes, depth_values, torch.linalg.inv(k)[None], guide)
-    for name, value in zip(("depth", "depth_initial", "confidence"), actual):
+        depth_initial, confidence = FastHead(model).eval()(planes, depth_values)
+        depth = RefineStage(model).eval()(depth_initial, torch.linalg.inv(k)[None], guide)
+    for name, value in zip(("depth", "depth_initial", "confidence"), (depth, depth_initial, confidence)):
         assert value.shape == (1, height, width)
         assert torch.allclose(value, expected[name], rtol=1e-5, atol=1e-5), name
+    assert not torch.allclose(depth, depth_initial)                  # the refinement stage does something
     # the depths spread over the hypotheses (a flat softmax would hide errors in the logits)
     assert expected["depth_initial"].std() > 5.0
 

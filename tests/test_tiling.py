@@ -28,6 +28,10 @@ from m3vsnet.runtime.scene import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 from m3vsnet.runtime.tiling import DEFAULT_MARGIN, plan_tiles, window_size
 
+#: The exact path (fp32 onnxruntime) for the parity checks: ``auto`` may pick bf16 on this CPU.
+EXACT = {"backend": "onnxruntime", "precision": "fp32"}
+EXACT_FLAGS = ("--backend", "onnxruntime", "--precision", "fp32")
+
 
 def reference_volume(ref_features: np.ndarray, src_features: list[np.ndarray], proj_matrices: np.ndarray,
                      depth_values: np.ndarray) -> np.ndarray:
@@ -164,7 +168,7 @@ def test_the_tile_follows_the_memory_budget():
 
 @pytest.fixture(scope="module")
 def bundled() -> DepthModel:
-    model = DepthModel(DEMO_MODEL_PATH, threads=1)
+    model = DepthModel(DEMO_MODEL_PATH, threads=1, **EXACT)
     assert model.has_stages, "the bundled model carries the runtime's stages"
     return model
 
@@ -214,7 +218,7 @@ def test_infer_with_a_small_memory_budget_runs_in_tiles_without_torch(tmp_path):
     scene = make_synthetic_scene(tmp_path / "s", seed=22, width=640, height=512, num_views=3)
     budget = round(estimate_view_memory(640, 512, 48, 3, window=(128, 128), staged=True).bytes / GIB, 4)
     small = run_cli_without_torch("infer", scene, "--model", DEMO_MODEL_PATH, "--out", tmp_path / "tiled",
-                                  "--max-memory", str(budget), "--no-progress", "--only", "0")
+                                  "--max-memory", str(budget), "--no-progress", "--only", "0", *EXACT_FLAGS)
     assert small.returncode == 0, small.stderr[-2000:]
     summary = json.loads(small.stdout)
     assert summary["tile"] is not None
@@ -222,7 +226,7 @@ def test_infer_with_a_small_memory_budget_runs_in_tiles_without_torch(tmp_path):
     est = DepthEstimator(DEMO_MODEL_PATH, threads=1, max_memory=budget)
     assert list(est.plan_tile(640, 512, 3)) == summary["tile"]
     whole = run_cli_without_torch("infer", scene, "--model", DEMO_MODEL_PATH, "--out", tmp_path / "whole",
-                                  "--no-progress", "--only", "0")
+                                  "--no-progress", "--only", "0", *EXACT_FLAGS)
     assert whole.returncode == 0 and json.loads(whole.stdout)["tile"] is None
     depth_tiled = read_pfm(tmp_path / "tiled" / "depth" / "00000000.pfm")
     depth_whole = read_pfm(tmp_path / "whole" / "depth" / "00000000.pfm")
@@ -269,10 +273,10 @@ def test_a_head_of_an_earlier_layout_runs_the_whole_graph(tmp_path, caplog):
     earlier = tmp_path / "earlier.onnx"
     onnx.save(proto, str(earlier))
     with caplog.at_level("WARNING", logger="m3vsnet"):
-        model = DepthModel(earlier, threads=1)
+        model = DepthModel(earlier, threads=1, **EXACT)
     assert not model.has_stages
     assert "export it again" in caplog.text
     images, cams = synthetic_views(160, 128, 3, seed=4)
     feeds = network_inputs(images, cams, cams[0].depth_hypotheses(48), model.info.image_mean, model.info.image_std)
-    staged = DepthModel(DEMO_MODEL_PATH, threads=1).run(**feeds)["depth"]
+    staged = DepthModel(DEMO_MODEL_PATH, threads=1, **EXACT).run(**feeds)["depth"]
     np.testing.assert_allclose(model.run(**feeds)["depth"], staged, rtol=1e-4)

@@ -1,0 +1,290 @@
+"""Which engine runs the network's stages, at which precision: onnxruntime or OpenVINO, fp32 or bf16.
+
+The runtime's stages (:data:`m3vsnet.runtime.model.STAGES`) are plain ONNX graphs; this module
+chooses who runs them and wraps each engine behind one small interface (:class:`Graph`):
+
+* **onnxruntime** (the base install): the CPU provider, or the CUDA provider when
+  ``onnxruntime-gpu`` is installed (then the whole graph runs on the GPU, see :func:`select`).
+  onnxruntime's CPU provider has no bf16 convolutions, so it runs fp32 only.
+* **OpenVINO** (``pip install 'm3vsnet[openvino]'``), called directly: each stage is compiled for
+  the static shape it is fed and the compiled model cached per shape (a dynamic-shape head ran
+  1.7x slower), inputs shared instead of copied (``share_inputs``: the head's volume is 0.5 GB at
+  640x512), bf16 through the inference-precision hint.  On a CPU with AMX or AVX512-BF16 the bf16
+  convolutions ran the head 2.3x faster than onnxruntime fp32 (issue 15's measurements).
+
+Precision applies to the network stages only: the variance volume is built in float32 NumPy
+(:mod:`m3vsnet.runtime.costvolume`), and the normal-depth refinement, its own stage in current
+exports, always runs in fp32 (in bf16 it carried most of the head's error).
+
+``auto`` picks, in order: the CUDA provider when present; OpenVINO when installed (bf16 when the
+CPU's flags show ``amx_bf16`` or ``avx512_bf16``, fp32 otherwise); onnxruntime on the CPU.
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib.util
+import logging
+import subprocess
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from m3vsnet.runtime.errors import InputError
+
+log = logging.getLogger("m3vsnet")
+
+BACKENDS = ("auto", "onnxruntime", "openvino")
+PRECISIONS = ("auto", "fp32", "bf16")
+#: CPU flags (as /proc/cpuinfo and lscpu spell them) of hardware bf16 arithmetic.
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+CUDA_PROVIDER = "CUDAExecutionProvider"
+OPENVINO_HINT = "pip install 'm3vsnet[openvino]'"
+
+
+@lru_cache(maxsize=1)
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``, else ``lscpu``); empty where neither tells."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                if line.startswith("flags") and ":" in line:
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    try:
+        text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, check=False).stdout
+    except (OSError, subprocess.SubprocessError):
+        return frozenset()
+    for line in text.splitlines():
+        if line.strip().lower().startswith("flags:"):
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
+def cpu_model_name() -> str:
+    """The CPU's model name (as lscpu prints it), or "unknown"."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                if line.startswith("model name") and ":" in line:
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+def cpu_has_bf16(flags: frozenset[str] | set[str] | None = None) -> bool:
+    """Whether the CPU computes in bf16 in hardware (AMX-BF16 or AVX512-BF16)."""
+    flags = cpu_flags() if flags is None else flags
+    return any(flag in flags for flag in BF16_FLAGS)
+
+
+def openvino_installed() -> bool:
+    return importlib.util.find_spec("openvino") is not None
+
+
+def engine_version(backend: str) -> str:
+    """The installed version of ``backend``'s package."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    for package in ((backend, "onnxruntime-gpu") if backend == "onnxruntime" else (backend,)):
+        try:
+            return version(package)
+        except PackageNotFoundError:
+            continue
+    return "?"
+
+
+def onnxruntime_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return list(ort.get_available_providers())
+
+
+@dataclass(frozen=True)
+class Selection:
+    """The engine, device and precision the network's stages run with, and why."""
+
+    backend: str     # "onnxruntime" | "openvino"
+    device: str      # "cpu" | "cuda"
+    precision: str   # "fp32" | "bf16"
+    reason: str = ""
+
+    def describe(self) -> str:
+        where = "CUDA GPU, whole graph" if self.device == "cuda" else "CPU"
+        return f"{self.backend} {self.precision} ({where}){'; ' + self.reason if self.reason else ''}"
+
+
+def select(backend: str = "auto", precision: str = "auto", *, cpu_only: bool = False,
+           flags: frozenset[str] | set[str] | None = None, has_openvino: bool | None = None,
+           providers: list[str] | None = None) -> Selection:
+    """The :class:`Selection` for ``--backend`` and ``--precision``; :class:`InputError` when the
+    request cannot be met (an engine not installed, bf16 on a CPU or engine without it).
+
+    ``cpu_only``: never the CUDA provider (the export's CPU parity checks).  ``flags``,
+    ``has_openvino`` and ``providers`` default to this machine's (tests pass their own).
+    """
+    if backend not in BACKENDS:
+        raise InputError(f"--backend must be one of {', '.join(BACKENDS)}, not {backend!r}")
+    if precision not in PRECISIONS:
+        raise InputError(f"--precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
+    flags = cpu_flags() if flags is None else frozenset(flags)
+    has_openvino = openvino_installed() if has_openvino is None else has_openvino
+    providers = onnxruntime_providers() if providers is None else providers
+    bf16_cpu = cpu_has_bf16(flags)
+
+    if backend == "openvino" and not has_openvino:
+        raise InputError(f"--backend openvino: OpenVINO is not installed ({OPENVINO_HINT})")
+    if precision == "bf16":
+        if not bf16_cpu:
+            raise InputError("--precision bf16: this CPU has neither AMX-BF16 nor AVX512-BF16 (no amx_bf16 or "
+                             "avx512_bf16 in its flags), so bf16 would be emulated and slower; use --precision fp32")
+        if backend == "onnxruntime":
+            raise InputError("--precision bf16: onnxruntime's CPU provider has no bf16 convolutions; use "
+                             f"--backend openvino ({OPENVINO_HINT})")
+        if not has_openvino:
+            raise InputError(f"--precision bf16 needs the OpenVINO backend, which is not installed ({OPENVINO_HINT})")
+        return Selection("openvino", "cpu", "bf16", "bf16 asked; the CPU has " + _bf16_flags(flags))
+
+    if backend in ("auto", "onnxruntime") and CUDA_PROVIDER in providers and not cpu_only:
+        return Selection("onnxruntime", "cuda", "fp32", "onnxruntime's CUDA provider is installed")
+    if backend == "onnxruntime" or (backend == "auto" and not has_openvino):
+        why = "asked" if backend == "onnxruntime" else f"OpenVINO not installed ({OPENVINO_HINT} for it)"
+        return Selection("onnxruntime", "cpu", "fp32", why)
+    if precision == "auto" and bf16_cpu:
+        return Selection("openvino", "cpu", "bf16", "the CPU has " + _bf16_flags(flags))
+    why = "fp32 asked" if precision == "fp32" else "the CPU has no amx_bf16 or avx512_bf16"
+    return Selection("openvino", "cpu", "fp32", why)
+
+
+def _bf16_flags(flags: frozenset[str]) -> str:
+    return " and ".join(flag for flag in BF16_FLAGS if flag in flags)
+
+
+def add_backend_arguments(parser) -> None:
+    """``--backend`` and ``--precision`` (``m3vsnet infer`` and ``reconstruct``)."""
+    parser.add_argument("--backend", choices=BACKENDS, default="auto",
+                        help="engine of the network stages (default auto: onnxruntime's CUDA provider if installed, "
+                             f"else OpenVINO if installed ({OPENVINO_HINT}), else onnxruntime on the CPU)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
+                        help="precision of the network stages, never the cost volume or the refinement (default "
+                             "auto: bf16 where the CPU has AMX-BF16 or AVX512-BF16 and the backend supports it, "
+                             "else fp32)")
+
+
+# --- the engines ------------------------------------------------------------------------------
+class Graph:
+    """One ONNX graph ready to run: ``run(feeds) -> [outputs]`` in the order of ``outputs``."""
+
+    inputs: list[str]
+    outputs: list[str]
+
+    def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def input_rank(self, name: str) -> int | None:  # pragma: no cover - interface
+        """The rank of input ``name`` (None when the graph has no such input)."""
+        raise NotImplementedError
+
+
+class OnnxRuntimeGraph(Graph):
+    """An onnxruntime session of a graph (file name or serialized bytes) on the CPU or CUDA provider.
+
+    ``arena``: keep onnxruntime's memory arena (see :meth:`m3vsnet.runtime.model.DepthModel`); a feed
+    of another shape than the last one's gets a fresh session (:meth:`run`) so that the arena does not
+    keep a larger window's buffers through a memory-bounded run of smaller ones.
+    """
+
+    def __init__(self, model: str | bytes, threads: int, device: str = "cpu", arena: bool = False,
+                 outputs: list[str] | None = None):
+        self.model, self.threads, self.device, self.arena = model, threads, device, arena
+        self.session = self._session()
+        self.inputs = [i.name for i in self.session.get_inputs()]
+        self.outputs = outputs or [o.name for o in self.session.get_outputs()]
+        self._shape: tuple | None = None
+
+    def _session(self):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = self.threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3
+        options.enable_cpu_mem_arena = self.arena
+        # no memory pattern: it plans one block for a run's tensors from the first run and allocates it on
+        # the second (measured on the head at 640x512: 1.2 GB more peak and the second view's page faults)
+        options.enable_mem_pattern = False
+        # no busy-waiting threads after a run: NumPy builds the cost volume between the stages
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        providers = ([CUDA_PROVIDER, "CPUExecutionProvider"] if self.device == "cuda" else ["CPUExecutionProvider"])
+        return ort.InferenceSession(self.model, sess_options=options, providers=providers)
+
+    def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        shape = tuple(feeds[name].shape for name in self.inputs)
+        if self.arena and self._shape is not None and shape != self._shape:
+            self.session = None  # the old arena is freed before the new session allocates
+            self.session = self._session()
+        self._shape = shape
+        return self.session.run(self.outputs, {name: feeds[name] for name in self.inputs})
+
+    def input_rank(self, name: str) -> int | None:
+        return next((len(i.shape) for i in self.session.get_inputs() if i.name == name), None)
+
+
+class OpenVinoGraph(Graph):
+    """A graph compiled by OpenVINO for the CPU, once per input shape (static shapes), at ``precision``.
+
+    Up to ``cache`` compiled shapes are kept (each holds its own intermediate buffers); the tiles of a
+    view share one window shape, so a run compiles once per stage and size (about a second each).
+    """
+
+    def __init__(self, model: bytes, threads: int, precision: str = "fp32", cache: int = 2,
+                 outputs: list[str] | None = None):
+        import openvino as ov
+
+        self.core = ov.Core()
+        self.model = self.core.read_model(model, b"")
+        self.inputs = [port.get_any_name() for port in self.model.inputs]
+        self.outputs = outputs or [port.get_any_name() for port in self.model.outputs]
+        self.config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
+                       "INFERENCE_NUM_THREADS": int(threads), "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1}
+        self.cache = max(1, cache)
+        self._compiled: collections.OrderedDict[tuple, object] = collections.OrderedDict()
+
+    def _request(self, shapes: tuple):
+        request = self._compiled.get(shapes)
+        if request is not None:
+            self._compiled.move_to_end(shapes)
+            return request
+        while len(self._compiled) >= self.cache:
+            self._compiled.popitem(last=False)  # free the least recent shape's buffers first
+        model = self.model.clone()
+        model.reshape(dict(zip(self.inputs, (list(shape) for shape in shapes))))
+        request = self.core.compile_model(model, "CPU", self.config).create_infer_request()
+        self._compiled[shapes] = request
+        log.debug("OpenVINO compiled %s for %s", self.inputs, shapes)
+        return request
+
+    def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        arrays = [np.ascontiguousarray(feeds[name], dtype=np.float32) for name in self.inputs]
+        request = self._request(tuple(array.shape for array in arrays))
+        request.infer(dict(zip(self.inputs, arrays)), share_inputs=True, share_outputs=False)
+        return [np.array(request.get_tensor(name).data, copy=True) for name in self.outputs]
+
+    def input_rank(self, name: str) -> int | None:
+        return next((port.get_partial_shape().rank.get_length() for port in self.model.inputs
+                     if name in port.get_names()), None)
+
+
+def make_graph(model: str | bytes, selection: Selection, threads: int, precision: str | None = None,
+               arena: bool = False, cache: int = 2) -> Graph:
+    """A :class:`Graph` of ``model`` on the selected engine; ``precision`` overrides the selection's
+    (the refinement stage always runs in fp32)."""
+    precision = precision or selection.precision
+    if selection.backend == "openvino":
+        return OpenVinoGraph(model, threads, precision, cache)
+    return OnnxRuntimeGraph(model, threads, selection.device, arena)

@@ -1,0 +1,180 @@
+"""Backend and precision selection (runtime/backends.py), the CUDA path with its provider list mocked,
+and bf16's depth agreement with fp32 on a synthetic scene (where OpenVINO and a bf16 CPU are here)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from m3vsnet.runtime import backends
+from m3vsnet.runtime.backends import CUDA_PROVIDER, cpu_has_bf16, openvino_installed, select
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.images import read_image
+from m3vsnet.runtime.inference import network_inputs
+from m3vsnet.runtime.model import DEMO_MODEL_PATH, DepthModel
+from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.synthetic import make_synthetic_scene
+
+AMX = {"avx512f", "amx_bf16", "amx_tile"}
+ZEN = {"avx2", "avx512f"}          # no bf16 arithmetic
+CPU = ["CPUExecutionProvider"]
+GPU = [CUDA_PROVIDER, "CPUExecutionProvider"]
+bf16_here = pytest.mark.skipif(not (openvino_installed() and cpu_has_bf16()),
+                               reason="needs OpenVINO and a CPU with AMX-BF16 or AVX512-BF16")
+
+
+@pytest.mark.parametrize("backend, precision, flags, has_openvino, providers, expected", [
+    ("auto", "auto", AMX, False, CPU, ("onnxruntime", "cpu", "fp32")),     # base install
+    ("auto", "auto", AMX, True, CPU, ("openvino", "cpu", "bf16")),
+    ("auto", "auto", {"avx512_bf16"}, True, CPU, ("openvino", "cpu", "bf16")),
+    ("auto", "auto", ZEN, True, CPU, ("openvino", "cpu", "fp32")),         # CPU lacks bf16
+    ("auto", "fp32", AMX, True, CPU, ("openvino", "cpu", "fp32")),
+    ("onnxruntime", "auto", AMX, True, CPU, ("onnxruntime", "cpu", "fp32")),
+    ("openvino", "bf16", AMX, True, CPU, ("openvino", "cpu", "bf16")),
+    ("auto", "bf16", AMX, True, GPU, ("openvino", "cpu", "bf16")),           # bf16 asked: the CPU's
+    ("auto", "auto", AMX, True, GPU, ("onnxruntime", "cuda", "fp32")),      # onnxruntime-gpu present
+    ("onnxruntime", "fp32", ZEN, False, GPU, ("onnxruntime", "cuda", "fp32")),
+    ("openvino", "auto", AMX, True, GPU, ("openvino", "cpu", "bf16")),
+])
+def test_selection(backend, precision, flags, has_openvino, providers, expected):
+    chosen = select(backend, precision, flags=flags, has_openvino=has_openvino, providers=providers)
+    assert (chosen.backend, chosen.device, chosen.precision) == expected
+    assert chosen.reason
+
+
+def test_cpu_only_never_picks_cuda():
+    chosen = select("auto", "auto", cpu_only=True, flags=ZEN, has_openvino=False, providers=GPU)
+    assert (chosen.backend, chosen.device) == ("onnxruntime", "cpu")
+
+
+@pytest.mark.parametrize("backend, precision, flags, has_openvino, message", [
+    ("openvino", "auto", AMX, False, "OpenVINO is not installed .*m3vsnet\\[openvino\\]"),
+    ("auto", "bf16", ZEN, True, "neither AMX-BF16 nor AVX512-BF16"),
+    ("openvino", "bf16", ZEN, True, "neither AMX-BF16 nor AVX512-BF16"),
+    ("onnxruntime", "bf16", AMX, True, "onnxruntime's CPU provider has no bf16"),
+    ("auto", "bf16", AMX, False, "needs the OpenVINO backend, which is not installed"),
+    ("tensorrt", "auto", AMX, True, "--backend must be one of"),
+    ("auto", "fp16", AMX, True, "--precision must be one of"),
+])
+def test_requests_that_cannot_be_met_are_clear_errors(backend, precision, flags, has_openvino, message):
+    with pytest.raises(InputError, match=message):
+        select(backend, precision, flags=flags, has_openvino=has_openvino, providers=CPU)
+
+
+def test_bf16_flags():
+    assert cpu_has_bf16({"amx_bf16"}) and cpu_has_bf16({"avx512_bf16"})
+    assert not cpu_has_bf16(ZEN) and not cpu_has_bf16(set())
+    assert isinstance(backends.cpu_flags(), frozenset)
+
+
+@pytest.fixture(scope="module")
+def feeds(tmp_path_factory):
+    """The network inputs of a synthetic view at 320x256 with two sources (the demo model's D)."""
+    root = make_synthetic_scene(tmp_path_factory.mktemp("backends") / "s", seed=31, width=320, height=256,
+                                num_views=3)
+    scene = load_scene(root)
+    ids = [0] + scene.sources(0, 2)
+    model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="onnxruntime", precision="fp32")
+    return network_inputs([read_image(scene.views[i].image_path) for i in ids], [scene.views[i].cam for i in ids],
+                          scene.views[0].cam.depth_hypotheses(model.info.depth_num), model.info.image_mean,
+                          model.info.image_std)
+
+
+@pytest.fixture(scope="module")
+def fp32(feeds) -> dict[str, np.ndarray]:
+    return DepthModel(DEMO_MODEL_PATH, threads=1, backend="onnxruntime", precision="fp32").run(**feeds)
+
+
+def test_cuda_provider_runs_the_whole_graph(monkeypatch, feeds, fp32):
+    """With onnxruntime-gpu's provider listed, auto runs the whole graph on it (here onnxruntime falls back
+    to its CPU provider, so the depth is the fp32 depth)."""
+    monkeypatch.setattr(backends, "onnxruntime_providers", lambda: GPU)
+    model = DepthModel(DEMO_MODEL_PATH, threads=1)
+    assert model.selection.device == "cuda" and not model.has_stages
+    assert "whole graph" in model.describe_run() and "CUDA" in model.describe_run()
+    np.testing.assert_allclose(model.run(**feeds)["depth"], fp32["depth"], rtol=1e-4)
+
+
+def test_openvino_missing_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(backends, "openvino_installed", lambda: False)
+    with pytest.raises(InputError, match="OpenVINO is not installed"):
+        DepthModel(DEMO_MODEL_PATH, threads=1, backend="openvino")
+    assert DepthModel(DEMO_MODEL_PATH, threads=1).selection.backend in ("onnxruntime",)
+
+
+def test_infer_refuses_bf16_on_onnxruntime_in_one_line(tmp_path):
+    scene = make_synthetic_scene(tmp_path / "s", seed=3, width=96, height=64, num_views=3)
+    proc = subprocess.run([sys.executable, "-m", "m3vsnet", "infer", str(scene), "--out", str(tmp_path / "o"),
+                           "--backend", "onnxruntime", "--precision", "bf16"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "--precision bf16" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()                                # nothing written
+
+
+@pytest.mark.skipif(not openvino_installed(), reason="needs OpenVINO")
+def test_openvino_fp32_equals_onnxruntime(feeds, fp32):
+    model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="openvino", precision="fp32")
+    assert set(model.stage_precision.values()) == {"fp32"}
+    out = model.run(**feeds)
+    np.testing.assert_allclose(out["depth"], fp32["depth"], rtol=1e-4)
+    np.testing.assert_allclose(out["confidence"], fp32["confidence"], atol=1e-3)
+    tiled = model.run(**feeds, tile=24)  # a second window shape: its own compiled model
+    np.testing.assert_allclose(tiled["depth"], fp32["depth"], rtol=1e-4)
+
+
+@bf16_here
+def test_bf16_depth_agrees_with_fp32(feeds, fp32):
+    """bf16 in the features and the head, the refinement in fp32: the depth within 0.1 % of fp32's on
+    nearly every pixel (issue 15 measured 100 % at D=192 on DTU), and the export's measurement is in the
+    model and printed."""
+    model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="openvino", precision="bf16")
+    if "refine" not in model.stages:
+        pytest.skip("the bundled model is an earlier export without the refinement stage")
+    assert model.stage_precision == {"features": "bf16", "head": "bf16", "refine": "fp32"}
+    out = model.run(**feeds)
+    relative = np.abs(out["depth"].astype(np.float64) - fp32["depth"]) / fp32["depth"]
+    assert np.mean(relative <= 1e-3) >= 0.98
+    assert np.max(relative) < 1e-2
+    assert not np.array_equal(out["depth"], fp32["depth"])           # bf16 really ran
+    measured = json.loads(model.info.metadata["precision_errors"])["bf16"]
+    assert measured["within_0.1pct"] >= 0.98 and measured["max_rel"] < 1e-2
+    assert "bf16 vs fp32 at export: depth within 0.1 %" in model.describe_run()
+
+
+@pytest.mark.skipif(not openvino_installed(), reason="needs OpenVINO")
+def test_an_export_with_the_refinement_in_its_head_runs_that_head_in_fp32(tmp_path, monkeypatch, caplog):
+    """An earlier export (no refine stage; the head ends in the refined depth) cannot run its head in bf16
+    without the refinement's error: its head falls back to fp32 and says so."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    def value(name, shape):
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+
+    head = helper.make_model(helper.make_graph(
+        [helper.make_node("ReduceMean", ["variance"], ["depth_initial"], axes=[0, 3], keepdims=0),
+         helper.make_node("Identity", ["depth_initial"], ["depth"]),
+         helper.make_node("Identity", ["depth_initial"], ["confidence"])],
+        "earlier_head",
+        [value("variance", ["d", "h", "w", 32]), value("depth_values", [1, "D"]), value("inv_intrinsics", [1, 3, 3]),
+         value("guide", [1, 3, "h", "w"])],
+        [value("depth", ["one", "h", "w"]), value("depth_initial", ["one", "h", "w"]),
+         value("confidence", ["one", "h", "w"])]), opset_imports=[helper.make_opsetid("", 13)])
+    proto = onnx.load(str(DEMO_MODEL_PATH))
+    kept = [(e.key, e.value) for e in proto.metadata_props if e.key != "stage_refine"]
+    del proto.metadata_props[:]
+    for key, text in kept:
+        entry = proto.metadata_props.add()
+        entry.key = key
+        entry.value = base64.b64encode(head.SerializeToString()).decode("ascii") if key == "stage_head" else text
+    earlier = tmp_path / "earlier.onnx"
+    onnx.save(proto, str(earlier))
+    monkeypatch.setattr(backends, "cpu_has_bf16", lambda flags=None: True)
+    model = DepthModel(earlier, threads=1, backend="openvino", precision="bf16")
+    assert model.stage_precision["head"] == "fp32" and model.stage_precision["features"] == "bf16"
+    assert "refinement inside" in model.describe_run() and "export it again" in model.describe_run()
