@@ -2,16 +2,19 @@
 
 Data: the analytic sphere-on-plane scene of tests/conftest_fusion.py with 49 views, depth maps of
 400x296 ray-cast at the depth maps' cameras, images of 1600x1184 (JPEG, like the DTU test set),
-depth noise (0.3 mm), 2 % outliers and low-confidence patches; 10 sources per view.
+depth noise (0.3 mm), 2 % outliers and low-confidence patches (``--case noisy``), or exact depth
+(``--case exact``: about 4.9 M fused points, where the cloud preview's cost shows); 10 sources per view.
 
 Both sides do the same job end to end on the same run folder: read cameras, pair.txt, depth,
 confidence and images, filter (photometric 0.8, 1 px, 0.01, 3 views), fuse, colour, write a PLY
 of x y z red green blue.  m3vsnet is timed twice: doing exactly that, and with its default
-output, which adds normals (estimated from the depth maps and written as nx ny nz).  The masks of both are compared at equal thresholds.
+output, which adds normals (estimated from the depth maps and written as nx ny nz), and as ``m3vsnet
+fuse`` runs by default (normals and the cloud preview, ``fuse_and_write``).  The masks of both are
+compared at equal thresholds.
 Both run on one thread (OpenCV's and BLAS's pools set to 1).  Wall-clock and CPU seconds are
 both reported: on a shared machine the CPU time is the steadier measure of the work done.
 
-    OMP_NUM_THREADS=1 python bench/bench_fusion.py [--data DIR] [--repeat 3]
+    OMP_NUM_THREADS=1 python bench/bench_fusion.py [--case noisy|exact|both] [--data DIR] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -35,18 +38,18 @@ from conftest_fusion import write_analytic_run  # noqa: E402
 from reference_fusion import reference_fusion  # noqa: E402
 
 from m3vsnet.fusion.consistency import filter_depth_map  # noqa: E402
-from m3vsnet.fusion.fuse import FusionOptions, fuse_run, load_run  # noqa: E402
+from m3vsnet.fusion.fuse import FusionOptions, fuse_and_write, fuse_run, load_run  # noqa: E402
 from m3vsnet.fusion.ply import write_ply  # noqa: E402
 from m3vsnet.runtime.pairfile import select_sources  # noqa: E402
 
 
-def ensure_scene(data: Path) -> Path:
+def ensure_scene(data: Path, exact: bool = False) -> Path:
     if (data / "pair.txt").is_file() and len(list((data / "depth").glob("*.pfm"))) == 49:
         return data
     print(f"writing the 49-view scene to {data} (once) ...", file=sys.stderr)
     write_analytic_run(data, num_views=49, depth_size=(400, 296), image_scale=4, focal_ratio=1.8, num_sources=10,
-                       noise_std=0.3, outlier_fraction=0.02, low_confidence=True, seed=7, image_suffix=".jpg",
-                       gt_points=False)
+                       noise_std=0.0 if exact else 0.3, outlier_fraction=0.0 if exact else 0.02,
+                       low_confidence=not exact, seed=7, image_suffix=".jpg", gt_points=False)
     return data
 
 
@@ -69,16 +72,26 @@ def fast_masks(run_dir: Path, options: FusionOptions) -> dict[int, np.ndarray]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "m3vsnet-bench-fusion-49")
+    parser.add_argument("--case", choices=("noisy", "exact", "both"), default="both")
+    parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "m3vsnet-bench-fusion-49",
+                        help="scene folder (the exact case uses DATA-exact)")
     parser.add_argument("--repeat", type=int, default=3, help="runs of the fast fusion (best is reported)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
-    run_dir = ensure_scene(args.data)
+    for case in (("noisy", "exact") if args.case == "both" else (args.case,)):
+        data = args.data if case == "noisy" else args.data.with_name(args.data.name + "-exact")
+        bench_case(ensure_scene(data, exact=case == "exact"), case, args.repeat)
+        print()
+    return 0
+
+
+def bench_case(run_dir: Path, case: str, repeat: int) -> None:
     options = FusionOptions(photometric=0.8, geo_pixel=1.0, geo_depth=0.01, geo_views=3, num_sources=10)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         fast_times, fast_cpu, count = [], [], 0
         plain_times, plain_cpu = [], []
+        cli_times, cli_cpu = [], []
         plain_options = replace(options, normals=False)
 
         def time_fast() -> int:
@@ -90,6 +103,10 @@ def main() -> int:
             fast_fusion(run_dir, tmp / "plain.ply", plain_options)
             plain_times.append(time.perf_counter() - started)
             plain_cpu.append(time.process_time() - started_cpu)
+            started, started_cpu = time.perf_counter(), time.process_time()
+            fuse_and_write(run_dir, options, out=tmp / "cli.ply", preview=tmp / "cli.png", progress=False)
+            cli_times.append(time.perf_counter() - started)
+            cli_cpu.append(time.process_time() - started_cpu)
             return points
 
         time_fast()  # runs before and after the reference, so both see the machine's load of the moment
@@ -98,7 +115,7 @@ def main() -> int:
                                         options.geo_depth, options.geo_views, options.num_sources)
         reference_seconds = time.perf_counter() - started
         reference_cpu = time.process_time() - started_cpu
-        for _ in range(max(args.repeat - 1, 1)):
+        for _ in range(max(repeat - 1, 1)):
             count = time_fast()
         fast_seconds, fast_cpu_seconds = min(fast_times), min(fast_cpu)
         plain_seconds, plain_cpu_seconds = min(plain_times), min(plain_cpu)
@@ -110,8 +127,8 @@ def main() -> int:
     worst_view = min(float((reference[v] == ours[v]).mean()) for v in reference)
     ref_points = sum(int(m.sum()) for m in reference.values())
     threads = os.environ.get("OMP_NUM_THREADS", "unset")
-    print(f"fusion of 49 views, depth 400x296, images 1600x1184, 10 sources each (OMP_NUM_THREADS={threads}, "
-          f"{os.cpu_count()} cores)")
+    print(f"fusion of 49 views, {case} depth 400x296, images 1600x1184, 10 sources each "
+          f"(OMP_NUM_THREADS={threads}, {os.cpu_count()} cores)")
     print()
     print("| implementation | wall s | CPU s | points | speed-up (wall / CPU) |")
     print("|---|---|---|---|---|")
@@ -122,14 +139,18 @@ def main() -> int:
           f"{reference_cpu / plain_cpu_seconds:.1f}x |")
     print(f"| m3vsnet, with normals (best of {len(fast_times)}) | {fast_seconds:.2f} | {fast_cpu_seconds:.2f} "
           f"| {count} | {reference_seconds / fast_seconds:.1f}x / {reference_cpu / fast_cpu_seconds:.1f}x |")
+    cli_seconds, cli_cpu_seconds = min(cli_times), min(cli_cpu)
+    print(f"| `m3vsnet fuse` default: normals and the cloud preview (best of {len(cli_times)}) | {cli_seconds:.2f} | "
+          f"{cli_cpu_seconds:.2f} | {count} | {reference_seconds / cli_seconds:.1f}x / "
+          f"{reference_cpu / cli_cpu_seconds:.1f}x |")
     print()
     print(f"masks: {100 * identical:.3f}% of pixels identical (worst view {100 * worst_view:.3f}%), "
           f"kept pixels in common / in either: {100 * common / max(union, 1):.3f}%")
     for name, wall, cpu in (("like the reference", plain_seconds, plain_cpu_seconds),
-                            ("with normals", fast_seconds, fast_cpu_seconds)):
+                            ("with normals", fast_seconds, fast_cpu_seconds),
+                            ("m3vsnet fuse default", cli_seconds, cli_cpu_seconds)):
         met = min(reference_seconds / wall, reference_cpu / cpu) >= 10 and identical >= 0.99
         print(f"target (>= 10x in wall and CPU time, >= 99% identical masks), {name}: {'met' if met else 'NOT met'}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -92,19 +92,15 @@ def run(args: argparse.Namespace) -> int:
             print(f"  at {args.threshold:g}: precision {100 * tanks.precision:.2f}%  recall {100 * tanks.recall:.2f}%"
                   f"  F-score {100 * tanks.fscore:.2f}%")
         if args.render is not None:
-            from m3vsnet.fusion.render import camera_image_size, error_colors, write_render
+            from m3vsnet.fusion.render import error_colors, write_render
             from m3vsnet.runtime.camfile import read_cam
-            from m3vsnet.runtime.cameras import scale_camera
 
             errors = point_errors(recon.points, gt.points)
             max_error = args.max_error or args.threshold or args.max_dist / 10.0
             if args.render_scale <= 0:
                 raise InputError(f"--render-scale must be positive, not {args.render_scale:g}")
-            camera = read_cam(args.camera)
-            width, height = camera_image_size(camera)
-            size = (max(1, round(width * args.render_scale)), max(1, round(height * args.render_scale)))
-            write_render(args.render, recon.points, error_colors(errors, max_error),
-                         scale_camera(camera, size[0] / width, size[1] / height), size)
+            write_render(args.render, recon.points, error_colors(errors, max_error), read_cam(args.camera),
+                         scale=args.render_scale)
             results["render"] = {"path": str(args.render), "max_error": max_error}
             print(f"  error rendering (red = {max_error:g}) -> {args.render}")
     if args.json is not None:

@@ -100,6 +100,9 @@ class FusedCloud(PointCloud):
 
     view_ids: np.ndarray | None = None
     stats: dict = field(default_factory=dict)
+    #: the first view's depth-map camera and size ``(width, height)`` (what the preview is rendered from)
+    first_camera: Camera | None = None
+    first_size: tuple[int, int] | None = None
 
 
 @dataclass
@@ -426,6 +429,9 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
                            cloud.colors[keep], cloud.view_ids[keep])
     cloud.stats = {"views": len(views), "points_fused": fused_count, "points_after_voxel": after_voxel,
                    "points": len(cloud), "seconds": round(time.perf_counter() - started, 3), "per_view": per_view}
+    if views:
+        first = views[min(views)]
+        cloud.first_camera, cloud.first_size = first.camera, (first.depth.shape[1], first.depth.shape[0])
     return cloud
 
 
@@ -450,18 +456,15 @@ def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, ou
 
     run_dir = Path(run_dir)
     options = (options or FusionOptions()).validate()
-    views, pairs = load_run(run_dir, options)
-    cloud = fuse_views(views, pairs, options, progress)
+    cloud = fuse_run(run_dir, options, progress)
     out = Path(out) if out is not None else run_dir / "points.ply"
     thresholds = (f"photometric={options.photometric:g} geo_pixel={options.geo_pixel:g} "
                   f"geo_depth={options.geo_depth:g} geo_views={options.geo_views}")
     write_ply(out, cloud, comments=[f"m3vsnet fuse {comment + ' ' if comment else ''}{thresholds}"])
     stats = dict(cloud.stats, ply=str(out))
     if preview is not False and len(cloud):
-        first = views[min(views)]
-        height, width = first.depth.shape
         preview_path = Path(preview) if preview not in (True, None) else run_dir / "preview" / "points.png"
         # Twice the depth map's size: enough to see the cloud's structure.
-        write_render(preview_path, cloud.points, cloud.colors, scale_camera(first.camera, 2.0), (2 * width, 2 * height))
+        write_render(preview_path, cloud.points, cloud.colors, cloud.first_camera, cloud.first_size, scale=2.0)
         stats["preview"] = str(preview_path)
     return cloud, stats

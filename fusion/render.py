@@ -18,40 +18,57 @@ BACKGROUND = (255, 255, 255)
 
 def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: tuple[int, int],
                   radius: int = 1, background: tuple[int, int, int] = BACKGROUND) -> np.ndarray:
-    """An RGB uint8 image ``(H, W, 3)`` of coloured points seen by ``camera``; ``size`` is ``(width, height)``."""
+    """An RGB uint8 image ``(H, W, 3)`` of coloured points seen by ``camera``; ``size`` is ``(width, height)``.
+
+    A z-buffer in two vectorised passes: the nearest point per pixel it projects to
+    (``np.minimum.at`` over linear pixel indices), then the squares of ``radius`` as a minimum over the
+    ``(2 radius + 1)^2`` shifts of that per-pixel buffer, which is the same as drawing every point's
+    square and keeping the nearest at each pixel, at the cost of the image instead of the points.
+    """
     width, height = size
     image = np.empty((height, width, 3), np.uint8)
     image[:] = background
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = np.asarray(points).reshape(-1, 3)
     colors = np.asarray(colors).reshape(-1, 3)
     if len(points) == 0:
         return image
-    pixels, depth = camera.project(points)
-    front = np.isfinite(depth) & (depth > 1e-6) & np.all(np.isfinite(pixels), axis=-1)
-    cols = np.rint(pixels[front, 0]).astype(np.int64)
-    rows = np.rint(pixels[front, 1]).astype(np.int64)
-    depth, colors = depth[front], colors[front]
-    offsets = np.arange(-radius, radius + 1)
-    all_index, all_depth, all_source = [], [], []
-    source = np.arange(len(depth))
-    for dy in offsets:
-        for dx in offsets:
-            r, c = rows + dy, cols + dx
-            inside = (r >= 0) & (r < height) & (c >= 0) & (c < width)
-            all_index.append(r[inside] * width + c[inside])
-            all_depth.append(depth[inside])
-            all_source.append(source[inside])
-    index = np.concatenate(all_index)
-    if index.size == 0:
+    cols, rows, depth = _project(points, camera)
+    # points whose square reaches the image, in front of the camera
+    keep = ((depth > 1e-6) & (cols >= -radius) & (cols < width + radius) & (rows >= -radius)
+            & (rows < height + radius))
+    if not keep.any():
         return image
-    depth_all = np.concatenate(all_depth)
-    source_all = np.concatenate(all_source)
-    order = np.lexsort((depth_all, index))  # by pixel, then nearest first
-    index, source_all = index[order], source_all[order]
-    first = np.ones(index.size, dtype=bool)
-    first[1:] = index[1:] != index[:-1]
-    image.reshape(-1, 3)[index[first]] = colors[source_all[first]]
+    pad_w, pad_h = width + 2 * radius, height + 2 * radius            # the image with a border of radius
+    index = (rows[keep].astype(np.int64) + radius) * pad_w + (cols[keep].astype(np.int64) + radius)
+    depth = depth[keep]
+    nearest = np.full(pad_w * pad_h, np.inf)
+    np.minimum.at(nearest, index, depth)
+    winner = depth == nearest[index]
+    owner = np.full(pad_w * pad_h, -1, np.int64)
+    owner[index[winner]] = np.flatnonzero(keep)[winner]               # ties: any one of the nearest
+    nearest, owner = nearest.reshape(pad_h, pad_w), owner.reshape(pad_h, pad_w)
+    best = np.full((height, width), np.inf)
+    best_owner = np.full((height, width), -1, np.int64)
+    for dy in range(2 * radius + 1):
+        for dx in range(2 * radius + 1):
+            shifted = nearest[dy:dy + height, dx:dx + width]
+            closer = shifted < best
+            best[closer] = shifted[closer]
+            best_owner[closer] = owner[dy:dy + height, dx:dx + width][closer]
+    drawn = best_owner >= 0
+    image[drawn] = colors[best_owner[drawn]]
     return image
+
+
+def _project(points: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rounded pixel columns, rows and depths of world points ``(N, 3)`` (:meth:`Camera.project` written
+    per coordinate: NumPy's ``(N, 3) @ (3, 3)`` took 3 s for 5 M points, this 0.2 s)."""
+    proj = camera.projection[:3]
+    x, y, z = (points[:, i].astype(np.float64) for i in range(3))
+    row_values = [proj[r, 0] * x + proj[r, 1] * y + proj[r, 2] * z + proj[r, 3] for r in range(3)]
+    depth = row_values[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.rint(row_values[0] / depth), np.rint(row_values[1] / depth), depth
 
 
 def error_colors(errors: np.ndarray, max_error: float) -> np.ndarray:
@@ -69,10 +86,22 @@ def camera_image_size(camera: Camera) -> tuple[int, int]:
 
 
 def write_render(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray, camera: Camera,
-                 size: tuple[int, int] | None = None, radius: int = 1) -> np.ndarray:
-    """Render a cloud from ``camera`` and write it as a PNG (atomically); returns the image."""
+                 size: tuple[int, int] | None = None, radius: int = 1, scale: float = 1.0) -> np.ndarray:
+    """Render a cloud from ``camera`` and write it as a PNG (atomically); returns the image.
+
+    ``size`` is the camera's image ``(width, height)`` (default :func:`camera_image_size`); ``scale``
+    renders at that multiple of it, with the camera scaled to match (a 1/4 depth-map camera at 2: a
+    picture twice the depth map's size).
+    """
+    from m3vsnet.runtime.cameras import scale_camera
     from m3vsnet.runtime.images import write_image
 
-    image = render_points(points, colors, camera, size or camera_image_size(camera), radius)
+    if not scale > 0:
+        raise ValueError(f"the render scale must be positive, not {scale}")
+    width, height = size or camera_image_size(camera)
+    out = (max(1, round(width * scale)), max(1, round(height * scale)))
+    if out != (width, height):
+        camera = scale_camera(camera, out[0] / width, out[1] / height)
+    image = render_points(points, colors, camera, out, radius)
     write_image(path, image)
     return image

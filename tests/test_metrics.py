@@ -140,6 +140,36 @@ def test_render_splats_with_a_z_buffer():
     np.testing.assert_array_equal(colours[1], colours[2])
 
 
+def brute_force_render(points, colors, camera, size, radius):
+    """Every point's square drawn in turn, a pixel taking a point only when it is nearer (the definition)."""
+    width, height = size
+    image = np.full((height, width, 3), 255, np.uint8)
+    zbuffer = np.full((height, width), np.inf)
+    pixels, depth = camera.project(points)
+    for (u, v), z, colour in zip(pixels, depth, colors):
+        if not z > 1e-6:
+            continue
+        for row in range(int(np.rint(v)) - radius, int(np.rint(v)) + radius + 1):
+            for col in range(int(np.rint(u)) - radius, int(np.rint(u)) + radius + 1):
+                if 0 <= row < height and 0 <= col < width and z < zbuffer[row, col]:
+                    zbuffer[row, col] = z
+                    image[row, col] = colour
+    return image
+
+
+@pytest.mark.parametrize("radius", [0, 1, 2])
+def test_render_equals_a_brute_force_z_buffer(radius):
+    """A cloud of overlapping squares, some points off the image's edges or behind the camera."""
+    rng = np.random.default_rng(radius)
+    camera = Camera(np.eye(4), np.array([[40.0, 0, 23.5], [0, 40.0, 15.5], [0, 0, 1]]), 1.0, 1.0)
+    points = np.column_stack([rng.uniform(-8, 8, 600), rng.uniform(-5, 5, 600), rng.uniform(-2, 20, 600)])
+    colors = rng.integers(0, 255, (600, 3), dtype=np.uint8)
+    expected = brute_force_render(points, colors, camera, (48, 32), radius)
+    actual = render_points(points, colors, camera, (48, 32), radius=radius)
+    np.testing.assert_array_equal(actual, expected)
+    assert 0.1 < (expected != 255).any(-1).mean() < 1.0          # a partly covered image, not blank or full
+
+
 # --- the evaluate command -----------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
