@@ -7,7 +7,15 @@ Backends, each (backend, size) in its own subprocess so that peak RSS (``ru_maxr
 * ``whole``: onnxruntime running the exported model's whole graph (GridSample warp), when it fits;
 * ``runtime``: the runtime's default path: feature stage, NumPy cost volume, head stage, in tiles
   chosen by the memory budget (``--max-memory``, default what is available);
-* ``untiled``: the staged path forced into one tile (only for the tiled-vs-untiled depth column).
+* ``untiled``: the staged path forced into one tile (only for the tiled-vs-untiled depth column);
+* ``ort-fp32``, ``ov-fp32``, ``ov-bf16``: the runtime's path on one backend and precision
+  (``--backend``/``--precision``, :mod:`m3vsnet.runtime.backends`), in a second table with each one's
+  depth agreement with ``ort-fp32`` (share of pixels within 0.1 %, mean and largest difference).
+
+``eager`` is the network as published, run the way the published code infers: issue 15 asks for "the
+published network's forward in PyTorch eager, inference mode"; ``M3VSNet.forward`` under
+``torch.inference_mode()`` is that path (the paper's network, written from the paper and the published
+code's description; the volume accumulated in place one source at a time as the published code does).
 
 All run the same weights on the same views (the real ``../shared/data/dtu/scan37_full`` when
 present, else a synthetic scene; resized with their cameras) with the same threads.  The table gives
@@ -38,6 +46,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_SCENE = REPO.parent / "shared" / "data" / "dtu" / "scan37_full"
 BACKENDS = ("eager", "whole", "runtime", "untiled")
+#: the runtime's path on a given backend and precision (the second table)
+VARIANTS = {"ort-fp32": ("onnxruntime", "fp32"), "ov-fp32": ("openvino", "fp32"), "ov-bf16": ("openvino", "bf16")}
 
 
 def views_at(width: int, height: int, num_views: int, scene_path: str | None):
@@ -106,7 +116,10 @@ def worker(args: argparse.Namespace) -> None:
     else:
         from m3vsnet.runtime.inference import DepthEstimator
 
-        estimator = DepthEstimator(args.model, threads=args.threads, max_memory=args.max_memory)
+        backend, precision = VARIANTS.get(args.worker, ("auto", "auto"))
+        estimator = DepthEstimator(args.model, threads=args.threads, max_memory=args.max_memory, backend=backend,
+                                   precision=precision)
+        extra["network"] = estimator.describe_run()
         if args.worker == "whole":  # refused (an error line) when the whole graph would not fit
             check_memory(estimate_view_memory(width, height, args.depth_num, args.views),
                          memory_budget(args.max_memory))
@@ -153,8 +166,9 @@ def main() -> None:
     parser.add_argument("--max-memory", type=float, default=None, help="the runtime's memory budget in GiB")
     parser.add_argument("--scene", default=str(DEFAULT_SCENE) if DEFAULT_SCENE.is_dir() else None,
                         help="MVSNet-layout scene of the views (default: ../shared/data/dtu/scan37_full, else synthetic)")
-    parser.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated subset of {BACKENDS}")
-    parser.add_argument("--worker", choices=BACKENDS, help=argparse.SUPPRESS)
+    parser.add_argument("--backends", default=",".join(BACKENDS + tuple(VARIANTS)),
+                        help=f"comma-separated subset of {BACKENDS + tuple(VARIANTS)}")
+    parser.add_argument("--worker", choices=BACKENDS + tuple(VARIANTS), help=argparse.SUPPRESS)
     parser.add_argument("--size", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--depth-out", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--flops", action="store_true", help=argparse.SUPPRESS)
@@ -200,7 +214,8 @@ def main() -> None:
                    "--views", str(args.views), "--threads", str(args.threads), "--repeats", str(args.repeats),
                    "--checkpoint", args.checkpoint, "--model", args.model, "--depth-out", str(depth_out)]
             cmd += ["--scene", args.scene] if args.scene else []
-            cmd += ["--max-memory", str(args.max_memory)] if args.max_memory and backend == "runtime" else []
+            cmd += (["--max-memory", str(args.max_memory)]
+                    if args.max_memory and (backend == "runtime" or backend in VARIANTS) else [])
             cmd += ["--flops"] if backend == "eager" else []
             env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -246,6 +261,28 @@ def main() -> None:
         tile = rt.get("tile", "-") if "seconds" in rt else "-"
         print(f"| {size} | {seconds(eager)} | {seconds(whole)} | {seconds(rt)} | {ratio} | {gb(eager)} | {gb(whole)} | "
               f"{gb(rt)} | {tile if tile is not None else 'none'} | {rate} | {rel(rt, eager)} | {rel(rt, untiled)} |")
+    if any(v in backends for v in VARIANTS):
+        from m3vsnet.runtime.backends import BF16_FLAGS, cpu_flags, cpu_model_name
+
+        flags = [f for f in ("avx512f", "avx512_vnni", *BF16_FLAGS, "amx_int8", "amx_tile") if f in cpu_flags()]
+        print(f"\nBackends and precisions on {cpu_model_name()} (flags: {' '.join(flags) or 'none of avx512/amx'}); "
+              "depth against ort-fp32:\n")
+        print("| input | backend, precision | s/view | / eager | within 0.1 % | mean abs diff | max rel diff | peak GB |")
+        print("|---|---|---|---|---|---|---|---|")
+        for size, result in rows:
+            eager, base = result.get("eager", {}), result.get("ort-fp32", {})
+            for name in VARIANTS:
+                r = result.get(name)
+                if r is None:
+                    continue
+                ratio = f"{r['seconds'] / eager['seconds']:.2f}" if "seconds" in r and "seconds" in eager else "-"
+                agree = mean = worst = "-"
+                if "depth" in r and "depth" in base:
+                    diff = np.abs(r["depth"].astype(np.float64) - base["depth"])
+                    relative = diff / np.abs(base["depth"])
+                    agree, mean, worst = f"{100 * np.mean(relative <= 1e-3):.2f} %", f"{diff.mean():.3f}", \
+                        f"{relative.max():.1e}"
+                print(f"| {size} | {name} | {seconds(r)} | {ratio} | {agree} | {mean} | {worst} | {gb(r)} |")
     for size, result in rows:
         eager, rt = result.get("eager", {}), result.get("runtime", {})
         if len(eager.get("rounds", [])) > 1 and len(rt.get("rounds", [])) == len(eager["rounds"]):

@@ -12,9 +12,10 @@ chooses who runs them and wraps each engine behind one small interface (:class:`
   640x512), bf16 through the inference-precision hint.  On a CPU with AMX or AVX512-BF16 the bf16
   convolutions ran the head 2.3x faster than onnxruntime fp32 (issue 15's measurements).
 
-Precision applies to the network stages only: the variance volume is built in float32 NumPy
-(:mod:`m3vsnet.runtime.costvolume`), and the normal-depth refinement, its own stage in current
-exports, always runs in fp32 (in bf16 it carried most of the head's error).
+Precision applies to the head stage (the 3D U-Net, most of the work) only: the variance volume is
+built in float32 NumPy (:mod:`m3vsnet.runtime.costvolume`), the feature stage runs in fp32 (in bf16
+it tripled the depth error for 0.08 s per view), and the normal-depth refinement, its own stage in
+current exports, runs in fp32 (in bf16 it carried most of the head's error).
 
 ``auto`` picks, in order: the CUDA provider when present; OpenVINO when installed (bf16 when the
 CPU's flags show ``amx_bf16`` or ``avx512_bf16``, fp32 otherwise); onnxruntime on the CPU.

@@ -153,7 +153,8 @@ class DepthModel:
     created once and reused for every view.
 
     ``backend`` (``auto``, ``onnxruntime``, ``openvino``) and ``precision`` (``auto``, ``fp32``,
-    ``bf16``) choose how the feature and head stages run (:func:`~m3vsnet.runtime.backends.select`);
+    ``bf16``) choose the engine of the stages and the head's precision (the features and the refinement
+    stay fp32; :func:`~m3vsnet.runtime.backends.select`);
     ``selection`` says what was chosen and ``describe_run()`` what runs; ``cpu_only`` keeps it off the
     CUDA provider.
     """
@@ -202,7 +203,9 @@ class DepthModel:
         precision = self.selection.precision
         stages = {}
         for name, graph in blobs.items():
-            stage_precision = "fp32" if name == "refine" else precision
+            # bf16 in the head only: in the features it tripled the depth error (DTU scan37 at 640x512, D=192:
+            # within 0.1 % of fp32 on 93.5 % of pixels against 99.6 % with fp32 features) for 0.08 s per view
+            stage_precision = precision if name == "head" else "fp32"
             try:
                 stage = make_graph(graph, self.selection, self.threads, stage_precision, arena=name == "head",
                                    cache=4 if name == "features" else 2)

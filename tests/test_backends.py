@@ -129,13 +129,13 @@ def test_openvino_fp32_equals_onnxruntime(feeds, fp32):
 
 @bf16_here
 def test_bf16_depth_agrees_with_fp32(feeds, fp32):
-    """bf16 in the features and the head, the refinement in fp32: the depth within 0.1 % of fp32's on
+    """bf16 in the head, the features and the refinement in fp32: the depth within 0.1 % of fp32's on
     nearly every pixel (issue 15 measured 100 % at D=192 on DTU), and the export's measurement is in the
     model and printed."""
     model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="openvino", precision="bf16")
     if "refine" not in model.stages:
         pytest.skip("the bundled model is an earlier export without the refinement stage")
-    assert model.stage_precision == {"features": "bf16", "head": "bf16", "refine": "fp32"}
+    assert model.stage_precision == {"features": "fp32", "head": "bf16", "refine": "fp32"}
     out = model.run(**feeds)
     relative = np.abs(out["depth"].astype(np.float64) - fp32["depth"]) / fp32["depth"]
     assert np.mean(relative <= 1e-3) >= 0.98
@@ -176,5 +176,5 @@ def test_an_export_with_the_refinement_in_its_head_runs_that_head_in_fp32(tmp_pa
     onnx.save(proto, str(earlier))
     monkeypatch.setattr(backends, "cpu_has_bf16", lambda flags=None: True)
     model = DepthModel(earlier, threads=1, backend="openvino", precision="bf16")
-    assert model.stage_precision["head"] == "fp32" and model.stage_precision["features"] == "bf16"
+    assert model.stage_precision["head"] == "fp32"
     assert "refinement inside" in model.describe_run() and "export it again" in model.describe_run()
