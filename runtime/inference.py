@@ -115,7 +115,7 @@ class DepthEstimator:
 
     def describe_run(self) -> str:
         """What runs the network (engine, device, each stage's precision): :meth:`DepthModel.describe_run`."""
-        return self.model.describe_run()
+        return self.model.describe_run() if isinstance(self.model, DepthModel) else ""
 
     def check_request(self, depth_num: int | None = None, num_views: int | None = None) -> None:
         """:class:`InputError` when ``depth_num`` or ``num_views`` do not suit the model."""
@@ -317,8 +317,8 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     width, height = estimator.input_size(*_common_size([v.size for v in scene.views.values()]))
     summary = InferSummary(out_dir=out_dir, input_size=(width, height), depth_num=info.depth_num,
                            num_views=num_views)
-    if hasattr(estimator, "describe_run"):
-        summary.network = estimator.describe_run()
+    summary.network = estimator.describe_run() if hasattr(estimator, "describe_run") else ""
+    if summary.network:
         log.info("%s: %s", scene.name, summary.network)
 
     refs = options.views if options.views is not None else scene.view_ids
