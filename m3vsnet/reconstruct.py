@@ -122,6 +122,7 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.fuse import PRESETS, FusionOptions
+    from m3vsnet.runtime.backends import add_backend_arguments
     from m3vsnet.runtime.cli_infer import view_list
     from m3vsnet.runtime.cli_types import (existing_file, existing_path, float_range, int_range, nonnegative_float,
                                            nonnegative_int, output_dir, positive_float, positive_int)
@@ -148,6 +149,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="tile side in depth-map pixels (default: the largest that fits the memory budget)")
     parser.add_argument("--inverse-depth", action="store_true", help="sample depth hypotheses in inverse depth")
     parser.add_argument("--threads", type=positive_int, help="onnxruntime threads (default: physical cores)")
+    add_backend_arguments(parser)
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
                         help="fusion thresholds of a kind of scene (default: dtu's geometric checks with the "
                              "model's own confidence threshold)")
@@ -250,7 +252,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     infer_options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
                                  inverse_depth=args.inverse_depth, resume=args.resume, views=args.only,
                                  threads=args.threads, max_memory=args.max_memory, tile=args.tile,
-                                 progress=not args.quiet)
+                                 progress=not args.quiet, backend=args.backend, precision=args.precision)
     summary = infer_scene(scene_dir, run_dir, infer_options)
     times["infer"] = time.perf_counter() - t0
     log.info("%s: %s", scene.name, summary.format())

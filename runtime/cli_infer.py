@@ -25,6 +25,7 @@ def view_list(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.runtime.backends import add_backend_arguments
     from m3vsnet.runtime.cli_types import (existing_dir, existing_file, int_range, odd_positive_int, output_dir,
                                            positive_float, positive_int)
 
@@ -69,6 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--best-k", type=positive_int, default=None, metavar="K",
                         help="--method planesweep: average the best K sources' NCC (default: all sources)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_backend_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
                            max_side=args.max_side, inverse_depth=args.inverse_depth, resume=args.resume,
                            views=args.only, threads=args.threads, max_memory=args.max_memory, tile=args.tile,
                            depth_line=args.depth_line, resize_mode="resize" if args.resize else "crop",
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, backend=args.backend, precision=args.precision)
     estimator = None
     if args.method == "planesweep":
         from m3vsnet.runtime.planesweep import DEFAULT_WINDOW, PlaneSweepEstimator
@@ -88,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--model is not used by --method planesweep", args.model)
         if args.tile is not None:
             raise InputError("--tile belongs to the network (--method model)")
+        if (args.backend, args.precision) != ("auto", "auto"):
+            raise InputError("--backend and --precision belong to the network (--method model)")
         estimator = PlaneSweepEstimator(depth_num=args.depth_num or 192, window=args.window or DEFAULT_WINDOW,
                                         best_k=args.best_k, inverse_depth=args.inverse_depth,
                                         max_side=args.max_side, max_memory=args.max_memory,

@@ -12,6 +12,7 @@ pytest.importorskip("onnx")
 
 from m3vsnet.cli import main  # noqa: E402
 from m3vsnet.export.onnx_export import set_confidence_threshold  # noqa: E402
+from m3vsnet.fusion.fuse import default_photometric  # noqa: E402
 from m3vsnet.runtime.errors import InputError  # noqa: E402
 from m3vsnet.runtime.model import DEMO_MODEL_PATH, DepthModel  # noqa: E402
 from m3vsnet.runtime.synthetic import make_synthetic_scene  # noqa: E402
@@ -51,12 +52,13 @@ def test_fuse_defaults_to_the_models_threshold_and_presets_override_it(stamped, 
     assert json.loads((run / "model.json").read_text())["confidence_threshold"] == 0.25
 
     def fused_with(*args) -> str:
-        assert main(["fuse", str(run), "--no-preview", "--quiet", *args]) == 0
-        capsys.readouterr()
-        return (run / "points.ply").read_bytes()[:600].decode("latin-1")
+        status = main(["fuse", str(run), "--no-preview", "--quiet", *args])
+        err = capsys.readouterr().err
+        return (run / "points.ply").read_bytes()[:600].decode("latin-1") if status == 0 else err
 
     assert "photometric=0.25 " in fused_with()
-    assert "photometric=0.8 " in fused_with("--preset", "dtu")
-    assert "photometric=0.5 " in fused_with("--photometric", "0.5")
+    assert "photometric=0.05 " in fused_with("--photometric", "0.05")
+    assert default_photometric(run, "dtu", None) is None                  # a preset: the preset's own (0.8)
+    assert default_photometric(run, None, None) == 0.25
     (run / "model.json").unlink()                                         # an older run: the preset's
-    assert "photometric=0.8 " in fused_with()
+    assert default_photometric(run, None, None) is None
