@@ -64,7 +64,7 @@ def test_adapting_lowers_the_scene_loss_writes_a_verified_model_and_resumes(scen
 
 def test_reconstruct_with_adapt_records_the_adaptation(scene, tmp_path):
     assert main(["reconstruct", str(scene), "--out", str(tmp_path / "out"), "--adapt", "2", "--quiet",
-                 "--max-side", "128"]) == 0
+                 "--max-side", "128", "--photometric", "0.05"]) == 0
     report = json.loads((tmp_path / "out" / scene.name / "report.json").read_text())
     adaptation = report["adaptation"]
     assert adaptation["steps"] == 2 and np.isfinite(adaptation["loss_before"]) and np.isfinite(adaptation["loss_after"])

@@ -68,20 +68,6 @@ class AdaptResult:
                 f"{self.loss_before:.4f} -> {self.loss_after:.4f}; model {self.model} (D={self.depth_num})")
 
 
-def bf16_supported() -> bool:
-    """Whether this CPU has bfloat16 matrix units (AMX-BF16 or AVX512-BF16, from /proc/cpuinfo)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text(errors="ignore")
-    except OSError:
-        return False
-    flags = set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-            break
-    return bool(flags & {"amx_bf16", "avx512_bf16"})
-
-
 def _check_options(out: Path, steps: int, minutes: float, size: tuple[int, int], depth_num: int,
                    num_views: int, lr: float) -> None:
     if out.suffix.lower() != ".onnx":
@@ -112,6 +98,18 @@ def _training_minutes(work: Path) -> float:
     return sum(_log_column(work / "train_log.csv", "seconds")) / 60.0
 
 
+def bundled_confidence_threshold() -> float | None:
+    """The fusion threshold stored in the bundled default model (None when it has none)."""
+    import onnx
+
+    from m3vsnet.runtime.model import DEFAULT_MODEL_PATH
+
+    if not DEFAULT_MODEL_PATH.is_file():
+        return None
+    props = {entry.key: entry.value for entry in onnx.load(str(DEFAULT_MODEL_PATH)).metadata_props}
+    return float(props["confidence_threshold"]) if props.get("confidence_threshold") else None
+
+
 def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str | os.PathLike | None = None,
           steps: int = 0, minutes: float = 0.0, size: tuple[int, int] = DEFAULT_SIZE, depth_num: int = 192,
           num_views: int = 3, lr: float = DEFAULT_LR, resume: bool = False, work_dir: str | os.PathLike | None = None,
@@ -126,6 +124,7 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     import torch
 
     from m3vsnet.export.onnx_export import export_checkpoint
+    from m3vsnet.runtime.backends import cpu_has_bf16
     from m3vsnet.runtime.inputs import input_scene
     from m3vsnet.training.checkpoint import load_checkpoint
     from m3vsnet.training.config import TrainConfig
@@ -163,7 +162,7 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
         "init_from": str(source), "checkpoint_every": 10 ** 9, "checkpoint_minutes": 2.0,
         "epoch_checkpoints": False, "validate": True, "val_every_epochs": 10 ** 6, "val_max_samples": LOSS_WINDOWS,
         "val_data": "", "data_kind": "mvsnet", "workers": 0, "threads": threads,
-        "bf16": bf16_supported() and not torch.cuda.is_available(), "synthesize": 0, "seed": 0})
+        "bf16": cpu_has_bf16() and not torch.cuda.is_available(), "synthesize": 0, "seed": 0})
     if continuing and minutes:  # the time limit counts the minutes of the earlier runs too
         config.max_minutes = max(minutes - _training_minutes(work), 1e-6)
     config.validate_values()
@@ -177,7 +176,9 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     if result.checkpoint is None:
         raise InputError("the adaptation wrote no checkpoint", work)
     losses = _log_column(work / "validation.csv", "loss")
-    report = export_checkpoint(result.checkpoint, out, depth_num)
+    # starting from the bundled model: its measured fusion threshold is the adapted model's default too
+    threshold = bundled_confidence_threshold() if checkpoint is None else None
+    report = export_checkpoint(result.checkpoint, out, depth_num, confidence_threshold=threshold)
     adapted = AdaptResult(out, result.checkpoint, scene_dir, str(source), result.step, round(_training_minutes(work), 3),
                           losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"),
                           depth_num, size, report.max_depth_error)

@@ -70,7 +70,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     max_steps: int = 0                   #: > 0: stop after this many steps in total
     max_minutes: float = 0.0             #: > 0: stop (with a checkpoint) after this many minutes of this process
-    init_from: str = ""                  #: start from this checkpoint's weights (fresh optimiser, schedule and step)
+    init_from: str = ""                  #: start from this checkpoint's weights (a fresh schedule and step)
+    init_optimizer: bool = True          #: with init_from: also take its optimiser state (Adam's moments)
     steps_per_epoch: int = 0             #: > 0: cap the steps of an epoch (small machines)
 
     # bookkeeping

@@ -13,8 +13,9 @@ checkpoints and the validation results.  A run directory holds::
 
 ``resume=True`` continues from ``RUN/last.pt`` at exactly the step it holds: model, optimiser,
 random states and the position in the epoch's (seeded) data order; the learning rate is a function
-of the epoch (:func:`learning_rate`).  ``init_from`` starts a new run from another checkpoint's
-weights (fine-tuning, :mod:`m3vsnet.training.adapt`).  The ground truth
+of the epoch (:func:`learning_rate`).  ``init_from`` starts a new run (step 0, a fresh schedule) from
+another checkpoint's weights and, with ``init_optimizer``, its optimiser moments (fine-tuning,
+:mod:`m3vsnet.training.adaptation`).  The ground truth
 of a dataset is never given to the loss; it only feeds the validation metrics.
 """
 
@@ -400,7 +401,12 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
         step, epoch, epoch_step = 0, 0, 0
         last_path = out_dir / "last.pt"
         if config.init_from and not resume:
-            load_model_state(model, load_checkpoint(config.init_from, map_location=info.device), config.init_from)
+            start = load_checkpoint(config.init_from, map_location=info.device)
+            load_model_state(model, start, config.init_from)
+            if config.init_optimizer and start.get("optimizer_state"):
+                # Adam's moments carried over: a fresh Adam's first updates are ~lr on every weight at once
+                optimizer.load_state_dict(start["optimizer_state"])
+                _set_learning_rate(optimizer, config.lr)
         if resume:
             if not last_path.is_file():
                 raise InputError("nothing to resume: the run folder has no last.pt", out_dir)
