@@ -20,7 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     depth.add_argument("--thresholds", type=float, nargs="+", default=[2.0, 4.0, 8.0],
                        help="absolute depth errors to count under (default 2 4 8, DTU millimetres)")
     cloud = parser.add_argument_group("point clouds")
-    cloud.add_argument("--cloud", type=Path, help="reconstructed point cloud (PLY)")
+    cloud.add_argument("--cloud", type=Path, help="reconstructed point cloud (PLY), or a mesh (PLY with faces, OBJ, GLB, "
+                                                  "...: points sampled uniformly on its surface; needs the [mesh] extra)")
     cloud.add_argument("--gt-cloud", type=Path, help="ground-truth point cloud (PLY)")
     cloud.add_argument("--spacing", type=float, default=0.2, help="thin both clouds to this spacing (DTU: 0.2 mm; 0 = off)")
     cloud.add_argument("--max-dist", type=float, default=20.0, help="drop distances above this (DTU: 20 mm)")
@@ -28,7 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cloud.add_argument("--plane", type=float, nargs=4, metavar=("A", "B", "C", "D"),
                        help="keep ground-truth points with A x + B y + C z + D > 0 for completeness")
     cloud.add_argument("--obs-mask", type=Path, help=".npy bool array, one per reconstructed point: evaluated for accuracy")
-    cloud.add_argument("--seed", type=int, default=0, help="random order of the thinning")
+    cloud.add_argument("--seed", type=int, default=0, help="random order of the thinning (and of a mesh's samples)")
+    cloud.add_argument("--sample-spacing", type=float,
+                       help="a mesh is sampled with one point per S^2 of surface (default: --spacing, or the "
+                            "ground truth's point spacing when that is 0)")
     render = parser.add_argument_group("rendering")
     render.add_argument("--render", type=Path, help="PNG of the reconstruction coloured by its error to the ground truth")
     render.add_argument("--camera", type=Path, help="cam file to render from (needed with --render)")
@@ -41,6 +45,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _fmt(value: float) -> str:
     return "nan" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.4g}"
+
+
+def read_reconstruction(path: Path, gt, spacing: float, sample_spacing: float | None, seed: int):
+    """The reconstruction to evaluate and, for a mesh, what was sampled: a PLY cloud as it is
+    (``(cloud, None)``), or a mesh sampled uniformly on its surface (``(samples, info)``)."""
+    from m3vsnet.fusion.mesh import is_mesh_file, read_mesh, sample_surface
+    from m3vsnet.fusion.ply import PointCloud, read_ply
+    from m3vsnet.runtime.errors import InputError
+
+    if not is_mesh_file(path):
+        return read_ply(path), None
+    if sample_spacing is None:
+        from m3vsnet.fusion.mesh import point_spacing
+
+        sample_spacing = spacing if spacing > 0 else point_spacing(gt.points, neighbors=1)
+    if sample_spacing <= 0:
+        raise InputError(f"--sample-spacing must be positive, not {sample_spacing:g}")
+    mesh = read_mesh(path)
+    points = sample_surface(mesh, sample_spacing, seed=seed)
+    log.info("%s: %d triangles, %d points sampled on the surface (one per %.3g^2)", path, len(mesh.faces),
+             len(points), sample_spacing)
+    return PointCloud(points), {"triangles": len(mesh.faces), "samples": len(points), "sample_spacing": sample_spacing}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,7 +97,12 @@ def run(args: argparse.Namespace) -> int:
               + f"  coverage {100 * pooled['coverage']:.1f}%  mean {_fmt(pooled['mean_abs_error'])}"
               f"  median {_fmt(pooled['median_abs_error'])}")
     if cloud_mode:
-        recon, gt = read_ply(args.cloud), read_ply(args.gt_cloud)
+        gt = read_ply(args.gt_cloud)
+        recon, mesh_info = read_reconstruction(args.cloud, gt, args.spacing, args.sample_spacing, args.seed)
+        if mesh_info is not None:
+            results["mesh"] = mesh_info
+            if args.obs_mask is not None:
+                raise InputError("--obs-mask holds one entry per point of a cloud; a mesh has none", args.obs_mask)
         observability = None
         if args.obs_mask is not None:
             try:
@@ -83,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
                                  args.obs_mask)
         dtu = dtu_metrics(recon.points, gt.points, args.spacing, args.max_dist, observability, args.plane, args.seed)
         results["dtu"] = dtu.as_dict()
-        print(f"cloud: {len(recon)} points vs {len(gt)} ground truth (spacing {args.spacing:g}, max {args.max_dist:g})")
+        what = "mesh" if "mesh" in results else "cloud"
+        print(f"{what}: {len(recon)} points vs {len(gt)} ground truth (spacing {args.spacing:g}, max {args.max_dist:g})")
         print(f"  {'accuracy':>12} {'completeness':>12} {'overall':>12}")
         print(f"  {_fmt(dtu.accuracy):>12} {_fmt(dtu.completeness):>12} {_fmt(dtu.overall):>12}")
         if args.threshold is not None:

@@ -31,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preview", type=Path,
                         help="PNG rendering of the cloud from the first view (default RUN_DIR/preview/points.png)")
     parser.add_argument("--no-preview", action="store_true", help="write no preview rendering")
+    parser.add_argument("--no-report", action="store_true", help="do not write RUN_DIR/report.html")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -49,4 +50,13 @@ def run(args: argparse.Namespace) -> int:
           f"in {stats['seconds']:.2f} s -> {stats['ply']}")
     if "preview" in stats:
         print(f"preview -> {stats['preview']}")
+    if not args.no_report:
+        from dataclasses import asdict
+
+        from m3vsnet.fusion.report import write_run_report
+
+        fusion = {"preset": args.preset, **asdict(options), **stats}
+        report = write_run_report(args.run_dir, cloud=cloud, extra={"points": len(cloud), "fusion": fusion},
+                                  fused_anew=True)
+        print(f"report -> {report}")
     return 0

@@ -76,3 +76,47 @@ def write_render(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray
     image = render_points(points, colors, camera, size or camera_image_size(camera), radius)
     write_image(path, image)
     return image
+
+
+def sample_triangles(vertices: np.ndarray, faces: np.ndarray, count: int,
+                     seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``count`` points uniformly distributed by area on triangles: points ``(N, 3)``, the face of each,
+    and its barycentric weights ``(N, 3)``."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    corners = vertices[np.asarray(faces, dtype=np.int64)]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(faces), size=count, p=area / area.sum()) if area.sum() > 0 else np.zeros(0, np.int64)
+    r1, r2 = np.sqrt(rng.random(len(face))), rng.random(len(face))
+    weights = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+    points = np.einsum("nk,nkj->nj", weights, corners[face])
+    return points, face, weights
+
+
+def render_mesh(mesh, camera: Camera, size: tuple[int, int], colors: bool = False) -> np.ndarray:
+    """An RGB image of a triangle mesh seen by ``camera``: the surface sampled densely and splatted
+    (:func:`render_points`), shaded by a light at the camera (``colors``: the vertex colours shaded,
+    else a light grey)."""
+    width, height = size
+    points, face, weights = sample_triangles(mesh.vertices, mesh.faces, 6 * width * height)
+    corners = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces, dtype=np.int64)]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+    rays = points - camera.center[None, :]
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-30)
+    shade = 0.25 + 0.75 * np.abs(np.einsum("ij,ij->i", normals[face], rays))
+    if colors and getattr(mesh, "colors", None) is not None:
+        base = np.einsum("nk,nkj->nj", weights, mesh.colors[np.asarray(mesh.faces, dtype=np.int64)[face]].astype(np.float64))
+    else:
+        base = np.full((len(points), 3), 225.0)
+    return render_points(points, np.clip(base * shade[:, None], 0, 255).astype(np.uint8), camera, size, radius=0)
+
+
+def write_mesh_render(path: str | os.PathLike, mesh, camera: Camera, size: tuple[int, int],
+                      colors: bool = False) -> np.ndarray:
+    """Render a mesh from ``camera`` (:func:`render_mesh`) and write it as a PNG (atomically); returns the image."""
+    from m3vsnet.runtime.images import write_image
+
+    image = render_mesh(mesh, camera, size, colors)
+    write_image(path, image)
+    return image

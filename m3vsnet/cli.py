@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                                            "(no input: the built-in demo)"),
     "infer": ("m3vsnet.runtime.cli_infer", "depth and confidence maps of a scene with an ONNX model"),
     "fuse": ("m3vsnet.fusion.cli_fuse", "filter and fuse a reconstruction's depth maps into a PLY point cloud"),
+    "mesh": ("m3vsnet.fusion.cli_mesh", "a surface mesh from a fused cloud: screened Poisson, trimmed (needs the "
+                                        "[mesh] extra)"),
     "evaluate": ("m3vsnet.fusion.cli_evaluate", "depth-map and point-cloud metrics against ground truth"),
     "info": ("m3vsnet.runtime.cli_info", "describe a scene and list every problem found in it"),
     "convert": ("m3vsnet.runtime.cli_convert", "convert a COLMAP project into an MVSNet-layout scene"),

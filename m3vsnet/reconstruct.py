@@ -152,6 +152,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--photometric", type=float, help="fusion confidence threshold")
     parser.add_argument("--geo-views", type=int, help="fusion: sources that must agree")
     parser.add_argument("--voxel", type=float, dest="voxel_size", help="thin the fused cloud to this voxel size")
+    parser.add_argument("--mesh", action="store_true",
+                        help="also mesh each fused cloud (OUT/SCENE/mesh.ply, screened Poisson; needs the [mesh] extra)")
+    parser.add_argument("--mesh-depth", type=int, default=9, help="Poisson octree depth of --mesh (default 9)")
     parser.add_argument("--resume", action="store_true", help="skip views and scenes whose outputs are complete")
     parser.add_argument("--shard", type=parse_shard, metavar="I/N", help="run only scenes I, I+N, I+2N, ... of the batch")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -171,6 +174,7 @@ def evaluate_demo(cloud, scene_dir: Path, run_dir: Path) -> dict:
 def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespace) -> SceneOutcome:
     """All stages for one scene; raises on failure (the batch loop reports it)."""
     from m3vsnet.fusion.fuse import fuse_and_write, preset_options
+    from m3vsnet.fusion.report import write_run_report
     from m3vsnet.runtime.atomic import atomic_write_text
     from m3vsnet.runtime.inference import InferOptions, infer_scene
     from m3vsnet.runtime.memory import peak_rss
@@ -224,6 +228,14 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     cloud, fusion_stats = fuse_and_write(run_dir, fusion_options, progress=not args.quiet, comment=f"preset={preset}")
     times["fuse"] = time.perf_counter() - t0
 
+    mesh = None
+    if args.mesh:
+        from m3vsnet.fusion.mesh import MeshOptions, mesh_run
+
+        t0 = time.perf_counter()
+        mesh, _ = mesh_run(run_dir, MeshOptions(depth=args.mesh_depth, threads=args.threads or 0))
+        times["mesh"] = time.perf_counter() - t0
+
     outcome.views = len(summary.views_done) + len(summary.views_skipped)
     outcome.points = len(cloud)
     if scene.kind == "demo":
@@ -237,7 +249,10 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
               "seconds_total": round(outcome.seconds, 3), "peak_memory_bytes": peak_rss(),
               "inference": summary.as_dict(), "fusion": {"preset": preset, **asdict(fusion_options), **fusion_stats},
               "metrics": outcome.metrics}
+    if mesh is not None:
+        report["mesh"] = mesh.stats
     atomic_write_text(report_path, json.dumps(report, indent=1, default=str) + "\n")
+    write_run_report(run_dir, mesh=mesh, cloud=cloud)
     return outcome
 
 
@@ -252,6 +267,16 @@ def print_summary(outcomes: list[SceneOutcome], out_root: Path) -> None:
     print(f"outputs in {out_root}")
 
 
+def write_batch_index(outcomes: list[SceneOutcome], out_root: Path) -> Path:
+    """``OUT/index.html``: the batch's scenes with links to their reports."""
+    from m3vsnet.fusion.report import write_index
+
+    return write_index(out_root, [{"name": o.name, "kind": o.kind, "status": o.status, "views": o.views,
+                                   "points": o.points, "seconds": round(o.seconds, 1),
+                                   "overall": o.metrics.get("cloud", {}).get("overall"), "note": o.error,
+                                   "report": (out_root / o.name / "report.html").is_file()} for o in outcomes])
+
+
 def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
     """Where the demo's results are, and how good they are against the exact ground truth."""
     run_dir = out_root / outcome.name
@@ -259,6 +284,7 @@ def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
     depth = outcome.metrics.get("depth", {})
     print(f"point cloud: {run_dir / 'points.ply'} ({outcome.points} points)")
     print(f"previews:    {run_dir / 'preview'}")
+    print(f"report:      {run_dir / 'report.html'}")
     if cloud:
         print(f"accuracy {cloud['accuracy']:.3f} mm, completeness {cloud['completeness']:.3f} mm, "
               f"overall {cloud['overall']:.3f} mm (mean distances below 20 mm, against the exact ground truth)")
@@ -294,6 +320,7 @@ def run(args: argparse.Namespace) -> int:
             log.error("%s: failed: %s", scene.name, err)
             outcome = SceneOutcome(scene.name, scene.kind, status="failed", error=str(err))
         outcomes.append(outcome)
+    write_batch_index(outcomes, out_root)
     print_summary(outcomes, out_root)
     if demo:
         print_demo(outcomes[0], out_root)

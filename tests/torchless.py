@@ -37,3 +37,21 @@ def run_cli_without_torch(*args: str, timeout: float = 300) -> subprocess.Comple
     """Run ``m3vsnet ARGS...`` with torch blocked; exit status 99 if torch got imported anyway."""
     return subprocess.run([sys.executable, "-c", BLOCK_TORCH + _RUN_CLI, *map(str, args)], capture_output=True,
                           text=True, timeout=timeout)
+
+
+_BLOCK_MODULES = """
+import importlib.abc, sys
+class _Blocked(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in BLOCKED:
+            raise ImportError(f'No module named {name!r} (blocked by the test)', name=name)
+sys.meta_path.insert(0, _Blocked())
+"""
+
+
+def run_cli_without_modules(blocked: tuple[str, ...], *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run ``m3vsnet ARGS...`` where importing torch and each of ``blocked`` (top-level names) fails:
+    the base install without an optional extra."""
+    code = BLOCK_TORCH + f"BLOCKED = {tuple(blocked)!r}\n" + _BLOCK_MODULES + _RUN_CLI
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)

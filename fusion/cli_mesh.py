@@ -1,0 +1,48 @@
+"""``m3vsnet mesh RUN_DIR``: a surface from a reconstruction's fused cloud (screened Poisson, trimmed)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.fusion.mesh import MeshOptions
+
+    defaults = MeshOptions()
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                        help="a reconstruction's output folder with its fused cloud (points.ply) and depth maps")
+    parser.add_argument("--cloud", type=Path, help="the cloud to mesh (default RUN_DIR/points.ply)")
+    parser.add_argument("--depth", type=int, default=defaults.depth,
+                        help=f"Poisson octree depth: 2^depth cells across the scene (default {defaults.depth})")
+    parser.add_argument("--trim", type=float, default=defaults.trim, metavar="Q",
+                        help=f"remove the surface in the lowest Q quantile of point density (default {defaults.trim:g}; 0 = off)")
+    parser.add_argument("--max-gap", type=float, default=defaults.max_gap, metavar="K",
+                        help="remove surface farther than K point spacings from every point "
+                             f"(default {defaults.max_gap:g}; 0 = off)")
+    parser.add_argument("--decimate", type=int, metavar="N", help="at most N triangles (quadric decimation)")
+    parser.add_argument("--max-points", type=int, default=defaults.max_points,
+                        help=f"voxel-thin larger clouds to below this many points first (default {defaults.max_points})")
+    parser.add_argument("--threads", type=int, default=0, help="Poisson threads (default: all cores)")
+    parser.add_argument("--out", type=Path, help="output mesh: .ply, .obj or .glb (default RUN_DIR/mesh.ply)")
+    parser.add_argument("--no-preview", action="store_true", help="write no rendering (RUN_DIR/preview/mesh.png)")
+    parser.add_argument("--no-report", action="store_true", help="do not rewrite RUN_DIR/report.html with the mesh")
+
+
+def run(args: argparse.Namespace) -> int:
+    from m3vsnet.fusion.mesh import MeshOptions, mesh_run
+
+    options = MeshOptions(depth=args.depth, trim=args.trim, max_gap=args.max_gap, decimate=args.decimate,
+                          max_points=args.max_points, threads=args.threads).validate()
+    mesh, out = mesh_run(args.run_dir, options, cloud_path=args.cloud, out=args.out, preview=not args.no_preview)
+    stats = mesh.stats
+    print(f"{stats['triangles']} triangles, {stats['vertices']} vertices from {stats['points']} points "
+          f"(Poisson depth {options.depth}; {stats['trimmed_vertices']} unsupported vertices trimmed) "
+          f"in {stats['seconds']:.2f} s -> {out}")
+    if "preview" in stats:
+        print(f"preview -> {stats['preview']}")
+    if not args.no_report:
+        from m3vsnet.fusion.report import write_run_report
+
+        print(f"report -> {write_run_report(args.run_dir, mesh=mesh, extra={'mesh': stats})}")
+    return 0
