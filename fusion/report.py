@@ -59,7 +59,7 @@ def view_frame(points: np.ndarray, cameras: list[Camera] | None) -> dict:
         centred = points - points.mean(axis=0)
         up = np.linalg.svd(centred[:: max(1, len(centred) // 50000)], full_matrices=False)[2][2]
     up /= max(np.linalg.norm(up), 1e-30)
-    fit = 1.15 * radius / math.sin(math.radians(20.0))  # the whole cloud within the 40-degree field of view
+    fit = radius / math.sin(math.radians(20.0))  # the whole cloud within the 40-degree field of view
     if cameras:
         toward = cameras[0].center - center
         distance = max(float(np.linalg.norm(toward)), fit)

@@ -160,15 +160,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def evaluate_demo(cloud, scene_dir: Path, run_dir: Path) -> dict:
-    """Accuracy and completeness of the demo's cloud against the scene's exact ground truth."""
+def evaluate_demo(cloud, scene_dir: Path, run_dir: Path, mesh=None) -> dict:
+    """Accuracy and completeness of the demo's cloud (and mesh: points sampled on its surface as
+    densely as the ground truth's) against the scene's exact ground truth."""
     from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs
     from m3vsnet.fusion.ply import read_ply
 
     gt_cloud = read_ply(scene_dir / "gt" / "points.ply")
     cloud_metrics = dtu_metrics(cloud.points, gt_cloud.points, spacing=0.0, max_dist=20.0)
     depth_metrics = evaluate_depth_dirs(run_dir / "depth", scene_dir / "gt" / "depth_4")["pooled"]
-    return {"cloud": cloud_metrics.as_dict(), "depth": depth_metrics}
+    metrics = {"cloud": cloud_metrics.as_dict(), "depth": depth_metrics}
+    if mesh is not None:
+        from m3vsnet.fusion.mesh import sample_surface
+        from m3vsnet.runtime.synthetic import POINT_SPACING
+
+        samples = sample_surface(mesh, POINT_SPACING)
+        metrics["mesh"] = dtu_metrics(samples, gt_cloud.points, spacing=0.0, max_dist=20.0).as_dict()
+    return metrics
 
 
 def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespace) -> SceneOutcome:
@@ -240,7 +248,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     outcome.points = len(cloud)
     if scene.kind == "demo":
         t0 = time.perf_counter()
-        outcome.metrics = evaluate_demo(cloud, scene_dir, run_dir)
+        outcome.metrics = evaluate_demo(cloud, scene_dir, run_dir, mesh)
         times["evaluate"] = time.perf_counter() - t0
     outcome.seconds = time.perf_counter() - started
     outcome.status = "done"
@@ -288,6 +296,10 @@ def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
     if cloud:
         print(f"accuracy {cloud['accuracy']:.3f} mm, completeness {cloud['completeness']:.3f} mm, "
               f"overall {cloud['overall']:.3f} mm (mean distances below 20 mm, against the exact ground truth)")
+    mesh = outcome.metrics.get("mesh", {})
+    if mesh:
+        print(f"mesh:        {run_dir / 'mesh.ply'}: accuracy {mesh['accuracy']:.3f} mm, completeness "
+              f"{mesh['completeness']:.3f} mm, overall {mesh['overall']:.3f} mm (points sampled on its surface)")
     if depth:
         shares = ", ".join(f"{100 * share:.1f}% within {t} mm" for t, share in depth["within"].items())
         print(f"depth maps:  {shares}; mean abs error {depth['mean_abs_error']:.2f} mm, "

@@ -50,6 +50,12 @@ def test_a_bad_scene_is_reported_by_name_and_the_batch_finishes(scene_dir, tmp_p
     report = json.loads((tmp_path / "out" / "a_good" / "report.json").read_text())
     assert report["complete"] and report["views"] == 6 and report["points"] > 0
     assert len(read_ply(tmp_path / "out" / "a_good" / "points.ply")) == report["points"]
+    # The good scene's report (its cloud, the depth and confidence previews of its 6 views), and the
+    # batch's index linking to it and naming the failures.
+    page = (tmp_path / "out" / "a_good" / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 1 + 2 * 6 and f'"count":{report["points"]}' in page
+    index = (tmp_path / "out" / "index.html").read_text()
+    assert 'href="a_good/report.html"' in index and "cam file is missing" in index
     assert not (tmp_path / "out" / "b_corrupt_image" / "points.ply").exists()
 
 
@@ -100,7 +106,8 @@ def test_bad_shard_is_a_clean_error(scene_dir, capsys):
 def test_the_demo_reconstructs_and_prints_its_accuracy(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("M3VSNET_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr("m3vsnet.reconstruct.DEMO_SIZE", SIZE)
-    assert main(["reconstruct", "--quiet", "--out", str(tmp_path / "demo"), "--photometric", "0.3"]) == 0
+    assert main(["reconstruct", "--quiet", "--out", str(tmp_path / "demo"), "--photometric", "0.3",
+                 "--mesh", "--mesh-depth", "7"]) == 0
     out = capsys.readouterr().out
     assert "accuracy" in out and "completeness" in out
     report = json.loads((tmp_path / "demo" / "demo" / "report.json").read_text())
@@ -109,6 +116,11 @@ def test_the_demo_reconstructs_and_prints_its_accuracy(tmp_path, monkeypatch, ca
     # The model's depth maps are far closer to the truth than the middle of the depth range.
     assert report["metrics"]["depth"]["mean_abs_error"] < 40.0
     assert (tmp_path / "demo" / "demo" / "preview" / "points.png").is_file()
+    # --mesh: the surface, scored like the cloud, in the report.
+    mesh = report["metrics"]["mesh"]
+    assert (tmp_path / "demo" / "demo" / "mesh.ply").is_file() and report["mesh"]["triangles"] > 1000
+    assert mesh["accuracy"] < 3 * cloud["accuracy"] and mesh["completeness"] < 3 * cloud["completeness"]
+    assert "mesh:" in out and '"mesh":{"count":' in (tmp_path / "demo" / "demo" / "report.html").read_text()
 
 
 @pytest.mark.slow
