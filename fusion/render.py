@@ -98,7 +98,8 @@ def render_mesh(mesh, camera: Camera, size: tuple[int, int], colors: bool = Fals
     (:func:`render_points`), shaded by a light at the camera (``colors``: the vertex colours shaded,
     else a light grey)."""
     width, height = size
-    points, face, weights = sample_triangles(mesh.vertices, mesh.faces, 6 * width * height)
+    # About 20 samples per pixel of surface: few enough pixels stay empty to go unseen.
+    points, face, weights = sample_triangles(mesh.vertices, mesh.faces, 20 * width * height)
     corners = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces, dtype=np.int64)]
     normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)

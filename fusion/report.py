@@ -211,6 +211,38 @@ def _previews(run_dir: Path) -> str:
     return "\n".join(parts)
 
 
+#: Rows of the cloud / mesh comparison table: (key, label).
+_CLOUD_ROWS = (("accuracy", "accuracy (mm)"), ("completeness", "completeness (mm)"), ("overall", "overall (mm)"),
+               ("accuracy_median", "accuracy, median"), ("completeness_median", "completeness, median"),
+               ("reconstruction_points", "points evaluated"), ("ground_truth_points", "ground-truth points"))
+
+
+def _metrics(metrics: dict) -> str:
+    """The metrics: cloud and mesh side by side (same rows), depth-map shares, anything else flat."""
+    if not metrics:
+        return "<p>no ground truth: no metrics</p>"
+    parts = []
+    columns = [name for name in ("cloud", "mesh") if isinstance(metrics.get(name), dict)]
+    if columns:
+        head = "<tr><th></th>" + "".join(f"<th>{name}</th>" for name in columns) + "</tr>"
+        body = "".join(f"<tr><td>{html.escape(label)}</td>"
+                       + "".join(f"<td class=\"num\">{_fmt(metrics[name].get(key))}</td>" for name in columns)
+                       + "</tr>" for key, label in _CLOUD_ROWS if any(key in metrics[name] for name in columns))
+        parts.append(f"<table>{head}{body}</table>")
+    depth = metrics.get("depth")
+    if isinstance(depth, dict):
+        rows = [(f"depth within {t} mm (%)", 100 * share) for t, share in (depth.get("within") or {}).items()]
+        rows += [(f"depth {key.replace('_', ' ')}", depth[key]) for key in ("mean_abs_error", "median_abs_error")
+                 if key in depth]
+        if "coverage" in depth:
+            rows.append(("depth coverage (%)", 100 * depth["coverage"]))
+        parts.append(_table(rows))
+    rest = {k: v for k, v in metrics.items() if k not in ("cloud", "mesh", "depth")}
+    if rest:
+        parts.append(_table(_flatten(rest)))
+    return "\n".join(parts)
+
+
 def render_report(summary: dict, data: dict, previews: str = "", title: str | None = None) -> str:
     """The page's HTML from a run's summary (the report.json fields), the viewer data and preview HTML."""
     from m3vsnet import __version__
@@ -223,8 +255,7 @@ def render_report(summary: dict, data: dict, previews: str = "", title: str | No
     header = (f"<h1>{html.escape(title)}</h1><p>" + " &middot; ".join(f"{html.escape(str(k))}: {_fmt(v)}"
                                                                           for k, v in facts)
               + f"</p><p>written by m3vsnet {html.escape(__version__)} on {time.strftime('%Y-%m-%d %H:%M:%S')}</p>")
-    side = ["<h2>Metrics</h2>", _table(_flatten(summary.get("metrics") or {}))
-            if summary.get("metrics") else "<p>no ground truth: no metrics</p>"]
+    side = ["<h2>Metrics</h2>", _metrics(summary.get("metrics") or {})]
     timings = [(k, v) for k, v in (summary.get("seconds") or {}).items()]
     if "seconds_total" in summary:
         timings.append(("total", summary["seconds_total"]))
