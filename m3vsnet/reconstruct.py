@@ -309,6 +309,11 @@ def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.errors import InputError
 
+    if args.mesh:  # before any work: without the [mesh] extra, one line says what to install
+        from m3vsnet.fusion.mesh import MeshOptions, require_mesh_libs
+
+        require_mesh_libs()
+        MeshOptions(depth=args.mesh_depth).validate()
     demo = not args.inputs
     if demo:
         scenes = [SceneInput("demo", "demo", demo_scene())]

@@ -213,7 +213,8 @@ def test_a_folder_without_a_fused_cloud_fails_with_one_line(tmp_path, capsys):
 
 
 def test_without_the_mesh_extra_one_line_says_what_to_install(run):
-    result = run_cli_without_modules(("open3d", "trimesh"), "mesh", str(run))
-    assert result.returncode == 2, result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "pip install 'm3vsnet[mesh]'" in lines[0]
+    for args in (("mesh", str(run)), ("reconstruct", str(run), "--mesh")):  # reconstruct: before any work
+        result = run_cli_without_modules(("open3d", "trimesh"), *args)
+        assert result.returncode == 2, result.stderr
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and "pip install 'm3vsnet[mesh]'" in lines[0], lines

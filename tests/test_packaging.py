@@ -17,6 +17,17 @@ def test_base_dependencies_never_pull_torch():
     assert any(d.startswith("torch") for d in project["optional-dependencies"]["train"])
 
 
+def test_meshing_is_an_extra_the_tests_include_and_the_viewer_ships_as_package_data():
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    project = pyproject["project"]
+    assert not [d for d in project["dependencies"] if d.lower().startswith(("open3d", "trimesh"))]
+    mesh = project["optional-dependencies"]["mesh"]
+    assert any(d.startswith("open3d") for d in mesh) and any(d.startswith("trimesh") for d in mesh)
+    assert "mesh" in project["optional-dependencies"]["test"][0]
+    assert "templates/*.html" in pyproject["tool"]["setuptools"]["package-data"]["m3vsnet.fusion"]
+    assert (REPO / "fusion" / "templates" / "report.html").is_file()
+
+
 def test_runtime_and_fusion_import_without_torch():
     code = """
 import pkgutil, importlib

@@ -71,6 +71,26 @@ def test_fuse_writes_the_report_with_its_settings(run, capsys):
     assert page_data(run / "report.html")["cloud"]["count"] == len(read_ply(run / "points.ply"))
 
 
+def test_the_report_needs_neither_open3d_nor_trimesh(run):
+    from torchless import run_cli_without_modules
+
+    (run / "report.html").unlink(missing_ok=True)
+    result = run_cli_without_modules(("open3d", "trimesh"), "fuse", str(run), "--geo-views", "2", "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert page_data(run / "report.html")["cloud"]["count"] > 0
+
+
+def test_a_large_mesh_is_decimated_for_the_view_and_the_page_says_so(run):
+    pytest.importorskip("open3d")
+    from m3vsnet.fusion.mesh import MeshOptions, mesh_cloud
+
+    cloud = read_ply(run / "points.ply")
+    mesh = mesh_cloud(cloud, MeshOptions(depth=6))
+    data = viewer_data(cloud, mesh, max_faces=1000)
+    assert data["mesh"]["count"] <= 1000 < len(mesh.faces)
+    assert any("decimated" in note for note in data["notes"])
+
+
 browser = find_browser()
 needs_browser = pytest.mark.skipif(browser is None, reason="no Chromium (apt-get install chromium)")
 
