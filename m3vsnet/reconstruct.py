@@ -190,7 +190,8 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     outcome = SceneOutcome(scene.name, scene.kind)
     run_dir = out_root / scene.name
     report_path = run_dir / "report.json"
-    if args.resume and report_path.is_file() and (run_dir / "points.ply").is_file():
+    if (args.resume and report_path.is_file() and (run_dir / "points.ply").is_file()
+            and (not args.mesh or (run_dir / "mesh.ply").is_file())):
         previous = json.loads(report_path.read_text())
         if previous.get("complete"):
             outcome.status, outcome.views, outcome.points = "skipped", previous["views"], previous["points"]
