@@ -19,6 +19,6 @@ def run(args: argparse.Namespace) -> int:
 
     from m3vsnet.export.onnx_export import export_checkpoint
 
-    torch.set_grad_enabled(False)
-    export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter)  # logs its report
+    with torch.no_grad():  # not set_grad_enabled(False): an in-process caller (the tests) keeps its autograd
+        export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter)  # logs its report
     return 0
