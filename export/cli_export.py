@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
 
     from m3vsnet.export.onnx_export import export_checkpoint
 
-    torch.set_grad_enabled(False)
-    export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter,  # logs its report
-                      confidence_threshold=args.confidence_threshold)
+    with torch.no_grad():  # not set_grad_enabled(False): an in-process caller (the tests) keeps its autograd
+        export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter,  # logs its report
+                          confidence_threshold=args.confidence_threshold)
     return 0

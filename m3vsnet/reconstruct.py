@@ -163,6 +163,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="keep what is complete and was made with the same settings; redo what the changed "
                              "settings change (fusion only, or inference too)")
+    parser.add_argument("--mesh", action="store_true",
+                        help="also mesh each fused cloud (OUT/SCENE/mesh.ply, screened Poisson; needs the [mesh] extra)")
+    parser.add_argument("--mesh-depth", type=int_range(1, 16), default=9, help="Poisson octree depth of --mesh (default 9)")
     parser.add_argument("--shard", type=parse_shard, metavar="I/N", help="run only scenes I, I+N, I+2N, ... of the batch")
     parser.add_argument("--adapt", type=nonnegative_int, metavar="STEPS", default=0,
                         help="first fine-tune the model on each scene's own views for this many steps, without "
@@ -174,15 +177,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def evaluate_demo(cloud, scene_dir: Path, run_dir: Path) -> dict:
-    """Accuracy and completeness of the demo's cloud against the scene's exact ground truth."""
+def evaluate_demo(cloud, scene_dir: Path, run_dir: Path, mesh=None) -> dict:
+    """Accuracy and completeness of the demo's cloud (and mesh: points sampled on its surface as
+    densely as the ground truth's) against the scene's exact ground truth."""
     from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs
     from m3vsnet.fusion.ply import read_ply
 
     gt_cloud = read_ply(scene_dir / "gt" / "points.ply")
     cloud_metrics = dtu_metrics(cloud.points, gt_cloud.points, spacing=0.0, max_dist=20.0)
     depth_metrics = evaluate_depth_dirs(run_dir / "depth", scene_dir / "gt" / "depth_4")["pooled"]
-    return {"cloud": cloud_metrics.as_dict(), "depth": depth_metrics}
+    metrics = {"cloud": cloud_metrics.as_dict(), "depth": depth_metrics}
+    if mesh is not None:
+        from m3vsnet.fusion.mesh import sample_surface
+        from m3vsnet.runtime.synthetic import POINT_SPACING
+
+        samples = sample_surface(mesh, POINT_SPACING)
+        metrics["mesh"] = dtu_metrics(samples, gt_cloud.points, spacing=0.0, max_dist=20.0).as_dict()
+    return metrics
 
 
 def fusion_options_of(args: argparse.Namespace, demo: bool, run_dir: Path | None = None):
@@ -216,6 +227,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     skipped.
     """
     from m3vsnet.fusion.fuse import fuse_and_write
+    from m3vsnet.fusion.report import write_run_report
     from m3vsnet.runtime.atomic import atomic_write_text
     from m3vsnet.runtime.inference import InferOptions, infer_scene
     from m3vsnet.runtime.inputs import prepare_scene
@@ -266,7 +278,8 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
         before = previous.get("settings", {}).get("fusion")
         previous_views = sorted(previous.get("inference", {}).get("views_done", [])
                                 + previous.get("inference", {}).get("views_skipped", []))
-        if not summary.views_done and previous_views == views and before == fusion_settings:
+        meshed = not args.mesh or (run_dir / "mesh.ply").is_file()  # --mesh on a scene not meshed yet: redo it
+        if not summary.views_done and previous_views == views and before == fusion_settings and meshed:
             outcome.status, outcome.points = "skipped", previous["points"]
             outcome.metrics = previous.get("metrics", {})
             return outcome
@@ -279,10 +292,18 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     cloud, fusion_stats = fuse_and_write(run_dir, fusion_options, progress=not args.quiet, comment=f"preset={preset}")
     times["fuse"] = time.perf_counter() - t0
 
+    mesh = None
+    if args.mesh:
+        from m3vsnet.fusion.mesh import MeshOptions, mesh_run
+
+        t0 = time.perf_counter()
+        mesh, _ = mesh_run(run_dir, MeshOptions(depth=args.mesh_depth, threads=args.threads or 0))
+        times["mesh"] = time.perf_counter() - t0
+
     outcome.points = len(cloud)
     if scene.kind == "demo":
         t0 = time.perf_counter()
-        outcome.metrics = evaluate_demo(cloud, scene_dir, run_dir)
+        outcome.metrics = evaluate_demo(cloud, scene_dir, run_dir, mesh)
         times["evaluate"] = time.perf_counter() - t0
     outcome.seconds = time.perf_counter() - started
     outcome.status = "done"
@@ -294,7 +315,10 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
               "inference": summary.as_dict(), "fusion": {"preset": preset, **asdict(fusion_options), **fusion_stats},
               "metrics": outcome.metrics,
               "adaptation": adaptation.as_dict() if adaptation is not None else None}
+    if mesh is not None:
+        report["mesh"] = mesh.stats
     atomic_write_text(report_path, json.dumps(report, indent=1, default=str) + "\n")
+    write_run_report(run_dir, mesh=mesh, cloud=cloud)
     return outcome
 
 
@@ -321,6 +345,16 @@ def print_summary(outcomes: list[SceneOutcome], out_root: Path) -> None:
     print(f"outputs in {out_root}")
 
 
+def write_batch_index(outcomes: list[SceneOutcome], out_root: Path) -> Path:
+    """``OUT/index.html``: the batch's scenes with links to their reports."""
+    from m3vsnet.fusion.report import write_index
+
+    return write_index(out_root, [{"name": o.name, "kind": o.kind, "status": o.status, "views": o.views,
+                                   "points": o.points, "seconds": round(o.seconds, 1),
+                                   "overall": o.metrics.get("cloud", {}).get("overall"), "note": o.error,
+                                   "report": (out_root / o.name / "report.html").is_file()} for o in outcomes])
+
+
 def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
     """Where the demo's results are, and how good they are against the exact ground truth."""
     run_dir = out_root / outcome.name
@@ -328,9 +362,14 @@ def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
     depth = outcome.metrics.get("depth", {})
     print(f"point cloud: {run_dir / 'points.ply'} ({outcome.points} points)")
     print(f"previews:    {run_dir / 'preview'}")
+    print(f"report:      {run_dir / 'report.html'}")
     if cloud:
         print(f"accuracy {cloud['accuracy']:.3f} mm, completeness {cloud['completeness']:.3f} mm, "
               f"overall {cloud['overall']:.3f} mm (mean distances below 20 mm, against the exact ground truth)")
+    mesh = outcome.metrics.get("mesh", {})
+    if mesh:
+        print(f"mesh:        {run_dir / 'mesh.ply'}: accuracy {mesh['accuracy']:.3f} mm, completeness "
+              f"{mesh['completeness']:.3f} mm, overall {mesh['overall']:.3f} mm (points sampled on its surface)")
     if depth:
         shares = ", ".join(f"{100 * share:.1f}% within {t} mm" for t, share in depth["within"].items())
         print(f"depth maps:  {shares}; mean abs error {depth['mean_abs_error']:.2f} mm, "
@@ -364,6 +403,11 @@ def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.errors import InputError
 
     check_adapt_options(args)
+    if args.mesh:  # before any work: without the [mesh] extra, one line says what to install
+        from m3vsnet.fusion.mesh import MeshOptions, require_mesh_libs
+
+        require_mesh_libs()
+        MeshOptions(depth=args.mesh_depth).validate()
     demo = not args.inputs
     out_root = args.out or Path("m3vsnet-demo" if demo else "m3vsnet-out")
     check_output_dir(out_root, "--out")
@@ -393,6 +437,7 @@ def run(args: argparse.Namespace) -> int:
             outcome = SceneOutcome(scene.name, scene.kind, status="failed", error=str(err))
             write_failure_report(outcome, scene, out_root)
         outcomes.append(outcome)
+    write_batch_index(outcomes, out_root)
     print_summary(outcomes, out_root)
     if demo:
         print_demo(outcomes[0], out_root)
