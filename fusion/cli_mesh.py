@@ -8,23 +8,25 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.mesh import MeshOptions
+    from m3vsnet.runtime.cli_types import (existing_dir, existing_file, float_range, int_range, nonnegative_float,
+                                           nonnegative_int, output_file, positive_int)
 
     defaults = MeshOptions()
-    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+    parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",
                         help="a reconstruction's output folder with its fused cloud (points.ply) and depth maps")
-    parser.add_argument("--cloud", type=Path, help="the cloud to mesh (default RUN_DIR/points.ply)")
-    parser.add_argument("--depth", type=int, default=defaults.depth,
+    parser.add_argument("--cloud", type=existing_file("point cloud file"), help="the cloud to mesh (default RUN_DIR/points.ply)")
+    parser.add_argument("--depth", type=int_range(4, 14), default=defaults.depth,
                         help=f"Poisson octree depth: 2^depth cells across the scene (default {defaults.depth})")
-    parser.add_argument("--trim", type=float, default=defaults.trim, metavar="Q",
+    parser.add_argument("--trim", type=float_range(0.0, 1.0, high_open=True), default=defaults.trim, metavar="Q",
                         help=f"remove the surface in the lowest Q quantile of point density (default {defaults.trim:g}; 0 = off)")
-    parser.add_argument("--max-gap", type=float, default=defaults.max_gap, metavar="K",
+    parser.add_argument("--max-gap", type=nonnegative_float, default=defaults.max_gap, metavar="K",
                         help="remove surface farther than K point spacings from every point "
                              f"(default {defaults.max_gap:g}; 0 = off)")
-    parser.add_argument("--decimate", type=int, metavar="N", help="at most N triangles (quadric decimation)")
-    parser.add_argument("--max-points", type=int, default=defaults.max_points,
+    parser.add_argument("--decimate", type=positive_int, metavar="N", help="at most N triangles (quadric decimation)")
+    parser.add_argument("--max-points", type=positive_int, default=defaults.max_points,
                         help=f"voxel-thin larger clouds to below this many points first (default {defaults.max_points})")
-    parser.add_argument("--threads", type=int, default=0, help="Poisson threads (default: all cores)")
-    parser.add_argument("--out", type=Path, help="output mesh: .ply, .obj or .glb (default RUN_DIR/mesh.ply)")
+    parser.add_argument("--threads", type=nonnegative_int, default=0, help="Poisson threads (default: all cores)")
+    parser.add_argument("--out", type=output_file, help="output mesh: .ply, .obj or .glb (default RUN_DIR/mesh.ply)")
     parser.add_argument("--no-preview", action="store_true", help="write no rendering (RUN_DIR/preview/mesh.png)")
     parser.add_argument("--no-report", action="store_true", help="do not rewrite RUN_DIR/report.html with the mesh")
 

@@ -165,7 +165,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "settings change (fusion only, or inference too)")
     parser.add_argument("--mesh", action="store_true",
                         help="also mesh each fused cloud (OUT/SCENE/mesh.ply, screened Poisson; needs the [mesh] extra)")
-    parser.add_argument("--mesh-depth", type=int_range(1, 16), default=9, help="Poisson octree depth of --mesh (default 9)")
+    parser.add_argument("--mesh-depth", type=int_range(4, 14), default=9, help="Poisson octree depth of --mesh (default 9)")
     parser.add_argument("--shard", type=parse_shard, metavar="I/N", help="run only scenes I, I+N, I+2N, ... of the batch")
     parser.add_argument("--adapt", type=nonnegative_int, metavar="STEPS", default=0,
                         help="first fine-tune the model on each scene's own views for this many steps, without "
@@ -437,7 +437,8 @@ def run(args: argparse.Namespace) -> int:
             outcome = SceneOutcome(scene.name, scene.kind, status="failed", error=str(err))
             write_failure_report(outcome, scene, out_root)
         outcomes.append(outcome)
-    write_batch_index(outcomes, out_root)
+    if out_root.is_dir():  # a batch whose every scene failed before writing anything leaves nothing behind
+        write_batch_index(outcomes, out_root)
     print_summary(outcomes, out_root)
     if demo:
         print_demo(outcomes[0], out_root)

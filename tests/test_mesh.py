@@ -196,8 +196,8 @@ def test_evaluate_scores_a_mesh_by_points_sampled_on_its_surface(run, meshes, tm
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--depth", "20"], "--depth must be 4..14"),
-    (["--trim", "1.5"], "--trim must be a quantile"),
+    (["--depth", "20"], "argument --depth: must be in 4..14"),
+    (["--trim", "1.5"], "argument --trim: must be in [0, 1)"),
     (["--out", "mesh.xyz"], "unknown mesh format '.xyz'"),
 ])
 def test_bad_mesh_options_fail_with_one_line(run, tmp_path, capsys, args, message):

@@ -239,6 +239,8 @@ CASES: list[tuple[str, list[str], list[str]]] = [
      ["none.pt", "is missing"]),
     ("reconstruct-adapt-with-model", ["reconstruct", "{scene}", "--out", "{out}", "--adapt", "3", "--model",
                                       "{file}"], ["--adapt", "--model"]),
+    ("mesh-run-missing", ["mesh", "{root}/none"], ["none", "does not exist"]),
+    ("mesh-depth", ["mesh", "{run}", "--depth", "0"], ["--depth"]),
     ("fetch-weights-from-missing", ["fetch-weights", "vgg16", "--from", "{root}/none.tar.gz"],
      ["--from", "none.tar.gz", "does not exist"]),
     ("fetch-weights-output-folder", ["fetch-weights", "vgg16", "--output", "{root}"], ["--output", "is a folder"]),
