@@ -66,11 +66,12 @@ def mask_coverage(run_dir: Path, scene: Path, cloud_points: np.ndarray) -> float
     return float(np.mean(shares)) if shares else float("nan")
 
 
-def adapt_scene(scene: Path, out: Path, steps: int, minutes: float, num_views: int, size) -> tuple[Path, dict]:
+def adapt_scene(scene: Path, out: Path, steps: int, minutes: float, num_views: int, size,
+                bf16: bool = False) -> tuple[Path, dict]:
     from m3vsnet.training.adaptation import adapt
 
     result = adapt(scene, out / "adapted.onnx", steps=steps, minutes=minutes, num_views=num_views, size=size,
-                   resume=True, progress=False)
+                   resume=True, bf16=bf16, progress=False)
     return result.model, result.as_dict()
 
 
@@ -84,8 +85,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=qr.parse_size, default=(640, 512), help="synthetic scenes' size")
     parser.add_argument("--scan65", type=Path, default=DEFAULT_SCAN65)
     parser.add_argument("--scan65-minutes", type=float, default=10.0)
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast while adapting")
     parser.add_argument("--out", type=Path, default=Path("adapt_report"))
     args = parser.parse_args(argv)
+    bf16 = args.bf16
 
     from m3vsnet.fusion.fuse import fuse_and_write, preset_options
     from m3vsnet.runtime.inference import DepthEstimator
@@ -110,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             qr.run_method(estimator, scene, run, num_views, depth_line)
             rows[label] = score(run, truths)
         started = time.perf_counter()
-        adapted, record = adapt_scene(scene, args.out / "adapt" / name, args.steps, 0.0, num_views, args.window)
+        adapted, record = adapt_scene(scene, args.out / "adapt" / name, args.steps, 0.0, num_views, args.window, bf16)
         run = args.out / "runs" / name / "adapted"
         qr.run_method(DepthEstimator(adapted), scene, run, num_views, depth_line)
         rows["adapted"] = score(run, truths)
@@ -133,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
 
         block = {}
         adapted, record = adapt_scene(args.scan65, args.out / "adapt" / "scan65", 0, args.scan65_minutes, 3,
-                                      args.window)
+                                      args.window, bf16)
         for label, estimator in (("bundled", bundled), ("adapted", DepthEstimator(adapted))):
             run = args.out / "runs" / "scan65" / label
             qr.run_method(estimator, args.scan65, run, 3)

@@ -113,13 +113,15 @@ def bundled_confidence_threshold() -> float | None:
 def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str | os.PathLike | None = None,
           steps: int = 0, minutes: float = 0.0, size: tuple[int, int] = DEFAULT_SIZE, depth_num: int = 192,
           num_views: int = 3, lr: float = DEFAULT_LR, resume: bool = False, work_dir: str | os.PathLike | None = None,
-          threads: int = 0, progress: bool = True) -> AdaptResult:
+          threads: int = 0, bf16: bool = False, progress: bool = True) -> AdaptResult:
     """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export it to ``out``.
 
     ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first).
     ``steps`` and/or ``minutes`` bound the training (neither: :data:`DEFAULT_STEPS`); ``size``
     is the training window (W, H) at the images' own scale; ``depth_num`` the D of training
-    and export.  Bad input raises :class:`InputError` before any training starts.
+    and export; ``bf16``: bfloat16 autocast where the CPU has bf16 units (off by default: on the DTU
+    two-view sample it adapted less, 14.0/24.2/37.2 % within 2/4/8 mm against 15.6/26.6/39.6 in
+    fp32 after 400 steps).  Bad input raises :class:`InputError` before any training starts.
     """
     import torch
 
@@ -162,7 +164,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
         "init_from": str(source), "checkpoint_every": 10 ** 9, "checkpoint_minutes": 2.0,
         "epoch_checkpoints": False, "validate": True, "val_every_epochs": 10 ** 6, "val_max_samples": LOSS_WINDOWS,
         "val_data": "", "data_kind": "mvsnet", "workers": 0, "threads": threads,
-        "bf16": cpu_has_bf16() and not torch.cuda.is_available(), "synthesize": 0, "seed": 0})
+        "bf16": bool(bf16) and (cpu_has_bf16() or torch.cuda.is_available()),
+        "synthesize": 0, "seed": 0})
     if continuing and minutes:  # the time limit counts the minutes of the earlier runs too
         config.max_minutes = max(minutes - _training_minutes(work), 1e-6)
     config.validate_values()

@@ -38,6 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=positive_float, default=DEFAULT_LR, help=f"learning rate (default {DEFAULT_LR:g})")
     parser.add_argument("--work", type=Path, help="run folder (default: OUT with the suffix .adapt)")
     parser.add_argument("--threads", type=positive_int, default=0, help="torch threads (default: torch's choice)")
+    parser.add_argument("--bf16", action="store_true",
+                        help="bfloat16 autocast where the CPU has AMX/AVX512-BF16 (faster; adapted less on DTU)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -47,5 +49,6 @@ def run(args: argparse.Namespace) -> int:
 
     adapt(args.scene, args.out, checkpoint=args.checkpoint, steps=args.steps, minutes=args.minutes,
                    size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
-                   resume=args.resume, work_dir=args.work, threads=args.threads, progress=not args.no_progress)
+                   resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16,
+          progress=not args.no_progress)
     return 0
