@@ -31,7 +31,6 @@ the export (nothing is written).
 from __future__ import annotations
 
 import base64
-import hashlib
 import json
 import logging
 import os
@@ -47,6 +46,7 @@ import torch
 
 from m3vsnet.export.fast_head import FastHead, RefineStage
 from m3vsnet.runtime.atomic import atomic_path
+from m3vsnet.runtime.inference import file_sha256
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
 
@@ -125,14 +125,6 @@ class _InferenceGraph(torch.nn.Module):
     def forward(self, images, proj_matrices, depth_values, inv_intrinsics):
         out = self.model(images, proj_matrices, depth_values, inv_intrinsics)
         return out["depth"], out["depth_initial"], out["confidence"]
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def load_network(checkpoint: str | os.PathLike) -> torch.nn.Module:
