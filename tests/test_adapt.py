@@ -73,14 +73,13 @@ def test_reconstruct_with_adapt_records_the_adaptation(scene, tmp_path):
 
 
 @pytest.mark.parametrize("args,message", [
-    (["--steps", "-2"], "must be a finite number >= 0"),
+    (["--steps", "-2"], "argument --steps: must be at least 0"),
     (["--size", "100x64"], "multiples of 32"),
     (["--steps", "3", "--minutes", "2"], "not allowed with argument"),
 ])
 def test_bad_options_fail_in_one_line(scene, tmp_path, capsys, args, message):
-    with pytest.raises(SystemExit) as exit_info:
-        main(["adapt", str(scene), "--out", str(tmp_path / "m.onnx"), *args])
-    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    assert main(["adapt", str(scene), "--out", str(tmp_path / "m.onnx"), *args]) == 2
+    assert message in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
 
 

@@ -22,12 +22,14 @@ from m3vsnet.runtime.synthetic import make_synthetic_scene  # noqa: E402
 def stamped(tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "model.onnx"
     shutil.copyfile(DEMO_MODEL_PATH, path)
+    set_confidence_threshold(path, None)                                  # as exported, without one
+    shutil.copyfile(path, path.with_name("plain.onnx"))
     set_confidence_threshold(path, 0.25)
     return path
 
 
 def test_threshold_round_trips_and_leaves_the_rest_of_the_model_alone(stamped, tmp_path):
-    before, after = DepthModel(DEMO_MODEL_PATH).info, DepthModel(stamped).info
+    before, after = DepthModel(stamped.with_name("plain.onnx")).info, DepthModel(stamped).info
     assert before.confidence_threshold is None and after.confidence_threshold == 0.25
     assert {k: v for k, v in after.metadata.items() if k != "confidence_threshold"} == before.metadata
     assert DepthModel(stamped).stages is not None                         # the stages still load
