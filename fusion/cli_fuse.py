@@ -3,23 +3,30 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
+
+
+def add_threshold_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--preset`` and ``--photometric``, as ``fuse`` and ``reconstruct`` take them."""
+    from m3vsnet.fusion.fuse import PRESETS, FusionOptions
+    from m3vsnet.runtime.cli_types import float_range
+
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                        help="fusion thresholds of a kind of scene (default: dtu's geometric checks with the "
+                             "model's own confidence threshold); the flags below override it")
+    parser.add_argument("--photometric", type=float_range(0.0, 1.0, high_open=True),
+                        help="fusion confidence threshold in [0, 1) (default: the one measured for the run's model "
+                             f"and stored in it, else the preset's; dtu: {FusionOptions().photometric})")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.fusion.fuse import PRESETS, FusionOptions
-    from m3vsnet.runtime.cli_types import (existing_dir, float_range, nonnegative_int, output_file, positive_float,
+    from m3vsnet.fusion.fuse import FusionOptions
+    from m3vsnet.runtime.cli_types import (existing_dir, nonnegative_int, output_file, positive_float,
                                            positive_int)
 
     defaults = FusionOptions()
     parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",
                         help="a reconstruction's output folder (images/, cams/, pair.txt, depth/, [confidence/])")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                        help="thresholds of a kind of scene (default: dtu's geometric checks with the model's own "
-                             "confidence threshold); the flags below override it")
-    parser.add_argument("--photometric", type=float_range(0.0, 1.0, high_open=True),
-                        help="confidence threshold in [0, 1) (default: the one measured for the run's model and "
-                             f"stored in it, else the preset's; dtu: {defaults.photometric})")
+    add_threshold_arguments(parser)
     parser.add_argument("--geo-pixel", type=positive_float,
                         help=f"reprojection error limit in pixels (dtu: {defaults.geo_pixel})")
     parser.add_argument("--geo-depth", type=positive_float,

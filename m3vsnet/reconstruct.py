@@ -121,10 +121,11 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.fusion.cli_fuse import add_threshold_arguments
     from m3vsnet.fusion.fuse import PRESETS, FusionOptions
     from m3vsnet.runtime.backends import add_backend_arguments
     from m3vsnet.runtime.cli_infer import view_list
-    from m3vsnet.runtime.cli_types import (existing_file, existing_path, float_range, int_range, nonnegative_float,
+    from m3vsnet.runtime.cli_types import (existing_file, existing_path, int_range, nonnegative_float,
                                            nonnegative_int, output_dir, positive_float, positive_int)
 
     dtu = FusionOptions(**PRESETS["dtu"])
@@ -150,12 +151,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inverse-depth", action="store_true", help="sample depth hypotheses in inverse depth")
     parser.add_argument("--threads", type=positive_int, help="onnxruntime threads (default: physical cores)")
     add_backend_arguments(parser)
-    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                        help="fusion thresholds of a kind of scene (default: dtu's geometric checks with the "
-                             "model's own confidence threshold)")
-    parser.add_argument("--photometric", type=float_range(0.0, 1.0, high_open=True),
-                        help="fusion confidence threshold in [0, 1) (default: the model's, measured on validation "
-                             f"scenes and stored in it; else the preset's, dtu {dtu.photometric})")
+    add_threshold_arguments(parser)
     parser.add_argument("--geo-views", type=int_range(0, dtu.num_sources),
                         help=f"fusion: sources that must agree (default: the preset's, dtu {dtu.geo_views})")
     parser.add_argument("--voxel", type=positive_float, dest="voxel_size",

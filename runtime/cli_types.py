@@ -114,6 +114,17 @@ nonnegative_float = float_range(0.0)
 fraction = float_range(0.0, 1.0)
 
 
+def size_wxh(text: str) -> tuple[int, int]:
+    """``WxH`` (e.g. 160x128) to ``(W, H)``, positive multiples of 32 (the network's input grid)."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the size must look like 160x128, not {text!r}") from None
+    if width <= 0 or height <= 0 or width % 32 or height % 32:
+        raise argparse.ArgumentTypeError(f"the size must be positive multiples of 32, not {text!r}")
+    return width, height
+
+
 # --- paths ------------------------------------------------------------------------------------
 def _a(what: str) -> str:
     return f"{'an' if what[:1].lower() in 'aeiou' else 'a'} {what}"

@@ -6,20 +6,10 @@ import argparse
 from pathlib import Path
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """``WxH`` to ``(W, H)``, positive multiples of 32."""
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"the size must look like 160x128, not {text!r}") from None
-    if width <= 0 or height <= 0 or width % 32 or height % 32:
-        raise argparse.ArgumentTypeError(f"the size must be positive multiples of 32, not {text!r}")
-    return width, height
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.cli_types import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
-                                           nonnegative_int, output_file, positive_float, positive_int)
+                                           nonnegative_int, output_file, positive_float, positive_int,
+                                           size_wxh)
     from m3vsnet.training.adaptation import DEFAULT_LR, DEFAULT_STEPS
 
     parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")
@@ -30,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     limit.add_argument("--steps", type=nonnegative_int, default=0,
                        help=f"training steps (default {DEFAULT_STEPS} when --minutes is not given)")
     limit.add_argument("--minutes", type=nonnegative_float, default=0.0, help="train for this many minutes")
-    parser.add_argument("--size", type=parse_size, default=(160, 128), metavar="WxH",
+    parser.add_argument("--size", type=size_wxh, default=(160, 128), metavar="WxH",
                         help="training window at the images' own scale (default 160x128)")
     parser.add_argument("--depth-num", type=multiple_of(8, 8), default=192, help="D of the training and the export (default 192)")
     parser.add_argument("--views", type=int_range(2), default=3, dest="num_views",
