@@ -13,7 +13,8 @@ from m3vsnet.runtime.camfile import read_cam
 from m3vsnet.runtime.images import read_image
 from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.training.geometry import downsample_to_depth_grid
-from m3vsnet.training.loss import TERM_NAMES, LossConfig, MultiMetricLoss, smoothness_term, ssim_map
+from m3vsnet.training.loss import (TERM_NAMES, LossConfig, MultiMetricLoss, best_source_terms, smoothness_term,
+                                   ssim_map)
 from m3vsnet.training.vgg import VGG16Features, default_vgg16_path
 
 PIXEL_ONLY = LossConfig(feature=False)
@@ -144,3 +145,68 @@ def test_smoothness_is_edge_aware_first_and_second_order():
     edge_image = torch.zeros(1, 3, height, width)
     edge_image[..., 8:] = 1.0
     assert smoothness_term(step, edge_image, 0.5, 0.5) < 0.7 * smoothness_term(step, flat_image, 0.5, 0.5)
+
+
+def test_pixel_losses_at_input_resolution_are_lowest_at_the_ground_truth_depth(dtu_train_sample):
+    sample = load_sample(dtu_train_sample)
+    loss = MultiMetricLoss(LossConfig(feature=False, pixel_resolution="input"))
+    at_gt = terms_at(loss, sample, sample["depth"])
+    on_grid = terms_at(MultiMetricLoss(PIXEL_ONLY), sample, sample["depth"])
+    assert abs(at_gt["valid_fraction"] - on_grid["valid_fraction"]) < 0.02   # the same pixels, 16x as many samples
+    assert at_gt["smooth"] == on_grid["smooth"]                               # smoothness stays on the depth grid
+    for name, depth in perturbations(sample["depth"]).items():
+        perturbed = terms_at(loss, sample, depth)
+        for term in ("photo", "gradient", "ssim"):
+            assert at_gt[term] < 0.9 * perturbed[term], (name, term, at_gt[term], perturbed[term])
+
+
+def test_one_source_gives_the_same_photometric_and_ssim_terms_summed_or_best():
+    sample_images = torch.rand(1, 2, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    intr = torch.tensor([[80.0, 0, 32], [0, 80.0, 32], [0, 0, 1]]).expand(1, 2, 3, 3)
+    extr = torch.eye(4).expand(1, 2, 4, 4).clone()
+    extr[:, 1, 0, 3] = -20.0
+    depth = torch.full((1, 16, 16), 600.0)
+    _, summed = MultiMetricLoss(PIXEL_ONLY)(sample_images, intr, extr, depth)
+    _, best = MultiMetricLoss(LossConfig(feature=False, source_aggregation="min"))(sample_images, intr, extr, depth)
+    for term in ("photo", "ssim", "smooth"):
+        torch.testing.assert_close(best[term], summed[term])
+
+
+def test_best_source_takes_per_pixel_the_lowest_error_among_sources_that_see_it():
+    ones = torch.ones(1, 1, 4, 4)
+    low_left = torch.where(torch.arange(4) < 2, 0.1, 0.5).expand(1, 1, 4, 4)
+    low_right = low_left.flip(-1)
+    source_a = {"photo": (low_left, ones), "gradient": (0 * ones, ones), "ssim": (0 * ones, ones)}
+    source_b = {"photo": (low_right, ones), "gradient": (0 * ones, ones), "ssim": (0 * ones, ones)}
+    terms = best_source_terms([source_a, source_b], {"photo": 0.8, "gradient": 0.8, "ssim": 0.2})
+    torch.testing.assert_close(terms["photo"], torch.tensor(2 * 0.1))          # the better source everywhere, x2
+    # where source b does not see the pixels (its right half), source a is taken even with its higher error
+    half = torch.where(torch.arange(4) < 2, 1.0, 0.0).expand(1, 1, 4, 4)
+    source_b["photo"] = (low_right, half)
+    terms = best_source_terms([source_a, source_b], {"photo": 0.8, "gradient": 0.8, "ssim": 0.2})
+    torch.testing.assert_close(terms["photo"], torch.tensor(2 * (0.5 * 0.5 + 0.5 * 0.1)))
+
+
+def test_best_source_ignores_a_source_that_does_not_see_the_surface(dtu_train_sample):
+    """A third view that shows something else (here: noise) spoils the sum but not the best-source term."""
+    sample = half_resolution(load_sample(dtu_train_sample))
+    noise = torch.rand(sample["images"][:, :1].shape, generator=torch.Generator().manual_seed(0))
+    images = torch.cat([sample["images"], noise], dim=1)
+    three = {**sample, "images": images, "intrinsics": sample["intrinsics"][:, [0, 1, 1]],
+             "extrinsics": sample["extrinsics"][:, [0, 1, 1]]}
+    good = terms_at(MultiMetricLoss(PIXEL_ONLY), sample, sample["depth"])
+    summed = terms_at(MultiMetricLoss(PIXEL_ONLY), three, sample["depth"])
+    best = terms_at(MultiMetricLoss(LossConfig(feature=False, source_aggregation="min")), three, sample["depth"])
+    assert summed["photo"] > 3 * good["photo"]                  # the noise source dominates the sum
+    # the min takes the real source (x2 for two sources) except where the noise happens to match better
+    assert 1.6 * good["photo"] < best["photo"] < 2 * good["photo"]
+    for name, depth in perturbations(sample["depth"]).items():  # and still prefers the true depth
+        assert best["photo"] < 0.9 * terms_at(MultiMetricLoss(LossConfig(feature=False, source_aggregation="min")),
+                                               three, depth)["photo"], name
+
+
+def test_unknown_pixel_resolution_or_aggregation_is_an_error():
+    with pytest.raises(ValueError, match="pixel_resolution"):
+        LossConfig(pixel_resolution="full")
+    with pytest.raises(ValueError, match="source_aggregation"):
+        LossConfig(source_aggregation="mean")

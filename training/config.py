@@ -58,6 +58,8 @@ class TrainConfig:
     ssim_loss: bool = True
     smooth_loss: bool = True
     feature_loss: bool = True
+    pixel_loss_resolution: str = "depth"  #: pixel-wise terms on the depth grid (1/4) | "input" (depth upsampled)
+    source_aggregation: str = "sum"      #: sources summed per term (the paper) | "min": per pixel, the best source
     loss_weights: dict = field(default_factory=dict)    #: LossConfig field -> value (e.g. {"lambda1": 0.8})
     vgg_weights: str = ""                #: VGG16 weights file ("" = training.vgg.default_vgg16_path())
 
@@ -110,6 +112,10 @@ class TrainConfig:
             problems.append(f"lightings must be DTU lights 0..6, not {self.lightings}")
         if not any((self.photometric_loss, self.gradient_loss, self.ssim_loss, self.smooth_loss, self.feature_loss)):
             problems.append("every loss term is switched off")
+        if self.pixel_loss_resolution not in ("depth", "input"):
+            problems.append(f"pixel_loss_resolution must be depth or input, not {self.pixel_loss_resolution!r}")
+        if self.source_aggregation not in ("sum", "min"):
+            problems.append(f"source_aggregation must be sum or min, not {self.source_aggregation!r}")
         if self.max_minutes < 0 or self.checkpoint_minutes < 0:
             problems.append("max_minutes and checkpoint_minutes must not be negative")
         if self.checkpoint_every < 1 or self.log_every < 1 or self.val_every_epochs < 1:

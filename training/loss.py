@@ -6,10 +6,20 @@
 
 Where each term is computed (a design decision, applied consistently):
 
-* Pixel-wise terms (photometric + gradient, SSIM, smoothness) are computed on the **depth
+* Pixel-wise terms (photometric + gradient, SSIM) are computed, by default, on the **depth
   map's grid** (1/4 of the input): the images are low-pass filtered and subsampled onto it with
   :func:`geometry.downsample_to_depth_grid` (pixel ``i`` = input pixel ``4 i``), and the cameras
-  are the depth map's (K's first two rows / 4): exactly the camera of that grid.
+  are the depth map's (K's first two rows / 4): exactly the camera of that grid.  With
+  ``pixel_resolution="input"`` they are computed on the input images with their own cameras and
+  the depth upsampled bilinearly (the paper's reading: its VGG layer 3 "is the reuse of the
+  pixel-wise loss" at the input size).  The smoothness term stays on the depth grid in both: the
+  depth has no detail finer than its grid, and upsampled, its differences would shrink by the
+  factor and silently change the term's weight.
+* Sources are combined per term by their **sum** (the paper), or, with
+  ``source_aggregation="min"``, per pixel by the source with the lowest photometric error
+  (``lambda1 (colour + gradient) + lambda2 SSIM``), so a pixel occluded in one source is judged by
+  another; that choice is scaled by ``N - 1`` to keep the sum's magnitude against the feature
+  terms, which always sum.
 * Feature-wise terms are computed on each VGG16 layer's **own grid** (1/2, 1/4, 1/8, pooled:
   pixel ``i`` at input ``s i + (s - 1) / 2``).  The depth is resampled bilinearly onto that grid
   and both cameras get the K of that grid, a fresh tensor for every layer and view (the official
@@ -41,6 +51,8 @@ from m3vsnet.training.vgg import FEATURE_FACTORS, FEATURE_LAYERS, VGG16Features
 TERM_NAMES = ("photo", "gradient", "ssim", "smooth", "feature") + tuple(f"feature_{layer}" for layer in FEATURE_LAYERS)
 SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
+PIXEL_RESOLUTIONS = ("depth", "input")
+SOURCE_AGGREGATIONS = ("sum", "min")
 
 
 @dataclass
@@ -64,6 +76,14 @@ class LossConfig:
     ssim: bool = True
     smooth: bool = True
     feature: bool = True
+    pixel_resolution: str = "depth"      # "depth" (the 1/4 grid) | "input" (depth upsampled to the images)
+    source_aggregation: str = "sum"      # "sum" (the paper) | "min" (per pixel, the best source)
+
+    def __post_init__(self) -> None:
+        if self.pixel_resolution not in PIXEL_RESOLUTIONS:
+            raise ValueError(f"pixel_resolution must be one of {PIXEL_RESOLUTIONS}, not {self.pixel_resolution!r}")
+        if self.source_aggregation not in SOURCE_AGGREGATIONS:
+            raise ValueError(f"source_aggregation must be one of {SOURCE_AGGREGATIONS}, not {self.source_aggregation!r}")
 
     def to_dict(self) -> dict:
         """Plain dict (for configs and checkpoints)."""
@@ -134,6 +154,44 @@ def ssim_term(ref: torch.Tensor, warped: torch.Tensor, mask: torch.Tensor) -> to
     return masked_mean(dissimilarity, erode3x3(mask))
 
 
+def photometric_error_maps(ref: torch.Tensor, warped: torch.Tensor,
+                           valid: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """Per-pixel colour, gradient and SSIM errors of one source, each with the mask where it is defined.
+
+    Every map and mask is ``(B, 1, H, W)``.  The gradient map at a pixel is the sum of its forward
+    x and y differences' errors (0 where a pair leaves the mask or the image); SSIM counts where
+    the whole 3x3 window is valid.
+    """
+    colour = (ref - warped).abs().mean(dim=1, keepdim=True)
+    grad_x = (gradient_x(ref) - gradient_x(warped)).abs().mean(dim=1, keepdim=True) * _pair_mask(valid, gradient_x)
+    grad_y = (gradient_y(ref) - gradient_y(warped)).abs().mean(dim=1, keepdim=True) * _pair_mask(valid, gradient_y)
+    gradient = F.pad(grad_x, (0, 1, 0, 0)) + F.pad(grad_y, (0, 0, 0, 1))
+    dissimilarity = ((1.0 - ssim_map(ref, warped)) / 2.0).clamp(0.0, 1.0).mean(dim=1, keepdim=True)
+    return {"photo": (colour, valid), "gradient": (gradient, valid), "ssim": (dissimilarity, erode3x3(valid))}
+
+
+def best_source_terms(maps: list[dict[str, tuple[torch.Tensor, torch.Tensor]]],
+                      weights: dict[str, float]) -> dict[str, torch.Tensor]:
+    """Each term over the reference pixels, taking per pixel the source of lowest combined error.
+
+    ``maps``: one :func:`photometric_error_maps` per source; ``weights``: term name -> weight of
+    its map in the combined error.  Only sources that see a pixel compete for it; each term is
+    then its masked mean over the chosen sources' pixels, scaled by the number of sources (the
+    magnitude of the sum over sources).
+    """
+    scores = torch.stack([torch.where(m["photo"][1] > 0,
+                                      sum(weight * m[name][0] for name, weight in weights.items()),
+                                      torch.full_like(m["photo"][0], float("inf"))) for m in maps])
+    best = scores.argmin(dim=0, keepdim=True)
+    chosen = torch.zeros_like(scores).scatter_(0, best, 1.0)       # (S, B, 1, H, W): one-hot over the sources
+    terms = {}
+    for name in ("photo", "gradient", "ssim"):
+        values = torch.stack([m[name][0] for m in maps])
+        masks = torch.stack([m[name][1] for m in maps]) * chosen
+        terms[name] = len(maps) * (values * masks).sum() / masks.sum().clamp(min=1.0)
+    return terms
+
+
 def smoothness_term(depth: torch.Tensor, image: torch.Tensor, alpha2: float, alpha3: float,
                     mask: torch.Tensor | None = None) -> torch.Tensor:
     """Edge-aware first- and second-order smoothness of ``depth`` ``(B, H, W)`` given ``image`` ``(B, 3, H, W)``.
@@ -200,23 +258,40 @@ class MultiMetricLoss(nn.Module):
         small = downsample_to_depth_grid(images01.reshape(batch * views, 3, height, width), factor)
         small = small.view(batch, views, 3, depth_h, depth_w)
         k_small = scale_intrinsics(intrinsics, float(factor))
+        if cfg.pixel_resolution == "input":   # the images and cameras as given, the depth upsampled onto them
+            pixel_images, pixel_k = images01, intrinsics
+            pixel_depth = resample_to_grid(depth.unsqueeze(1), factor, 0.0, 1, 0.0, height, width).squeeze(1)
+            pixel_valid = (resample_to_grid(ref_valid, factor, 0.0, 1, 0.0, height, width) > 0.999).to(depth.dtype)
+        else:
+            pixel_images, pixel_k, pixel_depth, pixel_valid = small, k_small, depth, ref_valid
         zero = depth.new_zeros(())
         terms = {name: zero for name in TERM_NAMES}
         valid_fraction = zero
 
+        per_source_maps = []
         for src in range(1, views):
-            proj = relative_projections(k_small[:, 0], extrinsics[:, 0], k_small[:, src], extrinsics[:, src])
-            warped, valid = warp_by_depth(small[:, src], depth, proj)
-            valid = valid * ref_valid
+            proj = relative_projections(pixel_k[:, 0], extrinsics[:, 0], pixel_k[:, src], extrinsics[:, src])
+            warped, valid = warp_by_depth(pixel_images[:, src], pixel_depth, proj)
+            valid = valid * pixel_valid
             valid_fraction = valid_fraction + valid.mean().detach() / (views - 1)
+            if cfg.source_aggregation == "min":
+                per_source_maps.append(photometric_error_maps(pixel_images[:, 0], warped, valid))
+                continue
             if cfg.photometric or cfg.gradient:
-                colour, grad = photometric_terms(small[:, 0], warped, valid)
+                colour, grad = photometric_terms(pixel_images[:, 0], warped, valid)
                 if cfg.photometric:
                     terms["photo"] = terms["photo"] + colour
                 if cfg.gradient:
                     terms["gradient"] = terms["gradient"] + grad
             if cfg.ssim:
-                terms["ssim"] = terms["ssim"] + ssim_term(small[:, 0], warped, valid)
+                terms["ssim"] = terms["ssim"] + ssim_term(pixel_images[:, 0], warped, valid)
+        if per_source_maps:
+            weights = {"photo": cfg.lambda1 * cfg.photometric, "gradient": cfg.lambda1 * cfg.gradient,
+                       "ssim": cfg.lambda2 * cfg.ssim}
+            best = best_source_terms(per_source_maps, weights)
+            for name, switch in (("photo", cfg.photometric), ("gradient", cfg.gradient), ("ssim", cfg.ssim)):
+                if switch:
+                    terms[name] = best[name]
 
         if cfg.smooth:
             terms["smooth"] = smoothness_term(depth, small[:, 0], cfg.alpha2, cfg.alpha3,

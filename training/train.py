@@ -155,7 +155,8 @@ def loss_config_from(config: TrainConfig):
         raise InputError(f"loss_weights names unknown loss option(s) {bad}; known: {sorted(values)}")
     values.update(config.loss_weights)
     values.update(photometric=config.photometric_loss, gradient=config.gradient_loss, ssim=config.ssim_loss,
-                  smooth=config.smooth_loss, feature=config.feature_loss)
+                  smooth=config.smooth_loss, feature=config.feature_loss,
+                  pixel_resolution=config.pixel_loss_resolution, source_aggregation=config.source_aggregation)
     try:
         return LossConfig.from_dict(values)
     except (TypeError, ValueError) as exc:
