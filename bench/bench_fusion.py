@@ -95,6 +95,10 @@ def bench_case(run_dir: Path, case: str, repeat: int) -> None:
         plain_options = replace(options, normals=False)
 
         def time_fast() -> int:
+            # Every side writes a fresh file, as the reference does (replacing an existing 80 MB PLY
+            # costs the kernel tens of milliseconds that are not fusion's).
+            for name in ("fast.ply", "plain.ply", "cli.ply", "cli.png"):
+                (tmp / name).unlink(missing_ok=True)
             started, started_cpu = time.perf_counter(), time.process_time()
             points = fast_fusion(run_dir, tmp / "fast.ply", options)
             fast_times.append(time.perf_counter() - started)

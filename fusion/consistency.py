@@ -36,12 +36,38 @@ _REMAP_ROW = 1024
 
 @dataclass
 class ConsistencyResult:
-    """The outcome of filtering one reference depth map (all arrays ``(H, W)``)."""
+    """The outcome of filtering one reference depth map.
 
-    mask: np.ndarray            #: bool, pixels kept (photometric and geometric)
-    fused_depth: np.ndarray     #: float32, mean of the reference and consistent reprojected depths (0 elsewhere)
-    consistent_views: np.ndarray  #: int16, the number of sources each pixel agrees with
-    photometric_mask: np.ndarray  #: bool, valid depth and confidence above the threshold
+    Fusion needs only the kept pixels' flat indices and depths; the full ``(H, W)`` maps are built
+    from them on first use.
+    """
+
+    shape: tuple[int, int]      #: (H, W) of the reference depth map
+    photometric_mask: np.ndarray  #: bool (H, W), valid depth and confidence above the threshold
+    kept_index: np.ndarray      #: int64, flat (row-major) indices of the kept pixels, ascending
+    kept_depth: np.ndarray      #: float32, their fused depths
+    candidate_index: np.ndarray  #: int64, flat indices of the photometric candidates, ascending
+    candidate_views: np.ndarray  #: int16, the number of sources each candidate agrees with
+
+    def _image(self, index: np.ndarray, values, dtype) -> np.ndarray:
+        image = np.zeros(self.shape[0] * self.shape[1], dtype)
+        image[index] = values
+        return image.reshape(self.shape)
+
+    @property
+    def mask(self) -> np.ndarray:
+        """bool (H, W), pixels kept (photometric and geometric)."""
+        return self._image(self.kept_index, True, bool)
+
+    @property
+    def fused_depth(self) -> np.ndarray:
+        """float32 (H, W), mean of the reference and consistent reprojected depths (0 elsewhere)."""
+        return self._image(self.kept_index, self.kept_depth, np.float32)
+
+    @property
+    def consistent_views(self) -> np.ndarray:
+        """int16 (H, W), the number of sources each pixel agrees with."""
+        return self._image(self.candidate_index, self.candidate_views, np.int16)
 
 
 def valid_depth_mask(depth: np.ndarray) -> np.ndarray:
@@ -87,7 +113,8 @@ class _PairGeometry:
     """Buffers for the round trips of one reference view's candidate pixels through its sources.
 
     ``ref`` holds the homogeneous reference pixels ``(u, v, 1/d, 1)`` as a ``(4, P)`` float32 matrix,
-    so each projective map is one small matrix product; ``src`` is reused for every source.
+    so each projective map is one small matrix product; the other buffers are reused for every
+    source, and every step writes into them in place (no temporaries of ``P`` values per step).
     """
 
     def __init__(self, cols: np.ndarray, rows: np.ndarray, depths: np.ndarray):
@@ -107,33 +134,43 @@ class _PairGeometry:
         self.src = np.empty((4, length), np.float32)
         self.src[3] = 1.0
         self.back = np.empty((3, length), np.float32)
+        self.back_depth = np.empty(length, np.float32)
 
-    def round_trip(self, ref_cam: Camera, src_depth: np.ndarray,
-                   src_cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Reference pixels -> source (sample its depth) -> reference.
+    def round_trip(self, forward: np.ndarray, src_depth: np.ndarray,
+                   backward: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Reference pixels -> source (sample its depth) -> reference, with ``forward`` and ``backward``
+        the float32 rows 0, 1, 3 of :func:`inverse_depth_transform` there and back.
 
         Returns flat ``(P,)`` arrays: reprojected ``u'``, ``v'``, depth ``d'`` (NaN where nothing was
         sampled: outside the source image or no source depth) and a bool that is False where the
-        pixel is behind the source camera.
+        pixel is behind the source camera.  The arrays are the object's buffers, valid until the next call.
         """
-        np.matmul(inverse_depth_transform(ref_cam, src_cam)[_ROWS_UVD].astype(np.float32), self.ref, out=self.forward)
+        np.matmul(forward, self.ref, out=self.forward)
         numerator_u, numerator_v, denominator = self.forward
         with np.errstate(divide="ignore", invalid="ignore"):
-            scale = np.float32(1.0) / denominator
-            np.multiply(numerator_u, scale, out=self.src[0])
-            np.multiply(numerator_v, scale, out=self.src[1])
+            np.divide(numerator_u, denominator, out=self.src[0])
+            np.divide(numerator_v, denominator, out=self.src[1])
             sampled = cv2.remap(src_depth, self.src[0].reshape(self.shape), self.src[1].reshape(self.shape),
                                 interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=0).reshape(-1)
+            in_front = denominator > 0
             np.divide(np.float32(1.0), sampled, out=self.src[2])
-            np.matmul(inverse_depth_transform(src_cam, ref_cam)[_ROWS_UVD].astype(np.float32), self.src, out=self.back)
+            np.matmul(backward, self.src, out=self.back)
             back_u, back_v, back_denominator = self.back
-            back_scale = np.float32(1.0) / back_denominator
             # The third row of the back map is exactly 1/sampled, so d' = denominator * sampled.  Where
             # nothing was sampled (0: outside the image or no source depth) 1/sampled is inf and d'
             # is NaN, which fails every later comparison; only "in front of the source" needs a test.
-            back_depth = back_denominator * sampled
-            return back_u * back_scale, back_v * back_scale, back_depth, denominator > 0
+            np.multiply(back_denominator, sampled, out=self.back_depth)
+            np.divide(back_u, back_denominator, out=back_u)
+            np.divide(back_v, back_denominator, out=back_v)
+            return back_u, back_v, self.back_depth, in_front
+
+
+def _transform_rows(from_projection: np.ndarray, to_projection: np.ndarray) -> np.ndarray:
+    """Rows 0, 1, 3 of :func:`inverse_depth_transform` as float32, from the cameras' 4x4 projections
+    and the inverse of ``from``'s (``from_projection``)."""
+    order = [0, 1, 3, 2]
+    return (to_projection @ from_projection)[np.ix_(order, order)][_ROWS_UVD].astype(np.float32)
 
 
 def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple[np.ndarray, Camera]],
@@ -160,27 +197,28 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple
         u, v, d = pairs.ref[0], pairs.ref[1], pairs.depth
         depth_limit = np.float32(geo_depth) * d
         grid = pairs.shape
+        ref_projection = ref_cam.projection
+        ref_inverse = np.linalg.inv(ref_projection)
+        agree = np.empty(pairs.shape[0] * pairs.shape[1], bool)
         for src_depth, src_cam in sources:
-            back_u, back_v, back_d, defined = pairs.round_trip(ref_cam, src_depth, src_cam)
+            src_projection = src_cam.projection
+            back_u, back_v, back_d, in_front = pairs.round_trip(
+                _transform_rows(ref_inverse, src_projection), src_depth,
+                _transform_rows(np.linalg.inv(src_projection), ref_projection))
             with np.errstate(invalid="ignore"):
-                back_u -= u
-                back_v -= v
+                np.subtract(back_u, u, out=back_u)
+                np.subtract(back_v, v, out=back_v)
                 # 2-D views: OpenCV would read a 1-D array of up to 4 numbers as a scalar.
-                agree = defined & (cv2.magnitude(back_u.reshape(grid), back_v.reshape(grid)).reshape(-1) < geo_pixel)
+                np.less(cv2.magnitude(back_u.reshape(grid), back_v.reshape(grid)).reshape(-1), geo_pixel, out=agree)
+                agree &= in_front
                 agree &= cv2.absdiff(back_d.reshape(grid), d.reshape(grid)).reshape(-1) < depth_limit
-            agree = agree[:count]
-            consistent += agree
-            np.add(depth_sum, back_d[:count], out=depth_sum, where=agree)
+            agreed = agree[:count]
+            consistent += agreed
+            np.add(depth_sum, back_d[:count], out=depth_sum, where=agreed)
         keep = consistent >= geo_views
-        fused = ((depth_sum + depths) / (consistent + 1.0)).astype(np.float32)
+        kept = flat_index[keep]
+        kept_depth = ((depth_sum[keep] + depths[keep]) / (consistent[keep] + 1.0)).astype(np.float32)
     else:
-        keep = np.zeros(0, dtype=bool)
-        fused = np.zeros(0, dtype=np.float32)
-    mask = np.zeros(height * width, dtype=bool)
-    mask[flat_index[keep]] = True
-    fused_depth = np.zeros(height * width, dtype=np.float32)
-    fused_depth[flat_index[keep]] = fused[keep]
-    views = np.zeros(height * width, dtype=np.int16)
-    views[flat_index] = consistent
-    return ConsistencyResult(mask.reshape(height, width), fused_depth.reshape(height, width),
-                             views.reshape(height, width), photo)
+        kept = np.zeros(0, dtype=np.int64)
+        kept_depth = np.zeros(0, dtype=np.float32)
+    return ConsistencyResult((height, width), photo, kept, kept_depth, flat_index, consistent)

@@ -279,26 +279,28 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     cols = np.asarray(cols, dtype=np.int64)
     index = rows * width + cols
     center = flat_depth[index]
-    valid = flat_depth > 0
+    step_limit = np.float32(NORMAL_DEPTH_STEP)
 
-    def derivative(step: int) -> np.ndarray:
-        """Depth derivative along a flat-index step (1: columns, width: rows) at the chosen pixels."""
-        first, second = flat_depth[:-step], flat_depth[step:]
+    def derivative(step: int, has_next: np.ndarray, has_previous: np.ndarray) -> np.ndarray:
+        """Depth derivative along a flat-index step (1: columns, width: rows) at the chosen pixels,
+        from their neighbours gathered there (not over the whole map)."""
+        next_depth = flat_depth[np.minimum(index + step, flat_depth.size - 1)]
+        previous_depth = flat_depth[np.maximum(index - step, 0)]
+        forward = next_depth - center
+        backward = center - previous_depth
         with np.errstate(invalid="ignore"):
-            same = np.abs(second - first) < NORMAL_DEPTH_STEP * np.minimum(first, second)
-        same &= valid[:-step] & valid[step:]
-        if step == 1:
-            same[width - 1::width] = False  # the last pixel of a row and the first of the next
-        difference = (second - first) * same
-        total = np.zeros(flat_depth.size, np.float32)
-        used = np.zeros(flat_depth.size, np.float32)
-        total[:-step] += difference   # forward difference of pixel i: pair (i, i + step)
-        total[step:] += difference    # backward difference of pixel i: pair (i - step, i)
-        used[:-step] += same
-        used[step:] += same
-        return (total / np.maximum(used, np.float32(1)))[index]
+            # valid depths on both sides (0 is invalid: the minimum is then 0 and nothing is below it)
+            same_next = has_next & (np.abs(forward) < step_limit * np.minimum(center, next_depth))
+            same_previous = has_previous & (np.abs(backward) < step_limit * np.minimum(center, previous_depth))
+        total = np.where(same_next, forward, np.float32(0))
+        total += np.where(same_previous, backward, np.float32(0))
+        used = same_next.astype(np.float32)
+        used += same_previous
+        np.maximum(used, np.float32(1), out=used)
+        return total / used
 
-    d_u, d_v = derivative(1), derivative(width)
+    d_u = derivative(1, cols < width - 1, cols > 0)
+    d_v = derivative(width, rows < height - 1, rows > 0)
     inv_k = np.linalg.inv(cam.intrinsic)
     r_u, r_v, r_0 = inv_k[:, 0], inv_k[:, 1], inv_k[:, 2]
     # Constant vectors, turned to the world frame once (n_world = R^T n_camera).
@@ -426,8 +428,8 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
         result = filter_depth_map(ref.depth, ref.camera, [(views[s].depth, views[s].camera) for s in source_ids],
                                   ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
                                   options.geo_views, inputs_clean=True)
-        rows, cols = np.nonzero(result.mask)
-        chunks_points.append(lift_pixels(ref.camera, rows, cols, result.fused_depth[rows, cols]))
+        rows, cols = np.divmod(result.kept_index, ref.depth.shape[1])
+        chunks_points.append(lift_pixels(ref.camera, rows, cols, result.kept_depth))
         if options.normals:
             chunks_normals.append(depth_normals(ref.depth, ref.camera, rows, cols))
         if ref.image_path is not None:

@@ -55,37 +55,62 @@ _NORMAL_FIELDS = [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
 _COLOR_FIELDS = [("red", "u1"), ("green", "u1"), ("blue", "u1")]
 
 
-def cloud_to_vertex_array(cloud: PointCloud) -> np.ndarray:
-    """The PLY ``vertex`` records of a cloud as one structured array (no per-point loop)."""
+#: Points per block of records when writing (about 1.7 MB with normals and colours: stays in cache).
+_WRITE_BLOCK = 1 << 16
+
+
+def _vertex_dtype(cloud: PointCloud) -> np.dtype:
     fields = list(_VERTEX_FIELDS)
     if cloud.normals is not None:
         fields += _NORMAL_FIELDS
     if cloud.colors is not None:
         fields += _COLOR_FIELDS
-    vertex = np.empty(len(cloud), dtype=fields)
-    # Fill the packed records through a byte view: three block copies instead of nine strided ones.
-    raw = vertex.view(np.uint8).reshape(len(cloud), vertex.dtype.itemsize)
-    raw[:, 0:12] = cloud.points.astype("<f4", copy=False).view(np.uint8).reshape(-1, 12)
+    return np.dtype(fields)
+
+
+def _fill_records(vertex: np.ndarray, cloud: PointCloud, start: int) -> None:
+    """Fill the packed records ``vertex`` with the cloud's points ``start:start + len(vertex)``, through
+    a byte view: three block copies instead of nine strided ones."""
+    stop = start + len(vertex)
+    raw = vertex.view(np.uint8).reshape(len(vertex), vertex.dtype.itemsize)
+    raw[:, 0:12] = cloud.points[start:stop].astype("<f4", copy=False).view(np.uint8).reshape(-1, 12)
     at = 12
     if cloud.normals is not None:
-        raw[:, at:at + 12] = cloud.normals.astype("<f4", copy=False).view(np.uint8).reshape(-1, 12)
+        raw[:, at:at + 12] = cloud.normals[start:stop].astype("<f4", copy=False).view(np.uint8).reshape(-1, 12)
         at += 12
     if cloud.colors is not None:
-        raw[:, at:at + 3] = cloud.colors
+        raw[:, at:at + 3] = cloud.colors[start:stop]
+
+
+def cloud_to_vertex_array(cloud: PointCloud) -> np.ndarray:
+    """The PLY ``vertex`` records of a cloud as one structured array (no per-point loop)."""
+    vertex = np.empty(len(cloud), dtype=_vertex_dtype(cloud))
+    _fill_records(vertex, cloud, 0)
     return vertex
 
 
 def write_ply(path: str | os.PathLike, cloud: PointCloud, comments: list[str] | None = None) -> None:
-    """Write a cloud as a binary little-endian PLY file, atomically."""
+    """Write a cloud as a binary little-endian PLY file, atomically.
+
+    plyfile writes the header; the records follow in blocks of :data:`_WRITE_BLOCK` points from one
+    reused buffer (the same bytes as plyfile's own writer, without a second copy of the whole cloud).
+    """
     from plyfile import PlyData, PlyElement
 
     from m3vsnet.runtime.atomic import atomic_path
 
-    element = PlyElement.describe(cloud_to_vertex_array(cloud), "vertex")
-    data = PlyData([element], text=False, byte_order="<", comments=list(comments or []))
+    dtype = _vertex_dtype(cloud)
+    described = PlyElement.describe(np.empty(0, dtype), "vertex")
+    element = PlyElement("vertex", described.properties, len(cloud))
+    header = PlyData([element], text=False, byte_order="<", comments=list(comments or [])).header
+    block = np.empty(min(len(cloud), _WRITE_BLOCK), dtype)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
-            data.write(handle)
+            handle.write(header.encode("ascii") + b"\n")
+            for start in range(0, len(cloud), _WRITE_BLOCK):
+                records = block[:min(_WRITE_BLOCK, len(cloud) - start)]
+                _fill_records(records, cloud, start)
+                handle.write(records.data)
 
 
 def read_ply(path: str | os.PathLike) -> PointCloud:

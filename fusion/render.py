@@ -16,14 +16,20 @@ from m3vsnet.runtime.cameras import Camera
 BACKGROUND = (255, 255, 255)
 
 
+#: An empty pixel of the z-buffer of keys (larger than every point's key).
+_EMPTY = np.int64(np.iinfo(np.int64).max)
+
+
 def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: tuple[int, int],
                   radius: int = 1, background: tuple[int, int, int] = BACKGROUND) -> np.ndarray:
     """An RGB uint8 image ``(H, W, 3)`` of coloured points seen by ``camera``; ``size`` is ``(width, height)``.
 
-    A z-buffer in two vectorised passes: the nearest point per pixel it projects to
-    (``np.minimum.at`` over linear pixel indices), then the squares of ``radius`` as a minimum over the
-    ``(2 radius + 1)^2`` shifts of that per-pixel buffer, which is the same as drawing every point's
-    square and keeping the nearest at each pixel, at the cost of the image instead of the points.
+    A z-buffer in one pass over the points: each point's key is its depth's float32 bit pattern
+    (ordered like the depths, as they are positive) above its index, and ``np.minimum.at`` keeps the
+    smallest key per pixel it projects to, which is the nearest point and, on equal depths, the first.
+    The squares of ``radius`` are then a minimum over the ``(2 radius + 1)^2`` shifts of that
+    per-pixel buffer: the same as drawing every point's square and keeping the nearest at each pixel
+    (a brute-force test checks it), at the cost of the image instead of the points.
     """
     width, height = size
     image = np.empty((height, width, 3), np.uint8)
@@ -32,43 +38,48 @@ def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: 
     colors = np.asarray(colors).reshape(-1, 3)
     if len(points) == 0:
         return image
+    if len(points) >= 2 ** 31:
+        raise ValueError(f"cannot render {len(points)} points (at most 2^31 - 1)")
     cols, rows, depth = _project(points, camera)
-    # points whose square reaches the image, in front of the camera
-    keep = ((depth > 1e-6) & (cols >= -radius) & (cols < width + radius) & (rows >= -radius)
-            & (rows < height + radius))
-    if not keep.any():
+    with np.errstate(invalid="ignore"):
+        # points whose square reaches the image, in front of the camera
+        keep = ((depth > 1e-6) & (cols >= -radius) & (cols < width + radius) & (rows >= -radius)
+                & (rows < height + radius))
+    chosen = np.flatnonzero(keep)
+    if chosen.size == 0:
         return image
     pad_w, pad_h = width + 2 * radius, height + 2 * radius            # the image with a border of radius
-    index = (rows[keep].astype(np.int64) + radius) * pad_w + (cols[keep].astype(np.int64) + radius)
-    depth = depth[keep]
-    nearest = np.full(pad_w * pad_h, np.inf)
-    np.minimum.at(nearest, index, depth)
-    winner = depth == nearest[index]
-    owner = np.full(pad_w * pad_h, -1, np.int64)
-    owner[index[winner]] = np.flatnonzero(keep)[winner]               # ties: any one of the nearest
-    nearest, owner = nearest.reshape(pad_h, pad_w), owner.reshape(pad_h, pad_w)
-    best = np.full((height, width), np.inf)
-    best_owner = np.full((height, width), -1, np.int64)
+    index = rows[chosen].astype(np.int64)
+    index += radius
+    index *= pad_w
+    index += cols[chosen].astype(np.int64)
+    index += radius
+    key = depth[chosen].view(np.int32).astype(np.int64)
+    key <<= 32
+    key |= chosen
+    nearest = np.full(pad_w * pad_h, _EMPTY)
+    np.minimum.at(nearest, index, key)
+    nearest = nearest.reshape(pad_h, pad_w)
+    best = nearest[:height, :width].copy()
     for dy in range(2 * radius + 1):
         for dx in range(2 * radius + 1):
-            shifted = nearest[dy:dy + height, dx:dx + width]
-            closer = shifted < best
-            best[closer] = shifted[closer]
-            best_owner[closer] = owner[dy:dy + height, dx:dx + width][closer]
-    drawn = best_owner >= 0
-    image[drawn] = colors[best_owner[drawn]]
+            if dy or dx:
+                np.minimum(best, nearest[dy:dy + height, dx:dx + width], out=best)
+    drawn = best != _EMPTY
+    image[drawn] = colors[best[drawn] & 0xFFFFFFFF]
     return image
 
 
 def _project(points: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rounded pixel columns, rows and depths of world points ``(N, 3)`` (:meth:`Camera.project` written
-    per coordinate: NumPy's ``(N, 3) @ (3, 3)`` took 3 s for 5 M points, this 0.2 s)."""
-    proj = camera.projection[:3]
-    x, y, z = (points[:, i].astype(np.float64) for i in range(3))
-    row_values = [proj[r, 0] * x + proj[r, 1] * y + proj[r, 2] * z + proj[r, 3] for r in range(3)]
-    depth = row_values[2]
+    """Rounded pixel columns, rows and float32 depths of world points ``(N, 3)``: one float32 affine
+    transform (``cv2.transform``, 0.01 s for 3 M points; NumPy's ``(N, 3) @ (3, 4)`` is many times
+    slower).  float32 is ample: a DTU point's pixel comes out within about 1e-4 px of float64's."""
+    proj = camera.projection[:3].astype(np.float32)
+    homogeneous = cv2.transform(np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 1, 3), proj).reshape(-1, 3)
+    depth = np.ascontiguousarray(homogeneous[:, 2])
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.rint(row_values[0] / depth), np.rint(row_values[1] / depth), depth
+        inverse = np.float32(1.0) / depth
+        return np.rint(homogeneous[:, 0] * inverse), np.rint(homogeneous[:, 1] * inverse), depth
 
 
 def error_colors(errors: np.ndarray, max_error: float) -> np.ndarray:

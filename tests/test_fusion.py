@@ -268,6 +268,27 @@ def test_ply_round_trip_and_layout(tmp_path):
     assert not list(tmp_path.glob(".*"))  # the atomic write left no temporary file
 
 
+@pytest.mark.parametrize("with_normals", [True, False])
+def test_ply_blocks_write_the_bytes_plyfile_writes(tmp_path, monkeypatch, with_normals):
+    """write_ply's block-wise records (here 7 blocks, the last one short) equal plyfile writing the whole array."""
+    from plyfile import PlyData, PlyElement
+
+    from m3vsnet.fusion import ply
+
+    monkeypatch.setattr(ply, "_WRITE_BLOCK", 16)
+    rng = np.random.default_rng(3)
+    cloud = PointCloud(rng.normal(size=(100, 3)), rng.normal(size=(100, 3)) if with_normals else None,
+                       rng.integers(0, 256, (100, 3)))
+    write_ply(tmp_path / "blocks.ply", cloud, comments=["a comment"])
+    whole = PlyData([PlyElement.describe(ply.cloud_to_vertex_array(cloud), "vertex")], text=False, byte_order="<",
+                    comments=["a comment"])
+    with open(tmp_path / "whole.ply", "wb") as handle:
+        whole.write(handle)
+    assert (tmp_path / "blocks.ply").read_bytes() == (tmp_path / "whole.ply").read_bytes()
+    write_ply(tmp_path / "empty.ply", PointCloud(np.zeros((0, 3))))
+    assert len(read_ply(tmp_path / "empty.ply")) == 0
+
+
 def test_open3d_reads_the_ply(tmp_path):
     o3d = pytest.importorskip("open3d", exc_type=ImportError)
     rng = np.random.default_rng(2)

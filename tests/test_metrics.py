@@ -170,6 +170,19 @@ def test_render_equals_a_brute_force_z_buffer(radius):
     assert 0.1 < (expected != 255).any(-1).mean() < 1.0          # a partly covered image, not blank or full
 
 
+@pytest.mark.parametrize("radius", [0, 1])
+def test_render_breaks_depth_ties_like_drawing_in_order(radius):
+    """Many points at exactly equal depths (a few planes): the first point drawn keeps each pixel, as in brute force."""
+    rng = np.random.default_rng(10 + radius)
+    camera = Camera(np.eye(4), np.array([[40.0, 0, 23.5], [0, 40.0, 15.5], [0, 0, 1]]), 1.0, 1.0)
+    depth = rng.choice([4.0, 8.0, 16.0], 900)
+    pixels = np.column_stack([rng.integers(-2, 50, 900), rng.integers(-2, 34, 900)]).astype(float)
+    points = np.column_stack([(pixels[:, 0] - 23.5) * depth / 40.0, (pixels[:, 1] - 15.5) * depth / 40.0, depth])
+    colors = rng.integers(0, 255, (900, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(render_points(points, colors, camera, (48, 32), radius=radius),
+                                  brute_force_render(points, colors, camera, (48, 32), radius))
+
+
 # --- the evaluate command -----------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
