@@ -33,7 +33,8 @@ from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projectio
 from m3vsnet.runtime.camfile import write_cam
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import read_image, write_image
-from m3vsnet.runtime.memory import check_memory, choose_tile, estimate_view_memory, memory_budget, peak_rss
+from m3vsnet.runtime.memory import (check_memory, choose_tile, default_tile, estimate_view_memory, memory_budget,
+                                    peak_rss)
 from m3vsnet.runtime.model import DepthModel
 from m3vsnet.runtime.pairfile import format_pairs
 from m3vsnet.runtime.pfm import write_pfm
@@ -135,6 +136,8 @@ class DepthEstimator:
         if tile is not None and tile < 8:
             raise InputError(f"--tile must be at least 8 depth-map pixels, not {tile}")
         self.tile = tile
+        #: the budget the last default plan (no ``max_memory``) was made in (:func:`default_tile`)
+        self.planned_budget: int | None = None
 
     def describe_run(self) -> str:
         """What runs the network (engine, device, each stage's precision): :meth:`DepthModel.describe_run`."""
@@ -174,6 +177,10 @@ class DepthEstimator:
         if self.tile is not None:
             return (self.tile, self.tile)
         try:
+            if self.max_memory is None:
+                tile, self.planned_budget = default_tile(width, height, self.info.depth_num, num_views,
+                                                         DEFAULT_MARGIN, self.info.depth_scale)
+                return tile
             return choose_tile(width, height, self.info.depth_num, num_views, memory_budget(self.max_memory),
                                DEFAULT_MARGIN, self.info.depth_scale)
         except InputError as exc:
@@ -450,6 +457,7 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     if not plan:
         raise InputError("no reference view has enough source views in pair.txt", scene.root / "pair.txt")
     summary.tile = estimator.plan_tile(width, height, num_views, scene.root)  # refuses what cannot fit
+    summary.memory_budget = getattr(estimator, "planned_budget", None) or summary.memory_budget
     if summary.tile is not None:
         log.info("%s: the cost volume runs in tiles of %dx%d depth-map pixels (+%d of context) to fit %.1f GiB",
                  scene.root, *summary.tile, DEFAULT_MARGIN, summary.memory_budget / 1024 ** 3)

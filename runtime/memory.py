@@ -43,8 +43,11 @@ BASE_BYTES = 350 * 1024 ** 2
 SAFETY = 0.85
 #: The default budget: this share of the available memory ...
 DEFAULT_SHARE = 0.5
-#: ... and never more than this (bytes).
+#: ... and never more than this (bytes), unless tiles within it would cost more than
+#: :data:`MAX_DEFAULT_WORK` times the untiled work (:func:`default_tile`).
 DEFAULT_CAP = 4 * GIB
+#: The most work (windows' area over the map's) the default budget accepts before it grows past the cap.
+MAX_DEFAULT_WORK = 1.25
 
 
 @dataclass(frozen=True)
@@ -80,16 +83,31 @@ def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int
     return MemoryEstimate(width, height, depth_num, num_views, int(total))
 
 
+def tile_work(width: int, height: int, tile: tuple[int, int] | None, margin: int, depth_scale: int = 4) -> float:
+    """The work of a tile plan over the untiled one: the windows' total area (margins included) over
+    the depth map's (1.0 untiled)."""
+    if tile is None:
+        return 1.0
+    map_w, map_h = width // depth_scale, height // depth_scale
+    window = window_size(map_w, map_h, tile, margin)
+    return math.ceil(map_w / tile[0]) * math.ceil(map_h / tile[1]) * window[0] * window[1] / (map_w * map_h)
+
+
 def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget: int, margin: int,
-                depth_scale: int = 4, max_tiles: int = 16) -> tuple[int, int] | None:
+                depth_scale: int = 4, max_tiles: int = 16, max_work: float | None = None) -> tuple[int, int] | None:
     """The tile size ``(w, h)`` (depth-map pixels) of the staged path within ``budget``: None when the
     whole map fits at once, else, over grids of up to ``max_tiles`` tiles per axis, the one whose
     windows fit and whose total window area (the work, margins included) is least.
+    With ``max_work``: of the plans (untiled included) that fit and whose work (:func:`tile_work`) is at
+    most that, the one that needs the least memory; the least work when none is within it.
     :class:`InputError` when not even the finest grid fits."""
-    if estimate_view_memory(width, height, depth_num, num_views, depth_scale, staged=True).bytes <= budget:
+    untiled = estimate_view_memory(width, height, depth_num, num_views, depth_scale, staged=True).bytes
+    if untiled <= budget and max_work is None:
         return None
     map_w, map_h = width // depth_scale, height // depth_scale
     best, best_area, least = None, math.inf, math.inf
+    # the lightest plan within max_work so far: untiled (work 1) when it fits
+    light, light_bytes, found = None, untiled, untiled <= budget
     for nx in range(1, max_tiles + 1):
         for ny in range(1, max_tiles + 1):
             tile = (WINDOW_MULTIPLE * math.ceil(map_w / nx / WINDOW_MULTIPLE),
@@ -104,11 +122,36 @@ def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget:
             area = math.ceil(map_w / tile[0]) * math.ceil(map_h / tile[1]) * window[0] * window[1]
             if area < best_area:
                 best, best_area = tile, area
+            if max_work is not None and area <= max_work * map_w * map_h and (needed < light_bytes or not found):
+                light, light_bytes, found = tile, needed, True
+    if max_work is not None and found:
+        return light
     if best is None:
         raise InputError(f"a {width}x{height} view with D={depth_num} and N={num_views} needs about "
                          f"{least / GIB:.1f} GiB even in the smallest tiles, but only {budget / GIB:.1f} GiB "
                          f"may be used; free memory, raise --max-memory or use a smaller --max-side")
     return best
+
+
+def default_tile(width: int, height: int, depth_num: int, num_views: int, margin: int,
+                 depth_scale: int = 4) -> tuple[tuple[int, int] | None, int]:
+    """The tile plan without ``--max-memory``, and the budget it was planned in.
+
+    The default budget (:func:`memory_budget`: half of what is available, at most :data:`DEFAULT_CAP`)
+    unless its tiles would spend more than :data:`MAX_DEFAULT_WORK` times the untiled work (the margins
+    of small tiles: a 2400x1568 view in 4 GiB takes 30 windows of 104x232, 3.1 times the work); then up
+    to half of the available memory, the least of it that keeps the work within that (or the least
+    work it allows).
+    """
+    capped = memory_budget(None)
+    tile = choose_tile(width, height, depth_num, num_views, capped, margin, depth_scale)
+    roomy = int(available_memory() * DEFAULT_SHARE)
+    if tile_work(width, height, tile, margin, depth_scale) <= MAX_DEFAULT_WORK or roomy <= capped:
+        return tile, capped
+    tile = choose_tile(width, height, depth_num, num_views, roomy, margin, depth_scale, max_work=MAX_DEFAULT_WORK)
+    window = None if tile is None else window_size(width // depth_scale, height // depth_scale, tile, margin)
+    needed = estimate_view_memory(width, height, depth_num, num_views, depth_scale, window, staged=True).bytes
+    return tile, max(capped, needed)
 
 
 def available_memory() -> int:

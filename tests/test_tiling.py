@@ -21,7 +21,7 @@ from m3vsnet.runtime.costvolume import MIN_CAMERA_DEPTH, SourceFeatures, Window,
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import read_image
 from m3vsnet.runtime.inference import DepthEstimator, network_inputs
-from m3vsnet.runtime.memory import GIB, choose_tile, estimate_view_memory
+from m3vsnet.runtime.memory import GIB, MAX_DEFAULT_WORK, choose_tile, default_tile, estimate_view_memory, tile_work
 from m3vsnet.runtime.model import DEMO_MODEL_PATH, DepthModel
 from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.runtime.scene import load_scene
@@ -164,6 +164,41 @@ def test_the_tile_follows_the_memory_budget():
     assert len(plan_tiles(400, 296, choose_tile(1600, 1184, 192, 3, 5 * 10 ** 9, DEFAULT_MARGIN))) <= 8
     with pytest.raises(InputError, match="even in the smallest tiles"):
         choose_tile(1600, 1184, 192, 3, int(0.5 * GIB), DEFAULT_MARGIN)
+
+
+def test_max_work_takes_the_least_memory_within_it():
+    """Of the plans within the work limit the lightest; the least work when none is within it."""
+    budget = 12 * GIB
+    fastest = choose_tile(2400, 1568, 192, 3, budget, DEFAULT_MARGIN)
+    for limit in (1.4, 1.6, 2.0):
+        tile = choose_tile(2400, 1568, 192, 3, budget, DEFAULT_MARGIN, max_work=limit)
+        work = tile_work(2400, 1568, tile, DEFAULT_MARGIN)
+        assert work <= limit
+        need = estimate_view_memory(2400, 1568, 192, 3, window=window_size(600, 392, tile), staged=True).bytes
+        fastest_need = estimate_view_memory(2400, 1568, 192, 3, window=window_size(600, 392, fastest),
+                                            staged=True).bytes
+        assert need <= fastest_need
+    # no plan within 1.01 in 12 GiB: the least work, as without the limit
+    assert choose_tile(2400, 1568, 192, 3, budget, DEFAULT_MARGIN, max_work=1.01) == fastest
+    # a view that fits whole stays whole
+    assert choose_tile(640, 512, 192, 3, budget, DEFAULT_MARGIN, max_work=MAX_DEFAULT_WORK) is None
+
+
+def test_the_default_budget_grows_only_against_small_tiles(monkeypatch):
+    """Without --max-memory: 4 GiB (half of what is available at most) unless its tiles cost more than
+    MAX_DEFAULT_WORK times the untiled work; then more, never past half of what is available."""
+    from m3vsnet.runtime import memory
+
+    monkeypatch.setattr(memory, "available_memory", lambda: 32 * GIB)
+    assert default_tile(640, 512, 192, 3, DEFAULT_MARGIN) == (None, 4 * GIB)
+    tile, budget = default_tile(1600, 1184, 192, 3, DEFAULT_MARGIN)
+    assert tile_work(1600, 1184, choose_tile(1600, 1184, 192, 3, 4 * GIB, DEFAULT_MARGIN), DEFAULT_MARGIN) > 2
+    assert tile_work(1600, 1184, tile, DEFAULT_MARGIN) <= MAX_DEFAULT_WORK
+    assert 4 * GIB < budget <= 16 * GIB
+    assert estimate_view_memory(1600, 1184, 192, 3, window=window_size(400, 296, tile), staged=True).bytes <= budget
+    monkeypatch.setattr(memory, "available_memory", lambda: 6 * GIB)   # half of it is the cap: tiles as before
+    assert default_tile(1600, 1184, 192, 3, DEFAULT_MARGIN) == (
+        choose_tile(1600, 1184, 192, 3, 3 * GIB, DEFAULT_MARGIN), 3 * GIB)
 
 
 @pytest.fixture(scope="module")
