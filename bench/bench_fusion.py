@@ -14,7 +14,7 @@ compared at equal thresholds.
 Both run on one thread (OpenCV's and BLAS's pools set to 1).  Wall-clock and CPU seconds are
 both reported: on a shared machine the CPU time is the steadier measure of the work done.
 
-    OMP_NUM_THREADS=1 python bench/bench_fusion.py [--case noisy|exact|both] [--data DIR] [--repeat 3]
+    OMP_NUM_THREADS=1 python bench/bench_fusion.py [--case noisy|exact|both] [--data DIR] [--repeat 3] [--reference-repeat 1]
 """
 
 from __future__ import annotations
@@ -76,16 +76,18 @@ def main() -> int:
     parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "m3vsnet-bench-fusion-49",
                         help="scene folder (the exact case uses DATA-exact)")
     parser.add_argument("--repeat", type=int, default=3, help="runs of the fast fusion (best is reported)")
+    parser.add_argument("--reference-repeat", type=int, default=1,
+                        help="runs of the reference, alternating with the fast ones (best is reported)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     for case in (("noisy", "exact") if args.case == "both" else (args.case,)):
         data = args.data if case == "noisy" else args.data.with_name(args.data.name + "-exact")
-        bench_case(ensure_scene(data, exact=case == "exact"), case, args.repeat)
+        bench_case(ensure_scene(data, exact=case == "exact"), case, args.repeat, args.reference_repeat)
         print()
     return 0
 
 
-def bench_case(run_dir: Path, case: str, repeat: int) -> None:
+def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1) -> None:
     options = FusionOptions(photometric=0.8, geo_pixel=1.0, geo_depth=0.01, geo_views=3, num_sources=10)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -113,14 +115,21 @@ def bench_case(run_dir: Path, case: str, repeat: int) -> None:
             cli_cpu.append(time.process_time() - started_cpu)
             return points
 
-        time_fast()  # runs before and after the reference, so both see the machine's load of the moment
-        started, started_cpu = time.perf_counter(), time.process_time()
-        reference, _ = reference_fusion(run_dir, tmp / "reference.ply", options.photometric, options.geo_pixel,
-                                        options.geo_depth, options.geo_views, options.num_sources)
-        reference_seconds = time.perf_counter() - started
-        reference_cpu = time.process_time() - started_cpu
-        for _ in range(max(repeat - 1, 1)):
+        # The reference and the fast runs alternate, so both see the machine's load of the moment; the
+        # best of each is reported.
+        reference_times, reference_cpus = [], []
+        time_fast()
+        for round_ in range(max(repeat - 1, 1)):
+            if round_ < reference_repeat:
+                (tmp / "reference.ply").unlink(missing_ok=True)
+                started, started_cpu = time.perf_counter(), time.process_time()
+                reference, _ = reference_fusion(run_dir, tmp / "reference.ply", options.photometric,
+                                                options.geo_pixel, options.geo_depth, options.geo_views,
+                                                options.num_sources)
+                reference_times.append(time.perf_counter() - started)
+                reference_cpus.append(time.process_time() - started_cpu)
             count = time_fast()
+        reference_seconds, reference_cpu = min(reference_times), min(reference_cpus)
         fast_seconds, fast_cpu_seconds = min(fast_times), min(fast_cpu)
         plain_seconds, plain_cpu_seconds = min(plain_times), min(plain_cpu)
     ours = fast_masks(run_dir, options)
@@ -136,7 +145,7 @@ def bench_case(run_dir: Path, case: str, repeat: int) -> None:
     print()
     print("| implementation | wall s | CPU s | points | speed-up (wall / CPU) |")
     print("|---|---|---|---|---|")
-    print(f"| per-view loop (bench/reference_fusion.py) | {reference_seconds:.2f} | {reference_cpu:.2f} | {ref_points} "
+    print(f"| per-view loop (bench/reference_fusion.py, best of {len(reference_times)}) | {reference_seconds:.2f} | {reference_cpu:.2f} | {ref_points} "
           f"| 1.0x / 1.0x |")
     print(f"| m3vsnet, x y z r g b like the reference (best of {len(plain_times)}) | {plain_seconds:.2f} | "
           f"{plain_cpu_seconds:.2f} | {count} | {reference_seconds / plain_seconds:.1f}x / "

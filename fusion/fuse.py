@@ -417,10 +417,12 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
 
     options.validate()
     available = set(views)
-    chunks_points, chunks_normals, chunks_colors, chunks_views = [], [], [], []
-    per_view = {}
+    per_view, kept = {}, {}
     started = time.perf_counter()
-    for ref_id in tqdm(sorted(views), desc="fusing", unit="view", disable=not progress, file=sys.stderr):
+    bar = tqdm(total=2 * len(views), desc="fusing", unit="step", disable=not progress, file=sys.stderr)
+    # First the filter of every view (only the kept pixels' indices and depths are kept), then the
+    # cloud's arrays at their exact size, filled view by view: no second copy of the whole cloud.
+    for ref_id in sorted(views):
         ref = views[ref_id]
         source_ids = select_sources(pairs, ref_id, options.num_sources, available)
         if not source_ids:
@@ -428,20 +430,29 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
         result = filter_depth_map(ref.depth, ref.camera, [(views[s].depth, views[s].camera) for s in source_ids],
                                   ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
                                   options.geo_views, inputs_clean=True)
-        rows, cols = np.divmod(result.kept_index, ref.depth.shape[1])
-        chunks_points.append(lift_pixels(ref.camera, rows, cols, result.kept_depth))
-        if options.normals:
-            chunks_normals.append(depth_normals(ref.depth, ref.camera, rows, cols))
-        if ref.image_path is not None:
-            chunks_colors.append(view_colors(ref.image_path, ref.depth.shape, rows, cols))
-        else:
-            chunks_colors.append(np.full((rows.size, 3), 255, np.uint8))
-        chunks_views.append(np.full(rows.size, ref_id, np.int32))
+        kept[ref_id] = (result.kept_index, result.kept_depth)
         per_view[ref_id] = {"sources": source_ids, "valid": int(valid_depth_mask(ref.depth).sum()),
-                            "photometric": int(result.photometric_mask.sum()), "kept": int(rows.size)}
-    cloud = FusedCloud(np.concatenate(chunks_points),
-                       np.concatenate(chunks_normals) if options.normals else None,
-                       np.concatenate(chunks_colors), np.concatenate(chunks_views))
+                            "photometric": int(result.photometric_mask.sum()), "kept": int(result.kept_index.size)}
+        bar.update()
+    total = sum(index.size for index, _ in kept.values())
+    points = np.empty((total, 3), np.float32)
+    normals = np.empty((total, 3), np.float32) if options.normals else None
+    colors = np.empty((total, 3), np.uint8)
+    view_ids = np.empty(total, np.int32)
+    at = 0
+    for ref_id, (index, depth) in kept.items():
+        ref, part = views[ref_id], slice(at, at + index.size)
+        rows, cols = np.divmod(index, ref.depth.shape[1])
+        points[part] = lift_pixels(ref.camera, rows, cols, depth)
+        if normals is not None:
+            normals[part] = depth_normals(ref.depth, ref.camera, rows, cols)
+        colors[part] = (view_colors(ref.image_path, ref.depth.shape, rows, cols) if ref.image_path is not None
+                        else 255)
+        view_ids[part] = ref_id
+        at += index.size
+        bar.update()
+    bar.close()
+    cloud = FusedCloud(points, normals, colors, view_ids)
     fused_count = len(cloud)
     if options.voxel_size:
         cloud = voxel_thin(cloud, options.voxel_size)

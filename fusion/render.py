@@ -18,6 +18,8 @@ BACKGROUND = (255, 255, 255)
 
 #: An empty pixel of the z-buffer of keys (larger than every point's key).
 _EMPTY = np.int64(np.iinfo(np.int64).max)
+#: Points projected at a time.
+_RENDER_BLOCK = 1 << 18
 
 
 def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: tuple[int, int],
@@ -40,25 +42,26 @@ def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: 
         return image
     if len(points) >= 2 ** 31:
         raise ValueError(f"cannot render {len(points)} points (at most 2^31 - 1)")
-    cols, rows, depth = _project(points, camera)
-    with np.errstate(invalid="ignore"):
-        # points whose square reaches the image, in front of the camera
-        keep = ((depth > 1e-6) & (cols >= -radius) & (cols < width + radius) & (rows >= -radius)
-                & (rows < height + radius))
-    chosen = np.flatnonzero(keep)
-    if chosen.size == 0:
-        return image
     pad_w, pad_h = width + 2 * radius, height + 2 * radius            # the image with a border of radius
-    index = rows[chosen].astype(np.int64)
-    index += radius
-    index *= pad_w
-    index += cols[chosen].astype(np.int64)
-    index += radius
-    key = depth[chosen].view(np.int32).astype(np.int64)
-    key <<= 32
-    key |= chosen
     nearest = np.full(pad_w * pad_h, _EMPTY)
-    np.minimum.at(nearest, index, key)
+    # In blocks of points: every temporary stays a few MB, reused from block to block, instead of
+    # ~150 MB of fresh memory for 3 M points (slow to fault in, the more so on a VM backing it lazily).
+    for start in range(0, len(points), _RENDER_BLOCK):
+        cols, rows, depth = _project(points[start:start + _RENDER_BLOCK], camera)
+        with np.errstate(invalid="ignore"):
+            # points whose square reaches the image, in front of the camera
+            keep = ((depth > 1e-6) & (cols >= -radius) & (cols < width + radius) & (rows >= -radius)
+                    & (rows < height + radius))
+        chosen = np.flatnonzero(keep)
+        index = rows[chosen].astype(np.int64)
+        index += radius
+        index *= pad_w
+        index += cols[chosen].astype(np.int64)
+        index += radius
+        key = depth[chosen].view(np.int32).astype(np.int64)
+        key <<= 32
+        key |= chosen + start
+        np.minimum.at(nearest, index, key)
     nearest = nearest.reshape(pad_h, pad_w)
     best = nearest[:height, :width].copy()
     for dy in range(2 * radius + 1):

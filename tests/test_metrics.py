@@ -170,9 +170,13 @@ def test_render_equals_a_brute_force_z_buffer(radius):
     assert 0.1 < (expected != 255).any(-1).mean() < 1.0          # a partly covered image, not blank or full
 
 
-@pytest.mark.parametrize("radius", [0, 1])
-def test_render_breaks_depth_ties_like_drawing_in_order(radius):
-    """Many points at exactly equal depths (a few planes): the first point drawn keeps each pixel, as in brute force."""
+@pytest.mark.parametrize("radius, block", [(0, 1 << 18), (1, 1 << 18), (1, 128)])
+def test_render_breaks_depth_ties_like_drawing_in_order(radius, block, monkeypatch):
+    """Many points at exactly equal depths (a few planes): the first point drawn keeps each pixel, as in
+    brute force, also when the points are projected in blocks (of 128 here: ties across blocks)."""
+    from m3vsnet.fusion import render
+
+    monkeypatch.setattr(render, "_RENDER_BLOCK", block)
     rng = np.random.default_rng(10 + radius)
     camera = Camera(np.eye(4), np.array([[40.0, 0, 23.5], [0, 40.0, 15.5], [0, 0, 1]]), 1.0, 1.0)
     depth = rng.choice([4.0, 8.0, 16.0], 900)
