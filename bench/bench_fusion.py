@@ -120,7 +120,7 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1)
         reference_times, reference_cpus = [], []
         time_fast()
         for round_ in range(max(repeat - 1, 1)):
-            if round_ < reference_repeat:
+            if round_ < max(reference_repeat, 1):
                 (tmp / "reference.ply").unlink(missing_ok=True)
                 started, started_cpu = time.perf_counter(), time.process_time()
                 reference, _ = reference_fusion(run_dir, tmp / "reference.ply", options.photometric,

@@ -135,7 +135,7 @@ def main() -> int:
             name = f"{backend} {precision}"
             outcome = run_reconstruct(args.scene, work / f"{backend}-{precision}", ids, backend, precision,
                                       args.threads, args.model)
-            if args.short_views and "seconds" in outcome:
+            if 0 < args.short_views < len(ids) and "seconds" in outcome:
                 short = run_reconstruct(args.scene, work / f"{backend}-{precision}-short", ids[:args.short_views],
                                         backend, precision, args.threads, args.model)
                 if "seconds" in short:
