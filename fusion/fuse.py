@@ -279,26 +279,28 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     cols = np.asarray(cols, dtype=np.int64)
     index = rows * width + cols
     center = flat_depth[index]
-    valid = flat_depth > 0
+    step_limit = np.float32(NORMAL_DEPTH_STEP)
 
-    def derivative(step: int) -> np.ndarray:
-        """Depth derivative along a flat-index step (1: columns, width: rows) at the chosen pixels."""
-        first, second = flat_depth[:-step], flat_depth[step:]
+    def derivative(step: int, has_next: np.ndarray, has_previous: np.ndarray) -> np.ndarray:
+        """Depth derivative along a flat-index step (1: columns, width: rows) at the chosen pixels,
+        from their neighbours gathered there (not over the whole map)."""
+        next_depth = flat_depth[np.minimum(index + step, flat_depth.size - 1)]
+        previous_depth = flat_depth[np.maximum(index - step, 0)]
+        forward = next_depth - center
+        backward = center - previous_depth
         with np.errstate(invalid="ignore"):
-            same = np.abs(second - first) < NORMAL_DEPTH_STEP * np.minimum(first, second)
-        same &= valid[:-step] & valid[step:]
-        if step == 1:
-            same[width - 1::width] = False  # the last pixel of a row and the first of the next
-        difference = (second - first) * same
-        total = np.zeros(flat_depth.size, np.float32)
-        used = np.zeros(flat_depth.size, np.float32)
-        total[:-step] += difference   # forward difference of pixel i: pair (i, i + step)
-        total[step:] += difference    # backward difference of pixel i: pair (i - step, i)
-        used[:-step] += same
-        used[step:] += same
-        return (total / np.maximum(used, np.float32(1)))[index]
+            # valid depths on both sides (0 is invalid: the minimum is then 0 and nothing is below it)
+            same_next = has_next & (np.abs(forward) < step_limit * np.minimum(center, next_depth))
+            same_previous = has_previous & (np.abs(backward) < step_limit * np.minimum(center, previous_depth))
+        total = np.where(same_next, forward, np.float32(0))
+        total += np.where(same_previous, backward, np.float32(0))
+        used = same_next.astype(np.float32)
+        used += same_previous
+        np.maximum(used, np.float32(1), out=used)
+        return total / used
 
-    d_u, d_v = derivative(1), derivative(width)
+    d_u = derivative(1, cols < width - 1, cols > 0)
+    d_v = derivative(width, rows < height - 1, rows > 0)
     inv_k = np.linalg.inv(cam.intrinsic)
     r_u, r_v, r_0 = inv_k[:, 0], inv_k[:, 1], inv_k[:, 2]
     # Constant vectors, turned to the world frame once (n_world = R^T n_camera).
@@ -415,10 +417,12 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
 
     options.validate()
     available = set(views)
-    chunks_points, chunks_normals, chunks_colors, chunks_views = [], [], [], []
-    per_view = {}
+    per_view, kept = {}, {}
     started = time.perf_counter()
-    for ref_id in tqdm(sorted(views), desc="fusing", unit="view", disable=not progress, file=sys.stderr):
+    bar = tqdm(total=2 * len(views), desc="fusing", unit="step", disable=not progress, file=sys.stderr)
+    # First the filter of every view (only the kept pixels' indices and depths are kept), then the
+    # cloud's arrays at their exact size, filled view by view: no second copy of the whole cloud.
+    for ref_id in sorted(views):
         ref = views[ref_id]
         source_ids = select_sources(pairs, ref_id, options.num_sources, available)
         if not source_ids:
@@ -426,20 +430,29 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
         result = filter_depth_map(ref.depth, ref.camera, [(views[s].depth, views[s].camera) for s in source_ids],
                                   ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
                                   options.geo_views, inputs_clean=True)
-        rows, cols = np.nonzero(result.mask)
-        chunks_points.append(lift_pixels(ref.camera, rows, cols, result.fused_depth[rows, cols]))
-        if options.normals:
-            chunks_normals.append(depth_normals(ref.depth, ref.camera, rows, cols))
-        if ref.image_path is not None:
-            chunks_colors.append(view_colors(ref.image_path, ref.depth.shape, rows, cols))
-        else:
-            chunks_colors.append(np.full((rows.size, 3), 255, np.uint8))
-        chunks_views.append(np.full(rows.size, ref_id, np.int32))
+        kept[ref_id] = (result.kept_index, result.kept_depth)
         per_view[ref_id] = {"sources": source_ids, "valid": int(valid_depth_mask(ref.depth).sum()),
-                            "photometric": int(result.photometric_mask.sum()), "kept": int(rows.size)}
-    cloud = FusedCloud(np.concatenate(chunks_points),
-                       np.concatenate(chunks_normals) if options.normals else None,
-                       np.concatenate(chunks_colors), np.concatenate(chunks_views))
+                            "photometric": int(result.photometric_mask.sum()), "kept": int(result.kept_index.size)}
+        bar.update()
+    total = sum(index.size for index, _ in kept.values())
+    points = np.empty((total, 3), np.float32)
+    normals = np.empty((total, 3), np.float32) if options.normals else None
+    colors = np.empty((total, 3), np.uint8)
+    view_ids = np.empty(total, np.int32)
+    at = 0
+    for ref_id, (index, depth) in kept.items():
+        ref, part = views[ref_id], slice(at, at + index.size)
+        rows, cols = np.divmod(index, ref.depth.shape[1])
+        points[part] = lift_pixels(ref.camera, rows, cols, depth)
+        if normals is not None:
+            normals[part] = depth_normals(ref.depth, ref.camera, rows, cols)
+        colors[part] = (view_colors(ref.image_path, ref.depth.shape, rows, cols) if ref.image_path is not None
+                        else 255)
+        view_ids[part] = ref_id
+        at += index.size
+        bar.update()
+    bar.close()
+    cloud = FusedCloud(points, normals, colors, view_ids)
     fused_count = len(cloud)
     if options.voxel_size:
         cloud = voxel_thin(cloud, options.voxel_size)
