@@ -8,6 +8,12 @@ forward + backward + Adam step.  Peak memory: the subprocess's ``ru_maxrss`` (CP
 
     python bench/bench_train.py                       # the small and the paper's configuration
     python bench/bench_train.py --configs 640x512x192x3 --steps 2
+    python bench/bench_train.py --configs 160x128x192x3,160x128x192x3:bf16,160x128x192x3:bf16+input --rounds 3
+
+A configuration ``WxHxDxN`` may carry options after a colon, joined by ``+``: ``bf16`` (bfloat16
+autocast of the 2D and 3D convolutions, as ``--bf16`` in training) and ``input`` (the pixel-wise loss
+terms at the input resolution).  ``--rounds R`` runs the whole list R times in turn (alternating, so a
+machine's slow spell hits every configuration alike) and reports each configuration's median.
 """
 
 from __future__ import annotations
@@ -18,7 +24,21 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 CONFIGS = ("128x96x16x3", "320x256x48x3", "640x512x192x3")
+OPTIONS = ("bf16", "input")
+
+
+def parse_spec(spec: str) -> tuple[tuple[int, int, int, int], set[str]]:
+    """``WxHxDxN[:opt+opt]`` -> the four numbers and the option names."""
+    dims, _, options = spec.partition(":")
+    names = {name for name in options.split("+") if name}
+    unknown = names - set(OPTIONS)
+    if unknown:
+        raise SystemExit(f"{spec}: unknown option(s) {sorted(unknown)}; known: {list(OPTIONS)}")
+    width, height, depth_num, views = (int(v) for v in dims.split("x"))
+    return (width, height, depth_num, views), names
 
 
 def run_one(spec: str, steps: int, device: str, threads: int, feature: bool) -> dict:
@@ -34,11 +54,13 @@ def run_one(spec: str, steps: int, device: str, threads: int, feature: bool) -> 
 
     if threads:
         torch.set_num_threads(threads)
-    width, height, depth_num, views = (int(v) for v in spec.split("x"))
+    (width, height, depth_num, views), options = parse_spec(spec)
     dev = torch.device(device)
-    config = TrainConfig(width=width, height=height, depth_num=depth_num, num_views=views, feature_loss=feature)
+    config = TrainConfig(width=width, height=height, depth_num=depth_num, num_views=views, feature_loss=feature,
+                         bf16="bf16" in options, pixel_loss_resolution="input" if "input" in options else "depth")
     torch.manual_seed(0)
     model = build_model(config).to(dev).train()
+    model.bf16 = config.bf16
     loss_fn = build_loss(config, dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     focal = 1.1 * width
@@ -80,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cuda" if _cuda() else "cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     parser.add_argument("--no-feature-loss", action="store_true", help="time without the VGG16 feature loss")
+    parser.add_argument("--rounds", type=int, default=1, help="run the configuration list this many times in turn")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     feature = not args.no_feature_loss
@@ -90,22 +113,33 @@ def main(argv: list[str] | None = None) -> int:
     if args.one:
         print(json.dumps(run_one(args.one, args.steps, args.device, args.threads, feature)))
         return 0
-    rows = []
-    for spec in args.configs.split(","):
-        command = [sys.executable, __file__, "--one", spec, "--steps", str(args.steps), "--device", args.device,
-                   "--threads", str(args.threads)] + (["--no-feature-loss"] if not feature else [])
-        done = subprocess.run(command, capture_output=True, text=True)
-        if done.returncode != 0:
-            print(f"{spec}: failed\n{done.stderr[-2000:]}", file=sys.stderr)
-            continue
-        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
-        print(json.dumps(rows[-1]), file=sys.stderr)
-    print("| W x H | D | N | device | threads | feature loss | s / step (batch 1) | peak memory (GiB) |")
-    print("|---|---|---|---|---|---|---|---|")
-    for row in rows:
-        width, height, depth_num, views = row["config"].split("x")
-        print(f"| {width} x {height} | {depth_num} | {views} | {row['device']} | {row['threads']} | "
-              f"{'on' if row['feature_loss'] else 'off'} | {row['seconds_per_step']:.2f} | {row['peak_memory_gib']:.2f} |")
+    specs = args.configs.split(",")
+    for spec in specs:
+        parse_spec(spec)
+    runs: dict[str, list[dict]] = {spec: [] for spec in specs}
+    for _ in range(args.rounds):
+        for spec in specs:
+            command = [sys.executable, __file__, "--one", spec, "--steps", str(args.steps), "--device", args.device,
+                       "--threads", str(args.threads)] + (["--no-feature-loss"] if not feature else [])
+            done = subprocess.run(command, capture_output=True, text=True)
+            if done.returncode != 0:
+                print(f"{spec}: failed\n{done.stderr[-2000:]}", file=sys.stderr)
+                continue
+            runs[spec].append(json.loads(done.stdout.strip().splitlines()[-1]))
+            print(json.dumps(runs[spec][-1]), file=sys.stderr)
+    medians = {spec: float(np.median([r["seconds_per_step"] for r in spec_runs]))
+               for spec, spec_runs in runs.items() if spec_runs}
+    base = medians.get(specs[0])
+    print("| W x H | D | N | options | device | threads | feature loss | s / step (batch 1) | vs the first | "
+          "peak memory (GiB) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for spec, seconds in medians.items():
+        (width, height, depth_num, views), options = parse_spec(spec)
+        row = runs[spec][0]
+        ratio = f"{seconds / base:.2f}" if base else "-"
+        print(f"| {width} x {height} | {depth_num} | {views} | {'+'.join(sorted(options)) or '-'} | {row['device']} | "
+              f"{row['threads']} | {'on' if row['feature_loss'] else 'off'} | {seconds:.2f} | {ratio} | "
+              f"{max(r['peak_memory_gib'] for r in runs[spec]):.2f} |")
     return 0
 
 

@@ -25,7 +25,7 @@ from m3vsnet.runtime.pfm import write_pfm
 from m3vsnet.training.checkpoint import build_model_from_checkpoint, load_checkpoint, save_checkpoint
 from m3vsnet.training.config import TrainConfig, add_config_arguments, config_overrides, merge_config
 from m3vsnet.training.datasets import DTUTrainingDataset, MVSNetScenesDataset, depth_hypotheses, detect_data_kind
-from m3vsnet.training.train import learning_rate, train
+from m3vsnet.training.train import learning_rate, loss_config_from, train
 from m3vsnet.runtime.cameras import look_at
 
 REPO = Path(__file__).resolve().parents[1]
@@ -254,6 +254,13 @@ def test_config_defaults_json_and_cli_overrides(tmp_path):
     assert merged.loss_weights == {"lambda3": 0.01} and merged.epochs == 10
     with pytest.raises(InputError, match="multiples of 32"):
         merge_config(config, {"width": 100}).validate_values()
+    args = parser.parse_args(["--pixel-loss-resolution", "input", "--source-aggregation", "min"])
+    merged = merge_config(config, config_overrides(args))
+    loss_config = loss_config_from(merged)
+    assert (loss_config.pixel_resolution, loss_config.source_aggregation) == ("input", "min")
+    for bad in ({"pixel_loss_resolution": "full"}, {"source_aggregation": "mean"}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            merge_config(config, bad).validate_values()
 
 
 # --- checkpoints --------------------------------------------------------------------------------

@@ -8,13 +8,17 @@
 #   3. default_model_mixed.json: a new run from stage 2's weights (init_from) on more real data (DTU scan37 and
 #      scan65, the three Strecha scenes, LLFF fern) with the synthetic scenes, each view's depth range from its
 #      own cam file (scenes in mm and in metres), bfloat16 autocast, lr 5e-4 then the paper's halvings, for
-#      STAGE3_STEPS steps, validated on held-out seeds 1000..1004.
-# Then stage 3's checkpoint is exported at D=192 (the default model), stage 1's at D=48 (the demo's).
-#   bash training/configs/train_default_model.sh DATA_DIR RUN_DIR [STAGE2_STEPS] [STAGE1_STEPS] [STAGE3_STEPS]
+#      STAGE3_STEPS (3300) steps, validated on held-out seeds 1000..1004;
+#   4. the same data and recipe from stage 3's weights with the pixel-wise terms at the input resolution
+#      (--pixel-loss-resolution input, the step-2 ablation's winner), a constant lr 1e-4, STAGE4_STEPS steps,
+#      validated on all 50 held-out windows every 400 steps.
+# Then stage 4's checkpoint is exported at D=192 (the default model), stage 1's at D=48 (the demo's).
+#   bash training/configs/train_default_model.sh DATA_DIR RUN_DIR [STAGE2_STEPS] [STAGE1_STEPS] [STAGE3_STEPS] \
+#        [STAGE4_STEPS]
 # Every stage resumes from its run folder's last.pt, so the script can be stopped and run again.
 # On GPUs, raise --resolution/--depth-num/--batch-size towards the paper's 640x512, D=192, batch 4.
 set -euo pipefail
-data=${1:?DATA_DIR}; run=${2:?RUN_DIR}; total=${3:-7000}; stage1=${4:-3000}; stage3=${5:-5830}
+data=${1:?DATA_DIR}; run=${2:?RUN_DIR}; total=${3:-7000}; stage1=${4:-3000}; stage3=${5:-3300}; stage4=${6:-400}
 here=$(cd "$(dirname "$0")" && pwd)
 mkdir -p "$data"
 for seed in $(seq 0 39); do
@@ -46,5 +50,9 @@ m3vsnet train --config "$here/default_model_crops.json" --data "$data" --out "$r
 resume=(--init-from "$run/stage2.pt"); [ -f "$run/stage3/last.pt" ] && resume=(--resume)
 m3vsnet train --config "$here/default_model_mixed.json" --data "$data-mixed" --val-data "$data-val" \
   --out "$run/stage3" --max-steps "$stage3" "${resume[@]}"
-m3vsnet export "$run/stage3/last.pt" --depth-num 192 --out "$run/m3vsnet_d192.onnx"
+resume=(--init-from "$run/stage3/last.pt"); [ -f "$run/stage4/last.pt" ] && resume=(--resume)
+m3vsnet train --config "$here/default_model_mixed.json" --data "$data-mixed" --val-data "$data-val" \
+  --out "$run/stage4" --pixel-loss-resolution input --lr 1e-4 --lr-decay 1 --epochs 100 --steps-per-epoch 400 \
+  --val-max-samples 0 --max-steps "$stage4" "${resume[@]}"
+m3vsnet export "$run/stage4/last.pt" --depth-num 192 --out "$run/m3vsnet_d192.onnx"
 m3vsnet export "$run/stage1.pt" --depth-num 48 --out "$run/m3vsnet_d48.onnx"
