@@ -322,7 +322,16 @@ class DepthModel:
         if stage is None:
             return depth_initial.copy()
         feeds = {"depth_initial": depth_initial, "inv_intrinsics": inv_intrinsics, "guide": guide}
-        return stage.run({name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in stage.inputs})[0]
+        refined = stage.run({name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in stage.inputs})[0]
+        broken = ~np.isfinite(refined) & np.isfinite(depth_initial)
+        if broken.any():
+            # The exported refinement gave NaN at a few corner pixels of a real DTU view (onnxruntime,
+            # from a finite depth; PyTorch's refine_depth gives finite values there): such a pixel keeps
+            # its initial depth, as the refinement does for a pixel with no usable neighbour.
+            log.info("%s: the refinement gave %d non-finite pixels; they keep their initial depth",
+                     self.path.name, int(broken.sum()))
+            refined = np.where(broken, depth_initial, refined)
+        return refined
 
     def _check_signature(self) -> None:
         inputs = {i.name: i for i in self.session.get_inputs()}

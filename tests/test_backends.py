@@ -185,3 +185,24 @@ def test_an_export_with_the_refinement_in_its_head_runs_that_head_in_fp32(tmp_pa
     model = DepthModel(earlier, threads=1, backend="openvino", precision="bf16")
     assert model.stage_precision["head"] == "fp32"
     assert "refinement inside" in model.describe_run() and "export it again" in model.describe_run()
+
+
+def test_non_finite_refined_pixels_keep_their_initial_depth(feeds, fp32):
+    """A NaN out of the refinement stage (seen at a real view's corner) never reaches the depth map."""
+    model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="onnxruntime", precision="fp32")
+    if "refine" not in model.stages:
+        pytest.skip("the bundled model is an earlier export without the refinement stage")
+    refine = model.stages["refine"]
+    exact_run = refine.run
+
+    def broken_run(refine_feeds):
+        values = exact_run(refine_feeds)
+        values[0] = values[0].copy()
+        values[0].reshape(-1)[:3] = np.nan
+        return values
+
+    refine.run = broken_run
+    out = model.run(**feeds)
+    assert np.isfinite(out["depth"]).all()
+    np.testing.assert_array_equal(out["depth"].reshape(-1)[:3], out["depth_initial"].reshape(-1)[:3])
+    np.testing.assert_array_equal(out["depth"].reshape(-1)[3:], fp32["depth"].reshape(-1)[3:])
