@@ -165,7 +165,9 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
         "epoch_checkpoints": False, "validate": True, "val_every_epochs": 10 ** 6, "val_max_samples": LOSS_WINDOWS,
         "val_data": "", "data_kind": "mvsnet", "workers": 0, "threads": threads,
         "bf16": bool(bf16) and (cpu_has_bf16() or torch.cuda.is_available()),
-        "synthesize": 0, "seed": 0})
+        "synthesize": 0, "seed": 0,
+        # the loss of the bundled model's last stage (the pixel-wise terms at the input resolution)
+        "pixel_loss_resolution": "input"})
     if continuing and minutes:  # the time limit counts the minutes of the earlier runs too
         config.max_minutes = max(minutes - _training_minutes(work), 1e-6)
     config.validate_values()
