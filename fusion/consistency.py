@@ -92,14 +92,15 @@ def photometric_mask(depth: np.ndarray, confidence: np.ndarray | None, threshold
     return mask
 
 
-def inverse_depth_transform(from_cam: Camera, to_cam: Camera) -> np.ndarray:
-    """4x4 projective map from ``(u, v, 1/d)`` in ``from_cam`` to ``(u', v', 1/d')`` in ``to_cam``.
+def inverse_depth_transform(to_projection: np.ndarray, from_inverse: np.ndarray) -> np.ndarray:
+    """4x4 projective map from ``(u, v, 1/d)`` in one camera to ``(u', v', 1/d')`` in another, from the
+    target's 4x4 projection and the inverse of the origin's.
 
     ``M = P_to inv(P_from)`` maps ``d (u, v, 1, 1/d)`` to ``d' (u', v', 1, 1/d')``; swapping the
     last two columns and rows makes it act on ``(u, v, 1/d, 1)`` with output ``(.., .., .., w)``
     whose perspective division gives ``(u', v', 1/d')``.
     """
-    relative = to_cam.projection @ np.linalg.inv(from_cam.projection)
+    relative = to_projection @ from_inverse
     order = [0, 1, 3, 2]
     return relative[np.ix_(order, order)]
 
@@ -166,11 +167,9 @@ class _PairGeometry:
             return back_u, back_v, self.back_depth, in_front
 
 
-def _transform_rows(from_projection: np.ndarray, to_projection: np.ndarray) -> np.ndarray:
-    """Rows 0, 1, 3 of :func:`inverse_depth_transform` as float32, from the cameras' 4x4 projections
-    and the inverse of ``from``'s (``from_projection``)."""
-    order = [0, 1, 3, 2]
-    return (to_projection @ from_projection)[np.ix_(order, order)][_ROWS_UVD].astype(np.float32)
+def _round_trip_rows(to_projection: np.ndarray, from_inverse: np.ndarray) -> np.ndarray:
+    """Rows 0, 1, 3 of :func:`inverse_depth_transform`, float32: what :meth:`_PairGeometry.round_trip` takes."""
+    return inverse_depth_transform(to_projection, from_inverse)[_ROWS_UVD].astype(np.float32)
 
 
 def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple[np.ndarray, Camera]],
@@ -203,8 +202,8 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple
         for src_depth, src_cam in sources:
             src_projection = src_cam.projection
             back_u, back_v, back_d, in_front = pairs.round_trip(
-                _transform_rows(ref_inverse, src_projection), src_depth,
-                _transform_rows(np.linalg.inv(src_projection), ref_projection))
+                _round_trip_rows(src_projection, ref_inverse), src_depth,
+                _round_trip_rows(ref_projection, np.linalg.inv(src_projection)))
             with np.errstate(invalid="ignore"):
                 np.subtract(back_u, u, out=back_u)
                 np.subtract(back_v, v, out=back_v)

@@ -22,6 +22,10 @@ from m3vsnet.runtime.errors import InputError
 DATA_KINDS = ("auto", "dtu", "mvsnet", "synthetic")
 FEATURES = ("pyramid", "plain")
 
+#: Where the loss's pixel-wise terms are computed (training.loss.LossConfig.pixel_resolution).
+PIXEL_RESOLUTIONS = ("depth", "input")
+#: How the loss combines the source views (training.loss.LossConfig.source_aggregation).
+SOURCE_AGGREGATIONS = ("sum", "min")
 
 @dataclass
 class TrainConfig:
@@ -112,10 +116,12 @@ class TrainConfig:
             problems.append(f"lightings must be DTU lights 0..6, not {self.lightings}")
         if not any((self.photometric_loss, self.gradient_loss, self.ssim_loss, self.smooth_loss, self.feature_loss)):
             problems.append("every loss term is switched off")
-        if self.pixel_loss_resolution not in ("depth", "input"):
-            problems.append(f"pixel_loss_resolution must be depth or input, not {self.pixel_loss_resolution!r}")
-        if self.source_aggregation not in ("sum", "min"):
-            problems.append(f"source_aggregation must be sum or min, not {self.source_aggregation!r}")
+        if self.pixel_loss_resolution not in PIXEL_RESOLUTIONS:
+            problems.append(f"pixel_loss_resolution must be one of {PIXEL_RESOLUTIONS}, "
+                            f"not {self.pixel_loss_resolution!r}")
+        if self.source_aggregation not in SOURCE_AGGREGATIONS:
+            problems.append(f"source_aggregation must be one of {SOURCE_AGGREGATIONS}, "
+                            f"not {self.source_aggregation!r}")
         if self.max_minutes < 0 or self.checkpoint_minutes < 0:
             problems.append("max_minutes and checkpoint_minutes must not be negative")
         if self.checkpoint_every < 1 or self.log_every < 1 or self.val_every_epochs < 1:

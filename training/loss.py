@@ -43,6 +43,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from m3vsnet.training.config import PIXEL_RESOLUTIONS, SOURCE_AGGREGATIONS
 from m3vsnet.training.geometry import (downsample_to_depth_grid, relative_projections, resample_to_grid,
                                        scale_intrinsics, warp_by_depth)
 from m3vsnet.training.vgg import FEATURE_FACTORS, FEATURE_LAYERS, VGG16Features
@@ -51,8 +52,6 @@ from m3vsnet.training.vgg import FEATURE_FACTORS, FEATURE_LAYERS, VGG16Features
 TERM_NAMES = ("photo", "gradient", "ssim", "smooth", "feature") + tuple(f"feature_{layer}" for layer in FEATURE_LAYERS)
 SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
-PIXEL_RESOLUTIONS = ("depth", "input")
-SOURCE_AGGREGATIONS = ("sum", "min")
 
 
 @dataclass
