@@ -457,7 +457,8 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     if not plan:
         raise InputError("no reference view has enough source views in pair.txt", scene.root / "pair.txt")
     summary.tile = estimator.plan_tile(width, height, num_views, scene.root)  # refuses what cannot fit
-    summary.memory_budget = estimator.planned_budget or summary.memory_budget
+    # the plane-sweep estimator plans no default budget of its own
+    summary.memory_budget = getattr(estimator, "planned_budget", None) or summary.memory_budget
     if summary.tile is not None:
         log.info("%s: the cost volume runs in tiles of %dx%d depth-map pixels (+%d of context) to fit %.1f GiB",
                  scene.root, *summary.tile, DEFAULT_MARGIN, summary.memory_budget / 1024 ** 3)
