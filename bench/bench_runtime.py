@@ -8,7 +8,7 @@ Backends, each (backend, size) in its own subprocess so that peak RSS (``ru_maxr
 * ``runtime``: the runtime's default path: feature stage, NumPy cost volume, head stage, in tiles
   chosen by the memory budget (``--max-memory``, default what is available);
 * ``untiled``: the staged path forced into one tile (only for the tiled-vs-untiled depth column);
-* ``ort-fp32``, ``ov-fp32``, ``ov-bf16``: the runtime's path on one backend and precision
+* ``ort-fp32``, ``ov-fp32``, ``ov-bf16``, ``ort-int8``, ``ov-int8``: the runtime's path on one backend and precision
   (``--backend``/``--precision``, :mod:`m3vsnet.runtime.backends`), in a second table with each one's
   depth agreement with ``ort-fp32`` (share of pixels within 0.1 %, mean and largest difference).
 
@@ -47,7 +47,8 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_SCENE = REPO.parent / "shared" / "data" / "dtu" / "scan37_full"
 BACKENDS = ("eager", "whole", "runtime", "untiled")
 #: the runtime's path on a given backend and precision (the second table)
-VARIANTS = {"ort-fp32": ("onnxruntime", "fp32"), "ov-fp32": ("openvino", "fp32"), "ov-bf16": ("openvino", "bf16")}
+VARIANTS = {"ort-fp32": ("onnxruntime", "fp32"), "ov-fp32": ("openvino", "fp32"), "ov-bf16": ("openvino", "bf16"),
+            "ort-int8": ("onnxruntime", "int8"), "ov-int8": ("openvino", "int8")}
 
 
 def views_at(width: int, height: int, num_views: int, scene_path: str | None):

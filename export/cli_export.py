@@ -16,6 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "stored in its metadata: fusion's default for its runs")
     parser.add_argument("--out", required=True, type=output_file,
                         help="ONNX file to write (only if it passes the parity check)")
+    parser.add_argument("--int8", action=argparse.BooleanOptionalAction, default=True,
+                        help="also store the head quantised to int8, calibrated on synthetic scenes, for "
+                             "--precision int8 (default on; about 20 s more)")
     parser.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default="auto",
                         help="torch.onnx exporter (auto: dynamo, falling back to TorchScript)")
 
@@ -27,5 +30,5 @@ def run(args: argparse.Namespace) -> int:
 
     with torch.no_grad():  # not set_grad_enabled(False): an in-process caller (the tests) keeps its autograd
         export_checkpoint(args.checkpoint, args.out, args.depth_num, args.exporter,  # logs its report
-                          confidence_threshold=args.confidence_threshold)
+                          confidence_threshold=args.confidence_threshold, int8=args.int8)
     return 0

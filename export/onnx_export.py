@@ -18,9 +18,12 @@ softmax, soft-argmin, confidence, normal-depth refinement).  Its contract
   initial depth and confidence, in the fast form of :mod:`m3vsnet.export.fast_head`; the normal-depth
   refinement of the whole map), as ONNX graphs in the metadata entries ``stage_features``,
   ``stage_head`` and ``stage_refine`` (base64), so that the one file still carries everything;
+* ``stage_head_int8`` (unless ``--no-int8``): the head quantised to int8, calibrated on synthetic
+  scenes (:mod:`m3vsnet.export.precision`), with its recipe in ``int8_recipe``;
 * ``precision_errors``: for each precision other than fp32 that this machine can run (bf16 through
-  OpenVINO on a CPU with AMX/AVX512-BF16), its depth against the fp32 staged path on the
-  verification views (:func:`measure_precisions`), which ``m3vsnet infer`` prints when it runs it.
+  OpenVINO on a CPU with AMX/AVX512-BF16, int8 on a CPU with VNNI or AMX-INT8), its depth against the
+  fp32 staged path on the verification views (:func:`~m3vsnet.export.precision.measure_precisions`),
+  which ``m3vsnet infer`` prints when it runs it.
 
 Before the file is written, the model runs in onnxruntime on a synthetic scene's views at two
 sizes (and two numbers of views) and is compared with PyTorch: the whole graph, the staged path
@@ -45,10 +48,12 @@ import numpy as np
 import torch
 
 from m3vsnet.export.fast_head import FastHead, RefineStage
+from m3vsnet.export.precision import VERIFY_CASES, add_int8_head, measure_precisions
 from m3vsnet.runtime.atomic import atomic_path
 from m3vsnet.runtime.inference import file_sha256
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
+from m3vsnet.runtime.synthetic import synthetic_views  # the verification views (also imported from here)
 
 log = logging.getLogger("m3vsnet")
 
@@ -56,8 +61,6 @@ log = logging.getLogger("m3vsnet")
 DEPTH_TOLERANCE = 1e-4
 SIZE_MULTIPLE = 32
 OPSET = 18
-#: Input sizes (width, height) and numbers of views of the parity check.
-VERIFY_CASES: tuple[tuple[int, int, int], ...] = ((160, 128, 3), (224, 160, 4))
 #: Tile side (depth-map pixels) of the tiled parity case: several tiles even at the smallest size.
 VERIFY_TILE = 16
 #: The size the graph is traced at (different from the verification sizes on purpose).
@@ -136,25 +139,6 @@ def load_network(checkpoint: str | os.PathLike) -> torch.nn.Module:
 
 
 # --- verification inputs ---------------------------------------------------------------------
-def synthetic_views(width: int, height: int, num_views: int, seed: int = 7):
-    """A synthetic scene's first ``num_views`` views at ``width x height``: (uint8 images, Cameras).
-
-    Rendered by :func:`m3vsnet.runtime.synthetic.make_synthetic_scene` (real surfaces, textures and
-    a DTU-like rig), so the parity check sees realistic images, cameras and depth ranges.
-    """
-    from m3vsnet.runtime.images import read_image
-    from m3vsnet.runtime.scene import load_scene
-    from m3vsnet.runtime.synthetic import make_synthetic_scene
-
-    with tempfile.TemporaryDirectory(prefix="m3vsnet-verify-") as tmp:
-        root = make_synthetic_scene(Path(tmp) / "scene", seed=seed, width=width, height=height,
-                                    num_views=max(num_views, 3))
-        scene = load_scene(root)
-        ref = scene.view_ids[0]
-        ids = [ref] + scene.sources(ref, num_views - 1)
-        return [read_image(scene.views[i].image_path) for i in ids], [scene.views[i].cam for i in ids]
-
-
 def network_feeds(images, cams, depth_num: int, mean, std) -> dict[str, np.ndarray]:
     """NumPy inputs of the network for views (the runtime's own preprocessing, so it is checked too)."""
     from m3vsnet.runtime.inference import network_inputs
@@ -200,39 +184,6 @@ def verify_onnx(onnx_path: str | os.PathLike, model: torch.nn.Module, depth_num:
             case["staged_depth_rel_error"] = relative_error(staged["depth"], expected["depth"])
             case["tiled_depth_rel_error"] = relative_error(tiled["depth"], expected["depth"])
         results.append(case)
-    return results
-
-
-def measure_precisions(onnx_path: str | os.PathLike, depth_num: int, cases=VERIFY_CASES,
-                       threads: int = 1) -> dict[str, dict]:
-    """Depth of each non-exact precision this machine runs (bf16 on OpenVINO where the CPU has it)
-    against the fp32 onnxruntime staged path, on the verification views: per precision the share of
-    pixels within 0.1 % (``within_0.1pct``), the mean and largest absolute difference (``mean_abs``,
-    ``max_abs``, depth units) and the largest relative one (``max_rel``).  Empty where none runs."""
-    from m3vsnet.runtime.backends import cpu_has_bf16, openvino_installed
-    from m3vsnet.runtime.model import DepthModel
-    from m3vsnet.training.geometry import IMAGE_MEAN, IMAGE_STD
-
-    if not (openvino_installed() and cpu_has_bf16()):
-        log.info("bf16 depth error not measured: %s", "OpenVINO is not installed" if not openvino_installed()
-                 else "this CPU has no amx_bf16 or avx512_bf16")
-        return {}
-    reference = DepthModel(onnx_path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
-    results = {}
-    for precision in ("bf16",):
-        model = DepthModel(onnx_path, threads=threads, backend="openvino", precision=precision)
-        diffs, rels = [], []
-        for width, height, views in cases:
-            images, cams = synthetic_views(width, height, views)
-            feeds = network_feeds(images, cams, depth_num, IMAGE_MEAN, IMAGE_STD)
-            expected = reference.run(**feeds)["depth"].astype(np.float64)
-            actual = model.run(**feeds)["depth"].astype(np.float64)
-            diffs.append(np.abs(actual - expected).ravel())
-            rels.append(diffs[-1] / np.maximum(np.abs(expected.ravel()), 1e-6))
-        diff, rel = np.concatenate(diffs), np.concatenate(rels)
-        results[precision] = {"backend": "openvino", "within_0.1pct": float(np.mean(rel <= 1e-3)),
-                              "mean_abs": float(diff.mean()), "max_abs": float(diff.max()),
-                              "max_rel": float(rel.max()), "pixels": int(diff.size)}
     return results
 
 
@@ -389,13 +340,14 @@ def set_confidence_threshold(path: str | os.PathLike, threshold: float | None) -
 
 def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int, checkpoint: str = "",
                  exporter: str = "auto", verify_cases=VERIFY_CASES, tolerance: float = DEPTH_TOLERANCE,
-                 confidence_threshold: float | None = None) -> ExportReport:
+                 confidence_threshold: float | None = None, int8: bool = True) -> ExportReport:
     """Export ``model`` (an :class:`M3VSNet`) to ``out`` with ``depth_num`` hypotheses, verified.
 
     ``exporter``: "dynamo" (torch.export), "torchscript", or "auto" (dynamo, falling back to the
     TorchScript exporter if it fails).  Raises :class:`InputError` (and writes nothing) when the
     exported graph does not match PyTorch within ``tolerance``.  ``confidence_threshold``: the fusion
     threshold measured for this model (``bench/calibrate_confidence.py``), stored in the metadata.
+    ``int8``: add the quantised int8 head (:func:`~m3vsnet.export.precision.add_int8_head`; about 20 s).
     """
     from m3vsnet import __version__
     from m3vsnet.training.geometry import DEPTH_SCALE, IMAGE_MEAN, IMAGE_STD
@@ -446,10 +398,14 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
             raise InputError(f"refusing to write the model: the exported depth differs from PyTorch by "
                              f"{worst:.2e} (relative) > {tolerance:.0e}; parity: {parity}", out)
         metadata["verification"] = json.dumps({"tolerance": tolerance, "cases": parity})
-        precisions = measure_precisions(raw, depth_num, verify_cases)
-        if precisions:
-            metadata["precision_errors"] = json.dumps(precisions)
         _annotate(raw, metadata)
+        if int8:
+            add_int8_head(raw, verify_cases=verify_cases)  # measures every precision here, int8 included
+        else:
+            precisions = measure_precisions(raw, depth_num, verify_cases)
+            if precisions:
+                metadata["precision_errors"] = json.dumps(precisions)
+                _annotate(raw, metadata)
         with atomic_path(out) as target:
             shutil.copyfile(raw, target)
     report = ExportReport(out, depth_num, "dynamic", used, time.perf_counter() - start, parity)
@@ -459,9 +415,9 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
 
 def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, depth_num: int = 192,
                       exporter: str = "auto", verify_cases=VERIFY_CASES,
-                      confidence_threshold: float | None = None) -> ExportReport:
+                      confidence_threshold: float | None = None, int8: bool = True) -> ExportReport:
     """``m3vsnet export``: a checkpoint to a verified ONNX model with ``depth_num`` hypotheses."""
     model = load_network(checkpoint)
     label = f"{Path(checkpoint).name} sha256:{file_sha256(checkpoint)}"
     return export_model(model, out, depth_num, label, exporter, verify_cases,
-                        confidence_threshold=confidence_threshold)
+                        confidence_threshold=confidence_threshold, int8=int8)

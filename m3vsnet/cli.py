@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                                             "and export it (needs the [train] extra)"),
     "fetch-weights": ("m3vsnet.training.cli_fetch_weights", "get ImageNet VGG16 weights for the feature loss"),
     "export": ("m3vsnet.export.cli_export", "export a checkpoint to ONNX with a fixed number of depth hypotheses"),
+    "quantize": ("m3vsnet.export.cli_quantize", "add an int8 head (calibrated, its error measured) to an exported "
+                                                "model, for --precision int8 (needs onnx: the [train] extra)"),
 }
 
 TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU build) and then "

@@ -1,4 +1,4 @@
-"""Which engine runs the network's stages, at which precision: onnxruntime or OpenVINO, fp32 or bf16.
+"""Which engine runs the network's stages, at which precision: onnxruntime or OpenVINO, fp32, bf16 or int8.
 
 The runtime's stages (:data:`m3vsnet.runtime.model.STAGES`) are plain ONNX graphs; this module
 chooses who runs them and wraps each engine behind one small interface (:class:`Graph`):
@@ -15,7 +15,10 @@ chooses who runs them and wraps each engine behind one small interface (:class:`
 Precision applies to the head stage (the 3D U-Net, most of the work) only: the variance volume is
 built in float32 NumPy (:mod:`m3vsnet.runtime.costvolume`), the feature stage runs in fp32 (in bf16
 it tripled the depth error for 0.08 s per view), and the normal-depth refinement, its own stage in
-current exports, runs in fp32 (in bf16 it carried most of the head's error).
+current exports, runs in fp32 (in bf16 it carried most of the head's error).  int8 is a second head
+graph in the model (``stage_head_int8``: static QDQ with per-channel weights, calibrated at export,
+:mod:`m3vsnet.export.precision`), run by either engine on a CPU with int8 dot products (VNNI, AMX-INT8);
+it is never chosen by ``auto``: it is less exact than bf16 and was little faster.
 
 ``auto`` picks, in order: the CUDA provider when present; OpenVINO when installed (bf16 when the
 CPU's flags show ``amx_bf16`` or ``avx512_bf16``, fp32 otherwise); onnxruntime on the CPU.
@@ -37,9 +40,11 @@ from m3vsnet.runtime.errors import InputError
 log = logging.getLogger("m3vsnet")
 
 BACKENDS = ("auto", "onnxruntime", "openvino")
-PRECISIONS = ("auto", "fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16", "int8")
 #: CPU flags (as /proc/cpuinfo and lscpu spell them) of hardware bf16 arithmetic.
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+#: CPU flags of int8 dot-product instructions (x86 AMX-INT8 and VNNI, Arm's dot product).
+INT8_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni", "asimddp")
 CUDA_PROVIDER = "CUDAExecutionProvider"
 OPENVINO_HINT = "pip install 'm3vsnet[openvino]'"
 
@@ -82,6 +87,12 @@ def cpu_has_bf16(flags: frozenset[str] | set[str] | None = None) -> bool:
     return any(flag in flags for flag in BF16_FLAGS)
 
 
+def cpu_has_int8(flags: frozenset[str] | set[str] | None = None) -> bool:
+    """Whether the CPU has int8 dot-product instructions (AMX-INT8, AVX512-VNNI, AVX-VNNI, Arm dotprod)."""
+    flags = cpu_flags() if flags is None else flags
+    return any(flag in flags for flag in INT8_FLAGS)
+
+
 def openvino_installed() -> bool:
     return importlib.util.find_spec("openvino") is not None
 
@@ -110,7 +121,7 @@ class Selection:
 
     backend: str     # "onnxruntime" | "openvino"
     device: str      # "cpu" | "cuda"
-    precision: str   # "fp32" | "bf16"
+    precision: str   # "fp32" | "bf16" | "int8"
     reason: str = ""
 
     def describe(self) -> str:
@@ -122,7 +133,8 @@ def select(backend: str = "auto", precision: str = "auto", *, cpu_only: bool = F
            flags: frozenset[str] | set[str] | None = None, has_openvino: bool | None = None,
            providers: list[str] | None = None) -> Selection:
     """The :class:`Selection` for ``--backend`` and ``--precision``; :class:`InputError` when the
-    request cannot be met (an engine not installed, bf16 on a CPU or engine without it).
+    request cannot be met (an engine not installed, bf16 on a CPU or engine without it, int8 on a CPU
+    without int8 dot products).  int8 runs on the CPU (OpenVINO when installed and not told otherwise).
 
     ``cpu_only``: never the CUDA provider (the export's CPU parity checks).  ``flags``,
     ``has_openvino`` and ``providers`` default to this machine's (tests pass their own).
@@ -148,6 +160,14 @@ def select(backend: str = "auto", precision: str = "auto", *, cpu_only: bool = F
         if not has_openvino:
             raise InputError(f"--precision bf16 needs the OpenVINO backend, which is not installed ({OPENVINO_HINT})")
         return Selection("openvino", "cpu", "bf16", "bf16 asked; the CPU has " + _bf16_flags(flags))
+    if precision == "int8":
+        if not cpu_has_int8(flags):
+            raise InputError("--precision int8: this CPU has no int8 dot-product instructions (none of "
+                             f"{', '.join(INT8_FLAGS)} in its flags), so int8 would not be faster than fp32; "
+                             "use --precision fp32")
+        engine = "openvino" if backend == "openvino" or (backend == "auto" and has_openvino) else "onnxruntime"
+        found = " and ".join(flag for flag in INT8_FLAGS if flag in flags)
+        return Selection(engine, "cpu", "int8", f"int8 asked; the CPU has {found}")
 
     if backend in ("auto", "onnxruntime") and CUDA_PROVIDER in providers and not cpu_only:
         return Selection("onnxruntime", "cuda", "fp32", "onnxruntime's CUDA provider is installed")
@@ -170,9 +190,10 @@ def add_backend_arguments(parser) -> None:
                         help="engine of the network stages (default auto: onnxruntime's CUDA provider if installed, "
                              f"else OpenVINO if installed ({OPENVINO_HINT}), else onnxruntime on the CPU)")
     parser.add_argument("--precision", choices=PRECISIONS, default="auto",
-                        help="precision of the network stages, never the cost volume or the refinement (default "
-                             "auto: bf16 where the CPU has AMX-BF16 or AVX512-BF16 and the backend supports it, "
-                             "else fp32)")
+                        help="precision of the head stage (the 3D U-Net), never the cost volume or the refinement "
+                             "(default auto: bf16 where the CPU has AMX-BF16 or AVX512-BF16 and the backend supports "
+                             "it, else fp32; int8 only when asked: the model's calibrated int8 head, on a CPU with "
+                             "VNNI or AMX-INT8)")
 
 
 # --- the engines ------------------------------------------------------------------------------
@@ -284,7 +305,8 @@ class OpenVinoGraph(Graph):
 def make_graph(model: str | bytes, selection: Selection, threads: int, precision: str | None = None,
                arena: bool = False, cache: int = 2) -> Graph:
     """A :class:`Graph` of ``model`` on the selected engine; ``precision`` overrides the selection's
-    (the refinement stage always runs in fp32)."""
+    (the refinement stage always runs in fp32).  An int8 graph carries its own quantisation (QDQ), so
+    it is compiled as an fp32 one: the quantised convolutions run in int8, the rest in fp32."""
     precision = precision or selection.precision
     if selection.backend == "openvino":
         return OpenVinoGraph(model, threads, precision, cache)

@@ -59,6 +59,9 @@ STAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "head": (("variance", "depth_values"), ("depth_initial", "confidence")),
     "refine": (("depth_initial", "inv_intrinsics", "guide"), ("depth",)),
 }
+#: Metadata entry of the head stage quantised to int8 (:mod:`m3vsnet.export.precision`), run for
+#: ``--precision int8`` in place of ``stage_head``.
+INT8_HEAD = "stage_head_int8"
 #: The head of earlier exports, with the refinement inside (still run, in fp32 only).
 HEAD_WITH_REFINEMENT = (("variance", "depth_values", "inv_intrinsics", "guide"), OUTPUT_NAMES)
 #: Rank of the head's ``variance`` input in this layout (earlier exports took ``(1, 32, D, h, w)``).
@@ -176,8 +179,8 @@ class DepthModel:
     created once and reused for every view.
 
     ``backend`` (``auto``, ``onnxruntime``, ``openvino``) and ``precision`` (``auto``, ``fp32``,
-    ``bf16``) choose the engine of the stages and the head's precision (the features and the refinement
-    stay fp32; :func:`~m3vsnet.runtime.backends.select`);
+    ``bf16``, ``int8``: the model's quantised head) choose the engine of the stages and the head's
+    precision (the features and the refinement stay fp32; :func:`~m3vsnet.runtime.backends.select`);
     ``selection`` says what was chosen and ``describe_run()`` what runs; ``cpu_only`` keeps it off the
     CUDA provider.
     """
@@ -224,6 +227,15 @@ class DepthModel:
                 except ValueError as exc:
                     raise InputError(f"the model's {name} stage cannot be loaded ({str(exc)[:200]})", self.path) from None
         precision = self.selection.precision
+        if precision == "int8":
+            if INT8_HEAD not in props:
+                raise InputError("--precision int8: this model has no int8 head (it was exported without one, or "
+                                 f"before int8 support); add one with `m3vsnet quantize {self.path}`, or use "
+                                 "--precision fp32 or bf16", self.path)
+            try:
+                blobs["head"] = base64.b64decode(props[INT8_HEAD], validate=True)
+            except ValueError as exc:
+                raise InputError(f"the model's int8 head cannot be loaded ({str(exc)[:200]})", self.path) from None
         stages = {}
         for name, graph in blobs.items():
             # bf16 in the head only: in the features it tripled the depth error (DTU scan37 at 640x512, D=192:
@@ -287,12 +299,14 @@ class DepthModel:
         return text + "".join(f"; {note}" for note in self.notes)
 
     def precision_error(self) -> str:
-        """What the export measured of the head's non-fp32 precision in use (metadata ``precision_errors``)."""
+        """What the export measured of the head's non-fp32 precision in use (metadata ``precision_errors``:
+        per precision, and per ``precision@backend`` where engines were measured apart)."""
         precision = self.stage_precision.get("head", "fp32")
         if precision == "fp32":
             return ""
         try:
-            measured = json.loads(self.info.metadata.get("precision_errors", "{}")).get(precision)
+            errors = json.loads(self.info.metadata.get("precision_errors", "{}"))
+            measured = errors.get(f"{precision}@{self.selection.backend}") or errors.get(precision)
         except (json.JSONDecodeError, AttributeError):
             measured = None
         if not measured:

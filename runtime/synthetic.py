@@ -1036,3 +1036,21 @@ def make_synthetic_scene(out: str | os.PathLike, seed: int, kind: str | None = N
             **scene.parameters()}
     atomic_write_text(out / "gt" / "scene.json", json.dumps(info, indent=1) + "\n")
     return out
+
+
+def synthetic_views(width: int, height: int, num_views: int, seed: int = 7) -> tuple[list[np.ndarray], list[Camera]]:
+    """A synthetic scene's first view and its ``num_views - 1`` best sources at ``width x height``:
+    (uint8 RGB images, Cameras), rendered in a temporary folder and read back as the runtime reads a
+    scene (the export's verification and calibration views: real surfaces, textures, a DTU-like rig)."""
+    import tempfile
+
+    from m3vsnet.runtime.images import read_image
+    from m3vsnet.runtime.scene import load_scene
+
+    with tempfile.TemporaryDirectory(prefix="m3vsnet-views-") as tmp:
+        root = make_synthetic_scene(Path(tmp) / "scene", seed=seed, width=width, height=height,
+                                    num_views=max(num_views, 3))
+        scene = load_scene(root)
+        ref = scene.view_ids[0]
+        ids = [ref] + scene.sources(ref, num_views - 1)
+        return [read_image(scene.views[i].image_path) for i in ids], [scene.views[i].cam for i in ids]

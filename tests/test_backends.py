@@ -1,5 +1,6 @@
 """Backend and precision selection (runtime/backends.py), the CUDA path with its provider list mocked,
-and bf16's depth agreement with fp32 on a synthetic scene (where OpenVINO and a bf16 CPU are here)."""
+and bf16's and int8's depth agreement with fp32 on a synthetic scene (where OpenVINO and a bf16 CPU,
+or an int8 CPU, are here)."""
 
 from __future__ import annotations
 
@@ -12,20 +13,23 @@ import numpy as np
 import pytest
 
 from m3vsnet.runtime import backends
-from m3vsnet.runtime.backends import CUDA_PROVIDER, cpu_has_bf16, openvino_installed, select
+from m3vsnet.runtime.backends import CUDA_PROVIDER, cpu_has_bf16, cpu_has_int8, openvino_installed, select
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import read_image
 from m3vsnet.runtime.inference import network_inputs
-from m3vsnet.runtime.model import DEMO_MODEL_PATH, DepthModel
+from m3vsnet.runtime.model import DEMO_MODEL_PATH, INT8_HEAD, DepthModel
+from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.runtime.scene import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
-AMX = {"avx512f", "amx_bf16", "amx_tile"}
-ZEN = {"avx2", "avx512f"}          # no bf16 arithmetic
+AMX = {"avx512f", "amx_bf16", "amx_tile", "amx_int8", "avx512_vnni"}
+ZEN = {"avx2", "avx512f"}          # no bf16 arithmetic, no int8 dot products
+ZEN4 = {"avx2", "avx512f", "avx512_vnni", "avx512_bf16"}
 CPU = ["CPUExecutionProvider"]
 GPU = [CUDA_PROVIDER, "CPUExecutionProvider"]
 bf16_here = pytest.mark.skipif(not (openvino_installed() and cpu_has_bf16()),
                                reason="needs OpenVINO and a CPU with AMX-BF16 or AVX512-BF16")
+int8_here = pytest.mark.skipif(not cpu_has_int8(), reason="needs a CPU with VNNI or AMX-INT8")
 
 
 @pytest.mark.parametrize("backend, precision, flags, has_openvino, providers, expected", [
@@ -40,6 +44,11 @@ bf16_here = pytest.mark.skipif(not (openvino_installed() and cpu_has_bf16()),
     ("auto", "auto", AMX, True, GPU, ("onnxruntime", "cuda", "fp32")),      # onnxruntime-gpu present
     ("onnxruntime", "fp32", ZEN, False, GPU, ("onnxruntime", "cuda", "fp32")),
     ("openvino", "auto", AMX, True, GPU, ("openvino", "cpu", "bf16")),
+    ("auto", "auto", ZEN4, True, CPU, ("openvino", "cpu", "bf16")),          # auto never picks int8
+    ("auto", "int8", AMX, True, CPU, ("openvino", "cpu", "int8")),
+    ("auto", "int8", ZEN4, False, CPU, ("onnxruntime", "cpu", "int8")),      # base install: onnxruntime's
+    ("onnxruntime", "int8", AMX, True, CPU, ("onnxruntime", "cpu", "int8")),
+    ("auto", "int8", {"avx_vnni"}, True, GPU, ("openvino", "cpu", "int8")),  # int8 is a CPU head
 ])
 def test_selection(backend, precision, flags, has_openvino, providers, expected):
     chosen = select(backend, precision, flags=flags, has_openvino=has_openvino, providers=providers)
@@ -58,6 +67,9 @@ def test_cpu_only_never_picks_cuda():
     ("openvino", "bf16", ZEN, True, "neither AMX-BF16 nor AVX512-BF16"),
     ("onnxruntime", "bf16", AMX, True, "onnxruntime's CPU provider has no bf16"),
     ("auto", "bf16", AMX, False, "needs the OpenVINO backend, which is not installed"),
+    ("auto", "int8", ZEN, True, "--precision int8: this CPU has no int8 dot-product instructions"),
+    ("onnxruntime", "int8", {"avx2"}, False, "no int8 dot-product instructions"),
+    ("openvino", "int8", AMX, False, "OpenVINO is not installed"),
     ("tensorrt", "auto", AMX, True, "--backend must be one of"),
     ("auto", "fp16", AMX, True, "--precision must be one of"),
 ])
@@ -66,18 +78,24 @@ def test_requests_that_cannot_be_met_are_clear_errors(backend, precision, flags,
         select(backend, precision, flags=flags, has_openvino=has_openvino, providers=CPU)
 
 
-def test_bf16_flags():
+def test_bf16_and_int8_flags():
     assert cpu_has_bf16({"amx_bf16"}) and cpu_has_bf16({"avx512_bf16"})
     assert not cpu_has_bf16(ZEN) and not cpu_has_bf16(set())
+    assert all(cpu_has_int8({flag}) for flag in ("amx_int8", "avx512_vnni", "avx_vnni", "asimddp"))
+    assert not cpu_has_int8(ZEN) and not cpu_has_int8({"amx_bf16"})
     assert isinstance(backends.cpu_flags(), frozenset)
 
 
 @pytest.fixture(scope="module")
-def feeds(tmp_path_factory):
-    """The network inputs of a synthetic view at 320x256 with two sources (the demo model's D)."""
-    root = make_synthetic_scene(tmp_path_factory.mktemp("backends") / "s", seed=31, width=320, height=256,
+def scene_root(tmp_path_factory):
+    return make_synthetic_scene(tmp_path_factory.mktemp("backends") / "s", seed=31, width=320, height=256,
                                 num_views=3)
-    scene = load_scene(root)
+
+
+@pytest.fixture(scope="module")
+def feeds(scene_root):
+    """The network inputs of a synthetic view at 320x256 with two sources (the demo model's D)."""
+    scene = load_scene(scene_root)
     ids = [0] + scene.sources(0, 2)
     model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="onnxruntime", precision="fp32")
     return network_inputs([read_image(scene.views[i].image_path) for i in ids], [scene.views[i].cam for i in ids],
@@ -151,6 +169,46 @@ def test_bf16_depth_agrees_with_fp32(feeds, fp32):
     measured = json.loads(model.info.metadata["precision_errors"])["bf16"]
     assert measured["within_0.1pct"] >= 0.98 and 0 < measured["max_rel"] < 0.05  # (a flipped edge pixel: ~1e-2)
     assert "bf16 vs fp32 at export: depth within 0.1 %" in model.describe_run()
+
+
+@int8_here
+@pytest.mark.parametrize("backend", ["onnxruntime", pytest.param("openvino", marks=pytest.mark.skipif(
+    not openvino_installed(), reason="needs OpenVINO"))])
+def test_int8_depth_agrees_with_fp32(backend, feeds, fp32, scene_root):
+    """The model's int8 head (calibrated at export) on either engine: the depth within 1 % of fp32's on
+    nearly every pixel and within 0.1 % on most (the export measured 72 % at D=48, 96 % at D=192), no
+    worse against the ground truth, and the export's measurement printed."""
+    model = DepthModel(DEMO_MODEL_PATH, threads=1, backend=backend, precision="int8")
+    assert model.stage_precision == {"features": "fp32", "head": "int8", "refine": "fp32"}
+    out = model.run(**feeds)
+    relative = np.abs(out["depth"].astype(np.float64) - fp32["depth"]) / fp32["depth"]
+    assert np.mean(relative <= 1e-3) >= 0.6 and np.mean(relative <= 1e-2) >= 0.97
+    assert not np.array_equal(out["depth_initial"], fp32["depth_initial"])   # int8 really ran
+    assert np.abs(out["confidence"] - fp32["confidence"]).mean() < 0.02
+    truth = read_pfm(scene_root / "gt" / "depth_4" / "00000000.pfm")
+    valid = truth > 0
+    error, fp32_error = (np.abs(d[0] - truth)[valid].mean() for d in (out["depth"], fp32["depth"]))
+    assert error <= 1.05 * fp32_error
+    measured = json.loads(model.info.metadata["precision_errors"])[f"int8@{backend}"]
+    assert 0.6 <= measured["within_0.1pct"] < 1 and measured["pixels"] > 0
+    assert f"int8 vs fp32 at export: depth within 0.1 % on {measured['within_0.1pct'] * 100:.2f}" in model.describe_run()
+
+
+def test_int8_needs_the_models_int8_head(tmp_path, monkeypatch):
+    import onnx
+
+    proto = onnx.load(str(DEMO_MODEL_PATH))
+    kept = [(e.key, e.value) for e in proto.metadata_props if e.key != INT8_HEAD]
+    del proto.metadata_props[:]
+    for key, text in kept:
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, text
+    older = tmp_path / "older.onnx"
+    onnx.save(proto, str(older))
+    monkeypatch.setattr(backends, "cpu_flags", lambda: frozenset(AMX))
+    with pytest.raises(InputError, match="no int8 head .*m3vsnet quantize") as caught:
+        DepthModel(older, threads=1, backend="onnxruntime", precision="int8")
+    assert str(older) in str(caught.value)
 
 
 @pytest.mark.skipif(not openvino_installed(), reason="needs OpenVINO")

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import subprocess
 import sys
@@ -23,6 +24,9 @@ from torchless import run_cli_without_torch  # noqa: E402
 
 from m3vsnet.export.onnx_export import DEPTH_TOLERANCE, export_checkpoint, export_model, relative_error  # noqa: E402
 from m3vsnet.runtime import DepthEstimator, InputError  # noqa: E402
+from m3vsnet.runtime.backends import cpu_has_int8  # noqa: E402
+from m3vsnet.runtime.model import INT8_HEAD, DepthModel  # noqa: E402
+from m3vsnet.runtime.synthetic import synthetic_views  # noqa: E402
 from m3vsnet.runtime.images import read_image  # noqa: E402
 from m3vsnet.runtime.inference import network_inputs  # noqa: E402
 from m3vsnet.runtime.pfm import read_pfm  # noqa: E402
@@ -81,8 +85,9 @@ def checkpoint(scene, tmp_path_factory) -> Path:
 def test_export_then_runtime_without_torch(scene, checkpoint, tmp_path):
     model_path = tmp_path / "model.onnx"
     export = subprocess.run([sys.executable, "-m", "m3vsnet", "export", str(checkpoint), "--depth-num", str(TRAIN_D),
-                             "--out", str(model_path)], capture_output=True, text=True)
+                             "--out", str(model_path), "--no-int8"], capture_output=True, text=True)
     assert export.returncode == 0, export.stderr[-3000:]
+    assert INT8_HEAD not in DepthEstimator(model_path).info.metadata
     out = tmp_path / "out"
     infer = run_cli_without_torch("infer", scene, "--model", model_path, "--out", out, "--no-progress",
                                   "--backend", "onnxruntime", "--precision", "fp32")
@@ -127,13 +132,66 @@ def test_export_then_runtime_without_torch(scene, checkpoint, tmp_path):
 def test_parity_at_two_resolutions(checkpoint, depth_num, tmp_path):
     out = tmp_path / f"d{depth_num}.onnx"
     cases = ((64, 64, 3), (128, 96, 4))
-    report = export_checkpoint(checkpoint, out, depth_num, exporter="torchscript", verify_cases=cases)
+    report = export_checkpoint(checkpoint, out, depth_num, exporter="torchscript", verify_cases=cases,
+                               int8=depth_num == 192)  # the int8 head once (it is tested below)
     assert [(c["width"], c["height"], c["num_views"]) for c in report.parity] == list(cases)
     assert report.max_depth_error < DEPTH_TOLERANCE
     est = DepthEstimator(out)
     assert est.info.depth_num == depth_num
     with pytest.raises(InputError, match=f"exported with D={depth_num}"):
         est.model.check_request(depth_num=depth_num - 8)
+    assert (INT8_HEAD in est.info.metadata) == (depth_num == 192)
+    if depth_num == 192 and cpu_has_int8():
+        check_int8_head(out, cases)
+
+
+def check_int8_head(path: Path, cases) -> None:
+    """The model at ``path`` carries an int8 head: quantised convolutions, its recipe, its error measured on
+    the verification views, and the runtime runs it near the fp32 depth (at a size it was not measured at)."""
+    import onnx
+
+    meta = DepthEstimator(path, backend="onnxruntime", precision="fp32").info.metadata
+    head = onnx.load_from_string(base64.b64decode(meta[INT8_HEAD]))
+    ops = [node.op_type for node in head.graph.node]
+    assert ops.count("QuantizeLinear") >= 10 and ops.count("Conv") == 11   # all but the logits' conv quantised
+    assert json.loads(meta["int8_recipe"])["format"] == "QDQ"
+    measured = json.loads(meta["precision_errors"])["int8@onnxruntime"]
+    assert measured["pixels"] == sum(w * h // 16 for w, h, _ in cases)
+    # a toy model (40 steps on one view): int8 is much further from fp32 than on the trained model
+    # (tests/test_backends.py bounds that); here only: close everywhere, and really quantised
+    assert measured["within_1pct"] >= 0.5 and measured["within_0.1pct"] < 1 and measured["max_rel"] < 0.1
+    images, cams = synthetic_views(128, 96, 3)
+    fp32 = DepthModel(path, threads=1, backend="onnxruntime", precision="fp32")
+    int8 = DepthModel(path, threads=1, backend="onnxruntime", precision="int8")
+    feeds = network_inputs(images, cams, cams[0].depth_hypotheses(fp32.info.depth_num), IMAGE_MEAN, IMAGE_STD)
+    expected, actual = fp32.run(**feeds)["depth"], int8.run(**feeds)["depth"]
+    relative = np.abs(actual - expected) / expected
+    assert relative.mean() < 0.02 and relative.max() < 0.1 and not np.array_equal(actual, expected)
+
+
+def test_quantize_adds_an_int8_head_without_torch(checkpoint, tmp_path):
+    """``m3vsnet quantize`` on a model exported without int8 (torch not importable): the head is added, the
+    file rewritten atomically, ``--precision int8`` runs; a file that is not a model is a one-line error
+    that leaves it as it was."""
+    model_path = tmp_path / "model.onnx"
+    export_checkpoint(checkpoint, model_path, TRAIN_D, exporter="torchscript", verify_cases=((64, 64, 3),), int8=False)
+    before = DepthEstimator(model_path).info.metadata
+    proc = run_cli_without_torch("quantize", model_path, "--threads", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    errors = json.loads(proc.stdout)["precision_errors"]
+    after = DepthEstimator(model_path).info.metadata
+    assert INT8_HEAD in after and after["stage_head"] == before["stage_head"] and after["checkpoint"] == before["checkpoint"]
+    assert json.loads(after["precision_errors"]) == errors
+    if cpu_has_int8():
+        assert "int8@onnxruntime" in errors
+        est = DepthEstimator(model_path, backend="onnxruntime", precision="int8")
+        assert est.model.stage_precision["head"] == "int8"
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(b"not a model")
+    proc = run_cli_without_torch("quantize", broken)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert str(broken) in proc.stderr and broken.read_bytes() == b"not a model"
+    assert not list(tmp_path.glob("*.tmp*"))
 
 
 def test_bad_checkpoints_are_refused(checkpoint, tmp_path, capsys):

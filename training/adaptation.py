@@ -113,7 +113,7 @@ def bundled_confidence_threshold() -> float | None:
 def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str | os.PathLike | None = None,
           steps: int = 0, minutes: float = 0.0, size: tuple[int, int] = DEFAULT_SIZE, depth_num: int = 192,
           num_views: int = 3, lr: float = DEFAULT_LR, resume: bool = False, work_dir: str | os.PathLike | None = None,
-          threads: int = 0, bf16: bool = False, progress: bool = True) -> AdaptResult:
+          threads: int = 0, bf16: bool = False, int8: bool = False, progress: bool = True) -> AdaptResult:
     """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export it to ``out``.
 
     ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first).
@@ -121,7 +121,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     is the training window (W, H) at the images' own scale; ``depth_num`` the D of training
     and export; ``bf16``: bfloat16 autocast where the CPU has bf16 units (off by default: on the DTU
     two-view sample it adapted less, 14.0/24.2/37.2 % within 2/4/8 mm against 15.6/26.6/39.6 in
-    fp32 after 400 steps).  Bad input raises :class:`InputError` before any training starts.
+    fp32 after 400 steps); ``int8``: the export also carries an int8 head (``--precision int8``; about
+    20 s more).  Bad input raises :class:`InputError` before any training starts.
     """
     import torch
 
@@ -183,7 +184,7 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     losses = _log_column(work / "validation.csv", "loss")
     # starting from the bundled model: its measured fusion threshold is the adapted model's default too
     threshold = bundled_confidence_threshold() if checkpoint is None else None
-    report = export_checkpoint(result.checkpoint, out, depth_num, confidence_threshold=threshold)
+    report = export_checkpoint(result.checkpoint, out, depth_num, confidence_threshold=threshold, int8=int8)
     adapted = AdaptResult(out, result.checkpoint, scene_dir, str(source), result.step, round(_training_minutes(work), 3),
                           losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"),
                           depth_num, size, report.max_depth_error)

@@ -30,6 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=positive_int, default=0, help="torch threads (default: torch's choice)")
     parser.add_argument("--bf16", action="store_true",
                         help="bfloat16 autocast where the CPU has AMX/AVX512-BF16 (faster; adapted less on DTU)")
+    parser.add_argument("--int8", action="store_true",
+                        help="also store an int8 head in the adapted model, for --precision int8 (about 20 s more)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -39,6 +41,6 @@ def run(args: argparse.Namespace) -> int:
 
     adapt(args.scene, args.out, checkpoint=args.checkpoint, steps=args.steps, minutes=args.minutes,
                    size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
-                   resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16,
+                   resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16, int8=args.int8,
           progress=not args.no_progress)
     return 0
