@@ -45,6 +45,9 @@ def test_info_prints_the_models_threshold(stamped, capsys):
     assert main(["info", str(stamped)]) == 0
     out = capsys.readouterr().out
     assert "fusion confidence threshold: 0.25" in out and "verified at" in out
+    if "int8@onnxruntime" in DepthModel(stamped).info.metadata.get("precision_errors", ""):
+        assert "int8 on onnxruntime vs fp32 at export: depth within 0.1 % on" in out
+        assert "no int8 head" not in out
 
 
 def test_fuse_defaults_to_the_models_threshold_and_presets_override_it(stamped, tmp_path, capsys):
