@@ -272,7 +272,12 @@ class OpenVinoGraph(Graph):
         self.model = self.core.read_model(model, b"")
         self.inputs = [port.get_any_name() for port in self.model.inputs]
         self.outputs = outputs or [port.get_any_name() for port in self.model.outputs]
-        self.config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
+        # an int8 graph's unquantised rest (the logits' convolution, the elementwise steps, the softmax) in
+        # bf16 where the CPU has it: the head at 640x512 then took 0.77 s against 1.27 s with an fp32 rest
+        # (bf16 alone: 0.93 s), its depth the same (within 0.1 % of fp32 on 79.4 % of a DTU view's pixels
+        # against 79.7 %)
+        rest_bf16 = precision == "bf16" or (precision == "int8" and cpu_has_bf16())
+        self.config = {"INFERENCE_PRECISION_HINT": "bf16" if rest_bf16 else "f32",
                        "INFERENCE_NUM_THREADS": int(threads), "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1}
         self.cache = max(1, cache)
         self._compiled: collections.OrderedDict[tuple, object] = collections.OrderedDict()
@@ -305,8 +310,9 @@ class OpenVinoGraph(Graph):
 def make_graph(model: str | bytes, selection: Selection, threads: int, precision: str | None = None,
                arena: bool = False, cache: int = 2) -> Graph:
     """A :class:`Graph` of ``model`` on the selected engine; ``precision`` overrides the selection's
-    (the refinement stage always runs in fp32).  An int8 graph carries its own quantisation (QDQ), so
-    it is compiled as an fp32 one: the quantised convolutions run in int8, the rest in fp32."""
+    (the refinement stage always runs in fp32).  An int8 graph carries its own quantisation (QDQ): its
+    quantised convolutions run in int8, the rest in fp32 (onnxruntime) or, on OpenVINO where the CPU
+    has bf16, in bf16."""
     precision = precision or selection.precision
     if selection.backend == "openvino":
         return OpenVinoGraph(model, threads, precision, cache)
