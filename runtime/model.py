@@ -204,7 +204,7 @@ class DepthModel:
         props = dict(self.session.get_modelmeta().custom_metadata_map)
         self.info = parse_metadata(props, self.path)
         self._check_signature()
-        #: precision per stage as run ("fp32"/"bf16"), and notes on fallbacks (see describe_run)
+        #: precision per stage as run ("fp32", "bf16" or "int8"), and notes on fallbacks (see describe_run)
         self.stage_precision: dict[str, str] = {}
         self.notes: list[str] = []
         self.stages = None if self.selection.device == "cuda" else self._load_stages(props)

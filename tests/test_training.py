@@ -22,6 +22,7 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.images import write_image
 from m3vsnet.runtime.pairfile import write_pairs
 from m3vsnet.runtime.pfm import write_pfm
+import m3vsnet.training as training
 from m3vsnet.training.checkpoint import build_model_from_checkpoint, load_checkpoint, save_checkpoint
 from m3vsnet.training.config import TrainConfig, add_config_arguments, config_overrides, merge_config
 from m3vsnet.training.datasets import DTUTrainingDataset, MVSNetScenesDataset, depth_hypotheses, detect_data_kind
@@ -254,10 +255,14 @@ def test_config_defaults_json_and_cli_overrides(tmp_path):
     assert merged.loss_weights == {"lambda3": 0.01} and merged.epochs == 10
     with pytest.raises(InputError, match="multiples of 32"):
         merge_config(config, {"width": 100}).validate_values()
-    args = parser.parse_args(["--pixel-loss-resolution", "input", "--source-aggregation", "min"])
+    assert (loss_config_from(config).pixel_resolution, config.source_aggregation) == ("input", "sum")  # defaults
+    args = parser.parse_args(["--pixel-loss-resolution", "depth", "--source-aggregation", "min"])
     merged = merge_config(config, config_overrides(args))
     loss_config = loss_config_from(merged)
-    assert (loss_config.pixel_resolution, loss_config.source_aggregation) == ("input", "min")
+    assert (loss_config.pixel_resolution, loss_config.source_aggregation) == ("depth", "min")
+    for stage in ("default_model", "default_model_crops", "default_model_mixed"):  # the recipe's earlier stages
+        recipe = TrainConfig.load(Path(training.__file__).parent / "configs" / f"{stage}.json")
+        assert recipe.pixel_loss_resolution == "depth"
     for bad in ({"pixel_loss_resolution": "full"}, {"source_aggregation": "mean"}):
         with pytest.raises(InputError, match=next(iter(bad))):
             merge_config(config, bad).validate_values()

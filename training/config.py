@@ -62,7 +62,9 @@ class TrainConfig:
     ssim_loss: bool = True
     smooth_loss: bool = True
     feature_loss: bool = True
-    pixel_loss_resolution: str = "depth"  #: pixel-wise terms on the depth grid (1/4) | "input" (depth upsampled)
+    #: "input": the pixel-wise terms on the input images, the depth upsampled (the loss ablation's winner,
+    #: the bundled model's stage 4 and adaptation); "depth": on the 1/4 depth grid (stages 1-3 of the recipe)
+    pixel_loss_resolution: str = "input"
     source_aggregation: str = "sum"      #: sources summed per term (the paper) | "min": per pixel, the best source
     loss_weights: dict = field(default_factory=dict)    #: LossConfig field -> value (e.g. {"lambda1": 0.8})
     vgg_weights: str = ""                #: VGG16 weights file ("" = training.vgg.default_vgg16_path())
