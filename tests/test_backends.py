@@ -194,6 +194,17 @@ def test_int8_depth_agrees_with_fp32(backend, feeds, fp32, scene_root):
     assert f"int8 vs fp32 at export: depth within 0.1 % on {measured['within_0.1pct'] * 100:.2f}" in model.describe_run()
 
 
+@int8_here
+def test_infer_runs_int8_and_says_so(tmp_path):
+    scene = make_synthetic_scene(tmp_path / "s", seed=3, width=96, height=64, num_views=3)
+    proc = subprocess.run([sys.executable, "-m", "m3vsnet", "infer", str(scene), "--out", str(tmp_path / "o"),
+                           "--model", str(DEMO_MODEL_PATH), "--backend", "onnxruntime", "--precision", "int8",
+                           "--no-progress", "--threads", "1"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "head int8" in proc.stderr and "int8 vs fp32 at export" in proc.stderr
+    assert len(list((tmp_path / "o" / "depth").glob("*.pfm"))) == 3
+
+
 def test_int8_needs_the_models_int8_head(tmp_path, monkeypatch):
     import onnx
 
