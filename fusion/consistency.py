@@ -48,6 +48,8 @@ class ConsistencyResult:
     kept_depth: np.ndarray      #: float32, their fused depths
     candidate_index: np.ndarray  #: int64, flat indices of the photometric candidates, ascending
     candidate_views: np.ndarray  #: int16, the number of sources each candidate agrees with
+    kept_rows: np.ndarray       #: int64, rows of the kept pixels (``kept_index // W``)
+    kept_cols: np.ndarray       #: int64, their columns (``kept_index % W``)
 
     def _image(self, index: np.ndarray, values, dtype) -> np.ndarray:
         image = np.zeros(self.shape[0] * self.shape[1], dtype)
@@ -85,11 +87,31 @@ def clean_depth(depth: np.ndarray) -> np.ndarray:
 
 
 def photometric_mask(depth: np.ndarray, confidence: np.ndarray | None, threshold: float) -> np.ndarray:
-    """Valid depth and (when a confidence map is given) confidence strictly above ``threshold``."""
+    """Valid depth and (when a confidence map is given) confidence strictly above ``threshold``
+    (a NaN confidence is never above it)."""
     mask = valid_depth_mask(depth)
     if confidence is not None:
-        mask &= np.nan_to_num(confidence, nan=-np.inf) > threshold
+        mask &= np.asarray(confidence) > threshold
     return mask
+
+
+@dataclass(frozen=True)
+class ProjectedCamera:
+    """A camera's 4x4 projection and its inverse (float64), computed once per view.
+
+    :func:`filter_depth_map` takes these in place of cameras, so that a caller filtering many views
+    against each other (fusion) inverts each view's projection once instead of once per view pair.
+    """
+
+    projection: np.ndarray
+    inverse: np.ndarray
+
+    @classmethod
+    def of(cls, camera: "Camera | ProjectedCamera") -> "ProjectedCamera":
+        if isinstance(camera, ProjectedCamera):
+            return camera
+        projection = camera.projection
+        return cls(projection, np.linalg.inv(projection))
 
 
 def inverse_depth_transform(to_projection: np.ndarray, from_inverse: np.ndarray) -> np.ndarray:
@@ -172,12 +194,19 @@ def _round_trip_rows(to_projection: np.ndarray, from_inverse: np.ndarray) -> np.
     return inverse_depth_transform(to_projection, from_inverse)[_ROWS_UVD].astype(np.float32)
 
 
-def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple[np.ndarray, Camera]],
-                     confidence: np.ndarray | None = None, photometric: float = 0.8, geo_pixel: float = 1.0,
-                     geo_depth: float = 0.01, geo_views: int = 3, inputs_clean: bool = False) -> ConsistencyResult:
+def _count_dtype(sources: int) -> type:
+    """The narrowest counter of agreeing sources: uint8 adds the uint8 view of a bool mask in one SIMD pass."""
+    return np.uint8 if sources < 256 else np.int16
+
+
+def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
+                     sources: list[tuple[np.ndarray, Camera | ProjectedCamera]], confidence: np.ndarray | None = None,
+                     photometric: float = 0.8, geo_pixel: float = 1.0, geo_depth: float = 0.01, geo_views: int = 3,
+                     inputs_clean: bool = False) -> ConsistencyResult:
     """Photometric and geometric filter of one reference depth map against its source depth maps.
 
-    ``sources`` is a list of ``(depth (H_s, W_s), camera of that depth map)``.  ``inputs_clean=True``
+    ``sources`` is a list of ``(depth (H_s, W_s), camera of that depth map)``; the cameras may be
+    :class:`ProjectedCamera` (projections inverted once by the caller).  ``inputs_clean=True``
     promises that every depth map already went through :func:`clean_depth` (saves a pass per pair).
     """
     if not inputs_clean:
@@ -187,37 +216,42 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera, sources: list[tuple
     photo = photometric_mask(ref_depth, confidence, photometric)
     flat_index = np.flatnonzero(photo)
     count = flat_index.size
-    consistent = np.zeros(count, dtype=np.int16)
-    depth_sum = np.zeros(count, dtype=np.float32)
-    if count:
-        depths = ref_depth.ravel()[flat_index]
-        rows, cols = np.divmod(flat_index, width)
-        pairs = _PairGeometry(cols, rows, depths)
-        u, v, d = pairs.ref[0], pairs.ref[1], pairs.depth
-        depth_limit = np.float32(geo_depth) * d
-        grid = pairs.shape
-        ref_projection = ref_cam.projection
-        ref_inverse = np.linalg.inv(ref_projection)
-        agree = np.empty(pairs.shape[0] * pairs.shape[1], bool)
-        for src_depth, src_cam in sources:
-            src_projection = src_cam.projection
-            back_u, back_v, back_d, in_front = pairs.round_trip(
-                _round_trip_rows(src_projection, ref_inverse), src_depth,
-                _round_trip_rows(ref_projection, np.linalg.inv(src_projection)))
-            with np.errstate(invalid="ignore"):
-                np.subtract(back_u, u, out=back_u)
-                np.subtract(back_v, v, out=back_v)
-                # 2-D views: OpenCV would read a 1-D array of up to 4 numbers as a scalar.
-                np.less(cv2.magnitude(back_u.reshape(grid), back_v.reshape(grid)).reshape(-1), geo_pixel, out=agree)
-                agree &= in_front
-                agree &= cv2.absdiff(back_d.reshape(grid), d.reshape(grid)).reshape(-1) < depth_limit
-            agreed = agree[:count]
-            consistent += agreed
-            np.add(depth_sum, back_d[:count], out=depth_sum, where=agreed)
-        keep = consistent >= geo_views
-        kept = flat_index[keep]
-        kept_depth = ((depth_sum[keep] + depths[keep]) / (consistent[keep] + 1.0)).astype(np.float32)
-    else:
-        kept = np.zeros(0, dtype=np.int64)
-        kept_depth = np.zeros(0, dtype=np.float32)
-    return ConsistencyResult((height, width), photo, kept, kept_depth, flat_index, consistent)
+    if not count:
+        empty = np.zeros(0, dtype=np.int64)
+        return ConsistencyResult((height, width), photo, empty, np.zeros(0, np.float32), flat_index,
+                                 np.zeros(0, np.int16), empty, empty)
+    depths = ref_depth.ravel()[flat_index]
+    rows, cols = np.divmod(flat_index, width)
+    pairs = _PairGeometry(cols, rows, depths)
+    u, v, d = pairs.ref[0], pairs.ref[1], pairs.depth
+    depth_limit = np.float32(geo_depth) * d
+    grid = pairs.shape
+    ref = ProjectedCamera.of(ref_cam)
+    # Over the padded length (the padding repeats a real pixel and is cut off at the end), as 2-D
+    # grids for OpenCV, which would read a 1-D array of up to 4 numbers as a scalar.
+    consistent = np.zeros(grid, _count_dtype(len(sources)))
+    depth_sum = np.zeros(grid, np.float32)
+    agree = np.empty(grid, bool)
+    agree_bytes = agree.view(np.uint8)  # 0/1, what OpenCV's masks and the uint8 counter take
+    for src_depth, src_cam in sources:
+        src = ProjectedCamera.of(src_cam)
+        back_u, back_v, back_d, in_front = pairs.round_trip(
+            _round_trip_rows(src.projection, ref.inverse), src_depth, _round_trip_rows(ref.projection, src.inverse))
+        with np.errstate(invalid="ignore"):
+            np.subtract(back_u, u, out=back_u)
+            np.subtract(back_v, v, out=back_v)
+            np.less(cv2.magnitude(back_u.reshape(grid), back_v.reshape(grid)), geo_pixel, out=agree)
+            agree &= in_front.reshape(grid)
+            agree &= cv2.absdiff(back_d.reshape(grid), d.reshape(grid)) < depth_limit.reshape(grid)
+        if consistent.dtype == np.uint8:
+            np.add(consistent, agree_bytes, out=consistent)
+        else:
+            consistent += agree
+        # The reprojected depths of the agreeing sources (one masked pass; back_d is NaN elsewhere).
+        cv2.add(depth_sum, back_d.reshape(grid), dst=depth_sum, mask=agree_bytes)
+    consistent = consistent.reshape(-1)[:count].astype(np.int16)
+    depth_sum = depth_sum.reshape(-1)[:count]
+    keep = consistent >= geo_views
+    kept = flat_index[keep]
+    kept_depth = ((depth_sum[keep] + depths[keep]) / (consistent[keep] + 1.0)).astype(np.float32)
+    return ConsistencyResult((height, width), photo, kept, kept_depth, flat_index, consistent, rows[keep], cols[keep])

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.fusion.consistency import clean_depth, filter_depth_map, valid_depth_mask
+from m3vsnet.fusion.consistency import ProjectedCamera, clean_depth, filter_depth_map, valid_depth_mask
 from m3vsnet.fusion.ply import PointCloud
 from m3vsnet.runtime.camfile import read_cam
 from m3vsnet.runtime.cameras import Camera, principal_point_outliers, scale_camera
@@ -274,42 +274,66 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     height, width = depth.shape
     if rows is None or cols is None:
         rows, cols = np.divmod(np.arange(height * width), width)
-    flat_depth = np.ascontiguousarray(depth, dtype=np.float32).reshape(-1)
     rows = np.asarray(rows, dtype=np.int64)
     cols = np.asarray(cols, dtype=np.int64)
-    index = rows * width + cols
-    center = flat_depth[index]
+    # A border of zeros stands for the neighbours outside the map: a zero depth is never on the same
+    # surface (the step limit below is then 0), so no pixel needs an in-the-map test or a clamp.
+    padded = cv2.copyMakeBorder(np.ascontiguousarray(depth, dtype=np.float32), 1, 1, 1, 1, cv2.BORDER_CONSTANT,
+                                value=0).reshape(-1)
+    index = rows + 1
+    index *= width + 2
+    index += cols
+    index += 1
+    center = padded[index]
     step_limit = np.float32(NORMAL_DEPTH_STEP)
+    count = center.size
+    difference, limit, same = np.empty(count, np.float32), np.empty(count, np.float32), np.empty(count, bool)
 
-    def derivative(step: int, has_next: np.ndarray, has_previous: np.ndarray) -> np.ndarray:
-        """Depth derivative along a flat-index step (1: columns, width: rows) at the chosen pixels,
+    def derivative(step: int) -> np.ndarray:
+        """Depth derivative along a flat-index step (1: columns, width + 2: rows) at the chosen pixels,
         from their neighbours gathered there (not over the whole map)."""
-        next_depth = flat_depth[np.minimum(index + step, flat_depth.size - 1)]
-        previous_depth = flat_depth[np.maximum(index - step, 0)]
-        forward = next_depth - center
-        backward = center - previous_depth
-        with np.errstate(invalid="ignore"):
-            # valid depths on both sides (0 is invalid: the minimum is then 0 and nothing is below it)
-            same_next = has_next & (np.abs(forward) < step_limit * np.minimum(center, next_depth))
-            same_previous = has_previous & (np.abs(backward) < step_limit * np.minimum(center, previous_depth))
-        total = np.where(same_next, forward, np.float32(0))
-        total += np.where(same_previous, backward, np.float32(0))
-        used = same_next.astype(np.float32)
-        used += same_previous
+        total = np.zeros(count, np.float32)
+        used = np.zeros(count, np.float32)
+        for neighbor_index, forward in ((index + step, True), (index - step, False)):
+            neighbor = padded[neighbor_index]
+            if forward:
+                np.subtract(neighbor, center, out=difference)
+            else:
+                np.subtract(center, neighbor, out=difference)
+            # valid depths on both sides (0 or less is invalid: the limit is then at most 0, nothing is below it)
+            np.minimum(center, neighbor, out=limit)
+            np.multiply(limit, step_limit, out=limit)
+            with np.errstate(invalid="ignore"):
+                np.less(np.abs(difference, out=neighbor), limit, out=same)
+            np.add(total, difference, out=total, where=same)
+            used += same
         np.maximum(used, np.float32(1), out=used)
-        return total / used
+        total /= used
+        return total
 
-    d_u = derivative(1, cols < width - 1, cols > 0)
-    d_v = derivative(width, rows < height - 1, rows > 0)
+    d_u = derivative(1)
+    d_v = derivative(width + 2)
     inv_k = np.linalg.inv(cam.intrinsic)
     r_u, r_v, r_0 = inv_k[:, 0], inv_k[:, 1], inv_k[:, 2]
     # Constant vectors, turned to the world frame once (n_world = R^T n_camera).
     a, b, c = (cam.rotation.T @ np.cross(*pair) for pair in ((r_0, r_v), (r_u, r_0), (r_u, r_v)))
-    s = cols.astype(np.float32) * d_u + rows.astype(np.float32) * d_v + center
-    planes = [-(np.float32(a[axis]) * d_u + np.float32(b[axis]) * d_v + np.float32(c[axis]) * s) for axis in range(3)]
-    inverse_length = np.float32(1.0) / np.maximum(np.sqrt(planes[0] * planes[0] + planes[1] * planes[1]
-                                                          + planes[2] * planes[2]), np.float32(1e-30))
-    normals = np.empty((center.size, 3), np.float32)
+    s = cols.astype(np.float32)
+    s *= d_u
+    s += rows.astype(np.float32) * d_v
+    s += center
+    planes = np.empty((3, count), np.float32)
+    for axis in range(3):
+        plane = planes[axis]
+        np.multiply(np.float32(a[axis]), d_u, out=plane)
+        plane += np.float32(b[axis]) * d_v
+        plane += np.float32(c[axis]) * s
+        np.negative(plane, out=plane)
+    squared = np.square(planes[0])
+    squared += np.square(planes[1])
+    squared += np.square(planes[2])
+    inverse_length = np.divide(np.float32(1.0), np.maximum(np.sqrt(squared, out=squared), np.float32(1e-30),
+                                                           out=squared), out=squared)
+    normals = np.empty((count, 3), np.float32)
     for axis in range(3):
         np.multiply(planes[axis], inverse_length, out=normals[:, axis])
     return normals
@@ -331,6 +355,10 @@ def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray,
     return sampled.reshape(-1, 3)[:count]
 
 
+#: OpenCV 4.11+ decodes straight to RGB; older versions decode BGR (reversed here).
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
 def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
     """An RGB image decoded at 1/f of its size, f the largest of 1, 2, 4, 8 not above ``ratio``.
 
@@ -347,10 +375,13 @@ def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
     if factor == 1:
         return read_image(path), 1
     flag = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[factor]
-    bgr = cv2.imdecode(np.fromfile(str(path), np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
-    if bgr is None:
+    if _IMREAD_RGB is not None:  # decoded to RGB by the JPEG library (the same bytes as BGR reversed)
+        flag = (flag & ~cv2.IMREAD_COLOR) | _IMREAD_RGB
+    decoded = cv2.imdecode(np.fromfile(str(path), np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
+    if decoded is None:
         return read_image(path), 1  # read_image raises the InputError naming the file
-    return np.ascontiguousarray(bgr[..., ::-1]), factor
+    # Reversing the channels of a BGR decode is a strided copy that costs half as much as the decode.
+    return (decoded if _IMREAD_RGB is not None else np.ascontiguousarray(decoded[..., ::-1])), factor
 
 
 def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -422,34 +453,34 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
     bar = tqdm(total=2 * len(views), desc="fusing", unit="step", disable=not progress, file=sys.stderr)
     # First the filter of every view (only the kept pixels' indices and depths are kept), then the
     # cloud's arrays at their exact size, filled view by view: no second copy of the whole cloud.
+    projected = {view_id: ProjectedCamera.of(view.camera) for view_id, view in views.items()}  # once per view
     for ref_id in sorted(views):
         ref = views[ref_id]
         source_ids = select_sources(pairs, ref_id, options.num_sources, available)
         if not source_ids:
             log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
-        result = filter_depth_map(ref.depth, ref.camera, [(views[s].depth, views[s].camera) for s in source_ids],
+        result = filter_depth_map(ref.depth, projected[ref_id], [(views[s].depth, projected[s]) for s in source_ids],
                                   ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
                                   options.geo_views, inputs_clean=True)
-        kept[ref_id] = (result.kept_index, result.kept_depth)
+        kept[ref_id] = (result.kept_rows, result.kept_cols, result.kept_depth)
         per_view[ref_id] = {"sources": source_ids, "valid": int(valid_depth_mask(ref.depth).sum()),
                             "photometric": int(result.photometric_mask.sum()), "kept": int(result.kept_index.size)}
         bar.update()
-    total = sum(index.size for index, _ in kept.values())
+    total = sum(depth.size for _, _, depth in kept.values())
     points = np.empty((total, 3), np.float32)
     normals = np.empty((total, 3), np.float32) if options.normals else None
     colors = np.empty((total, 3), np.uint8)
     view_ids = np.empty(total, np.int32)
     at = 0
-    for ref_id, (index, depth) in kept.items():
-        ref, part = views[ref_id], slice(at, at + index.size)
-        rows, cols = np.divmod(index, ref.depth.shape[1])
+    for ref_id, (rows, cols, depth) in kept.items():
+        ref, part = views[ref_id], slice(at, at + depth.size)
         points[part] = lift_pixels(ref.camera, rows, cols, depth)
         if normals is not None:
             normals[part] = depth_normals(ref.depth, ref.camera, rows, cols)
         colors[part] = (view_colors(ref.image_path, ref.depth.shape, rows, cols) if ref.image_path is not None
                         else 255)
         view_ids[part] = ref_id
-        at += index.size
+        at += depth.size
         bar.update()
     bar.close()
     cloud = FusedCloud(points, normals, colors, view_ids)

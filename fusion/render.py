@@ -7,6 +7,7 @@ drawn as a square of ``2 * radius + 1`` pixels; at every pixel the nearest point
 from __future__ import annotations
 
 import os
+import sys
 
 import cv2
 import numpy as np
@@ -18,6 +19,8 @@ BACKGROUND = (255, 255, 255)
 
 #: An empty pixel of the z-buffer of keys (larger than every point's key).
 _EMPTY = np.int64(np.iinfo(np.int64).max)
+#: Which of a key's two uint32 words is its low half in memory.
+_LOW = 0 if sys.byteorder == "little" else 1
 #: Points projected at a time.
 _RENDER_BLOCK = 1 << 18
 
@@ -44,6 +47,11 @@ def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: 
         raise ValueError(f"cannot render {len(points)} points (at most 2^31 - 1)")
     pad_w, pad_h = width + 2 * radius, height + 2 * radius            # the image with a border of radius
     nearest = np.full(pad_w * pad_h, _EMPTY)
+    # The flat index in the padded buffer is computed in float32: exact, as every value is an integer below 2^24.
+    if pad_w * pad_h >= 1 << 24:
+        raise ValueError(f"cannot render {width}x{height} pixels (at most 2^24 with the border)")
+    offset = np.float32(radius * pad_w + radius)
+    key = np.empty((min(len(points), _RENDER_BLOCK), 2), np.uint32)  # (point, depth bits): an int64 key
     # In blocks of points: every temporary stays a few MB, reused from block to block, instead of
     # ~150 MB of fresh memory for 3 M points (slow to fault in, the more so on a VM backing it lazily).
     for start in range(0, len(points), _RENDER_BLOCK):
@@ -53,23 +61,24 @@ def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: 
             keep = ((depth > 1e-6) & (cols >= -radius) & (cols < width + radius) & (rows >= -radius)
                     & (rows < height + radius))
         chosen = np.flatnonzero(keep)
-        index = rows[chosen].astype(np.int64)
-        index += radius
-        index *= pad_w
-        index += cols[chosen].astype(np.int64)
-        index += radius
-        key = depth[chosen].view(np.int32).astype(np.int64)
-        key <<= 32
-        key |= chosen + start
-        np.minimum.at(nearest, index, key)
+        index = rows[chosen]
+        index *= np.float32(pad_w)
+        index += cols[chosen]
+        index += offset
+        # The high word (the depth's bits, ordered like the positive depths) decides, then the point.
+        pair = key[:chosen.size]
+        pair[:, _LOW] = chosen
+        pair[:, _LOW] += start
+        pair[:, 1 - _LOW] = depth[chosen].view(np.uint32)
+        np.minimum.at(nearest, index.astype(np.int64), pair.view(np.int64).reshape(-1))
     nearest = nearest.reshape(pad_h, pad_w)
     best = nearest[:height, :width].copy()
     for dy in range(2 * radius + 1):
         for dx in range(2 * radius + 1):
             if dy or dx:
                 np.minimum(best, nearest[dy:dy + height, dx:dx + width], out=best)
-    drawn = best != _EMPTY
-    image[drawn] = colors[best[drawn] & 0xFFFFFFFF]
+    drawn = np.flatnonzero(best != _EMPTY)
+    image.reshape(-1, 3)[drawn] = colors[best.reshape(-1)[drawn] & 0xFFFFFFFF]
     return image
 
 
@@ -82,7 +91,8 @@ def _project(points: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray
     depth = np.ascontiguousarray(homogeneous[:, 2])
     with np.errstate(divide="ignore", invalid="ignore"):
         inverse = np.float32(1.0) / depth
-        return np.rint(homogeneous[:, 0] * inverse), np.rint(homogeneous[:, 1] * inverse), depth
+        cols, rows = homogeneous[:, 0] * inverse, homogeneous[:, 1] * inverse
+        return np.rint(cols, out=cols), np.rint(rows, out=rows), depth
 
 
 def error_colors(errors: np.ndarray, max_error: float) -> np.ndarray:
