@@ -132,6 +132,26 @@ def _padded_length(count: int) -> int:
     return -(-count // _REMAP_ROW) * _REMAP_ROW
 
 
+class FilterWorkspace:
+    """Buffers of :func:`filter_depth_map`, kept from call to call.
+
+    Filtering every view of a run with one workspace allocates its buffers once, at the largest
+    view's size, instead of several MB of fresh memory per view and per pair: on a VM that backs
+    memory lazily, faulting fresh pages in cost about a fifth of the filter's time.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def take(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        """An uninitialised C-contiguous array ``shape`` of ``dtype``: the named buffer, grown when too small."""
+        size = int(np.prod(shape))
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.dtype != dtype or buffer.size < size:
+            buffer = self._buffers[name] = np.empty(size, dtype)
+        return buffer[:size].reshape(shape)
+
+
 class _PairGeometry:
     """Buffers for the round trips of one reference view's candidate pixels through its sources.
 
@@ -140,24 +160,27 @@ class _PairGeometry:
     source, and every step writes into them in place (no temporaries of ``P`` values per step).
     """
 
-    def __init__(self, cols: np.ndarray, rows: np.ndarray, depths: np.ndarray):
+    def __init__(self, cols: np.ndarray, rows: np.ndarray, depths: np.ndarray, workspace: FilterWorkspace):
         count = depths.size
         length = _padded_length(count)
         self.count, self.shape = count, (length // _REMAP_ROW, _REMAP_ROW)
-        self.ref = np.empty((4, length), np.float32)
+        take = workspace.take
+        self.ref = take("ref", (4, length), np.float32)
         for row, values in enumerate((cols, rows, 1.0 / depths.astype(np.float64))):
             self.ref[row, :count] = values
             self.ref[row, count:] = values[0]  # padding copies a real pixel: nothing undefined is computed
         self.ref[3] = 1.0
-        self.depth = np.empty(length, np.float32)
+        self.depth = take("depth", (length,), np.float32)
         self.depth[:count] = depths
         self.depth[count:] = depths[0]
         # Only rows 0, 1 and 3 of each map are computed: row 2 just copies the inverse depth.
-        self.forward = np.empty((3, length), np.float32)
-        self.src = np.empty((4, length), np.float32)
+        self.forward = take("forward", (3, length), np.float32)
+        self.src = take("src", (4, length), np.float32)
         self.src[3] = 1.0
-        self.back = np.empty((3, length), np.float32)
-        self.back_depth = np.empty(length, np.float32)
+        self.sampled = take("sampled", self.shape, np.float32)
+        self.in_front = take("in_front", (length,), bool)
+        self.back = take("back", (3, length), np.float32)
+        self.back_depth = take("back_depth", (length,), np.float32)
 
     def round_trip(self, forward: np.ndarray, src_depth: np.ndarray,
                    backward: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -174,9 +197,9 @@ class _PairGeometry:
             np.divide(numerator_u, denominator, out=self.src[0])
             np.divide(numerator_v, denominator, out=self.src[1])
             sampled = cv2.remap(src_depth, self.src[0].reshape(self.shape), self.src[1].reshape(self.shape),
-                                interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                dst=self.sampled, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=0).reshape(-1)
-            in_front = denominator > 0
+            np.greater(denominator, 0, out=self.in_front)
             np.divide(np.float32(1.0), sampled, out=self.src[2])
             np.matmul(backward, self.src, out=self.back)
             back_u, back_v, back_denominator = self.back
@@ -186,7 +209,7 @@ class _PairGeometry:
             np.multiply(back_denominator, sampled, out=self.back_depth)
             np.divide(back_u, back_denominator, out=back_u)
             np.divide(back_v, back_denominator, out=back_v)
-            return back_u, back_v, self.back_depth, in_front
+            return back_u, back_v, self.back_depth, self.in_front
 
 
 def _round_trip_rows(to_projection: np.ndarray, from_inverse: np.ndarray) -> np.ndarray:
@@ -202,12 +225,13 @@ def _count_dtype(sources: int) -> type:
 def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
                      sources: list[tuple[np.ndarray, Camera | ProjectedCamera]], confidence: np.ndarray | None = None,
                      photometric: float = 0.8, geo_pixel: float = 1.0, geo_depth: float = 0.01, geo_views: int = 3,
-                     inputs_clean: bool = False) -> ConsistencyResult:
+                     inputs_clean: bool = False, workspace: FilterWorkspace | None = None) -> ConsistencyResult:
     """Photometric and geometric filter of one reference depth map against its source depth maps.
 
     ``sources`` is a list of ``(depth (H_s, W_s), camera of that depth map)``; the cameras may be
     :class:`ProjectedCamera` (projections inverted once by the caller).  ``inputs_clean=True``
     promises that every depth map already went through :func:`clean_depth` (saves a pass per pair).
+    ``workspace`` lends the buffers (one for many calls saves allocating them each time).
     """
     if not inputs_clean:
         ref_depth = clean_depth(ref_depth)
@@ -222,17 +246,22 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
                                  np.zeros(0, np.int16), empty, empty)
     depths = ref_depth.ravel()[flat_index]
     rows, cols = np.divmod(flat_index, width)
-    pairs = _PairGeometry(cols, rows, depths)
-    u, v, d = pairs.ref[0], pairs.ref[1], pairs.depth
-    depth_limit = np.float32(geo_depth) * d
+    workspace = workspace or FilterWorkspace()
+    pairs = _PairGeometry(cols, rows, depths, workspace)
     grid = pairs.shape
-    ref = ProjectedCamera.of(ref_cam)
     # Over the padded length (the padding repeats a real pixel and is cut off at the end), as 2-D
     # grids for OpenCV, which would read a 1-D array of up to 4 numbers as a scalar.
-    consistent = np.zeros(grid, _count_dtype(len(sources)))
-    depth_sum = np.zeros(grid, np.float32)
-    agree = np.empty(grid, bool)
+    u, v, d = pairs.ref[0], pairs.ref[1], pairs.depth.reshape(grid)
+    depth_limit = np.multiply(np.float32(geo_depth), d, out=workspace.take("depth_limit", grid, np.float32))
+    ref = ProjectedCamera.of(ref_cam)
+    consistent = workspace.take("consistent", grid, _count_dtype(len(sources)))
+    consistent[:] = 0
+    depth_sum = workspace.take("depth_sum", grid, np.float32)
+    depth_sum[:] = 0
+    agree = workspace.take("agree", grid, bool)
     agree_bytes = agree.view(np.uint8)  # 0/1, what OpenCV's masks and the uint8 counter take
+    close = workspace.take("close", grid, bool)
+    distance = workspace.take("distance", grid, np.float32)
     for src_depth, src_cam in sources:
         src = ProjectedCamera.of(src_cam)
         back_u, back_v, back_d, in_front = pairs.round_trip(
@@ -240,9 +269,11 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
         with np.errstate(invalid="ignore"):
             np.subtract(back_u, u, out=back_u)
             np.subtract(back_v, v, out=back_v)
-            np.less(cv2.magnitude(back_u.reshape(grid), back_v.reshape(grid)), geo_pixel, out=agree)
+            np.less(cv2.magnitude(back_u.reshape(grid), back_v.reshape(grid), magnitude=distance), geo_pixel,
+                    out=agree)
             agree &= in_front.reshape(grid)
-            agree &= cv2.absdiff(back_d.reshape(grid), d.reshape(grid)) < depth_limit.reshape(grid)
+            np.less(cv2.absdiff(back_d.reshape(grid), d, dst=distance), depth_limit, out=close)
+            agree &= close
         if consistent.dtype == np.uint8:
             np.add(consistent, agree_bytes, out=consistent)
         else:
@@ -250,7 +281,7 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
         # The reprojected depths of the agreeing sources (one masked pass; back_d is NaN elsewhere).
         cv2.add(depth_sum, back_d.reshape(grid), dst=depth_sum, mask=agree_bytes)
     consistent = consistent.reshape(-1)[:count].astype(np.int16)
-    depth_sum = depth_sum.reshape(-1)[:count]
+    depth_sum = depth_sum.reshape(-1)[:count]  # (a view of the workspace: used up below)
     keep = consistent >= geo_views
     kept = flat_index[keep]
     kept_depth = ((depth_sum[keep] + depths[keep]) / (consistent[keep] + 1.0)).astype(np.float32)

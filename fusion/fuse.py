@@ -26,7 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.fusion.consistency import ProjectedCamera, clean_depth, filter_depth_map, valid_depth_mask
+from m3vsnet.fusion.consistency import (FilterWorkspace, ProjectedCamera, clean_depth, filter_depth_map,
+                                        valid_depth_mask)
 from m3vsnet.fusion.ply import PointCloud
 from m3vsnet.runtime.camfile import read_cam
 from m3vsnet.runtime.cameras import Camera, principal_point_outliers, scale_camera
@@ -454,6 +455,7 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
     # First the filter of every view (only the kept pixels' indices and depths are kept), then the
     # cloud's arrays at their exact size, filled view by view: no second copy of the whole cloud.
     projected = {view_id: ProjectedCamera.of(view.camera) for view_id, view in views.items()}  # once per view
+    workspace = FilterWorkspace()  # the filter's buffers, allocated once for all views
     for ref_id in sorted(views):
         ref = views[ref_id]
         source_ids = select_sources(pairs, ref_id, options.num_sources, available)
@@ -461,10 +463,10 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
             log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
         result = filter_depth_map(ref.depth, projected[ref_id], [(views[s].depth, projected[s]) for s in source_ids],
                                   ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
-                                  options.geo_views, inputs_clean=True)
+                                  options.geo_views, inputs_clean=True, workspace=workspace)
         kept[ref_id] = (result.kept_rows, result.kept_cols, result.kept_depth)
-        per_view[ref_id] = {"sources": source_ids, "valid": int(valid_depth_mask(ref.depth).sum()),
-                            "photometric": int(result.photometric_mask.sum()), "kept": int(result.kept_index.size)}
+        per_view[ref_id] = {"sources": source_ids, "valid": np.count_nonzero(valid_depth_mask(ref.depth)),
+                            "photometric": int(result.candidate_index.size), "kept": int(result.kept_index.size)}
         bar.update()
     total = sum(depth.size for _, _, depth in kept.values())
     points = np.empty((total, 3), np.float32)
