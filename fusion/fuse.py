@@ -244,24 +244,26 @@ def pixel_rays(cam: Camera, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndar
     return x, y, np.ones_like(x)
 
 
-def lift_pixels(cam: Camera, rows: np.ndarray, cols: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """World points ``(N, 3)`` float32 of pixels at the given depths (float32 arithmetic, planar)."""
+def lift_pixels(cam: Camera, rows: np.ndarray, cols: np.ndarray, depth: np.ndarray,
+                out: np.ndarray | None = None) -> np.ndarray:
+    """World points ``(N, 3)`` float32 of pixels at the given depths (float32 arithmetic, planar),
+    written into ``out`` when given."""
     x, y, _ = pixel_rays(cam, rows, cols)
     depth = depth.astype(np.float32)
     cam_x, cam_y = x * depth, y * depth
     rotation = cam.rotation.astype(np.float32)
     shifted = [cam_x - np.float32(cam.translation[0]), cam_y - np.float32(cam.translation[1]),
                depth - np.float32(cam.translation[2])]
-    world = np.empty((depth.size, 3), np.float32)
+    world = np.empty((depth.size, 3), np.float32) if out is None else out
     for axis in range(3):  # X = R^T (x_cam - t)
         world[:, axis] = rotation[0, axis] * shifted[0] + rotation[1, axis] * shifted[1] + rotation[2, axis] * shifted[2]
     return world
 
 
 def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None,
-                  cols: np.ndarray | None = None) -> np.ndarray:
+                  cols: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
     """World-frame unit normals ``(N, 3)`` of pixels ``(rows, cols)`` of a depth map (all pixels when
-    not given, in row-major order), oriented toward the camera.
+    not given, in row-major order), oriented toward the camera; written into ``out`` when given.
 
     The normal is the cross product of the back-projected surface's tangents ``dP/du x dP/dv`` with
     ``P(u, v) = d(u, v) K^-1 (u, v, 1)``.  In closed form, with ``r_u, r_v, r_0`` the columns of
@@ -334,7 +336,7 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     squared += np.square(planes[2])
     inverse_length = np.divide(np.float32(1.0), np.maximum(np.sqrt(squared, out=squared), np.float32(1e-30),
                                                            out=squared), out=squared)
-    normals = np.empty((count, 3), np.float32)
+    normals = np.empty((count, 3), np.float32) if out is None else out
     for axis in range(3):
         np.multiply(planes[axis], inverse_length, out=normals[:, axis])
     return normals
@@ -476,9 +478,9 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
     at = 0
     for ref_id, (rows, cols, depth) in kept.items():
         ref, part = views[ref_id], slice(at, at + depth.size)
-        points[part] = lift_pixels(ref.camera, rows, cols, depth)
+        lift_pixels(ref.camera, rows, cols, depth, out=points[part])
         if normals is not None:
-            normals[part] = depth_normals(ref.depth, ref.camera, rows, cols)
+            depth_normals(ref.depth, ref.camera, rows, cols, out=normals[part])
         colors[part] = (view_colors(ref.image_path, ref.depth.shape, rows, cols) if ref.image_path is not None
                         else 255)
         view_ids[part] = ref_id

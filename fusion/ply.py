@@ -69,17 +69,27 @@ def _vertex_dtype(cloud: PointCloud) -> np.dtype:
 
 
 def _fill_records(vertex: np.ndarray, cloud: PointCloud, start: int) -> None:
-    """Fill the packed records ``vertex`` with the cloud's points ``start:start + len(vertex)``, through
-    a byte view: three block copies instead of nine strided ones."""
+    """Fill the packed records ``vertex`` with the cloud's points ``start:start + len(vertex)``: the
+    fields' bytes interleaved by one ``cv2.merge`` of their byte views (positions, normals, colours as
+    12-, 12- and 3-channel uint8 columns) into the records' bytes."""
+    import cv2
+
     stop = start + len(vertex)
-    raw = vertex.view(np.uint8).reshape(len(vertex), vertex.dtype.itemsize)
-    raw[:, 0:12] = cloud.points[start:stop].astype("<f4", copy=False).view(np.uint8).reshape(-1, 12)
-    at = 12
+    if stop == start:
+        return
+    columns = [cloud.points[start:stop].astype("<f4", copy=False)]
     if cloud.normals is not None:
-        raw[:, at:at + 12] = cloud.normals[start:stop].astype("<f4", copy=False).view(np.uint8).reshape(-1, 12)
-        at += 12
+        columns.append(cloud.normals[start:stop].astype("<f4", copy=False))
     if cloud.colors is not None:
-        raw[:, at:at + 3] = cloud.colors[start:stop]
+        columns.append(cloud.colors[start:stop])
+    columns = [np.ascontiguousarray(column).view(np.uint8).reshape(stop - start, 1, -1) for column in columns]
+    raw = vertex.view(np.uint8).reshape(stop - start, 1, vertex.dtype.itemsize)
+    if len(columns) == 1:
+        raw[...] = columns[0]
+    else:
+        merged = cv2.merge(columns, dst=raw)
+        if merged is not raw and not np.shares_memory(merged, raw):  # OpenCV made a new array: copy it over
+            raw[...] = merged
 
 
 def cloud_to_vertex_array(cloud: PointCloud) -> np.ndarray:

@@ -38,9 +38,9 @@ def parse_pfm(data: bytes, path: str | os.PathLike | None = None) -> np.ndarray:
     if len(data) - offset < 4 * count:
         raise InputError(f"PFM data is truncated ({len(data) - offset} bytes for {width}x{height}x{channels})", path)
     dtype = "<f4" if scale < 0 else ">f4"
-    array = np.frombuffer(data, dtype=dtype, count=count, offset=offset).astype(np.float32)
     shape = (height, width, 3) if channels == 3 else (height, width)
-    return np.ascontiguousarray(np.flipud(array.reshape(shape)))
+    stored = np.frombuffer(data, dtype=dtype, count=count, offset=offset).reshape(shape)
+    return np.array(stored[::-1], dtype=np.float32, order="C")  # flipped and converted in one copy
 
 
 def read_pfm(path: str | os.PathLike) -> np.ndarray:
