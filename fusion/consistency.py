@@ -28,6 +28,8 @@ import numpy as np
 
 from m3vsnet.runtime.cameras import Camera
 
+#: Index of a 4x4 matrix with its last two rows and columns swapped (made once: np.ix_ costs microseconds).
+_SWAP_LAST_TWO = np.ix_([0, 1, 3, 2], [0, 1, 3, 2])
 #: Rows of an inverse-depth transform that carry information (row 2 is ``(0, 0, 1, 0)``).
 _ROWS_UVD = [0, 1, 3]
 #: cv2.remap takes maps of fewer than 32767 rows; flat pixel lists are laid out in rows this long.
@@ -122,9 +124,7 @@ def inverse_depth_transform(to_projection: np.ndarray, from_inverse: np.ndarray)
     last two columns and rows makes it act on ``(u, v, 1/d, 1)`` with output ``(.., .., .., w)``
     whose perspective division gives ``(u', v', 1/d')``.
     """
-    relative = to_projection @ from_inverse
-    order = [0, 1, 3, 2]
-    return relative[np.ix_(order, order)]
+    return (to_projection @ from_inverse)[_SWAP_LAST_TWO]
 
 
 def _padded_length(count: int) -> int:

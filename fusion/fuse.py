@@ -350,11 +350,13 @@ def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray,
         return np.zeros((0, 3), np.uint8)
     cols = 1024
     rows = -(-count // cols)
-    maps = np.zeros((rows * cols, 2), np.float32)
-    maps[:count, 0] = np.clip(pixels_u * scale_x, 0, image.shape[1] - 1)
-    maps[:count, 1] = np.clip(pixels_v * scale_y, 0, image.shape[0] - 1)
-    sampled = cv2.remap(image, maps.reshape(rows, cols, 2), None, interpolation=cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE)
+    maps = np.empty((2, rows * cols), np.float32)  # x and y maps, each laid out in rows of 1024 pixels
+    maps[:, count:] = 0
+    for map_, pixels, scale, size in ((maps[0], pixels_u, scale_x, image.shape[1]),
+                                      (maps[1], pixels_v, scale_y, image.shape[0])):
+        np.clip(pixels if scale == 1 else pixels * np.float32(scale), 0, size - 1, out=map_[:count])
+    sampled = cv2.remap(image, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols),
+                        interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return sampled.reshape(-1, 3)[:count]
 
 
