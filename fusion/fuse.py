@@ -202,10 +202,11 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
             depth = read_depth_map(depth_path)
             image_path = find_image(run_dir / "images", view_id) if (run_dir / "images").is_dir() else None
             cam = read_cam(cam_path)
-            cam_problems = cam.problems(None)
-            if cam_problems:
-                raise InputError("; ".join(cam_problems), cam_path)
+            # The checks for the depth map's size include the size-free ones: one pass when all is well.
             if cam.problems((depth.shape[1], depth.shape[0])):
+                cam_problems = cam.problems(None)
+                if cam_problems:
+                    raise InputError("; ".join(cam_problems), cam_path)
                 cam = depth_camera_for(cam, depth.shape, _image_shape(image_path), cam_path)
             confidence = None
             confidence_path = confidence_dir / f"{view_id:08d}.pfm"
