@@ -87,8 +87,14 @@ def main() -> int:
     return 0
 
 
+def load_average() -> str:
+    """The 1-minute load average now (the machine may be shared)."""
+    return f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "unknown"
+
+
 def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1) -> None:
     options = FusionOptions(photometric=0.8, geo_pixel=1.0, geo_depth=0.01, geo_views=3, num_sources=10)
+    load_before = load_average()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         fast_times, fast_cpu, count = [], [], 0
@@ -141,7 +147,8 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1)
     ref_points = sum(int(m.sum()) for m in reference.values())
     threads = os.environ.get("OMP_NUM_THREADS", "unset")
     print(f"fusion of 49 views, {case} depth 400x296, images 1600x1184, 10 sources each "
-          f"(OMP_NUM_THREADS={threads}, {os.cpu_count()} cores)")
+          f"(both sides in this process: OMP_NUM_THREADS={threads}, OpenCV threads {cv2.getNumThreads()}; "
+          f"{os.cpu_count()} cores; load average {load_before} before, {load_average()} after)")
     print()
     print("| implementation | wall s | CPU s | points | speed-up (wall / CPU) |")
     print("|---|---|---|---|---|")
