@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
@@ -72,8 +73,6 @@ def _fill_records(vertex: np.ndarray, cloud: PointCloud, start: int) -> None:
     """Fill the packed records ``vertex`` with the cloud's points ``start:start + len(vertex)``: the
     fields' bytes interleaved by one ``cv2.merge`` of their byte views (positions, normals, colours as
     12-, 12- and 3-channel uint8 columns) into the records' bytes."""
-    import cv2
-
     stop = start + len(vertex)
     if stop == start:
         return

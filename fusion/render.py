@@ -21,6 +21,8 @@ BACKGROUND = (255, 255, 255)
 _EMPTY = np.int64(np.iinfo(np.int64).max)
 #: Which of a key's two uint32 words is its low half in memory.
 _LOW = 0 if sys.byteorder == "little" else 1
+#: Padded images of fewer pixels than this index their z-buffer in float32 (exact below 2^24).
+_FLOAT32_INDEX_LIMIT = 1 << 24
 #: Points projected at a time.
 _RENDER_BLOCK = 1 << 18
 
@@ -47,10 +49,10 @@ def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: 
         raise ValueError(f"cannot render {len(points)} points (at most 2^31 - 1)")
     pad_w, pad_h = width + 2 * radius, height + 2 * radius            # the image with a border of radius
     nearest = np.full(pad_w * pad_h, _EMPTY)
-    # The flat index in the padded buffer is computed in float32: exact, as every value is an integer below 2^24.
-    if pad_w * pad_h >= 1 << 24:
-        raise ValueError(f"cannot render {width}x{height} pixels (at most 2^24 with the border)")
-    offset = np.float32(radius * pad_w + radius)
+    # The flat index in the padded buffer is computed from the rounded float pixels: exact in float32
+    # for images under 2^24 pixels (every value is an integer below it), in float64 beyond.
+    index_type = np.float32 if pad_w * pad_h < _FLOAT32_INDEX_LIMIT else np.float64
+    offset = index_type(radius * pad_w + radius)
     key = np.empty((min(len(points), _RENDER_BLOCK), 2), np.uint32)  # (point, depth bits): an int64 key
     # In blocks of points: every temporary stays a few MB, reused from block to block, instead of
     # ~150 MB of fresh memory for 3 M points (slow to fault in, the more so on a VM backing it lazily).
@@ -61,8 +63,8 @@ def render_points(points: np.ndarray, colors: np.ndarray, camera: Camera, size: 
             keep = ((depth > 1e-6) & (cols >= -radius) & (cols < width + radius) & (rows >= -radius)
                     & (rows < height + radius))
         chosen = np.flatnonzero(keep)
-        index = rows[chosen]
-        index *= np.float32(pad_w)
+        index = rows[chosen].astype(index_type, copy=False)
+        index *= index_type(pad_w)
         index += cols[chosen]
         index += offset
         # The high word (the depth's bits, ordered like the positive depths) decides, then the point.

@@ -157,9 +157,14 @@ def brute_force_render(points, colors, camera, size, radius):
     return image
 
 
-@pytest.mark.parametrize("radius", [0, 1, 2])
-def test_render_equals_a_brute_force_z_buffer(radius):
-    """A cloud of overlapping squares, some points off the image's edges or behind the camera."""
+@pytest.mark.parametrize("radius, float64_index", [(0, False), (1, False), (2, False), (1, True)])
+def test_render_equals_a_brute_force_z_buffer(radius, float64_index, monkeypatch):
+    """A cloud of overlapping squares, some points off the image's edges or behind the camera (also
+    with the z-buffer index in float64, as for images of 2^24 pixels or more)."""
+    from m3vsnet.fusion import render
+
+    if float64_index:
+        monkeypatch.setattr(render, "_FLOAT32_INDEX_LIMIT", 16)
     rng = np.random.default_rng(radius)
     camera = Camera(np.eye(4), np.array([[40.0, 0, 23.5], [0, 40.0, 15.5], [0, 0, 1]]), 1.0, 1.0)
     points = np.column_stack([rng.uniform(-8, 8, 600), rng.uniform(-5, 5, 600), rng.uniform(-2, 20, 600)])
