@@ -174,3 +174,14 @@ def test_ply_records_equal_field_by_field_records(tmp_path, monkeypatch, with_no
     with open(tmp_path / "plain.ply", "wb") as handle:
         PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<", comments=["c"]).write(handle)
     assert (tmp_path / "fast.ply").read_bytes() == (tmp_path / "plain.ply").read_bytes()
+
+
+def test_photometric_mask_with_non_finite_confidence():
+    """NaN confidence is never above the threshold, +inf always, -inf never (no nan_to_num copy needed)."""
+    from m3vsnet.fusion.consistency import photometric_mask
+
+    depth = np.array([[1.0, 1.0, 1.0, 1.0, 1.0, 0.0, np.nan]], np.float32)
+    confidence = np.array([[np.nan, np.inf, -np.inf, 0.9, 0.5, 0.9, 0.9]], np.float32)
+    np.testing.assert_array_equal(photometric_mask(depth, confidence, 0.8),
+                                  [[False, True, False, True, False, False, False]])
+    np.testing.assert_array_equal(photometric_mask(depth, None, 0.8), [[True] * 5 + [False, False]])
