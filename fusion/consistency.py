@@ -136,8 +136,8 @@ class FilterWorkspace:
     """Buffers of :func:`filter_depth_map`, kept from call to call.
 
     Filtering every view of a run with one workspace allocates its buffers once, at the largest
-    view's size, instead of several MB of fresh memory per view and per pair: on a VM that backs
-    memory lazily, faulting fresh pages in cost about a fifth of the filter's time.
+    view's size, instead of several MB of fresh memory per view and per pair (on this project's
+    VM, faulting fresh pages in cost up to a fifth of the filter's time).
     """
 
     def __init__(self) -> None:
