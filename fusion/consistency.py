@@ -97,7 +97,7 @@ def photometric_mask(depth: np.ndarray, confidence: np.ndarray | None, threshold
     return mask
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # compared by identity: its fields are arrays
 class ProjectedCamera:
     """A camera's 4x4 projection and its inverse (float64), computed once per view.
 
