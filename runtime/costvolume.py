@@ -121,7 +121,7 @@ def _plane_coordinates(proj: np.ndarray, rays: np.ndarray, depth: float) -> tupl
     return x, y
 
 
-#: Reference pixels per block of the plane loop.
+#: Reference pixels per block of the plane loop (at most; blocks are whole rows of the window).
 BLOCK_PIXELS = 32768
 #: Planes sampled from one source before the next: alternating sources plane by plane evicts each
 #: one's feature rows from the cache (2-3x slower sampling measured at 640x512).
@@ -130,7 +130,7 @@ SOURCE_RUN = 8
 
 def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | list[SourceFeatures],
                     proj_matrices: np.ndarray, depth_values: np.ndarray, window: Window | None = None,
-                    threads: int = 1, buffer: np.ndarray | None = None) -> np.ndarray:
+                    threads: int = 1, buffer: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
     """The variance volume ``(D, height, width, C)`` (float32; depth-major, channels last) of ``window``
     of the depth map.
 
@@ -140,6 +140,10 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     planes over threads (NumPy and SciPy's sparse product release the GIL).  ``buffer``, a flat
     float32 array of at least the volume's size, is written into instead of new memory: reusing it
     saves the first-touch page faults of a fresh volume (0.5 s for 500 MB on the test machine).
+    ``out``, a float32 array of the volume's shape whose channels are contiguous (any view: a strip of
+    rows or columns of a larger window's volume, :func:`m3vsnet.runtime.tiling.run_tiled`), is written
+    into instead.  Every voxel's value depends only on its own pixel and plane, so a window's volume
+    equals the same voxels of any window around it, bit for bit.
     """
     channels, height, width = ref_features.shape
     window = window or Window(0, 0, width, height)
@@ -160,40 +164,49 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     inv_views = np.float32(1.0 / views)
     shape = (len(depth_values), window.height, window.width, channels)
     size = int(np.prod(shape))
-    if buffer is not None and buffer.dtype == np.float32 and buffer.ndim == 1 and buffer.size >= size:
+    if out is not None:
+        if out.shape != shape or out.dtype != np.float32 or out.strides[-1] != out.itemsize:
+            raise ValueError(f"out must be a float32 {shape} array with contiguous channels, not {out.dtype} {out.shape}")
+        volume = out
+    elif buffer is not None and buffer.dtype == np.float32 and buffer.ndim == 1 and buffer.size >= size:
         volume = buffer[:size].reshape(shape)
     else:
         volume = np.empty(shape, np.float32)
-    planes_flat = volume.reshape(len(depth_values), -1, channels)
-    blocks = [slice(b, min(b + BLOCK_PIXELS, u.size)) for b in range(0, u.size, BLOCK_PIXELS)]
+    # blocks of whole rows: a block of each plane is a (rows, width, C) view of the volume, strided or not
+    block_rows = max(1, BLOCK_PIXELS // window.width)
+    blocks = [slice(r, min(r + block_rows, window.height)) for r in range(0, window.height, block_rows)]
 
     def planes(indices: range) -> None:
-        block_size = min(BLOCK_PIXELS, u.size)
+        block_size = min(block_rows, window.height) * window.width
         squares = np.empty((SOURCE_RUN, block_size, channels), np.float32)
         for run in range(indices.start, indices.stop, SOURCE_RUN):
             run_planes = range(run, min(run + SOURCE_RUN, indices.stop))
             for block in blocks:
-                n = block.stop - block.start
+                pixels_of = slice(block.start * window.width, block.stop * window.width)
+                n = pixels_of.stop - pixels_of.start
+                block_shape = (block.stop - block.start, window.width, channels)
+                ref_block = ref[pixels_of].reshape(block_shape)
+                ref_sq_block = ref_sq[pixels_of].reshape(block_shape)
                 # source by source over a run of planes: one source's feature rows stay in the cache
                 for index, (source, proj, ray) in enumerate(zip(sources, proj_matrices, rays)):
                     for k, d in enumerate(run_planes):
-                        total = planes_flat[d, block]      # the sum, then the variance, in place
-                        total_sq = squares[k, :n]
-                        x, y = _plane_coordinates(proj, ray[:, block], float(depth_values[d]))
-                        warped = source.sample(x, y, scale)
+                        total = volume[d, block]            # the sum, then the variance, in place
+                        total_sq = squares[k, :n].reshape(block_shape)
+                        x, y = _plane_coordinates(proj, ray[:, pixels_of], float(depth_values[d]))
+                        warped = source.sample(x, y, scale).reshape(block_shape)
                         if index == 0:
-                            np.add(ref[block], warped, out=total)
+                            np.add(ref_block, warped, out=total)
                             warped *= warped
-                            np.add(ref_sq[block], warped, out=total_sq)
+                            np.add(ref_sq_block, warped, out=total_sq)
                         else:
                             total += warped
                             warped *= warped
                             total_sq += warped
                 for k, d in enumerate(run_planes):
-                    total = planes_flat[d, block]
+                    total = volume[d, block]
                     total *= total                      # (sum f / sqrt N)^2 / N = mean(f)^2
                     total *= inv_views
-                    np.subtract(squares[k, :n], total, out=total)
+                    np.subtract(squares[k, :n].reshape(block_shape), total, out=total)
 
     count = len(depth_values)
     if threads <= 1 or count < 2:

@@ -14,6 +14,13 @@ differs from the untiled by up to 2.4e-2 (relative) with a margin of 16, 9e-4 wi
 (float rounding) with 32, the default :data:`DEFAULT_MARGIN`.  Windows are multiples of 8 (the
 U-Net halves them three times): tiles start on multiples of 8 and margins are multiples of 8, so
 every window's stride-2 grids are the whole map's.
+
+The margins cost the head their area again in every window, but not the cost volume: a voxel's
+variance depends only on its own pixel and plane, so the tiles run in a snake (:func:`order_tiles`,
+each window next to the last one) and the part of the volume a window shares with the last one is
+moved to its place in the buffer instead of being computed again (:func:`shift_volume`); only the
+new strip is built.  A 2400x1568 view in 2 x 2 windows of 332x232 computes 1.08 times the map's
+volume instead of 1.31 times (:func:`volume_work`).
 """
 
 from __future__ import annotations
@@ -100,6 +107,96 @@ def window_inverse_intrinsics(intrinsic: np.ndarray, window: Window) -> np.ndarr
     return np.linalg.inv(crop_intrinsic(intrinsic, window.x0, window.y0)).astype(np.float32)[None]
 
 
+def window_step(previous: Window, window: Window) -> tuple[int, int] | None:
+    """``(dx, dy)`` from ``previous`` to ``window`` when the two have one size and share a strip (a
+    shift along one axis by less than the window), else None."""
+    dx, dy = window.x0 - previous.x0, window.y0 - previous.y0
+    if (previous.width, previous.height) != (window.width, window.height) or (dx and dy):
+        return None
+    if abs(dx) >= window.width or abs(dy) >= window.height:
+        return None
+    return dx, dy
+
+
+def fresh_area(previous: Window | None, window: Window) -> int:
+    """Pixels of ``window`` whose volume is not in ``previous``'s (all of them without a shared strip)."""
+    step = None if previous is None else window_step(previous, window)
+    if step is None:
+        return window.width * window.height
+    return abs(step[0]) * window.height + abs(step[1]) * window.width
+
+
+def order_tiles(tiles: list[Tile]) -> list[Tile]:
+    """``tiles`` (row-major, as :func:`plan_tiles` gives them) in the order whose windows share the most
+    volume with the one before: a snake along the rows or along the columns (every window next to
+    the last), whichever computes less of the volume (ties: along the rows)."""
+    rows = sorted({t.core.y0 for t in tiles})
+    cols = sorted({t.core.x0 for t in tiles})
+    by_row = [sorted((t for t in tiles if t.core.y0 == y), key=lambda t: t.core.x0) for y in rows]
+    by_col = [sorted((t for t in tiles if t.core.x0 == x), key=lambda t: t.core.y0) for x in cols]
+    snakes = [[t for i, line in enumerate(lines) for t in (line if i % 2 == 0 else line[::-1])]
+              for lines in (by_row, by_col)]
+    return min(snakes, key=lambda order: sum(fresh_area(a.window if a else None, b.window)
+                                             for a, b in zip([None] + order[:-1], order)))
+
+
+def volume_work(tiles: list[Tile]) -> float:
+    """The cost volume computed for ``tiles`` in the order of :func:`order_tiles` over the map's (1.0
+    untiled): the first window whole, then each window's fresh strip."""
+    order = order_tiles(tiles)
+    whole = max(t.core.x0 + t.core.width for t in tiles) * max(t.core.y0 + t.core.height for t in tiles)
+    return sum(fresh_area(a.window if a else None, b.window) for a, b in zip([None] + order[:-1], order)) / whole
+
+
+def shift_volume(volume: np.ndarray, previous: Window, window: Window) -> tuple[Window, tuple[slice, slice]] | None:
+    """Move the voxels ``window`` shares with ``previous`` (whose volume ``volume`` ``(D, h, w, C)``
+    holds) to their place in ``window``'s; returns the part still to compute, as a window of the map
+    and ``(rows, columns)`` of the volume.  None (nothing moved) when the two share no strip."""
+    step = window_step(previous, window)
+    if step is None:
+        return None
+    dx, dy = step
+    height, width = window.height, window.width
+    if not (dx or dy):                        # the same window (two tiles at a border): all of it is there
+        return Window(window.x0, window.y0, 0, 0), (slice(0, 0), slice(0, 0))
+    if dx:
+        keep = width - abs(dx)
+        for plane in volume:                   # one plane at a time: NumPy copies overlapping parts via a plane-sized temporary
+            if dx > 0:
+                plane[:, :keep] = plane[:, dx:]
+            else:
+                plane[:, -dx:] = plane[:, :keep]
+        cols = slice(keep, width) if dx > 0 else slice(0, -dx)
+        return Window(window.x0 + cols.start, window.y0, abs(dx), height), (slice(0, height), cols)
+    keep = height - abs(dy)
+    for plane in volume:
+        if dy > 0:
+            plane[:keep] = plane[dy:]
+        else:
+            plane[-dy:] = plane[:keep]
+    rows = slice(keep, height) if dy > 0 else slice(0, -dy)
+    return Window(window.x0, window.y0 + rows.start, width, abs(dy)), (rows, slice(0, width))
+
+
+def tile_volumes(ref_features: np.ndarray, sources: list[SourceFeatures], proj_matrices: np.ndarray,
+                 depth_values: np.ndarray, tiles: list[Tile], volume: np.ndarray, threads: int = 1):
+    """Yield each of ``tiles`` (in the given order) once ``volume`` ``(D, h, w, C)`` holds its window's
+    variance volume (:func:`~m3vsnet.runtime.costvolume.variance_volume`): the strip a window shares
+    with the last one is moved (:func:`shift_volume`), only the rest is computed."""
+    previous = None
+    for piece in tiles:
+        window = piece.window
+        todo = None if previous is None else shift_volume(volume, previous, window)
+        if todo is None:
+            variance_volume(ref_features, sources, proj_matrices, depth_values, window, threads, out=volume)
+        elif todo[0].width and todo[0].height:
+            strip, (rows, cols) = todo
+            variance_volume(ref_features, sources, proj_matrices, depth_values, strip, threads,
+                            out=volume[:, rows, cols])
+        previous = window
+        yield piece
+
+
 def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values: np.ndarray,
               intrinsic: np.ndarray, tile: int | tuple[int, int] | None = None, margin: int = DEFAULT_MARGIN,
               threads: int = 1, buffers: dict | None = None) -> dict[str, np.ndarray]:
@@ -126,12 +223,12 @@ def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values
     padded = buffers["volume"][:size]
     padded[:plane] = 0.0                       # planes -1 and D: the first convolution's padding
     padded[-plane:] = 0.0
-    for piece in tiles:
+    variance = padded.reshape(depth_num + 2, tiles[0].window.height, tiles[0].window.width, channels)
+    for piece in tile_volumes(features[0], sources, proj_matrices[0], values[0], order_tiles(tiles), variance[1:-1],
+                              threads):
         window = piece.window
-        variance_volume(features[0], sources, proj_matrices[0], values[0], window, threads, padded[plane:-plane])
         rows, cols = window.slices
         guide = np.ascontiguousarray(guides[:1, :, rows, cols])
-        variance = padded.reshape(depth_num + 2, window.height, window.width, channels)
         out = model.run_head(variance, values, window_inverse_intrinsics(intrinsic, window), guide)
         core_rows, core_cols = piece.core_in_window
         dest_rows, dest_cols = piece.core.slices

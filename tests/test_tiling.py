@@ -2,7 +2,8 @@
 
 * :func:`variance_volume` (sparse bilinear products, per-plane accumulation) equals a plain float64 reference and the
   network's own ``grid_sample`` warp, including taps off the map and planes behind a source camera;
-* tiles partition the depth map and their windows keep the U-Net's grid;
+* tiles partition the depth map and their windows keep the U-Net's grid; in their snake order each window's
+  volume, the shared strip moved from the last one and only the rest computed, equals a fresh one bit for bit;
 * the bundled model in tiles equals the bundled model untiled (synthetic scene and a crop of the real
   full-resolution DTU scan at its own scale), and the tile follows ``--max-memory``.
 """
@@ -26,7 +27,9 @@ from m3vsnet.runtime.model import DEMO_MODEL_PATH, DepthModel
 from m3vsnet.runtime.pfm import read_pfm
 from m3vsnet.runtime.scene import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
-from m3vsnet.runtime.tiling import DEFAULT_MARGIN, plan_tiles, window_size
+from m3vsnet.runtime import tiling
+from m3vsnet.runtime.tiling import (DEFAULT_MARGIN, order_tiles, plan_tiles, tile_volumes, volume_work,
+                                      window_size, window_step)
 
 #: The exact path (fp32 onnxruntime) for the parity checks: ``auto`` may pick bf16 on this CPU.
 EXACT = {"backend": "onnxruntime", "precision": "fp32"}
@@ -145,6 +148,55 @@ def test_tiles_partition_the_map_and_windows_keep_the_grid(size, tile):
     assert len({(p.window.width, p.window.height) for p in pieces}) == 1
     np.testing.assert_array_equal(covered, 1)
     assert len(plan_tiles(width, height, None)) == 1
+
+
+@pytest.mark.parametrize("tile, along", [((24, 16), "rows"), ((16, 40), "columns"), ((24, 56), "columns"), (None, "rows")])
+def test_moved_volumes_equal_fresh_ones_and_only_strips_are_computed(tile, along, monkeypatch):
+    """The snake visits every tile once, each window next to the last; the volume each tile gets (the shared
+    strip moved in the buffer, the rest computed) equals the window's fresh volume exactly, and what was
+    computed is the first window and then only the fresh strips (volume_work)."""
+    features, proj, depth_values = rig_inputs(320, 256, depth_num=6)       # an 80x64 depth map
+    sources = [SourceFeatures(f) for f in features[1:]]
+    tiles = plan_tiles(80, 64, tile, margin=8)
+    order = order_tiles(tiles)
+    assert sorted(order, key=lambda t: (t.core.y0, t.core.x0)) == tiles
+    assert all(window_step(a.window, b.window) is not None for a, b in zip(order, order[1:]))
+    if along == "columns":   # tall windows: down one column, then up the next
+        assert order[1].core.x0 == order[0].core.x0 and order[1].core.y0 > order[0].core.y0
+    elif len(order) > 1:
+        assert order[1].core.y0 == order[0].core.y0 and order[1].core.x0 > order[0].core.x0
+    computed = []
+    fresh = tiling.variance_volume
+
+    def counting(*args, **kwargs):
+        window = args[4]
+        computed.append(window.width * window.height)
+        return fresh(*args, **kwargs)
+
+    monkeypatch.setattr(tiling, "variance_volume", counting)
+    w, h = order[0].window.width, order[0].window.height
+    volume = np.full((len(depth_values), h, w, 32), np.nan, np.float32)
+    seen = []
+    for piece in tile_volumes(features[0], sources, proj, depth_values, order, volume, threads=2):
+        np.testing.assert_array_equal(volume, fresh(features[0], sources, proj, depth_values, piece.window))
+        seen.append(piece)
+    assert seen == order
+    assert sum(computed) == round(volume_work(tiles) * 80 * 64)
+    if tile is None:
+        assert volume_work(tiles) == 1.0
+    else:
+        windows = len(tiles) * w * h / (80 * 64)
+        assert 1.0 <= volume_work(tiles) < windows
+
+
+def test_the_snake_saves_most_of_the_margins_at_2400x1568():
+    """2400x1568 (a 600x392 map) in 2 x 2 and 3 x 2 windows: the head works on 1.33 and 1.56 times the map,
+    the cost volume is built for 1.05 and 1.10 times."""
+    for tile, head, volume in (((300, 196), 1.33, 1.05), ((200, 196), 1.56, 1.10)):
+        tiles = plan_tiles(600, 392, tile)
+        assert tile_work(2400, 1568, (tiles[0].core.width, tiles[0].core.height), DEFAULT_MARGIN) == \
+            pytest.approx(head, abs=0.01)
+        assert volume_work(tiles) == pytest.approx(volume, abs=0.01)
 
 
 def test_the_tile_follows_the_memory_budget():
