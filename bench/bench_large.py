@@ -3,8 +3,10 @@
 Each (size, memory budget) runs in its own process (peak RSS its own): DTU scan37_full's first view and
 its two best sources, brought to the size with their cameras (``bench_runtime.views_at``), D=192, N=3,
 the runtime's default backend and precision (``auto``).  It prints per run: the tile plan (tiles,
-window, total window area over the depth map's, i.e. the share of work spent on margins), seconds in
-the feature stage, the NumPy cost volume, the head, the refinement and in total (one warm-up run,
+window, total window area over the depth map's, i.e. the head's work with the margins, and the cost
+volume built over the map's: the windows' shared strips are moved, not built again), seconds in the
+feature stage, the NumPy cost volume (moving the shared strips included), the head, the refinement and
+in total (one warm-up run,
 then the median of ``--repeats``), peak RSS against the memory estimate, and the per-pixel cost over
 640x512's.
 
@@ -62,6 +64,7 @@ def worker(size: tuple[int, int], budget: float | None, threads: int, repeats: i
     model.run_head = timed("head", model.run_head)
     model.run_refine = timed("refine", model.run_refine)
     tiling.variance_volume = timed("volume", tiling.variance_volume)
+    tiling.shift_volume = timed("volume", tiling.shift_volume)
     runs = []
     for index in range(repeats + 1):
         spent.clear()
@@ -72,9 +75,11 @@ def worker(size: tuple[int, int], budget: float | None, threads: int, repeats: i
     stages = {key: float(np.median([r.get(key, 0.0) for r in timed_runs])) for key in runs[0]}
     estimate = estimate_view_memory(width, height, model.info.depth_num, 3, 4, None if tile is None else window,
                                     staged=True)
-    return {"size": f"{width}x{height}", "budget_gib": memory_budget(budget) / GIB, "tile": tile,
+    planned = estimator.planned_budget if budget is None else None   # the default plan's budget may exceed 4 GiB
+    return {"size": f"{width}x{height}", "budget_gib": (planned or memory_budget(budget)) / GIB, "tile": tile,
             "tiles": len(plan), "window": window,
-            "work": len(plan) * window[0] * window[1] / (map_w * map_h), "seconds": stages,
+            "work": len(plan) * window[0] * window[1] / (map_w * map_h), "volume_work": tiling.volume_work(plan),
+            "seconds": stages,
             "first_run": runs[0]["total"], "peak_gib": peak_rss() / GIB, "estimate_gib": estimate.bytes / GIB,
             "pixels": width * height, "network": estimator.describe_run()}
 
@@ -119,14 +124,14 @@ def main() -> int:
     per_pixel = base["seconds"]["total"] / base["pixels"]
     print(f"\n{base['network']}; {args.threads} threads; 1-minute load average before and after each run: "
           f"{', '.join(load)}\n")
-    print("| input | budget GiB | tiles (window) | work / map | features s | cost volume s | head s | refinement s "
-          "| total s | per-pixel cost / 640x512's | peak GiB (estimate) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| input | budget GiB | tiles (window) | head work / map | volume work / map | features s | cost volume s "
+          "| head s | refinement s | total s | per-pixel cost / 640x512's | peak GiB (estimate) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         s = r["seconds"]
         ratio = s["total"] / r["pixels"] / per_pixel
         print(f"| {r['size']} | {r['budget_gib']:.1f} | {r['tiles']} ({r['window'][0]}x{r['window'][1]}) | "
-              f"{r['work']:.2f} | {s.get('features', 0):.2f} | {s.get('volume', 0):.2f} | {s.get('head', 0):.2f} | "
+              f"{r['work']:.2f} | {r['volume_work']:.2f} | {s.get('features', 0):.2f} | {s.get('volume', 0):.2f} | {s.get('head', 0):.2f} | "
               f"{s.get('refine', 0):.2f} | {s['total']:.2f} | {ratio:.2f} | {r['peak_gib']:.2f} ({r['estimate_gib']:.2f}) |")
     return 0
 

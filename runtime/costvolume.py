@@ -121,8 +121,11 @@ def _plane_coordinates(proj: np.ndarray, rays: np.ndarray, depth: float) -> tupl
     return x, y
 
 
-#: Reference pixels per block of the plane loop (at most; blocks are whole rows of the window).
-BLOCK_PIXELS = 32768
+#: Reference pixels per block of the plane loop (at most; blocks are whole rows of the window).  A run
+#: of :data:`SOURCE_RUN` planes of a block (sums and squares, 2 x 8 MB) then stays in the cache: on a
+#: 336x232 window of a 2400x1568 view 290 ns of CPU per voxel against 355-395 with blocks of 32768,
+#: as fast as the whole 640x512 map (300-330 either way; 1 thread, DTU features).
+BLOCK_PIXELS = 8192
 #: Planes sampled from one source before the next: alternating sources plane by plane evicts each
 #: one's feature rows from the cache (2-3x slower sampling measured at 640x512).
 SOURCE_RUN = 8

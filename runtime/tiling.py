@@ -19,8 +19,9 @@ The margins cost the head their area again in every window, but not the cost vol
 variance depends only on its own pixel and plane, so the tiles run in a snake (:func:`order_tiles`,
 each window next to the last one) and the part of the volume a window shares with the last one is
 moved to its place in the buffer instead of being computed again (:func:`shift_volume`); only the
-new strip is built.  A 2400x1568 view in 2 x 2 windows of 332x232 computes 1.08 times the map's
-volume instead of 1.31 times (:func:`volume_work`).
+new strip is built.  A 2400x1568 view (a 600x392 map) in 2 x 2 windows of 336x232 runs the head on
+1.33 times the map and builds 1.05 times its volume (:func:`volume_work`); in 3 x 2 windows of 264x232,
+1.56 and 1.10 times.
 """
 
 from __future__ import annotations
