@@ -11,7 +11,10 @@ on the safe side:
   320x256 and 640x512 untiled 0.69 and 2.14 GB, and at 1600x1184 in windows of 232x184 5.3 GB: after
   the fixed cost and 100 bytes per pixel and view, 310, 430 and 540 bytes per window voxel (at the
   head's first convolution the variance volume, its blocked copy and the 24-channel output are alive
-  together).
+  together).  OpenVINO's head (bf16 or fp32) needs as much: peak RSS at 640x512, 960x768 and
+  1280x1024 untiled 2.12, 4.53 and 7.84 GiB with bf16 (4.53 with fp32 at 960x768), and 8.48 GiB at
+  2400x1568 in windows of 336x232, i.e. 460-510 bytes per window voxel; onnxruntime gave 1.94, 5.26
+  and 7.21 GiB (410-570), so one coefficient serves both backends.
   Only one window's volume exists at a time, so :func:`choose_tile` picks the grid of tiles whose
   windows fit the budget with the least total work: memory is bounded at any resolution.
 """

@@ -15,8 +15,8 @@ differs from the untiled by up to 2.4e-2 (relative) with a margin of 16, 9e-4 wi
 U-Net halves them three times): tiles start on multiples of 8 and margins are multiples of 8, so
 every window's stride-2 grids are the whole map's.
 
-The margins cost the head their area again in every window, but not the cost volume: a voxel's
-variance depends only on its own pixel and plane, so the tiles run in a snake (:func:`order_tiles`,
+Every window's head runs on its margins too; the cost volume need not: a voxel's variance
+depends only on its own pixel and plane, so the tiles run in a snake (:func:`order_tiles`,
 each window next to the last one) and the part of the volume a window shares with the last one is
 moved to its place in the buffer instead of being computed again (:func:`shift_volume`); only the
 new strip is built.  A 2400x1568 view (a 600x392 map) in 2 x 2 windows of 336x232 runs the head on
@@ -137,16 +137,19 @@ def order_tiles(tiles: list[Tile]) -> list[Tile]:
     by_col = [sorted((t for t in tiles if t.core.x0 == x), key=lambda t: t.core.y0) for x in cols]
     snakes = [[t for i, line in enumerate(lines) for t in (line if i % 2 == 0 else line[::-1])]
               for lines in (by_row, by_col)]
-    return min(snakes, key=lambda order: sum(fresh_area(a.window if a else None, b.window)
-                                             for a, b in zip([None] + order[:-1], order)))
+    return min(snakes, key=_computed_area)
+
+
+def _computed_area(order: list[Tile]) -> int:
+    """Pixels of volume built for the tiles in ``order``: the first window whole, then the fresh strips."""
+    return sum(fresh_area(None if i == 0 else order[i - 1].window, t.window) for i, t in enumerate(order))
 
 
 def volume_work(tiles: list[Tile]) -> float:
     """The cost volume computed for ``tiles`` in the order of :func:`order_tiles` over the map's (1.0
     untiled): the first window whole, then each window's fresh strip."""
-    order = order_tiles(tiles)
     whole = max(t.core.x0 + t.core.width for t in tiles) * max(t.core.y0 + t.core.height for t in tiles)
-    return sum(fresh_area(a.window if a else None, b.window) for a, b in zip([None] + order[:-1], order)) / whole
+    return _computed_area(order_tiles(tiles)) / whole
 
 
 def shift_volume(volume: np.ndarray, previous: Window, window: Window) -> tuple[Window, tuple[slice, slice]] | None:
