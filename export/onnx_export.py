@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from m3vsnet.export.fast_head import FastHead, RefineStage
-from m3vsnet.export.precision import VERIFY_CASES, add_int8_head, measure_precisions
+from m3vsnet.export.precision import VERIFY_CASES, add_int8_head, measure_precisions, replace_metadata
 from m3vsnet.runtime.atomic import atomic_path
 from m3vsnet.runtime.inference import file_sha256
 from m3vsnet.runtime.errors import InputError
@@ -310,10 +310,7 @@ def _annotate(path: Path, metadata: dict[str, str]) -> None:
         value.doc_string = INPUT_DOCS.get(value.name, "")
     for value in proto.graph.output:
         value.doc_string = OUTPUT_DOCS.get(value.name, "")
-    del proto.metadata_props[:]
-    for key, text in metadata.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, str(text)
+    replace_metadata(proto, metadata)
     onnx.checker.check_model(proto)
     onnx.save(proto, str(path), save_as_external_data=False)
 
@@ -327,13 +324,10 @@ def set_confidence_threshold(path: str | os.PathLike, threshold: float | None) -
         raise InputError(f"the confidence threshold must be in [0, 1], not {threshold}")
     path = Path(path)
     proto = onnx.load(str(path))
-    kept = [(entry.key, entry.value) for entry in proto.metadata_props if entry.key != "confidence_threshold"]
+    kept = {entry.key: entry.value for entry in proto.metadata_props if entry.key != "confidence_threshold"}
     if threshold is not None:
-        kept.append(("confidence_threshold", f"{threshold:g}"))
-    del proto.metadata_props[:]
-    for key, value in kept:
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value
+        kept["confidence_threshold"] = f"{threshold:g}"
+    replace_metadata(proto, kept)
     with atomic_path(path) as target:
         onnx.save(proto, str(target), save_as_external_data=False)
 

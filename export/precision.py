@@ -148,13 +148,18 @@ def add_int8_head(path: str | os.PathLike, calibration_views=CALIBRATION_VIEWS, 
     return errors
 
 
-def _write_metadata(proto, entries: dict[str, str], out: Path) -> None:
-    import onnx
-
+def replace_metadata(proto, entries: dict[str, str]) -> None:
+    """Set the string metadata of the ONNX ``proto`` to ``entries`` (in their order), in place."""
     del proto.metadata_props[:]
     for key, value in entries.items():
         entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value
+        entry.key, entry.value = key, str(value)
+
+
+def _write_metadata(proto, entries: dict[str, str], out: Path) -> None:
+    import onnx
+
+    replace_metadata(proto, entries)
     onnx.save(proto, str(out), save_as_external_data=False)
 
 

@@ -10,7 +10,7 @@
 #      own cam file (scenes in mm and in metres), bfloat16 autocast, lr 5e-4 then the paper's halvings, for
 #      STAGE3_STEPS (3300) steps, validated on held-out seeds 1000..1004;
 #   4. the same data and recipe from stage 3's weights with the pixel-wise terms at the input resolution
-#      (--pixel-loss-resolution input, the step-2 ablation's winner), a constant lr 1e-4, STAGE4_STEPS steps,
+#      (--pixel-loss-resolution input, the step-2 ablation's winner), a constant lr 1e-4, STAGE4_STEPS (2400) steps,
 #      validated on all 50 held-out windows every 400 steps.
 # Then stage 4's checkpoint is exported at D=192 (the default model), stage 1's at D=48 (the demo's).
 #   bash training/configs/train_default_model.sh DATA_DIR RUN_DIR [STAGE2_STEPS] [STAGE1_STEPS] [STAGE3_STEPS] \
@@ -18,7 +18,7 @@
 # Every stage resumes from its run folder's last.pt, so the script can be stopped and run again.
 # On GPUs, raise --resolution/--depth-num/--batch-size towards the paper's 640x512, D=192, batch 4.
 set -euo pipefail
-data=${1:?DATA_DIR}; run=${2:?RUN_DIR}; total=${3:-7000}; stage1=${4:-3000}; stage3=${5:-3300}; stage4=${6:-400}
+data=${1:?DATA_DIR}; run=${2:?RUN_DIR}; total=${3:-7000}; stage1=${4:-3000}; stage3=${5:-3300}; stage4=${6:-2400}
 here=$(cd "$(dirname "$0")" && pwd)
 mkdir -p "$data"
 for seed in $(seq 0 39); do
