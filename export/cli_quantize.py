@@ -18,12 +18,11 @@ def run(args: argparse.Namespace) -> int:
     import logging
 
     from m3vsnet.export.precision import add_int8_head
+    from m3vsnet.runtime.model import describe_precision_error
 
     errors = add_int8_head(args.model, threads=args.threads)
-    log = logging.getLogger("m3vsnet")
     for key, measured in sorted(errors.items()):
         if "@" in key:
-            log.info("%s vs fp32: depth within 0.1 %% on %.2f %% of pixels, mean abs %.3g, max relative %.2e",
-                     key, measured["within_0.1pct"] * 100, measured["mean_abs"], measured["max_rel"])
+            logging.getLogger("m3vsnet").info("%s", describe_precision_error(key.replace("@", " on "), measured))
     print(json.dumps({"model": str(args.model), "precision_errors": errors}))
     return 0

@@ -155,7 +155,7 @@ def describe_model(path: Path) -> str:
     """An exported model: D, views, network, fusion threshold, where it came from and its verification."""
     import json
 
-    from m3vsnet.runtime.model import INT8_HEAD, DepthModel
+    from m3vsnet.runtime.model import INT8_HEAD, DepthModel, describe_precision_error
 
     info = DepthModel(path, threads=1).info
     lines = [info.describe()]
@@ -170,8 +170,7 @@ def describe_model(path: Path) -> str:
     errors = json.loads(info.metadata.get("precision_errors") or "{}")
     for key, measured in sorted(errors.items()):
         if "@" in key or not any(other.startswith(key + "@") for other in errors):  # each engine once
-            lines.append(f"{key.replace('@', ' on ')} vs fp32 at export: depth within 0.1 % on "
-                         f"{measured['within_0.1pct'] * 100:.2f} % of pixels, mean abs {measured['mean_abs']:.3g}")
+            lines.append(describe_precision_error(key.replace("@", " on "), measured))
     if INT8_HEAD not in info.metadata:
         lines.append("no int8 head (--precision int8 needs one: m3vsnet quantize MODEL.onnx)")
     return "\n".join(lines)

@@ -98,6 +98,12 @@ class ModelInfo:
                 f"normal_depth={self.normal_depth}{threshold}, from {self.checkpoint or 'unknown checkpoint'}")
 
 
+def describe_precision_error(label: str, measured: dict) -> str:
+    """One line of an entry of the metadata's ``precision_errors`` (``label``: what ran, e.g. "int8")."""
+    return (f"{label} vs fp32 at export: depth within 0.1 % on {measured['within_0.1pct'] * 100:.2f} % of "
+            f"pixels, mean abs {measured['mean_abs']:.3g}, max relative {measured['max_rel']:.2e}")
+
+
 def physical_cores() -> int:
     """The number of physical CPU cores (logical cores share one FPU; more threads only contend)."""
     try:
@@ -219,23 +225,21 @@ class DepthModel:
 
         if not all(f"stage_{name}" in props for name in ("features", "head")):
             return None
-        blobs = {}
-        for name in STAGES:
-            if f"stage_{name}" in props:
-                try:
-                    blobs[name] = base64.b64decode(props[f"stage_{name}"], validate=True)
-                except ValueError as exc:
-                    raise InputError(f"the model's {name} stage cannot be loaded ({str(exc)[:200]})", self.path) from None
         precision = self.selection.precision
+        keys = {name: f"stage_{name}" for name in STAGES}
         if precision == "int8":
             if INT8_HEAD not in props:
                 raise InputError("--precision int8: this model has no int8 head (it was exported without one, or "
                                  f"before int8 support); add one with `m3vsnet quantize {self.path}`, or use "
                                  "--precision fp32 or bf16", self.path)
-            try:
-                blobs["head"] = base64.b64decode(props[INT8_HEAD], validate=True)
-            except ValueError as exc:
-                raise InputError(f"the model's int8 head cannot be loaded ({str(exc)[:200]})", self.path) from None
+            keys["head"] = INT8_HEAD
+        blobs = {}
+        for name, key in keys.items():
+            if key in props:
+                try:
+                    blobs[name] = base64.b64decode(props[key], validate=True)
+                except ValueError as exc:
+                    raise InputError(f"the model's {name} stage cannot be loaded ({str(exc)[:200]})", self.path) from None
         stages = {}
         for name, graph in blobs.items():
             # bf16 in the head only: in the features it tripled the depth error (DTU scan37 at 640x512, D=192:
@@ -311,8 +315,7 @@ class DepthModel:
             measured = None
         if not measured:
             return f"{precision} depth error not measured at export"
-        return (f"{precision} vs fp32 at export: depth within 0.1 % on {measured['within_0.1pct'] * 100:.2f} % of "
-                f"pixels, mean abs {measured['mean_abs']:.3g}, max relative {measured['max_rel']:.2e}")
+        return describe_precision_error(precision, measured)
 
     def run_features(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The feature stage on views ``(V, 3, H, W)``: ``(features, guides)``."""
