@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("m3vsnet.training.cli_train", "train M3VSNet without ground truth (needs the [train] extra)"),
     "adapt": ("m3vsnet.training.cli_adapt", "fine-tune the model on a scene's own views, without ground truth, "
                                             "and export it (needs the [train] extra)"),
+    "pseudo-label": ("m3vsnet.pseudo_labels", "multi-view-consistent pseudo-labels of training scenes from a model's "
+                                              "(or the plane sweep's) depth, for self-training (train --pseudo-labels)"),
     "fetch-weights": ("m3vsnet.training.cli_fetch_weights", "get ImageNet VGG16 weights for the feature loss"),
     "export": ("m3vsnet.export.cli_export", "export a checkpoint to ONNX with a fixed number of depth hypotheses"),
     "quantize": ("m3vsnet.export.cli_quantize", "add an int8 head (calibrated, its error measured) to an exported "

@@ -10,6 +10,13 @@ The run folder (``WORK``, by default ``OUT`` with the suffix ``.adapt``) holds t
 (``last.pt`` every few minutes, ``train_log.csv``, ``validation.csv``) and ``adapt.json``, the
 summary; ``resume=True`` continues it.  The loss "before" and "after" is the mean loss over fixed
 centre windows of the scene, evaluated with the starting and the adapted weights.
+
+With ``pseudo_rounds`` R > 0 the steps are split into R rounds of self-training: each round first
+makes pseudo-labels of every view of the scene with the current model (:mod:`m3vsnet.pseudo_labels`:
+its depth where geometrically consistent with the scene's other views; round 1 uses the starting
+model, round r the checkpoint round r-1 ended with, ``WORK/round_{r}.pt``), then trains its share of
+the steps with the pseudo-label term (``pseudo_label_weight``) beside the multi-metric loss.  The loss
+"before" and "after" stays the multi-metric loss alone.
 """
 
 from __future__ import annotations
@@ -38,6 +45,8 @@ DEFAULT_LR = 1e-4
 #: Windows of the scene the before/after loss is measured on.
 LOSS_WINDOWS = 8
 SUMMARY_NAME = "adapt.json"
+#: Weight of the pseudo-label term in the rounds of ``pseudo_rounds`` (training.loss.pseudo_label_term).
+DEFAULT_PSEUDO_WEIGHT = 0.5
 
 
 @dataclass
@@ -56,6 +65,8 @@ class AdaptResult:
     depth_num: int
     size: tuple[int, int]
     export_error: float
+    pseudo_rounds: int = 0
+    labelled: list[float] | None = None   #: per round, the share of the scene's pixels that got a label
 
     def as_dict(self) -> dict:
         values = asdict(self)
@@ -113,7 +124,8 @@ def bundled_confidence_threshold() -> float | None:
 def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str | os.PathLike | None = None,
           steps: int = 0, minutes: float = 0.0, size: tuple[int, int] = DEFAULT_SIZE, depth_num: int = 192,
           num_views: int = 3, lr: float = DEFAULT_LR, resume: bool = False, work_dir: str | os.PathLike | None = None,
-          threads: int = 0, bf16: bool = False, int8: bool = False, progress: bool = True) -> AdaptResult:
+          threads: int = 0, bf16: bool = False, int8: bool = False, progress: bool = True,
+          pseudo_rounds: int = 0, pseudo_label_weight: float = DEFAULT_PSEUDO_WEIGHT) -> AdaptResult:
     """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export it to ``out``.
 
     ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first).
@@ -122,7 +134,9 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     and export; ``bf16``: bfloat16 autocast where the CPU has bf16 units (off by default: on the DTU
     two-view sample it adapted less, 14.0/24.2/37.2 % within 2/4/8 mm against 15.6/26.6/39.6 in
     fp32 after 400 steps); ``int8``: the export also carries an int8 head (``--precision int8``; about
-    20 s more).  Bad input raises :class:`InputError` before any training starts.
+    20 s more); ``pseudo_rounds``: rounds of self-training on the scene's own pseudo-labels (module
+    docstring) with the term's weight ``pseudo_label_weight``.  Bad input raises :class:`InputError`
+    before any training starts.
     """
     import torch
 
@@ -141,6 +155,12 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
         steps = DEFAULT_STEPS
     size = (int(size[0]), int(size[1]))
     _check_options(out, steps, minutes, size, depth_num, num_views, lr)
+    if pseudo_rounds < 0 or not pseudo_label_weight >= 0:
+        raise InputError(f"pseudo_rounds and the pseudo-label weight must not be negative "
+                         f"({pseudo_rounds}, {pseudo_label_weight})")
+    if pseudo_rounds and (minutes or steps < pseudo_rounds):
+        raise InputError(f"--pseudo-rounds {pseudo_rounds} splits --steps into rounds: give at least as many steps "
+                         "(not --minutes)")
     work = Path(work_dir) if work_dir is not None else out.with_suffix(".adapt")
     source = Path(checkpoint) if checkpoint is not None else BUNDLED_CHECKPOINT
     state = load_checkpoint(source)                 # a clear error for a missing or foreign file
@@ -148,11 +168,13 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     if resume and summary_path.is_file() and out.is_file():
         done = json.loads(summary_path.read_text())
         if done.get("complete") and done.get("target_steps") == steps and done.get("target_minutes") == minutes \
-                and done.get("source_checkpoint") == str(source) and done.get("depth_num") == depth_num:
+                and done.get("source_checkpoint") == str(source) and done.get("depth_num") == depth_num \
+                and done.get("pseudo_rounds", 0) == pseudo_rounds:
             log.info("adaptation already complete: %s", out)
             return AdaptResult(out, Path(done["checkpoint"]), Path(done["scene"]), done["source_checkpoint"],
                                done["steps"], done["minutes"], done["loss_before"], done["loss_after"],
-                               done["depth_num"], tuple(done["size"]), done["export_error"])
+                               done["depth_num"], tuple(done["size"]), done["export_error"],
+                               done.get("pseudo_rounds", 0), done.get("labelled"))
     continuing = resume and (work / "last.pt").is_file()
     if not continuing and (work / "last.pt").is_file():
         raise InputError("holds an earlier adaptation run: pass --resume to continue it, or remove the folder", work)
@@ -178,7 +200,12 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     config.data = str(scene_dir)
     build_dataset(config.data, "mvsnet", config)    # the scene loads and has sources (before any training)
 
-    result = train(config, work, resume=continuing, progress=progress)
+    labelled = None
+    if pseudo_rounds:
+        result, labelled = _pseudo_rounds(config, work, scene_dir, source, checkpoint is None, pseudo_rounds,
+                                          pseudo_label_weight, steps, continuing, threads, progress)
+    else:
+        result = train(config, work, resume=continuing, progress=progress)
     if result.checkpoint is None:
         raise InputError("the adaptation wrote no checkpoint", work)
     losses = _log_column(work / "validation.csv", "loss")
@@ -187,8 +214,51 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     report = export_checkpoint(result.checkpoint, out, depth_num, confidence_threshold=threshold, int8=int8)
     adapted = AdaptResult(out, result.checkpoint, scene_dir, str(source), result.step, round(_training_minutes(work), 3),
                           losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"),
-                          depth_num, size, report.max_depth_error)
+                          depth_num, size, report.max_depth_error, pseudo_rounds, labelled)
     atomic_write_text(summary_path, json.dumps({**adapted.as_dict(), "complete": True, "target_steps": steps,
                                                 "target_minutes": minutes, "bf16": config.bf16}, indent=1) + "\n")
     log.info("%s", adapted.format())
     return adapted
+
+
+def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: bool, rounds: int, weight: float,
+                   steps: int, continuing: bool, threads: int, progress: bool):
+    """The rounds of :func:`adapt` with ``pseudo_rounds``: labels of the scene from the current model, then
+    that round's steps with the pseudo-label term; returns the last training result and the labelled shares."""
+    import shutil
+    from dataclasses import replace
+
+    from m3vsnet.pseudo_labels import LabelOptions, make_pseudo_labels
+    from m3vsnet.runtime.model import DEFAULT_MODEL_PATH, DepthModel
+    from m3vsnet.runtime.scene import load_scene
+    from m3vsnet.training.train import train
+
+    views = len(load_scene(scene_dir).views)
+    options = LabelOptions(num_views=min(config.num_views, views), depth_num=config.depth_num,
+                           geo_views=min(LabelOptions.geo_views, views - 1),
+                           num_sources=min(LabelOptions.num_sources, views - 1))
+    labelled = []
+    result = None
+    for round_index in range(1, rounds + 1):
+        done = work / f"round_{round_index}.pt"
+        target = steps * round_index // rounds
+        labels = work / f"labels_r{round_index}"
+        if round_index > 1:
+            model = work / f"round_{round_index - 1}.pt"
+        elif bundled and DEFAULT_MODEL_PATH.is_file() and DepthModel(DEFAULT_MODEL_PATH).info.depth_num == config.depth_num:
+            model = DEFAULT_MODEL_PATH      # the bundled checkpoint's own export: no export to wait for
+        else:
+            model = source
+        summary = make_pseudo_labels(scene_dir, labels, model, options, resume=labels.is_dir(), progress=progress,
+                                     threads=threads or None)
+        labelled.append(summary["fraction"])
+        if done.is_file():
+            continue
+        resume = continuing or (work / "last.pt").is_file()
+        round_config = replace(config, max_steps=target, pseudo_labels=str(labels), pseudo_label_weight=weight)
+        result = train(round_config, work, resume=resume, progress=progress)
+        shutil.copyfile(work / "last.pt", done)
+    if result is None:  # every round was done before: the run's state as it stands
+        result = train(replace(config, max_steps=steps, pseudo_labels=str(labels), pseudo_label_weight=weight), work,
+                       resume=True, progress=progress)
+    return result, labelled

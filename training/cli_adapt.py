@@ -10,7 +10,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.cli_types import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
                                            nonnegative_int, output_file, positive_float, positive_int,
                                            size_wxh)
-    from m3vsnet.training.adaptation import DEFAULT_LR, DEFAULT_STEPS
+    from m3vsnet.training.adaptation import DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS
 
     parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")
     parser.add_argument("--out", type=output_file, required=True, metavar="MODEL.onnx", help="the adapted, exported model")
@@ -32,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bfloat16 autocast where the CPU has AMX/AVX512-BF16 (faster; adapted less on DTU)")
     parser.add_argument("--int8", action="store_true",
                         help="also store an int8 head in the adapted model, for --precision int8 (about 20 s more)")
+    parser.add_argument("--pseudo-rounds", type=nonnegative_int, default=0, metavar="R",
+                        help="split the steps into R rounds of self-training: each first labels the scene's views "
+                             "with the current model where they are multi-view consistent, then trains on those "
+                             "labels beside the unsupervised loss (default 0: none)")
+    parser.add_argument("--pseudo-label-weight", type=nonnegative_float, default=DEFAULT_PSEUDO_WEIGHT, metavar="W",
+                        help=f"weight of the pseudo-label term in those rounds (default {DEFAULT_PSEUDO_WEIGHT:g})")
     parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -42,5 +48,5 @@ def run(args: argparse.Namespace) -> int:
     adapt(args.scene, args.out, checkpoint=args.checkpoint, steps=args.steps, minutes=args.minutes,
                    size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
                    resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16, int8=args.int8,
-          progress=not args.no_progress)
+          progress=not args.no_progress, pseudo_rounds=args.pseudo_rounds, pseudo_label_weight=args.pseudo_label_weight)
     return 0

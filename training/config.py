@@ -68,6 +68,11 @@ class TrainConfig:
     source_aggregation: str = "sum"      #: sources summed per term (the paper) | "min": per pixel, the best source
     loss_weights: dict = field(default_factory=dict)    #: LossConfig field -> value (e.g. {"lambda1": 0.8})
     vgg_weights: str = ""                #: VGG16 weights file ("" = training.vgg.default_vgg16_path())
+    #: self-training: a folder of pseudo-labels (``m3vsnet pseudo-label DATA --out LABELS``) for the training scenes
+    pseudo_labels: str = ""
+    #: > 0: add this times the weighted smooth L1 of the initial and refined depth against the labels
+    #: (in hypothesis spacings, :func:`training.loss.pseudo_label_term`) to the multi-metric loss
+    pseudo_label_weight: float = 0.0
 
     # optimisation
     epochs: int = 10
@@ -124,6 +129,10 @@ class TrainConfig:
         if self.source_aggregation not in SOURCE_AGGREGATIONS:
             problems.append(f"source_aggregation must be one of {SOURCE_AGGREGATIONS}, "
                             f"not {self.source_aggregation!r}")
+        if not self.pseudo_label_weight >= 0:
+            problems.append(f"pseudo_label_weight must not be negative, not {self.pseudo_label_weight}")
+        if self.pseudo_label_weight > 0 and not self.pseudo_labels:
+            problems.append("pseudo_label_weight > 0 needs the labels' folder (--pseudo-labels DIR)")
         if self.max_minutes < 0 or self.checkpoint_minutes < 0:
             problems.append("max_minutes and checkpoint_minutes must not be negative")
         if self.checkpoint_every < 1 or self.log_every < 1 or self.val_every_epochs < 1:

@@ -14,6 +14,12 @@ Images are brought to the training size with :func:`m3vsnet.runtime.preprocess.p
 trains on windows with the texture scale of full-size inference at the cost of a small input.  Ground truth follows the
 same change exactly: each pixel of the new 1/4 grid takes the nearest pixel of the old one
 (:func:`resample_depth`), so invalid zeros never blend into valid depths.
+
+Pseudo-labels (self-training, ``m3vsnet pseudo-label``) are cut the same way: a scenes dataset given
+a labels folder adds ``label_depth`` and ``label_weight`` ``(H/4, W/4)`` (0 = no label) to every
+sample, each label map resampled from its own camera (:data:`LABEL_LAYOUT`) onto the sample's depth
+grid by :func:`resample_depth`, exactly like the ground truth.  The loss sees them; it never sees
+``depth_gt``.
 """
 
 from __future__ import annotations
@@ -44,6 +50,36 @@ DEPTH_SCALE = 4
 #: (:func:`prepare_view`); ``"random"`` / ``"centre"`` = a window at the images' own scale
 #: (:func:`native_crops`), the reference's at a random place / at the centre.
 CROP_MODES = (None, "random", "centre")
+#: Where a view's pseudo-labels lie in a labels folder (``m3vsnet pseudo-label``): the sparse depth (0 = none),
+#: its weight, and the camera of that grid (the depth-map camera of the image as the labelling network saw it).
+LABEL_LAYOUT = {"depth": "{scene}/depth/{view:08d}.pfm", "weight": "{scene}/weight/{view:08d}.pfm",
+                "cam": "{scene}/cams/{view:08d}_cam.txt"}
+
+
+def label_paths(labels: str | os.PathLike, scene: str, view: int) -> dict[str, Path]:
+    """The files of one view's pseudo-labels in a labels folder (:data:`LABEL_LAYOUT`)."""
+    return {key: Path(labels) / pattern.format(scene=scene, view=view) for key, pattern in LABEL_LAYOUT.items()}
+
+
+def read_pseudo_label(labels: str | os.PathLike, scene: str, view: int) -> tuple[np.ndarray, np.ndarray, Camera] | None:
+    """``(depth, weight, camera)`` of a view's pseudo-labels, or None when the view has none.
+
+    :class:`InputError` (naming the file) when the files are there but do not fit each other.
+    """
+    from m3vsnet.runtime.camfile import read_cam
+
+    paths = label_paths(labels, scene, view)
+    if not paths["depth"].is_file():
+        return None
+    depth = read_pfm(paths["depth"])
+    weight = read_pfm(paths["weight"]) if paths["weight"].is_file() else None
+    if weight is None:
+        raise InputError("pseudo-label depth has no weight map beside it", paths["weight"])
+    if depth.ndim != 2 or weight.shape != depth.shape:
+        raise InputError(f"pseudo-label weight {weight.shape} does not fit its depth {depth.shape}", paths["weight"])
+    cam = read_cam(paths["cam"])
+    valid = np.isfinite(depth) & (depth > 0) & np.isfinite(weight) & (weight > 0)
+    return (np.where(valid, depth, 0).astype(np.float32), np.where(valid, weight, 0).astype(np.float32), cam)
 
 
 def depth_hypotheses(cam: Camera, depth_num: int, depth_min: float = 0.0, depth_max: float = 0.0) -> np.ndarray:
@@ -107,11 +143,15 @@ def native_crops(images: list[np.ndarray], cams: list[Camera], width: int, heigh
 def make_sample(images: list[np.ndarray], cams: list[Camera], width: int, height: int, depth_num: int,
                 depth_min: float = 0.0, depth_max: float = 0.0,
                 depth_gt: tuple[np.ndarray, Camera] | None = None, crop: str | None = None,
-                rng: np.random.Generator | None = None) -> dict[str, torch.Tensor]:
+                rng: np.random.Generator | None = None,
+                labels: tuple[np.ndarray, np.ndarray, Camera] | tuple[()] | None = None) -> dict[str, torch.Tensor]:
     """The contract dict of one sample from RGB uint8 images and their cameras (reference first).
 
     ``depth_gt`` = (depth map, the camera of that depth map) of the reference, if known.
     ``crop`` is one of :data:`CROP_MODES`; ``"random"`` draws the reference window from ``rng``.
+    ``labels`` = (pseudo-label depth, weight, the camera of their grid) of the reference: cut like
+    ``depth_gt`` into ``label_depth`` / ``label_weight``; ``()``: both all zero (a view without
+    labels in a labelled dataset); None: no label keys.
     """
     hypotheses = depth_hypotheses(cams[0], depth_num, depth_min, depth_max)
     if crop is None:
@@ -136,6 +176,16 @@ def make_sample(images: list[np.ndarray], cams: list[Camera], width: int, height
         target = depth_map_camera(prepared[0][1], DEPTH_SCALE)
         sample["depth_gt"] = torch.from_numpy(
             resample_depth(depth, depth_cam, target, (width // DEPTH_SCALE, height // DEPTH_SCALE)))
+    if labels is not None:
+        grid = (width // DEPTH_SCALE, height // DEPTH_SCALE)
+        if labels:
+            label_depth, label_weight, label_cam = labels
+            target = depth_map_camera(prepared[0][1], DEPTH_SCALE)
+            sample["label_depth"] = torch.from_numpy(resample_depth(label_depth, label_cam, target, grid))
+            sample["label_weight"] = torch.from_numpy(resample_depth(label_weight, label_cam, target, grid))
+        else:
+            sample["label_depth"] = torch.zeros(grid[1], grid[0])
+            sample["label_weight"] = torch.zeros(grid[1], grid[0])
     return sample
 
 
@@ -226,13 +276,19 @@ class MVSNetScenesDataset(CroppingMixin, Dataset):
     Views are brought to ``width x height`` (cameras adjusted); the hypotheses come from the
     reference's cam file (:func:`depth_hypotheses`).  Ground truth is read where a scene has
     ``gt/depth_4/{id:08d}.pfm`` (the project's synthetic scenes: the depth at
-    ``depth_map_camera`` of the scene's camera); it is for validation metrics only.
+    ``depth_map_camera`` of the scene's camera); it is for validation metrics only.  With ``labels``
+    (a folder of ``m3vsnet pseudo-label``), every sample carries its reference's pseudo-labels
+    (:data:`LABEL_LAYOUT`, the scene's folder name as the key; all zero for a view without any).
     """
 
     def __init__(self, path: str | os.PathLike, num_views: int = 3, depth_num: int = 192, width: int = 640,
-                 height: int = 512, depth_min: float = 0.0, depth_max: float = 0.0, require_gt: bool = False):
+                 height: int = 512, depth_min: float = 0.0, depth_max: float = 0.0, require_gt: bool = False,
+                 labels: str | os.PathLike | None = None):
         self.num_views, self.depth_num, self.width, self.height = num_views, depth_num, width, height
         self.depth_min, self.depth_max = depth_min, depth_max
+        self.labels = Path(labels) if labels else None
+        if self.labels is not None and not self.labels.is_dir():
+            raise InputError("pseudo-label folder does not exist", self.labels)
         self.scenes: list[Scene] = [load_scene(root) for root in find_scenes(path)]
         self.samples: list[tuple[int, int, list[int]]] = []
         skipped = 0
@@ -280,8 +336,11 @@ class MVSNetScenesDataset(CroppingMixin, Dataset):
                                  f"not {depth.shape[1] if depth.ndim > 1 else '?'}x{depth.shape[0]}", gt_file)
             depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
             gt = (depth, depth_map_camera(cams[0], DEPTH_SCALE))
+        labels = None
+        if self.labels is not None:
+            labels = read_pseudo_label(self.labels, scene.name, ref) or ()
         return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt,
-                           self.crop, self.crop_rng(index))
+                           self.crop, self.crop_rng(index), labels)
 
 
 def detect_data_kind(path: str | os.PathLike) -> str:
@@ -301,7 +360,8 @@ def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool =
     For the DTU layout, ``validation`` picks ``config.val_scans`` (else MVSNet's val split present)
     instead of ``config.scans`` (else MVSNet's train split present; all scans when none of them is).
     With ``config.native_crop`` the views are cut at their own scale (:func:`native_crops`): at a
-    random place for training, at the centre for validation.
+    random place for training, at the centre for validation.  The training set (not validation)
+    carries ``config.pseudo_labels`` when it names a folder.
     """
     from m3vsnet.runtime.dtu import DTU_VAL_SCANS, find_scans
 
@@ -309,6 +369,7 @@ def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool =
         kind = detect_data_kind(path)
     common = dict(num_views=config.num_views, depth_num=config.depth_num, width=config.width,
                   height=config.height, depth_min=config.depth_min, depth_max=config.depth_max)
+    labels = None if validation else (getattr(config, "pseudo_labels", "") or None)
     if kind == "dtu":
         present = find_scans(path)
         if validation:
@@ -317,9 +378,11 @@ def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool =
                 raise InputError("no DTU validation scans (MVSNet's val split) in this layout", path)
         else:
             scans = list(config.scans) or [s for s in present if s in DTU_TRAIN_SCANS] or present
+        if labels:
+            raise InputError("pseudo-labels are read for MVSNet-layout scenes, not the DTU training layout", path)
         dataset = DTUTrainingDataset(path, scans=scans, lightings=config.lightings, **common)
     elif kind in ("mvsnet", "synthetic"):
-        dataset = MVSNetScenesDataset(path, require_gt=kind == "synthetic", **common)
+        dataset = MVSNetScenesDataset(path, require_gt=kind == "synthetic", labels=labels, **common)
     else:
         raise InputError(f"unknown data kind {kind!r}", path)
     if getattr(config, "native_crop", False):

@@ -335,3 +335,24 @@ class MultiMetricLoss(nn.Module):
                 total = total + masked_mean((level[:, 0] - warped).abs(), valid * valid_level)
             results.append(total)
         return results
+
+
+# --- pseudo-labels (self-training) -------------------------------------------------------------
+def pseudo_label_term(depth: torch.Tensor, label_depth: torch.Tensor, label_weight: torch.Tensor,
+                      depth_values: torch.Tensor, beta: float = 1.0) -> torch.Tensor:
+    """Weighted smooth L1 of ``depth`` against sparse pseudo-labels, in units of the hypotheses' spacing.
+
+    ``depth``, ``label_depth`` and ``label_weight`` are ``(B, h, w)`` on the depth grid; a pixel is
+    labelled where its label depth is positive and its weight positive.  The error is divided by
+    the sample's mean hypothesis spacing (``depth_values`` ``(B, D)``), so the term reads the same on
+    scenes in millimetres and in metres; ``beta`` (in those units) is where smooth L1 turns from
+    quadratic to linear.  The result is ``sum(w * smoothL1) / sum(w)`` over the labelled pixels of
+    the batch (0 when there are none): zero at the labels, its gradient pulling the depth toward them.
+    """
+    labelled = (label_depth > 0) & (label_weight > 0) & torch.isfinite(label_depth)
+    weight = torch.where(labelled, label_weight.to(depth.dtype), depth.new_zeros(()))
+    spacing = (depth_values[:, -1] - depth_values[:, 0]).abs() / max(depth_values.shape[-1] - 1, 1)
+    spacing = spacing.to(depth.dtype).clamp(min=1e-12).view(-1, 1, 1)
+    target = torch.where(labelled, label_depth.to(depth.dtype), depth.detach())
+    error = F.smooth_l1_loss(depth / spacing, target / spacing, reduction="none", beta=beta)
+    return (weight * error).sum() / weight.sum().clamp(min=1e-12)

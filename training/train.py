@@ -50,7 +50,7 @@ DEPTH_THRESHOLDS = (2.0, 4.0, 8.0)
 #: Model fields of TrainConfig: a resumed run must not change them.
 MODEL_FIELDS = ("feature", "normal_depth", "alpha1")
 #: Terms shown on the progress bar (the CSV log has all of them).
-PROGRESS_TERMS = ("photo", "gradient", "ssim", "smooth", "feature", "depth_mae")
+PROGRESS_TERMS = ("photo", "gradient", "ssim", "smooth", "feature", "pseudo", "depth_mae")
 
 
 # --- distributed --------------------------------------------------------------------------------
@@ -252,12 +252,27 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {key: value.to(device, non_blocking=True) for key, value in batch.items()}
 
 
-def forward_and_loss(model, loss_fn, batch: dict) -> tuple[torch.Tensor, dict, dict]:
-    """Run the network on a batch and the unsupervised loss on its refined depth (no ground truth)."""
+def forward_and_loss(model, loss_fn, batch: dict, pseudo_label_weight: float = 0.0) -> tuple[torch.Tensor, dict, dict]:
+    """Run the network on a batch and the unsupervised loss on its refined depth (no ground truth).
+
+    With ``pseudo_label_weight`` > 0 and the batch's ``label_depth`` / ``label_weight`` (self-training),
+    the loss adds that weight times the mean of :func:`~m3vsnet.training.loss.pseudo_label_term` on the
+    initial and on the refined depth; ``terms`` then has ``pseudo`` (that mean) and ``pseudo_fraction``
+    (the share of labelled pixels).
+    """
     images01 = batch["images"]
     proj, inv_k = network_inputs(batch["intrinsics"], batch["extrinsics"])
     outputs = model(normalise_images(images01), proj, batch["depth_values"], inv_k)
     total, terms = loss_fn(images01, batch["intrinsics"], batch["extrinsics"], outputs["depth"])
+    if pseudo_label_weight > 0 and "label_depth" in batch:
+        from m3vsnet.training.loss import pseudo_label_term
+
+        labels, weights, values = batch["label_depth"], batch["label_weight"], batch["depth_values"]
+        term = 0.5 * (pseudo_label_term(outputs["depth"], labels, weights, values)
+                      + pseudo_label_term(outputs["depth_initial"], labels, weights, values))
+        total = total + pseudo_label_weight * term
+        terms = {**terms, "pseudo": term.detach(),
+                 "pseudo_fraction": ((labels > 0) & (weights > 0)).float().mean().detach(), "total": total.detach()}
     return total, terms, outputs
 
 
@@ -491,7 +506,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
             for batch in loader:
                 batch = to_device(batch, info.device)
                 depth_gt = batch.pop("depth_gt", None)  # ground truth never reaches the loss
-                total, terms, outputs = forward_and_loss(model, loss_fn, batch)
+                total, terms, outputs = forward_and_loss(model, loss_fn, batch, config.pseudo_label_weight)
                 if not torch.isfinite(total):
                     raise FloatingPointError(f"the loss is {float(total)} at step {step + 1}")
                 optimizer.zero_grad(set_to_none=True)
