@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
         check_output_dir(args.run_dir, "RUN_DIR")  # the default PLY goes into it
     preview = False if args.no_preview else (args.preview or True)
     cloud, stats = fuse_and_write(args.run_dir, options, out=args.out, preview=preview, progress=not args.quiet,
-                                  comment=f"preset={args.preset or 'dtu'}")
+                                  comment=f"preset={args.preset or 'dtu'}",
+                                  explicit_geo_views=args.geo_views is not None)
     print(f"{stats['points']} points from {stats['views']} views ({stats['points_fused']} fused) "
           f"in {stats['seconds']:.2f} s -> {stats['ply']}")
     if "preview" in stats:
@@ -76,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
         from m3vsnet.fusion.report import write_run_report
 
-        fusion = {"preset": args.preset, **asdict(options), **stats}
+        fusion = {"preset": args.preset, **asdict(options), **stats}  # stats: the geo_views used
         report = write_run_report(args.run_dir, cloud=cloud, extra={"points": len(cloud), "fusion": fusion},
                                   fused_anew=True)
         print(f"report -> {report}")

@@ -101,7 +101,7 @@ def default_photometric(run_dir: str | Path, preset: str | None, photometric: fl
     from m3vsnet.runtime.inference import model_confidence_threshold
 
     threshold = model_confidence_threshold(run_dir)
-    if threshold is not None:
+    if threshold is not None and (Path(run_dir) / "confidence").is_dir():
         log.info("fusing with the model's confidence threshold %g (--photometric or --preset to change it)", threshold)
     return threshold
 
@@ -184,6 +184,9 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
     if not ids:
         raise InputError("depth/ holds no depth maps ({id:08d}.pfm)", depth_dir)
     confidence_dir = run_dir / "confidence"
+    if not confidence_dir.is_dir() and options.photometric > 0:
+        log.warning("%s: no confidence/ folder: the photometric filter (--photometric %g) is off, only the "
+                    "geometric check filters", run_dir, options.photometric)
     views: dict[int, DepthView] = {}
     cams_dir = run_dir / "cams"
     with_cams = sorted(int(p.name[:8]) for p in cams_dir.glob("*_cam.txt")
@@ -499,7 +502,7 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
         keep = statistical_outliers(cloud.points, options.outlier_neighbors, options.outlier_std)
         cloud = FusedCloud(cloud.points[keep], None if cloud.normals is None else cloud.normals[keep],
                            cloud.colors[keep], cloud.view_ids[keep])
-    cloud.stats = {"views": len(views), "points_fused": fused_count, "points_after_voxel": after_voxel,
+    cloud.stats = {"views": len(views), "geo_views": options.geo_views, "points_fused": fused_count, "points_after_voxel": after_voxel,
                    "points": len(cloud), "seconds": round(time.perf_counter() - started, 3), "per_view": per_view}
     if views:
         first = views[min(views)]
@@ -507,10 +510,47 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
     return cloud
 
 
-def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress: bool = True) -> FusedCloud:
-    """Fuse the depth maps of a reconstruction's output folder into one cloud."""
+def fusion_sources(pairs: dict, available: set[int], num_sources: int) -> dict[int, list[int]]:
+    """Each available view's sources for the geometric check: its best ``num_sources`` in ``pairs``
+    among the ``available`` views."""
+    return {ref: select_sources(pairs, ref, num_sources, available) for ref in sorted(available)}
+
+
+def fit_geo_views(sources: dict[int, list[int]], options: FusionOptions, explicit: bool,
+                  where: str | Path | None = None) -> FusionOptions:
+    """The options with ``geo_views`` the views' sources can meet, checked before any work.
+
+    A ``geo_views`` no view can meet (more agreeing sources than any view has: a two-view scene, a
+    pair.txt with one source per view, ``--only`` a single view) is an :class:`InputError` when the user
+    asked for it (``explicit``); the default is lowered to what the views have, and the log says so.
+    """
+    most = max((len(s) for s in sources.values()), default=0)
+    if options.geo_views <= most:
+        return options
+    if most == 0:
+        raise InputError("no view has a source view with a depth map for the geometric check (pair.txt names "
+                         "none, or only views without depth maps were computed); compute more views or fuse "
+                         "with --geo-views 0", where)
+    if explicit:
+        raise InputError(f"--geo-views {options.geo_views} asks for {options.geo_views} agreeing sources, but no "
+                         f"view has more than {most} source{'s' if most > 1 else ''} with a depth map; give "
+                         f"--geo-views {most} or less", where)
+    log.info("%s: each view has at most %d source%s with a depth map: the geometric check asks %d to agree "
+             "(default %d)", where or "fusion", most, "s" if most > 1 else "", most, options.geo_views)
+    return replace(options, geo_views=most)
+
+
+def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress: bool = True,
+             explicit_geo_views: bool = True) -> FusedCloud:
+    """Fuse the depth maps of a reconstruction's output folder into one cloud.
+
+    ``options.geo_views`` more than the views' sources can meet is an :class:`InputError` before any work,
+    or, with ``explicit_geo_views=False`` (the option was a default), lowered to what they can meet
+    (:func:`fit_geo_views`); ``cloud.stats["geo_views"]`` is the number used."""
     options = (options or FusionOptions()).validate()
     views, pairs = load_run(run_dir, options)
+    options = fit_geo_views(fusion_sources(pairs, set(views), options.num_sources), options, explicit_geo_views,
+                            run_dir)
     return fuse_views(views, pairs, options, progress)
 
 
@@ -530,7 +570,7 @@ def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:
 
 def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, out: str | Path | None = None,
                    preview: str | Path | None | bool = True, progress: bool = True,
-                   comment: str | None = None) -> tuple[FusedCloud, dict]:
+                   comment: str | None = None, explicit_geo_views: bool = True) -> tuple[FusedCloud, dict]:
     """Fuse a run folder, write the PLY (default ``RUN/points.ply``) and a rendering of the cloud seen
     from the first view (default ``RUN/preview/points.png``; ``preview=False`` for none).
 
@@ -542,7 +582,8 @@ def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, ou
 
     run_dir = Path(run_dir)
     options = (options or FusionOptions()).validate()
-    cloud = fuse_run(run_dir, options, progress)
+    cloud = fuse_run(run_dir, options, progress, explicit_geo_views)
+    options = replace(options, geo_views=cloud.stats["geo_views"])
     if len(cloud) == 0:
         raise InputError(f"fusion kept no point: {empty_cloud_reason(cloud.stats, options)}", run_dir)
     out = Path(out) if out is not None else run_dir / "points.ply"

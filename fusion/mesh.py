@@ -189,6 +189,16 @@ def thin_to_limit(cloud: PointCloud, max_points: int) -> tuple[PointCloud, float
         voxel *= 1.1
 
 
+#: A cloud whose second principal spread is at most this share of its first is a line, not a surface.
+FLAT_RATIO = 1e-3
+
+
+def cloud_extent(points: np.ndarray) -> np.ndarray:
+    """The standard deviations of ``points`` along their three principal axes, largest first."""
+    centred = np.asarray(points, np.float64) - np.mean(points, axis=0)
+    return np.linalg.svd(centred, compute_uv=False) / np.sqrt(max(len(points), 1))
+
+
 def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None,
                views: list[tuple[Camera, np.ndarray]] | None = None) -> Mesh:
     """Screened Poisson surface of a cloud, trimmed and optionally decimated (module docstring).
@@ -202,6 +212,10 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None,
     stats: dict = {"input_points": len(cloud)}
     if len(cloud) < 100:
         raise InputError(f"the cloud has {len(cloud)} points; a surface needs at least 100")
+    extent = cloud_extent(cloud.points)
+    if extent[1] <= FLAT_RATIO * extent[0]:
+        raise InputError(f"the cloud's {len(cloud)} points lie on a line (spread {extent[0]:.4g} along it, "
+                         f"{extent[1]:.2g} across): there is no surface to mesh")
     support = cloud.points  # trimming measures support against every point, thinned or not
     support_spacing = point_spacing(support)
     cloud, voxel = thin_to_limit(cloud, options.max_points)

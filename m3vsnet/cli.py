@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
+import threading
 
 from m3vsnet import __version__
 
@@ -51,8 +53,25 @@ def build_parser() -> argparse.ArgumentParser:
         command = sub.add_parser(name, help=help_text, description=help_text)
         module = importlib.import_module(module_name)
         module.add_arguments(command)
-        command.set_defaults(func=module.run)
+        command.set_defaults(func=module.run, parser=command)
     return parser
+
+
+def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse ``argv``; an option the subcommand does not know is reported by the subcommand's parser
+    (``m3vsnet infer: error: unrecognized arguments: --bogus``), not by the top-level one."""
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        (getattr(args, "parser", None) or parser).error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
+class Terminated(Exception):
+    """SIGTERM arrived (a scheduler or ``kill``): the command stops as it would on Ctrl-C."""
+
+
+def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise Terminated()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parse(parser, argv)
     except SystemExit as stop:  # a bad option (one line printed, status 2), or --help / --version (0)
         return stop.code if isinstance(stop.code, int) else 0
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -70,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.func(args) or 0)
     except InputError as err:
@@ -88,13 +109,25 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         # A file system fault the checks up front could not foresee (disk full, a folder made read-only
         # mid-run): one line naming the file, not a traceback.
-        if err.filename is None or err.strerror is None:
+        if err.strerror is None:
             raise
-        print(f"m3vsnet {args.command}: error: {err.filename}: {err.strerror}", file=sys.stderr)
+        where = f"{err.filename}: " if err.filename is not None else ""
+        print(f"m3vsnet {args.command}: error: {where}{err.strerror}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print(f"m3vsnet {args.command}: error: out of memory (try --max-memory with a smaller budget, or "
+              f"--max-side)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"m3vsnet {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"m3vsnet {args.command}: terminated (SIGTERM); what was complete is kept (--resume goes on)",
+              file=sys.stderr)
+        return 143
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 if __name__ == "__main__":

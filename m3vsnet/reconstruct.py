@@ -21,7 +21,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 log = logging.getLogger("m3vsnet")
@@ -84,6 +84,7 @@ def find_scenes(inputs: list[Path]) -> list[SceneInput]:
     from m3vsnet.runtime.inputs import classify
 
     scenes: list[SceneInput] = []
+    seen: set[str] = set()
     for path in inputs:
         if not path.exists():
             raise InputError("input does not exist", path)
@@ -92,14 +93,18 @@ def find_scenes(inputs: list[Path]) -> list[SceneInput]:
                              "images) or a folder of scenes", path)
         kind = classify(path)
         if kind is not None:
-            scenes.append(SceneInput(path.name, kind, path))
-            continue
-        inner = [SceneInput(p.name, k, p) for p in sorted(path.iterdir())
-                 if not p.name.startswith(".") and (k := classify(p)) is not None]
+            inner = [SceneInput(path.name, kind, path)]
+        else:
+            inner = [SceneInput(p.name, k, p) for p in sorted(path.iterdir())
+                     if not p.name.startswith(".") and (k := classify(p)) is not None]
         if not inner:
             raise InputError("neither a scene (MVSNet layout, COLMAP project, folder of images) "
                              "nor a folder of scenes", path)
-        scenes.extend(inner)
+        for scene in inner:  # the same scene named twice (or through a link) is one scene
+            real = os.path.realpath(scene.path)
+            if real not in seen:
+                seen.add(real)
+                scenes.append(scene)
     names = [s.name for s in scenes]
     for scene in scenes:  # two inputs of the same name must not write into one folder
         if names.count(scene.name) > 1:
@@ -173,16 +178,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def evaluate_demo(cloud, scene_dir: Path, run_dir: Path, mesh=None) -> dict:
-    """Accuracy and completeness of the demo's cloud (and mesh: points sampled on its surface as
-    densely as the ground truth's) against the scene's exact ground truth."""
+def has_ground_truth(scene_dir: Path) -> bool:
+    """Whether a scene carries exact ground truth as ``m3vsnet synth`` writes it (``gt/points.ply``, ``gt/depth_4``)."""
+    return (scene_dir / "gt" / "points.ply").is_file() and (scene_dir / "gt" / "depth_4").is_dir()
+
+
+def evaluate_ground_truth(cloud, scene_dir: Path, run_dir: Path, mesh=None) -> dict:
+    """Accuracy and completeness of a cloud (and mesh: points sampled on its surface as densely as the
+    ground truth's) against the scene's exact ground truth (:func:`has_ground_truth`), and its depth maps'
+    errors where they are at the ground truth's size."""
     from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs
     from m3vsnet.fusion.ply import read_ply
+    from m3vsnet.runtime.errors import InputError
 
     gt_cloud = read_ply(scene_dir / "gt" / "points.ply")
     cloud_metrics = dtu_metrics(cloud.points, gt_cloud.points, spacing=0.0, max_dist=20.0)
-    depth_metrics = evaluate_depth_dirs(run_dir / "depth", scene_dir / "gt" / "depth_4")["pooled"]
-    metrics = {"cloud": cloud_metrics.as_dict(), "depth": depth_metrics}
+    metrics = {"cloud": cloud_metrics.as_dict()}
+    try:
+        metrics["depth"] = evaluate_depth_dirs(run_dir / "depth", scene_dir / "gt" / "depth_4")["pooled"]
+    except InputError as err:  # e.g. depth maps of a shrunk input (--max-side): no pixel-wise comparison
+        log.info("%s: depth maps not scored against gt/depth_4: %s", run_dir.name, err)
     if mesh is not None:
         from m3vsnet.fusion.mesh import sample_surface
         from m3vsnet.runtime.synthetic import POINT_SPACING
@@ -214,108 +229,166 @@ def _previous_report(path: Path) -> dict | None:
     return report if isinstance(report, dict) else None
 
 
-def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespace) -> SceneOutcome:
+def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespace,
+                      claims: "FolderClaims | None" = None) -> SceneOutcome:
     """All stages for one scene; raises on failure (the batch loop reports it).
 
-    With ``--resume`` every stage keeps what is complete and was made with the same settings: inference
-    redoes the views whose model, D, views or input size changed (:func:`infer_scene`), fusion runs
-    again when any view was computed or a fusion option changed, and a scene where nothing changed is
-    skipped.
+    With ``--resume`` every stage keeps what is complete and was made with the same settings and inputs:
+    inference redoes the views whose model, D, views, input size or input files changed
+    (:func:`infer_scene`), fusion runs again when any view was computed or a fusion option changed, and a
+    scene where nothing changed is skipped.  Nothing is written before the scene's checks pass; then the
+    batch folder and the scene's run folder are claimed (made, marked, locked: ``claims``).
     """
-    from m3vsnet.fusion.fuse import fuse_and_write
-    from m3vsnet.fusion.report import write_run_report
-    from m3vsnet.runtime.atomic import atomic_write_text
-    from m3vsnet.runtime.inference import InferOptions, infer_scene
-    from m3vsnet.runtime.inputs import prepare_scene
-    from m3vsnet.runtime.memory import peak_rss
+    from m3vsnet.runtime.guard import FolderClaims
 
-    outcome = SceneOutcome(scene.name, scene.kind)
-    run_dir = out_root / scene.name
-    report_path = run_dir / "report.json"
-    previous = _previous_report(report_path) if args.resume else None
-    started = time.perf_counter()
-    times: dict[str, float] = {}
-    if scene.kind in ("colmap", "images"):
+    if claims is None:
+        with FolderClaims() as own:
+            return reconstruct_scene(scene, out_root, args, own)
+    job = SceneJob(scene, out_root / scene.name, args, claims, out_root)
+    try:
+        return job.run()
+    finally:
+        claims.release(job.run_dir)
+
+
+class SceneJob:
+    """One scene of ``reconstruct``, stage by stage: input, adaptation, inference, fusion, mesh, scores, report."""
+
+    def __init__(self, scene: SceneInput, run_dir: Path, args: argparse.Namespace, claims, out_root: Path):
+        self.scene, self.run_dir, self.args, self.claims, self.out_root = scene, run_dir, args, claims, out_root
+        self.times: dict[str, float] = {}
+        self.outcome = SceneOutcome(scene.name, scene.kind)
+        self.adaptation = None
+
+    def claim(self) -> None:
+        """The batch folder and this scene's run folder, made, marked and locked (once)."""
+        from m3vsnet.runtime.guard import BATCH_KIND, RUN_KIND
+
+        self.claims.take(self.out_root, BATCH_KIND, "batch folder")
+        self.claims.take(self.run_dir, RUN_KIND, "scene's run folder")
+
+    def timed(self, name: str, stage, *args, **kwargs):
         t0 = time.perf_counter()
-        scene_dir = prepare_scene(scene.path, scene.kind, run_dir / "scene", args.resume, not args.quiet)
-        times["sfm" if scene.kind == "images" else "convert"] = time.perf_counter() - t0
-    else:
-        scene_dir = scene.path
+        try:
+            return stage(*args, **kwargs)
+        finally:
+            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
 
-    model = args.model
-    adaptation = None
-    if args.adapt or args.adapt_minutes:
-        from m3vsnet.training.adaptation import adapt
+    def run(self) -> SceneOutcome:
+        started = time.perf_counter()
+        previous = _previous_report(self.run_dir / "report.json") if self.args.resume else None
+        scene_dir = self.input_scene()
+        model = self.model_for(scene_dir)
+        summary = self.timed("infer", self.infer, scene_dir, model)
+        log.info("%s: %s", self.scene.name, summary.format())
+        fusion_options = fusion_options_of(self.args, self.scene.kind == "demo", self.run_dir)
+        settings = {"preset": self.args.preset or "dtu", **fusion_options.settings()}
+        self.outcome.views = len(summary.views_done + summary.views_skipped)
+        if self.unchanged(previous, summary, settings):
+            self.outcome.status, self.outcome.points = "skipped", previous["points"]
+            self.outcome.metrics = previous.get("metrics", {})
+            return self.outcome
+        cloud, fusion = self.timed("fuse", self.fuse, fusion_options)
+        mesh = self.timed("mesh", self.mesh) if self.args.mesh else None
+        self.outcome.points = len(cloud)
+        if has_ground_truth(scene_dir):
+            self.outcome.metrics = self.timed("evaluate", evaluate_ground_truth, cloud, scene_dir, self.run_dir, mesh)
+        self.outcome.seconds = time.perf_counter() - started
+        self.outcome.status = "done"
+        self.write_report(summary, settings, fusion, cloud, mesh)
+        return self.outcome
 
-        t0 = time.perf_counter()
-        adaptation = adapt(scene_dir, run_dir / "adapted" / "model.onnx", checkpoint=args.adapt_from,
-                           steps=args.adapt, minutes=args.adapt_minutes, resume=args.resume, progress=not args.quiet)
-        model = adaptation.model
-        times["adapt"] = time.perf_counter() - t0
-    elif model is None and scene.kind == "demo":
-        from m3vsnet.runtime.model import DEMO_MODEL_PATH
+    def input_scene(self) -> Path:
+        """The MVSNet-layout scene: the input itself, or its conversion (COLMAP) or SfM (photos) in the run folder."""
+        from m3vsnet.runtime.inputs import prepare_scene
 
-        model = DEMO_MODEL_PATH
-    t0 = time.perf_counter()
-    infer_options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
-                                 inverse_depth=args.inverse_depth, resume=args.resume, views=args.only,
-                                 threads=args.threads, max_memory=args.max_memory, tile=args.tile,
-                                 progress=not args.quiet, backend=args.backend, precision=args.precision)
-    summary = infer_scene(scene_dir, run_dir, infer_options)
-    times["infer"] = time.perf_counter() - t0
-    log.info("%s: %s", scene.name, summary.format())
+        if self.scene.kind not in ("colmap", "images"):
+            return self.scene.path
+        self.claim()
+        stage = "sfm" if self.scene.kind == "images" else "convert"
+        return self.timed(stage, prepare_scene, self.scene.path, self.scene.kind, self.run_dir / "scene",
+                          self.args.resume, not self.args.quiet)
 
-    preset = args.preset or "dtu"
-    fusion_options = fusion_options_of(args, scene.kind == "demo", run_dir)
-    fusion_settings = {"preset": preset, **fusion_options.settings()}
-    views = sorted(summary.views_done + summary.views_skipped)
-    outcome.views = len(views)
-    if previous is not None and previous.get("complete") and (run_dir / "points.ply").is_file():
+    def model_for(self, scene_dir: Path):
+        """The model to infer with: ``--model``, the scene's adaptation (``--adapt``), the demo's, or the default."""
+        args = self.args
+        if args.adapt or args.adapt_minutes:
+            from m3vsnet.training.adaptation import adapt
+
+            self.claim()
+            self.adaptation = self.timed("adapt", adapt, scene_dir, self.run_dir / "adapted" / "model.onnx",
+                                         checkpoint=args.adapt_from, steps=args.adapt, minutes=args.adapt_minutes,
+                                         resume=args.resume, progress=not args.quiet)
+            return self.adaptation.model
+        if args.model is None and self.scene.kind == "demo":
+            from m3vsnet.runtime.model import DEMO_MODEL_PATH
+
+            return DEMO_MODEL_PATH
+        return args.model
+
+    def infer(self, scene_dir: Path, model):
+        from m3vsnet.runtime.inference import InferOptions, infer_scene
+
+        args = self.args
+        options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
+                               inverse_depth=args.inverse_depth, resume=args.resume, views=args.only,
+                               threads=args.threads, max_memory=args.max_memory, tile=args.tile,
+                               progress=not args.quiet, backend=args.backend, precision=args.precision)
+        self.claim()
+        return infer_scene(scene_dir, self.run_dir, options)
+
+    def unchanged(self, previous: dict | None, summary, fusion_settings: dict) -> bool:
+        """Whether a resumed scene is complete as it is: no view computed, the same views and fusion settings,
+        and the mesh there when asked for.  Says why the fusion runs again when only its settings changed."""
+        if previous is None or not previous.get("complete") or not (self.run_dir / "points.ply").is_file():
+            return False
         before = previous.get("settings", {}).get("fusion")
         previous_views = sorted(previous.get("inference", {}).get("views_done", [])
                                 + previous.get("inference", {}).get("views_skipped", []))
-        meshed = not args.mesh or (run_dir / "mesh.ply").is_file()  # --mesh on a scene not meshed yet: redo it
+        views = sorted(summary.views_done + summary.views_skipped)
+        meshed = not self.args.mesh or (self.run_dir / "mesh.ply").is_file()  # --mesh on a scene not meshed yet
         if not summary.views_done and previous_views == views and before == fusion_settings and meshed:
-            outcome.status, outcome.points = "skipped", previous["points"]
-            outcome.metrics = previous.get("metrics", {})
-            return outcome
+            return True
         if not summary.views_done and before is not None and before != fusion_settings:
             changed = [f"{k} {before.get(k)} -> {v}" for k, v in fusion_settings.items() if before.get(k) != v]
-            log.info("%s: fusion settings changed (%s): fusing again, depth maps kept", scene.name,
+            log.info("%s: fusion settings changed (%s): fusing again, depth maps kept", self.scene.name,
                      "; ".join(changed))
+        return False
 
-    t0 = time.perf_counter()
-    cloud, fusion_stats = fuse_and_write(run_dir, fusion_options, progress=not args.quiet, comment=f"preset={preset}")
-    times["fuse"] = time.perf_counter() - t0
+    def fuse(self, options):
+        """The fused cloud, and the fusion's record (options as used, with the statistics)."""
+        from m3vsnet.fusion.fuse import fuse_and_write
 
-    mesh = None
-    if args.mesh:
+        preset = self.args.preset or "dtu"
+        cloud, stats = fuse_and_write(self.run_dir, options, progress=not self.args.quiet, comment=f"preset={preset}",
+                                      explicit_geo_views=self.args.geo_views is not None)
+        used = replace(options, geo_views=stats["geo_views"])
+        return cloud, {"preset": preset, **asdict(used), **stats}
+
+    def mesh(self):
         from m3vsnet.fusion.mesh import MeshOptions, mesh_run
 
-        t0 = time.perf_counter()
-        mesh, _ = mesh_run(run_dir, MeshOptions(depth=args.mesh_depth, threads=args.threads or 0))
-        times["mesh"] = time.perf_counter() - t0
+        mesh, _ = mesh_run(self.run_dir, MeshOptions(depth=self.args.mesh_depth, threads=self.args.threads or 0))
+        return mesh
 
-    outcome.points = len(cloud)
-    if scene.kind == "demo":
-        t0 = time.perf_counter()
-        outcome.metrics = evaluate_demo(cloud, scene_dir, run_dir, mesh)
-        times["evaluate"] = time.perf_counter() - t0
-    outcome.seconds = time.perf_counter() - started
-    outcome.status = "done"
-    report = {"complete": True, "status": "done", "scene": scene.name, "input": str(scene.path), "kind": scene.kind,
-              "views": outcome.views, "points": outcome.points, "seconds": {k: round(v, 3) for k, v in times.items()},
-              "seconds_total": round(outcome.seconds, 3), "peak_memory_bytes": peak_rss(),
-              "memory_budget_bytes": summary.memory_budget,
-              "settings": {"inference": summary.settings, "fusion": fusion_settings},
-              "inference": summary.as_dict(), "fusion": {"preset": preset, **asdict(fusion_options), **fusion_stats},
-              "metrics": outcome.metrics,
-              "adaptation": adaptation.as_dict() if adaptation is not None else None}
-    if mesh is not None:
-        report["mesh"] = mesh.stats
-    atomic_write_text(report_path, json.dumps(report, indent=1, default=str) + "\n")
-    write_run_report(run_dir, mesh=mesh, cloud=cloud)
-    return outcome
+    def write_report(self, summary, fusion_settings: dict, fusion: dict, cloud, mesh) -> None:
+        """``report.json`` (complete: a resumed run may skip the scene) and ``report.html``."""
+        from m3vsnet.fusion.report import write_run_report
+        from m3vsnet.runtime.atomic import atomic_write_text
+        from m3vsnet.runtime.memory import peak_rss
+
+        o, scene = self.outcome, self.scene
+        report = {"complete": True, "status": "done", "scene": scene.name, "input": str(scene.path),
+                  "kind": scene.kind, "views": o.views, "points": o.points,
+                  "seconds": {k: round(v, 3) for k, v in self.times.items()}, "seconds_total": round(o.seconds, 3),
+                  "peak_memory_bytes": peak_rss(), "memory_budget_bytes": summary.memory_budget,
+                  "settings": {"inference": summary.settings, "fusion": fusion_settings},
+                  "inference": summary.as_dict(), "fusion": fusion, "metrics": o.metrics,
+                  "adaptation": self.adaptation.as_dict() if self.adaptation is not None else None}
+        if mesh is not None:
+            report["mesh"] = mesh.stats
+        atomic_write_text(self.run_dir / "report.json", json.dumps(report, indent=1, default=str) + "\n")
+        write_run_report(self.run_dir, mesh=mesh, cloud=cloud)
 
 
 def write_failure_report(outcome: SceneOutcome, scene: SceneInput, out_root: Path) -> None:
@@ -338,7 +411,8 @@ def print_summary(outcomes: list[SceneOutcome], out_root: Path) -> None:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
     for row in rows:
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) + "  " + row[-1])
-    print(f"outputs in {out_root}")
+    if out_root.is_dir():
+        print(f"outputs in {out_root}")
 
 
 def write_batch_index(outcomes: list[SceneOutcome], out_root: Path) -> Path:
@@ -372,6 +446,16 @@ def print_demo(outcome: SceneOutcome, out_root: Path) -> None:
               f"coverage {100 * depth['coverage']:.1f}%")
 
 
+def print_scores(outcome: SceneOutcome) -> None:
+    """A scene's scores against its ground truth, on two lines (:func:`evaluate_ground_truth`)."""
+    cloud, depth = outcome.metrics["cloud"], outcome.metrics.get("depth", {})
+    print(f"{outcome.name}: accuracy {cloud['accuracy']:.3f}, completeness {cloud['completeness']:.3f}, overall "
+          f"{cloud['overall']:.3f} (mean distances in scene units, against the scene's ground truth)")
+    if depth:
+        shares = ", ".join(f"{100 * share:.1f}% within {t}" for t, share in depth["within"].items())
+        print(f"{outcome.name}: depth maps {shares}; mean abs error {depth['mean_abs_error']:.2f}")
+
+
 def check_adapt_options(args: argparse.Namespace) -> None:
     """``--adapt`` needs torch and a checkpoint to start from (not an ONNX ``--model``): said before any work."""
     import importlib.util
@@ -394,9 +478,12 @@ def check_adapt_options(args: argparse.Namespace) -> None:
                          "pip install 'm3vsnet[train]'")
 
 
-def run(args: argparse.Namespace) -> int:
+def plan_batch(args: argparse.Namespace) -> tuple[Path, list[SceneInput]]:
+    """The output folder and the scenes of the run, with every check that needs no scene's work done first:
+    options, inputs, and the output guards (:func:`m3vsnet.runtime.guard.check_output_folder`)."""
     from m3vsnet.runtime.cli_types import check_output_dir
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.guard import BATCH_KIND, RUN_KIND, check_output_folder
 
     check_adapt_options(args)
     if args.mesh:  # before any work: without the [mesh] extra, one line says what to install
@@ -408,38 +495,89 @@ def run(args: argparse.Namespace) -> int:
     out_root = args.out or Path("m3vsnet-demo" if demo else "m3vsnet-out")
     check_output_dir(out_root, "--out")
     fusion_options_of(args, demo)  # a bad combination of fusion options fails here, before any work
-    if demo:
-        scenes = [SceneInput("demo", "demo", demo_scene())]
-    else:
-        scenes = find_scenes(args.inputs)
+    scenes = [SceneInput("demo", "demo", demo_scene())] if demo else find_scenes(args.inputs)
     if args.shard is not None:
         index, count = args.shard
         scenes = [s for i, s in enumerate(scenes) if i % count == index]
         log.info("shard %d/%d: %d scenes", index, count, len(scenes))
+    check_output_folder(out_root, BATCH_KIND, [s.path for s in scenes])
     for scene in scenes:
-        if (out_root / scene.name).exists() and not (out_root / scene.name).is_dir():
-            raise InputError(f"is a file, but scene {scene.name}'s outputs go into a folder of this name",
-                             out_root / scene.name)
+        run_dir = out_root / scene.name
+        if run_dir.exists() and not run_dir.is_dir():
+            raise InputError(f"is a file, but scene {scene.name}'s outputs go into a folder of this name", run_dir)
+        check_output_folder(run_dir, RUN_KIND, [scene.path], option=f"--out's folder for scene {scene.name}")
+    return out_root, scenes
+
+
+def failure_reason(err: Exception) -> str:
+    """One line for a scene's failure: bad input as it is, file-system faults with their file, anything
+    else with its type (the traceback is logged with -v)."""
+    from m3vsnet.runtime.errors import InputError
+
+    if isinstance(err, InputError):
+        return str(err)
+    if isinstance(err, OSError) and err.strerror:
+        return f"{err.filename}: {err.strerror}" if err.filename else err.strerror
+    if isinstance(err, MemoryError):
+        return "out of memory (try a smaller --max-memory budget or --max-side)"
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text[:300]}{'...' if len(text) > 300 else ''}"
+
+
+def run_batch(scenes: list[SceneInput], out_root: Path, args: argparse.Namespace, demo: bool,
+              claims) -> list[SceneOutcome]:
+    """Every scene in turn; a scene that fails (bad input, a full disk, memory, an engine error) is
+    reported with its reason and the batch goes on."""
+    from m3vsnet.runtime.guard import FolderLocked
 
     outcomes = []
     for number, scene in enumerate(scenes, 1):
         log.info("[%d/%d] %s (%s)", number, len(scenes), scene.name, scene.kind)
         try:
-            outcome = reconstruct_scene(scene, out_root, args)
-        except InputError as err:
-            if demo:
+            outcome = reconstruct_scene(scene, out_root, args, claims)
+        except Exception as err:  # noqa: BLE001 - one scene's fault must not stop the batch
+            if demo or (isinstance(err, FolderLocked) and err.folder == out_root):  # another run has the batch
                 raise
-            log.error("%s: failed: %s", scene.name, err)
-            outcome = SceneOutcome(scene.name, scene.kind, status="failed", error=str(err))
-            write_failure_report(outcome, scene, out_root)
+            log.debug("%s: failed", scene.name, exc_info=True)
+            outcome = SceneOutcome(scene.name, scene.kind, status="failed", error=failure_reason(err))
+            log.error("%s: failed: %s", scene.name, outcome.error)
+            try:
+                write_failure_report(outcome, scene, out_root)
+            except OSError as report_err:  # e.g. the disk that failed the scene is still full
+                log.warning("%s: the failure report could not be written: %s", scene.name, failure_reason(report_err))
         outcomes.append(outcome)
-    if out_root.is_dir():  # a batch whose every scene failed before writing anything leaves nothing behind
-        write_batch_index(outcomes, out_root)
+    return outcomes
+
+
+def write_batch_record(outcomes: list[SceneOutcome], out_root: Path) -> None:
+    """``OUT/batch.json``: the batch folder's marker and its scenes' outcomes (one row each)."""
+    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.guard import BATCH_KIND
+
+    record = {"kind": BATCH_KIND, "scenes": [asdict(o) for o in outcomes]}
+    atomic_write_text(out_root / "batch.json", json.dumps(record, indent=1, default=str) + "\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    from m3vsnet.runtime.guard import BATCH_KIND, FolderClaims
+
+    demo = not args.inputs
+    out_root, scenes = plan_batch(args)
+    with FolderClaims() as claims:
+        if out_root.is_dir():  # an existing batch folder is locked before any work (a second run stops here)
+            claims.take(out_root, BATCH_KIND, "batch folder")
+        outcomes = run_batch(scenes, out_root, args, demo, claims)
+        if out_root.is_dir():  # a batch whose every scene failed its checks leaves nothing behind
+            write_batch_record(outcomes, out_root)
+            write_batch_index(outcomes, out_root)
     print_summary(outcomes, out_root)
     if demo:
         print_demo(outcomes[0], out_root)
+    for outcome in outcomes:
+        if not demo and outcome.metrics.get("cloud"):
+            print_scores(outcome)
     failed = [o for o in outcomes if o.status == "failed"]
-    if failed:  # every failure is bad input (anything else is a bug and raises): exit status 2
+    if failed:  # each failure is the scene's own, with its reason: exit status 2
         print(f"{len(failed)} of {len(outcomes)} scenes failed: {', '.join(o.name for o in failed)}", file=sys.stderr)
         return 2
     return 0

@@ -34,6 +34,11 @@ PRINCIPAL_POINT_TOLERANCE = 0.5
 #: other views of the scene have theirs (relative to their images) before its image is taken not to
 #: match its camera (an image resized after calibration: a half-size image puts it at the corner).
 PRINCIPAL_POINT_SPREAD = 0.2
+#: Where the principal point of a scene's camera must lie, as a share of its image's width and height.
+CENTRAL_PART = (0.2, 0.8)
+#: The range of focal lengths, in units of the image's longer side, a scene's camera may have
+#: (a fisheye undistorted wide is about 0.3, a long telephoto about 10).
+FOCAL_RANGE = (0.1, 100.0)
 #: Largest |R R^T - I| entry accepted for a rotation.
 ORTHONORMAL_TOLERANCE = 1e-3
 #: Plane count a ``DEPTH_MIN DEPTH_INTERVAL`` cam line refers to when it gives no DEPTH_NUM (MVSNet's D):
@@ -163,6 +168,41 @@ class Camera:
             found.append(f"DEPTH_INTERVAL must be positive, not {self.depth_interval:g}")
         if self.depth_num is not None and self.depth_num < 2:
             found.append(f"DEPTH_NUM must be at least 2, not {self.depth_num}")
+        if not found and not self.finite_in_float32(image_size):
+            found.append("the camera's numbers overflow float32, the precision the network computes in (its "
+                         "projection of the depth range is not finite): are the units right?")
+        return found
+
+    def finite_in_float32(self, image_size: tuple[int, int] | None = None) -> bool:
+        """Whether the network's float32 arithmetic stays finite with this camera: its matrices, and the
+        world points of the image's corners at both ends of the depth range, projected back."""
+        width, height = image_size if image_size is not None else (2 * self.intrinsic[0, 2], 2 * self.intrinsic[1, 2])
+        corners = np.array([[0, 0], [width, 0], [0, height], [width, height]], np.float64)
+        with np.errstate(all="ignore"):
+            points = np.concatenate([self.unproject(corners, np.full(4, d)) for d in
+                                     (self.depth_min, self.resolved_depth_max())])
+            pixels, depth = self.project(points)
+            values = [self.extrinsic, self.intrinsic, self.projection, points, pixels, depth]
+            return all(np.all(np.isfinite(np.asarray(v, np.float32))) for v in values)
+
+    def scale_problems(self, image_size: tuple[int, int]) -> list[str]:
+        """Why the intrinsics cannot be those of a ``(width, height)`` image (empty when they can): a
+        principal point outside the central part of the image or a focal length far from its size, as
+        when the cams of another resolution (a run folder's quarter-size cams) sit beside the images."""
+        width, height = image_size
+        k = self.intrinsic
+        found = []
+        low, high = CENTRAL_PART
+        if not (low <= k[0, 2] / width <= high and low <= k[1, 2] / height <= high):
+            found.append(f"the principal point ({k[0, 2]:.1f}, {k[1, 2]:.1f}) lies at ({k[0, 2] / width:.2f}, "
+                         f"{k[1, 2] / height:.2f}) of the {width}x{height} image, outside its central part "
+                         f"({low:g}..{high:g}): the camera is not of this image's size (the image does not "
+                         f"match the camera)")
+        focal = max(k[0, 0], k[1, 1]) / max(width, height)
+        if not FOCAL_RANGE[0] <= focal <= FOCAL_RANGE[1]:
+            found.append(f"the focal length {max(k[0, 0], k[1, 1]):.1f} px is {focal:.3g} times the {width}x{height} "
+                         f"image's longer side (expected {FOCAL_RANGE[0]:g}..{FOCAL_RANGE[1]:g}): the camera is not "
+                         f"of this image's size (the image does not match the camera)")
         return found
 
 

@@ -114,7 +114,7 @@ def parse_cam(text: str, path: str | os.PathLike | None = None, depth_line: str 
 def read_cam(path: str | os.PathLike, depth_line: str = "auto") -> Camera:
     """Read an MVSNet cam file."""
     try:
-        text = Path(path).read_text(encoding="utf-8", errors="strict")
+        text = Path(path).read_text(encoding="utf-8-sig", errors="strict")
     except FileNotFoundError:
         raise InputError("cam file is missing", path) from None
     except (OSError, UnicodeDecodeError) as exc:

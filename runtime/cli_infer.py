@@ -21,7 +21,11 @@ def view_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError("expects at least one view id")
     if min(ids) < 0:
         raise argparse.ArgumentTypeError(f"view ids are at least 0, not {min(ids)}")
-    return list(dict.fromkeys(ids))
+    repeated = sorted({i for i in ids if ids.count(i) > 1})
+    if repeated:
+        raise argparse.ArgumentTypeError(f"lists view{'s' if len(repeated) > 1 else ''} "
+                                         f"{', '.join(map(str, repeated))} more than once")
+    return ids
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -75,6 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.guard import RUN_KIND, check_output_folder
     from m3vsnet.runtime.inference import InferOptions, infer_scene
 
     options = InferOptions(model=args.model, num_views=args.views, depth_num=args.depth_num,
@@ -98,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
                                         resize_mode=options.resize_mode)
     elif args.window is not None or args.best_k is not None:
         raise InputError("--window and --best-k belong to --method planesweep")
+    check_output_folder(args.out, RUN_KIND, [args.scene])
     summary = infer_scene(args.scene, args.out, options, estimator=estimator)
     print(summary.format(), file=sys.stderr)
     print(json.dumps(summary.as_dict()))

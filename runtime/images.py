@@ -109,3 +109,16 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
 
 def is_image_file(path: Path) -> bool:
     return path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES and not path.name.startswith(".")
+
+
+def exif_rotated(path: str | os.PathLike) -> bool:
+    """Whether a JPEG carries an EXIF orientation that turns or mirrors it when shown (OpenCV's decode with
+    and without the orientation applied differ).  The project reads every image as stored, unrotated."""
+    if Path(path).suffix.lower() not in (".jpg", ".jpeg"):
+        return False
+    data = np.fromfile(str(path), np.uint8)
+    small = cv2.IMREAD_REDUCED_GRAYSCALE_8
+    stored = cv2.imdecode(data, small | cv2.IMREAD_IGNORE_ORIENTATION)
+    shown = cv2.imdecode(data, small)
+    return stored is not None and shown is not None and (stored.shape != shown.shape
+                                                         or not np.array_equal(stored, shown))

@@ -65,7 +65,7 @@ def parse_pairs(text: str, path: str | os.PathLike | None = None) -> Pairs:
 def read_pairs(path: str | os.PathLike) -> Pairs:
     """Read a pair.txt file."""
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = Path(path).read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise InputError("pair file is missing", path) from None
     except (OSError, UnicodeDecodeError) as exc:

@@ -65,12 +65,15 @@ def is_mvsnet_scene(path: Path) -> bool:
 
 
 def find_image(images_dir: Path, view_id: int) -> Path | None:
-    """The image of ``view_id`` in ``images_dir`` (``{id:08d}`` with any image suffix)."""
-    for suffix in IMAGE_SUFFIXES + tuple(s.upper() for s in IMAGE_SUFFIXES):
-        candidate = images_dir / f"{view_id:08d}{suffix}"
-        if candidate.is_file():
-            return candidate
-    return None
+    """The image of ``view_id`` in ``images_dir`` (``{id:08d}`` with any image suffix), None when there is
+    none; two files for one view (``00000000.jpg`` and ``00000000.png``) are an :class:`InputError` naming both."""
+    stem = f"{view_id:08d}"
+    candidates = sorted(p for p in images_dir.glob(f"{stem}.*")
+                        if p.suffix.lower() in IMAGE_SUFFIXES and p.stem == stem and p.is_file())
+    if len(candidates) > 1:
+        raise InputError(f"view {view_id} has {len(candidates)} images ({', '.join(p.name for p in candidates)}); "
+                         f"keep one", images_dir)
+    return candidates[0] if candidates else None
 
 
 def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool = True,
@@ -112,7 +115,7 @@ def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
                                      f"(its cam file exists)", images_dir)
                 cam = read_cam(cam_path, depth_line)
                 height, width = read_image(image_path).shape[:2]
-                bad = cam.problems((width, height))
+                bad = cam.problems((width, height)) or cam.scale_problems((width, height))
                 if bad:
                     raise InputError("; ".join(bad), cam_path)
             except InputError as err:

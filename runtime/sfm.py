@@ -34,7 +34,7 @@ import numpy as np
 
 from m3vsnet.runtime.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import IMAGE_SUFFIXES, is_image_file, read_image
+from m3vsnet.runtime.images import IMAGE_SUFFIXES, exif_rotated, is_image_file, read_image
 
 log = logging.getLogger("m3vsnet")
 
@@ -159,6 +159,11 @@ def run_sfm(
     if unreadable:
         log.warning("%s: skipping %d unreadable image(s): %s", image_dir, len(unreadable),
                     ", ".join(sorted(unreadable)))
+    rotated = [name for name in readable if exif_rotated(image_dir / name)]
+    if rotated:
+        log.warning("%s: %d photo(s) carry an EXIF rotation (%s%s); they are used as stored, unrotated, for the "
+                    "cameras and the images alike, so the outputs look turned against a photo viewer", image_dir,
+                    len(rotated), ", ".join(rotated[:3]), ", ..." if len(rotated) > 3 else "")
     shared_camera = single_camera and len(sizes) == 1
     if single_camera and not shared_camera:
         log.warning("%s: the images have %d different sizes; using one camera per image instead of "

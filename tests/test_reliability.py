@@ -46,6 +46,12 @@ class Files:
     run_resized: Path   # the run with one depth map at half its size
     wrong_model: Path | None  # an ONNX graph of another kind carrying the bundled model's metadata
     colmap_no_cameras: Path
+    twin: Path          # the scene with a JPEG beside view 0's PNG
+    huge: Path          # the scene with one camera translated beyond float32's range
+    quarter: Path       # the scene's images with the run's quarter-resolution cams
+    one_source: Path    # the scene with a pair.txt of one source per view
+    notes: Path         # a folder of notes (not empty, not a scene, not ours)
+    run_line: Path      # the run with a fused cloud of 200 collinear points
 
 
 def _wrong_kind_model(path: Path) -> Path | None:
@@ -106,7 +112,42 @@ def files(tmp_path_factory) -> Files:
     (colmap / "images").mkdir()
     (colmap / "sparse" / "images.txt").write_text("# no cameras.txt beside me\n")
     (colmap / "sparse" / "points3D.txt").write_text("")
-    return Files(root, scene, run, root / "a_file", resized, run_missing, run_resized, wrong, colmap)
+    twin = _copy(scene, root / "twin")
+    cv2.imwrite(str(twin / "images" / "00000000.jpg"), cv2.imread(str(twin / "images" / "00000000.png")))
+    huge = _copy(scene, root / "huge")
+    cam_text = (huge / "cams" / "00000004_cam.txt").read_text().splitlines()
+    row = cam_text[2].split()
+    cam_text[2] = " ".join(row[:3] + ["1e40"])
+    (huge / "cams" / "00000004_cam.txt").write_text("\n".join(cam_text) + "\n")
+    quarter = _copy(scene, root / "quarter")
+    for cam in (run / "cams").glob("*_cam.txt"):
+        shutil.copyfile(cam, quarter / "cams" / cam.name)
+    one_source = _copy(scene, root / "one_source")
+    (one_source / "pair.txt").write_text("6\n" + "".join(f"{i}\n1 {(i + 1) % 6} 1.0\n" for i in range(6)))
+    notes = root / "notes"
+    notes.mkdir()
+    (notes / "todo.txt").write_text("my notes\n")
+    run_line = _copy(run, root / "run_line")
+    from m3vsnet.fusion.ply import PointCloud, write_ply
+
+    line = np.linspace(0, 1, 200, dtype=np.float32)[:, None] * np.array([[10.0, 5.0, 600.0]], np.float32)
+    write_ply(run_line / "points.ply", PointCloud(line, np.tile(np.float32([[0, 0, -1]]), (200, 1)),
+                                                  np.full((200, 3), 128, np.uint8)))
+    return Files(root, scene, run, root / "a_file", resized, run_missing, run_resized, wrong, colmap, twin, huge,
+                 quarter, one_source, notes, run_line)
+
+
+def _copy(source: Path, target: Path) -> Path:
+    shutil.copytree(source, target)
+    return target
+
+
+def tree_digest(*folders: Path) -> dict[str, str]:
+    """Every file under ``folders`` with the SHA-256 of its bytes: inputs must come out byte-identical."""
+    import hashlib
+
+    return {str(path): hashlib.sha256(path.read_bytes()).hexdigest()
+            for folder in folders for path in sorted(folder.rglob("*")) if path.is_file()}
 
 
 def snapshot(*folders: Path) -> dict[str, tuple[int, int]]:
@@ -159,6 +200,40 @@ CASES: list[tuple[str, list[str], list[str]]] = [
      ["--model", "no.onnx", "model file is missing"]),
     ("reconstruct-resized-image", ["reconstruct", "{resized}", "--out", "{out}", "--model", MODEL],
      ["00000002.png", "80x64 image", "does not match the camera"]),
+    # reconstruct: outputs never overwrite an input or a folder that is not ours
+    ("reconstruct-out-holds-the-scene", ["reconstruct", "{scene}", "--out", "{root}"],
+     ["--out", "contains the input", "give another --out"]),
+    ("reconstruct-out-is-the-scene", ["reconstruct", "{scene}", "--out", "{scene}"],
+     ["--out is the input", "would be overwritten"]),
+    ("reconstruct-folder-of-scenes-into-itself", ["reconstruct", "{root}", "--out", "{root}"],
+     ["--out contains the input", "{root}"]),
+    ("reconstruct-out-inside-the-scene", ["reconstruct", "{scene}", "--out", "{scene}/out"],
+     ["--out lies inside the input"]),
+    ("reconstruct-out-is-another-scene", ["reconstruct", "{scene}", "--out", "{resized}"],
+     ["{resized}", "is an MVSNet-layout scene, not an m3vsnet output folder"]),
+    ("reconstruct-out-is-a-run-folder", ["reconstruct", "{scene}", "--out", "{run}"],
+     ["{run}", "is a run folder", "not a batch folder"]),
+    ("reconstruct-out-not-ours", ["reconstruct", "{scene}", "--out", "{notes}"],
+     ["{notes}", "not empty and not an m3vsnet output folder"]),
+    ("reconstruct-same-scene-twice-into-it", ["reconstruct", "{scene}", "{scene}", "--out", "{scene}"],
+     ["--out is the input"]),
+    # reconstruct: what the scene and the options decide, before the first view
+    ("reconstruct-geo-views-above-sources", ["reconstruct", "{scene}", "--out", "{out}", "--model", MODEL,
+                                             "--geo-views", "9"],
+     ["--geo-views 9 asks for 9 agreeing sources", "no view has more than 5"]),
+    ("reconstruct-geo-views-one-source-pairs", ["reconstruct", "{one_source}", "--out", "{out}", "--model", MODEL,
+                                                "--geo-views", "3"],
+     ["--geo-views 3 asks for 3 agreeing sources", "no view has more than 1 source"]),
+    ("reconstruct-only-one-view", ["reconstruct", "{scene}", "--out", "{out}", "--model", MODEL, "--only", "1"],
+     ["no view has a source view with a depth map", "--geo-views 0"]),
+    ("reconstruct-only-repeated", ["reconstruct", "{scene}", "--out", "{out}", "--only", "1,1,1"],
+     ["--only", "lists view 1 more than once"]),
+    ("reconstruct-camera-overflows", ["reconstruct", "{huge}", "--out", "{out}", "--model", MODEL],
+     ["00000004_cam.txt", "overflow float32"]),
+    ("reconstruct-two-images-for-a-view", ["reconstruct", "{twin}", "--out", "{out}", "--model", MODEL],
+     ["view 0 has 2 images (00000000.jpg, 00000000.png)"]),
+    ("reconstruct-quarter-cams", ["reconstruct", "{quarter}", "--out", "{out}", "--model", MODEL],
+     ["_cam.txt", "outside its central part", "not of this image's size"]),
     # infer
     ("infer-scene-is-a-file", ["infer", "{file}", "--out", "{out}"], ["{file}", "is a file, not a scene folder"]),
     ("infer-out-is-a-file", ["infer", "{scene}", "--out", "{file}"], ["--out", "{file}", "is a file"]),
@@ -179,6 +254,25 @@ CASES: list[tuple[str, list[str], list[str]]] = [
      ["wrong_kind.onnx", "output has shape", "not an M3VSNet depth model"]),
     ("infer-resized-image", ["infer", "{resized}", "--out", "{out}", "--model", MODEL],
      ["00000002.png", "principal point", "does not match the camera"]),
+    ("infer-out-is-the-scene", ["infer", "{scene}", "--out", "{scene}"], ["--out is the input", "{scene}"]),
+    ("infer-out-is-another-scene", ["infer", "{scene}", "--out", "{resized}"],
+     ["{resized}", "is an MVSNet-layout scene", "would be overwritten"]),
+    ("infer-out-inside-the-scene", ["infer", "{scene}", "--out", "{scene}/run"], ["--out lies inside the input"]),
+    ("infer-out-holds-the-scene", ["infer", "{scene}", "--out", "{root}"], ["--out contains the input"]),
+    ("infer-out-is-a-colmap-project", ["infer", "{scene}", "--out", "{colmap_no_cameras}"],
+     ["is a COLMAP project, not an m3vsnet output folder"]),
+    ("infer-out-not-ours", ["infer", "{scene}", "--out", "{notes}"],
+     ["{notes}", "not empty and not an m3vsnet output folder (no settings.json)"]),
+    ("infer-two-images-for-a-view", ["infer", "{twin}", "--out", "{out}", "--model", MODEL],
+     ["{twin}/images", "view 0 has 2 images (00000000.jpg, 00000000.png); keep one"]),
+    ("infer-camera-overflows", ["infer", "{huge}", "--out", "{out}", "--model", MODEL],
+     ["00000004_cam.txt", "overflow float32"]),
+    ("infer-quarter-cams", ["infer", "{quarter}", "--out", "{out}", "--model", MODEL],
+     ["_cam.txt", "not of this image's size"]),
+    ("infer-unknown-option", ["infer", "{scene}", "--out", "{out}", "--bogus"],
+     ["m3vsnet infer: error: unrecognized arguments: --bogus"]),
+    ("infer-only-repeated", ["infer", "{scene}", "--out", "{out}", "--only", "2,0,2"],
+     ["--only", "lists view 2 more than once"]),
     # fuse
     ("fuse-run-missing", ["fuse", "{root}/norun"], ["norun", "run folder does not exist"]),
     ("fuse-preview-below-a-file", ["fuse", "{run}", "--out", "{out}.ply", "--preview", "{file}/x.png"],
@@ -193,8 +287,10 @@ CASES: list[tuple[str, list[str], list[str]]] = [
      ["00000003.pfm", "depth map is missing", "--skip-bad-views"]),
     ("fuse-depth-map-resized", ["fuse", "{run_resized}", "--out", "{out}.ply"],
      ["00000001.pfm", "20x16 depth map", "does not match the camera"]),
-    ("fuse-keeps-no-point", ["fuse", "{run}", "--out", "{out}.ply", "--geo-views", "10"],
-     ["{run}", "fusion kept no point", "no pixel agreed with --geo-views 10 sources"]),
+    ("fuse-geo-views-above-the-views-sources", ["fuse", "{run}", "--out", "{out}.ply", "--geo-views", "10"],
+     ["{run}", "--geo-views 10 asks for 10 agreeing sources", "no view has more than 5"]),
+    ("fuse-keeps-no-point", ["fuse", "{run}", "--out", "{out}.ply", "--geo-views", "5", "--geo-depth", "1e-9"],
+     ["{run}", "fusion kept no point", "no pixel agreed with --geo-views 5 sources"]),
     # evaluate
     ("evaluate-max-dist", ["evaluate", "--cloud", "{file}", "--gt-cloud", "{file}", "--max-dist", "0"],
      ["--max-dist", "positive"]),
@@ -212,6 +308,9 @@ CASES: list[tuple[str, list[str], list[str]]] = [
     ("info-file", ["info", "{file}"], ["{file}", "is a file, not a scene folder"]),
     ("info-resized-image", ["info", "{resized}"], ["problem:", "00000002.png", "does not match the camera"]),
     ("info-sources", ["info", "{scene}", "--sources", "0"], ["--sources", "positive"]),
+    ("info-two-images-for-a-view", ["info", "{twin}"], ["problem:", "view 0 has 2 images"]),
+    ("info-camera-overflows", ["info", "{huge}"], ["problem:", "00000004_cam.txt", "overflow float32"]),
+    ("info-quarter-cams", ["info", "{quarter}"], ["problem:", "not of this image's size"]),
     ("info-colmap-without-cameras", ["info", "{colmap_no_cameras}"],
      ["colmap_no_cameras/sparse", "no cameras.bin or cameras.txt"]),
     # convert
@@ -237,7 +336,9 @@ CASES: list[tuple[str, list[str], list[str]]] = [
      ["--config", "none.json", "is missing"]),
     ("adapt-scene-missing", ["adapt", "{root}/none", "--out", "{out}.onnx"], ["none", "does not exist"]),
     ("adapt-out-is-a-folder", ["adapt", "{scene}", "--out", "{root}"], ["--out", "is a folder"]),
-    ("adapt-steps", ["adapt", "{scene}", "--out", "{out}.onnx", "--steps", "-5"], ["--steps", "at least 0"]),
+    ("adapt-steps", ["adapt", "{scene}", "--out", "{out}.onnx", "--steps", "-5"], ["--steps", "positive"]),
+    ("adapt-steps-zero", ["adapt", "{scene}", "--out", "{out}.onnx", "--steps", "0"], ["--steps", "positive"]),
+    ("adapt-minutes-zero", ["adapt", "{scene}", "--out", "{out}.onnx", "--minutes", "0"], ["--minutes", "positive"]),
     ("adapt-size", ["adapt", "{scene}", "--out", "{out}.onnx", "--size", "100x64"], ["--size", "multiples of 32"]),
     ("adapt-from-missing", ["adapt", "{scene}", "--out", "{out}.onnx", "--from", "{root}/none.pt"],
      ["none.pt", "is missing"]),
@@ -245,6 +346,7 @@ CASES: list[tuple[str, list[str], list[str]]] = [
                                       "{file}"], ["--adapt", "--model"]),
     ("mesh-run-missing", ["mesh", "{root}/none"], ["none", "does not exist"]),
     ("mesh-depth", ["mesh", "{run}", "--depth", "0"], ["--depth"]),
+    ("mesh-collinear-cloud", ["mesh", "{run_line}", "--out", "{out}.ply"], ["200 points lie on a line"]),
     ("fetch-weights-from-missing", ["fetch-weights", "vgg16", "--from", "{root}/none.tar.gz"],
      ["--from", "none.tar.gz", "does not exist"]),
     ("fetch-weights-output-folder", ["fetch-weights", "vgg16", "--output", "{root}"], ["--output", "is a folder"]),
@@ -263,11 +365,12 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(files, tmp_path, capsys
     if "{wrong_model}" in " ".join(argv) and files.wrong_model is None:
         pytest.skip("onnx is not installed")
     values = {key: str(getattr(files, key)) for key in ("root", "scene", "run", "file", "resized", "run_missing",
-                                                       "run_resized", "wrong_model", "colmap_no_cameras")}
+                                                       "run_resized", "wrong_model", "colmap_no_cameras", "twin",
+                                                       "huge", "quarter", "one_source", "notes", "run_line")}
     values["out"] = str(tmp_path / "out")
     argv = [part.format(**values) for part in argv]
     words = [word.format(**values) for word in words]
-    before = snapshot(files.root, tmp_path)
+    before, contents = snapshot(files.root, tmp_path), tree_digest(files.root)
 
     status = main(argv)
 
@@ -284,6 +387,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(files, tmp_path, capsys
     after = snapshot(files.root, tmp_path)
     assert after == before, f"written: {sorted(set(after) - set(before))}, changed: " \
                             f"{sorted(k for k in before if after.get(k) != before[k])}"
+    assert tree_digest(files.root) == contents  # every input byte-identical
 
 
 def test_a_read_only_output_folder_is_refused_before_any_work(files, tmp_path, capsys):
@@ -449,3 +553,266 @@ def test_kill_9_then_resume_leaves_no_temporary_file_and_the_same_outputs(tmp_pa
         np.testing.assert_allclose(read_pfm(run / "depth" / path.name), read_pfm(path), rtol=1e-5)
     assert sorted(p.name for p in run.rglob("*") if p.is_file()) == \
         sorted(p.name for p in whole.rglob("*") if p.is_file())
+
+
+# --- resume redoes exactly what changed -------------------------------------------------------------
+def _replace_image(run_scene: Path, view: int) -> None:
+    path = run_scene / "images" / f"{view:08d}.png"
+    image = cv2.imread(str(path))
+    cv2.imwrite(str(path), np.ascontiguousarray(image[:, ::-1]))  # mirrored: same size, other content
+
+
+def _shift_camera(run_scene: Path, view: int) -> None:
+    path = run_scene / "cams" / f"{view:08d}_cam.txt"
+    lines = path.read_text().splitlines()
+    row = lines[1].split()
+    lines[1] = " ".join(row[:3] + [str(float(row[3]) + 5.0)])
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _truncate_depth(run: Path, view: int) -> None:
+    path = run / "depth" / f"{view:08d}.pfm"
+    path.write_bytes(path.read_bytes()[:-100])
+
+
+def _reorder_pair(run_scene: Path, view: int) -> None:
+    from m3vsnet.runtime.pairfile import format_pairs, read_pairs
+
+    pairs = read_pairs(run_scene / "pair.txt")
+    pairs[view] = pairs[view][::-1]
+    (run_scene / "pair.txt").write_text(format_pairs(pairs))
+
+
+def _readers(scene: Path, changed: int, num_views: int = 3) -> list[int]:
+    """The views whose depth map reads view ``changed``: itself and the views that take it as a source."""
+    from m3vsnet.runtime.scene import load_scene
+
+    loaded = load_scene(scene)
+    return sorted(v for v in loaded.view_ids if v == changed or changed in loaded.sources(v, num_views - 1))
+
+
+# name, what is changed (in the scene or the run), the views that must be computed again
+STALE_CASES = [
+    ("image-replaced", lambda scene, run: _replace_image(scene, 2), lambda scene: _readers(scene, 2)),
+    ("cam-changed", lambda scene, run: _shift_camera(scene, 4), lambda scene: _readers(scene, 4)),
+    ("pair-line-changed", lambda scene, run: _reorder_pair(scene, 1), lambda scene: [1]),
+    ("depth-map-truncated", lambda scene, run: _truncate_depth(run, 3), lambda scene: [3]),
+    ("preview-deleted", lambda scene, run: (run / "preview" / "00000005_depth.png").unlink(), lambda scene: [5]),
+    ("nothing-changed", lambda scene, run: None, lambda scene: []),
+]
+
+
+@pytest.mark.parametrize("name, change, expected", STALE_CASES, ids=[c[0] for c in STALE_CASES])
+def test_resume_recomputes_exactly_the_views_whose_inputs_or_outputs_changed(files, tmp_path, caplog, name, change,
+                                                                           expected):
+    scene = _copy(files.scene, tmp_path / "scene")
+    run = tmp_path / "run"
+    infer = ["infer", str(scene), "--out", str(run), "--model", MODEL, "--no-progress"]
+    assert main(infer) == 0
+    change(scene, run)
+    redo = expected(scene)
+    before = stamps(run / "depth")
+    caplog.clear()
+    assert main(infer + ["--resume"]) == 0
+    after = stamps(run / "depth")
+    assert sorted(n for n in after if after[n] != before.get(n)) == [f"{v:08d}.pfm" for v in redo]
+    if redo:
+        assert "computed again" in caplog.text and f"view {redo[0]}" in caplog.text, caplog.text
+    settings = json.loads((run / "settings.json").read_text())
+    assert settings["kind"] == "m3vsnet run" and sorted(map(int, settings["views"])) == list(range(6))
+
+
+def test_a_reconstruct_resumed_after_its_input_changed_serves_no_stale_cloud(files, tmp_path):
+    scene = _copy(files.scene, tmp_path / "scene")
+    out = tmp_path / "out"
+    assert reconstruct(str(scene), "--out", str(out)) == 0
+    ply = (out / "scene" / "points.ply").read_bytes()
+    _replace_image(scene, 0)
+    assert reconstruct(str(scene), "--out", str(out), "--resume") == 0
+    report = json.loads((out / "scene" / "report.json").read_text())
+    assert report["status"] == "done" and 0 in report["inference"]["views_done"]
+    assert (out / "scene" / "points.ply").read_bytes() != ply
+
+
+# --- one run per folder -------------------------------------------------------------------------------
+def test_a_second_run_into_a_locked_folder_is_one_line_and_touches_nothing(files, tmp_path, capsys):
+    from m3vsnet.runtime.guard import RunLock
+
+    run = _copy(files.run, tmp_path / "run")
+    before = tree_digest(run)
+    with RunLock(run, "run folder"):
+        assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and f"{run}: another m3vsnet run is writing this run folder (pid " in err, err
+        out = tmp_path / "batch"
+        out.mkdir()
+        with RunLock(out, "batch folder"):
+            assert reconstruct(str(files.scene), "--out", str(out)) == 2
+            err = capsys.readouterr().err.strip()
+            assert err.count("\n") == 0 and "another m3vsnet run is writing this batch folder" in err, err
+        assert not any(out.iterdir())
+    digest = tree_digest(run)
+    digest.pop(str(run / ".m3vsnet.lock"), None)
+    assert digest == before
+
+
+def test_the_lock_of_a_killed_run_is_taken_over(files, tmp_path):
+    run = tmp_path / "run"
+    code = ("import os, sys\nfrom pathlib import Path\nfrom m3vsnet.runtime.guard import RunLock\n"
+            "RunLock(Path(sys.argv[1])).acquire()\nos._exit(0)\n")  # dies holding it: no release
+    subprocess.run([sys.executable, "-c", code, str(run)], check=True, timeout=60)
+    assert (run / ".m3vsnet.lock").is_file()
+    assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress"]) == 0
+    assert not (run / ".m3vsnet.lock").exists()
+
+
+# --- faults of one scene are that scene's, and the batch goes on ---------------------------------------
+def _engine_fault(monkeypatch):
+    from m3vsnet.runtime import inference
+
+    real = inference.DepthEstimator.estimate_prepared
+
+    def flaky(self, images, cams, depth_values=None):
+        if cams[0].extrinsic[0, 3] == FAULTY_MARK:
+            raise RuntimeError("[ONNXRuntimeError] : 1 : FAIL : Non-zero status code returned while running "
+                               "GatherElements node")
+        return real(self, images, cams, depth_values)
+
+    monkeypatch.setattr(inference.DepthEstimator, "estimate_prepared", flaky)
+
+
+FAULTY_MARK = 12.5
+
+
+def _faulty_scene(files, tmp_path, kind):
+    scene = _copy(files.scene, tmp_path / "a_faulty")
+    if kind == "engine":
+        path = scene / "cams" / "00000000_cam.txt"
+        lines = path.read_text().splitlines()
+        row = lines[1].split()
+        lines[1] = " ".join(row[:3] + [str(FAULTY_MARK)])
+        path.write_text("\n".join(lines) + "\n")
+    else:
+        shutil.rmtree(scene)
+        shutil.copytree(files.huge, scene)
+    return scene
+
+
+@pytest.mark.parametrize("kind, words", [("engine", "RuntimeError: [ONNXRuntimeError]"),
+                                         ("overflow", "overflow float32")])
+def test_a_fault_fails_its_scene_and_the_batch_finishes(files, tmp_path, monkeypatch, capsys, kind, words):
+    if kind == "engine":
+        _engine_fault(monkeypatch)
+    faulty = _faulty_scene(files, tmp_path, kind)
+    good = _copy(files.scene, tmp_path / "b_good")
+    out = tmp_path / "out"
+    assert reconstruct(str(faulty), str(good), "--out", str(out)) == 2
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.out + captured.err
+    rows = {line.split()[0]: line for line in captured.out.splitlines() if line.split()[:1] in (["a_faulty"],
+                                                                                               ["b_good"])}
+    assert "failed" in rows["a_faulty"] and words in rows["a_faulty"], captured.out
+    assert " done " in rows["b_good"]
+    assert "1 of 2 scenes failed: a_faulty" in captured.err
+    assert (out / "index.html").is_file() and (out / "b_good" / "points.ply").is_file()
+    batch = json.loads((out / "batch.json").read_text())
+    assert [s["status"] for s in batch["scenes"]] == ["failed", "done"]
+
+
+def test_a_full_disk_fails_the_scene_in_one_line(files, tmp_path, capsys):
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("mounting a small tmpfs needs root")
+    full = tmp_path / "full"
+    full.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(full)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("this machine does not let the test mount a tmpfs")
+    try:
+        status = reconstruct(str(files.scene), "--out", str(full / "out"))
+        captured = capsys.readouterr()
+        assert status == 2 and "Traceback" not in captured.out + captured.err
+        text = captured.out + captured.err
+        assert "No space left on device" in text, text
+        assert sum("No space left on device" in line for line in captured.err.splitlines()) <= 1
+    finally:
+        subprocess.run(["umount", str(full)], check=True)
+
+
+def test_sigterm_says_so_and_exits_143(files, tmp_path):
+    command = [sys.executable, "-m", "m3vsnet", "infer", str(files.scene), "--out", str(tmp_path / "run"),
+               "--model", MODEL, "--no-progress", "--threads", "1"]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not (tmp_path / "run" / "settings.json").exists():
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the signal")
+    assert proc.returncode == 143 and "m3vsnet infer: terminated (SIGTERM)" in err and "Traceback" not in err, err
+
+
+# --- defaults that just work, and what they say ------------------------------------------------------
+def test_a_two_view_scene_reconstructs_with_the_defaults_and_says_how(tmp_path, capsys, caplog):
+    scene = make_synthetic_scene(tmp_path / "two", seed=2005, kind="heightfield", width=SIZE[0], height=SIZE[1],
+                                 num_views=2)
+    out = tmp_path / "out"
+    assert reconstruct(str(scene), "--out", str(out)) == 0, capsys.readouterr()
+    report = json.loads((out / "two" / "report.json").read_text())
+    assert report["inference"]["num_views"] == 2 and report["fusion"]["geo_views"] == 1
+    assert report["points"] > 0 and "2 views: each depth map from 2 views" in caplog.text, caplog.text
+    assert "the geometric check asks 1 to agree" in caplog.text
+
+
+def test_a_view_named_twice_is_one_scene_and_a_scene_with_ground_truth_is_scored(files, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert reconstruct(str(files.scene), str(files.scene), "--out", str(out)) == 0
+    captured = capsys.readouterr().out
+    assert sum(1 for line in captured.splitlines() if line.startswith("scene ")) == 1, captured
+    assert "scene: accuracy" in captured and "scene: depth maps" in captured
+    report = json.loads((out / "scene" / "report.json").read_text())
+    assert report["metrics"]["cloud"]["overall"] > 0 and "depth" in report["metrics"]
+
+
+def test_a_cam_file_with_a_byte_order_mark_reads(files, tmp_path, capsys):
+    scene = _copy(files.scene, tmp_path / "bom")
+    for cam in (scene / "cams").glob("*_cam.txt"):
+        cam.write_bytes(b"\xef\xbb\xbf" + cam.read_bytes())
+    assert main(["info", str(scene)]) == 0
+    assert "problem" not in capsys.readouterr().out
+
+
+def test_fusing_without_confidence_maps_says_the_photometric_filter_is_off(files, tmp_path, caplog):
+    run = _copy(files.run, tmp_path / "run")
+    shutil.rmtree(run / "confidence")
+    assert main(["fuse", str(run), "--quiet", "--no-report"]) == 0
+    assert "no confidence/ folder: the photometric filter" in caplog.text
+    assert "fusing with the model's confidence threshold" not in caplog.text
+
+
+def test_adapt_resumed_with_another_window_size_is_refused(files, tmp_path, capsys):
+    pytest.importorskip("torch")
+    work = tmp_path / "model.adapt"
+    work.mkdir()
+    (work / "last.pt").write_bytes(b"an earlier run's checkpoint")
+    (work / "config.json").write_text(json.dumps({"width": 160, "height": 128, "depth_num": 192, "num_views": 3}))
+    assert main(["adapt", str(files.scene), "--out", str(tmp_path / "model.onnx"), "--resume", "--size", "224x160",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "--size 160x128 (asked 224x160)" in err and err.count("\n") == 1, err
+
+
+def test_photos_with_an_exif_rotation_are_found(tmp_path):
+    import struct
+
+    from m3vsnet.runtime.images import exif_rotated
+
+    image = (np.random.default_rng(0).random((64, 96, 3)) * 255).astype(np.uint8)
+    jpeg = cv2.imencode(".jpg", image)[1].tobytes()
+    tiff = b"MM\x00\x2a" + struct.pack(">IH", 8, 1) + struct.pack(">HHII", 0x0112, 3, 1, 6 << 16) + struct.pack(">I", 0)
+    app1 = b"Exif\x00\x00" + tiff  # one IFD entry: Orientation = 6 (turned 90 degrees when shown)
+    (tmp_path / "plain.jpg").write_bytes(jpeg)
+    (tmp_path / "turned.jpg").write_bytes(jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpeg[2:])
+    cv2.imwrite(str(tmp_path / "plain.png"), image)
+    assert not exif_rotated(tmp_path / "plain.jpg") and not exif_rotated(tmp_path / "plain.png")
+    assert exif_rotated(tmp_path / "turned.jpg")

@@ -94,6 +94,22 @@ def _log_column(path: Path, column: str) -> list[float]:
     return [float(row[column]) for row in csv.DictReader(path.open(newline="")) if row.get(column)]
 
 
+def _check_same_run(work: Path, size: tuple[int, int], depth_num: int, num_views: int) -> None:
+    """:class:`InputError` when ``--resume`` asks for another window size, D or number of views than the
+    run in ``work`` was made with (its ``config.json``): a resumed run goes on as it started."""
+    try:
+        before = json.loads((work / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    asked = {"--size": f"{size[0]}x{size[1]}", "--depth-num": depth_num, "--views": num_views}
+    made = {"--size": f"{before.get('width')}x{before.get('height')}", "--depth-num": before.get("depth_num"),
+            "--views": before.get("num_views")}
+    changed = [f"{name} {made[name]} (asked {asked[name]})" for name in asked if made[name] != asked[name]]
+    if changed:
+        raise InputError(f"--resume continues the adaptation run here, made with {', '.join(changed)}; give the "
+                         f"same options, or another --work to start anew", work)
+
+
 def _training_minutes(work: Path) -> float:
     return sum(_log_column(work / "train_log.csv", "seconds")) / 60.0
 
@@ -156,6 +172,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     continuing = resume and (work / "last.pt").is_file()
     if not continuing and (work / "last.pt").is_file():
         raise InputError("holds an earlier adaptation run: pass --resume to continue it, or remove the folder", work)
+    if continuing:
+        _check_same_run(work, size, depth_num, num_views)
 
     config = TrainConfig.load(RECIPE_CONFIG)
     config = TrainConfig.from_dict({

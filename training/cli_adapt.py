@@ -7,9 +7,8 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli_types import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
-                                           nonnegative_int, output_file, positive_float, positive_int,
-                                           size_wxh)
+    from m3vsnet.runtime.cli_types import (existing_file, existing_path, int_range, multiple_of, output_file,
+                                           positive_float, positive_int, size_wxh)
     from m3vsnet.training.adaptation import DEFAULT_LR, DEFAULT_STEPS
 
     parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")
@@ -17,9 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--from", dest="checkpoint", type=existing_file("checkpoint file"), metavar="CKPT",
                         help="checkpoint to start from (default: the bundled model's)")
     limit = parser.add_mutually_exclusive_group()
-    limit.add_argument("--steps", type=nonnegative_int, default=0,
+    limit.add_argument("--steps", type=positive_int, default=0,
                        help=f"training steps (default {DEFAULT_STEPS} when --minutes is not given)")
-    limit.add_argument("--minutes", type=nonnegative_float, default=0.0, help="train for this many minutes")
+    limit.add_argument("--minutes", type=positive_float, default=0.0, help="train for this many minutes")
     parser.add_argument("--size", type=size_wxh, default=(160, 128), metavar="WxH",
                         help="training window at the images' own scale (default 160x128)")
     parser.add_argument("--depth-num", type=multiple_of(8, 8), default=192, help="D of the training and the export (default 192)")

@@ -440,8 +440,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
             board = _tensorboard(out_dir)
             if config.validate:
                 val_set = validation_dataset(config, train_set, kind)
-            log.info("training on %d samples (%s), %d steps per epoch, %d steps in all; run folder %s",
-                     len(train_set), kind, steps_per_epoch, total_steps, out_dir)
+            budget = (f"{total_steps} steps in all" if config.max_steps or not config.max_minutes
+                      else f"for {config.max_minutes:g} minutes")
+            log.info("training on %d samples (%s), %d steps per epoch, %s; run folder %s",
+                     len(train_set), kind, steps_per_epoch, budget, out_dir)
 
         history: list[dict] = []
         validations: list[dict] = []

@@ -1,0 +1,221 @@
+"""Output guards and run-folder locks: no command writes into a user's scene or into a folder another run owns.
+
+Every command that writes a folder asks :func:`check_output_folder` first.  An output folder
+
+* may not be, contain or lie inside any of the command's inputs (links resolved), so a careless
+  ``--out`` never overwrites the scene it reads (``reconstruct SCENE --out PARENT_OF_SCENE`` would make
+  ``OUT/<name>`` the scene itself);
+* may not be another scene (MVSNet layout, COLMAP project, folder of photos) that is not one of ours;
+* is written only when it is absent, empty, or a folder this project made for the same purpose: a run
+  folder (``settings.json`` with ``"kind": "m3vsnet run"``, what ``infer`` and each scene of
+  ``reconstruct`` write) or a batch folder (``batch.json`` with ``"kind": "m3vsnet batch"``, what
+  ``reconstruct`` writes above its scenes).
+
+:class:`RunLock` holds an exclusive lock on a folder while a run writes it (``fcntl.flock`` on a lock file
+with the holder's pid): a second run into a locked folder stops with one line naming the holder; the lock
+of a process that died (``kill -9``) is released by the kernel and taken over by the next run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+from m3vsnet.runtime.errors import InputError
+
+#: ``settings.json``'s marker of a run folder (depth maps of one scene).
+RUN_KIND = "m3vsnet run"
+#: ``batch.json``'s marker of a batch folder (the run folders of several scenes).
+BATCH_KIND = "m3vsnet batch"
+#: The marker file of each kind.
+MARKER_FILES = {RUN_KIND: "settings.json", BATCH_KIND: "batch.json"}
+#: The lock file a running command keeps in the folder it writes (removed when it ends).
+LOCK_FILE = ".m3vsnet.lock"
+
+
+def folder_kind(path: Path) -> str | None:
+    """The kind of m3vsnet output folder ``path`` is (:data:`RUN_KIND`, :data:`BATCH_KIND`) or None.
+
+    Folders written before the markers existed are recognised by what they hold: a run folder by a
+    ``settings.json`` with an ``inference`` record, a batch folder by its ``index.html`` above run folders.
+    """
+    for kind, name in MARKER_FILES.items():
+        try:
+            record = json.loads((path / name).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if isinstance(record, dict) and (record.get("kind") == kind
+                                         or (kind == RUN_KIND and "kind" not in record and "inference" in record)):
+            return kind
+    if (path / "index.html").is_file() and any(folder_kind(p) == RUN_KIND for p in path.iterdir() if p.is_dir()):
+        return BATCH_KIND
+    return None
+
+
+def _resolved(path: Path) -> Path:
+    return Path(os.path.realpath(path))
+
+
+def _within(inner: Path, outer: Path) -> bool:
+    return inner == outer or outer in inner.parents
+
+
+def suggested_output(inputs: list[Path], option: str) -> str:
+    """A path to offer instead: beside the first input, named after it."""
+    if not inputs:
+        return ""
+    first = _resolved(inputs[0])
+    return f"; give another {option}, e.g. {first.parent / (first.name + '-m3vsnet')}"
+
+
+def check_output_folder(path: Path, kind: str, inputs: list[Path] = (), option: str = "--out") -> None:
+    """:class:`InputError` (one line naming ``option``, the folder and the reason) unless ``path`` may be
+    written as an output folder of ``kind`` by a command reading ``inputs``.  Writes nothing."""
+    from m3vsnet.runtime.inputs import classify
+
+    target = _resolved(path)
+    inputs = [Path(p) for p in inputs]
+    hint = suggested_output(inputs, option)
+    for source in inputs:
+        source_real = _resolved(source)
+        if target == source_real:
+            raise InputError(f"{option} is the input {source} itself: its files would be overwritten{hint}", path)
+        if _within(source_real, target):
+            raise InputError(f"{option} contains the input {source}: the outputs would overwrite it{hint}", path)
+        if _within(target, source_real):
+            raise InputError(f"{option} lies inside the input {source}: outputs never go into an input{hint}", path)
+    if not path.is_dir() or not any(path.iterdir()):
+        return
+    found = folder_kind(path)
+    if found == kind:
+        return
+    if found is not None:
+        other = "a run folder (one scene's depth maps)" if found == RUN_KIND else "a batch folder (several scenes)"
+        raise InputError(f"{option} is {other} of m3vsnet, not {_article(kind)}; give another folder{hint}", path)
+    scene = classify(path)
+    if scene is not None:
+        what = {"mvsnet": "an MVSNet-layout scene", "colmap": "a COLMAP project", "images": "a folder of images"}
+        raise InputError(f"{option} is {what[scene]}, not an m3vsnet output folder: its files would be "
+                         f"overwritten{hint}", path)
+    raise InputError(f"{option} is not empty and not an m3vsnet output folder (no {MARKER_FILES[kind]}); give a "
+                     f"new or empty folder{hint}", path)
+
+
+def _article(kind: str) -> str:
+    return "a run folder" if kind == RUN_KIND else "a batch folder"
+
+
+def mark_folder(path: Path, kind: str) -> None:
+    """Make ``path`` (created when absent) an output folder of ``kind``: its marker file is written
+    unless it is there already.  A run folder's marker is its ``settings.json``, which the run completes."""
+    from m3vsnet.runtime.atomic import atomic_write_text
+
+    path.mkdir(parents=True, exist_ok=True)
+    marker = path / MARKER_FILES[kind]
+    if folder_kind(path) == kind and marker.is_file():
+        return
+    atomic_write_text(marker, json.dumps({"kind": kind}, indent=1) + "\n")
+
+
+class FolderLocked(InputError):
+    """Another process holds the lock of an output folder (:class:`RunLock`)."""
+
+    def __init__(self, message: str, folder: Path):
+        super().__init__(message, folder)
+        self.folder = Path(folder)
+
+
+class RunLock:
+    """An exclusive lock on an output folder for the life of a run (a context manager).
+
+    ``RunLock(folder).acquire()`` raises :class:`InputError` naming the process that holds it.  The lock
+    file is removed on release; one a killed process left behind is taken over.
+    """
+
+    def __init__(self, folder: Path, what: str = "folder"):
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_FILE
+        self.what = what
+        self._fd: int | None = None
+
+    def acquire(self) -> "RunLock":
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not a POSIX system: no locking
+            return self
+        self.folder.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = self._holder(fd)
+                os.close(fd)
+                raise FolderLocked(f"another m3vsnet run is writing this {self.what} ({holder}); wait for it to "
+                                   f"finish or give another --out", self.folder) from None
+            try:  # the file may have been removed by the previous holder between our open and lock: retry
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
+        self._fd = fd
+        return self
+
+    @staticmethod
+    def _holder(fd: int) -> str:
+        try:
+            pid, host = os.pread(fd, 200, 0).decode(errors="replace").split()[:2]
+        except (OSError, ValueError):
+            return "pid unknown"
+        return f"pid {pid} on {host}"
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+        os.close(self._fd)  # closing drops the flock
+        self._fd = None
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+class FolderClaims:
+    """The output folders a command writes, each created, marked (:func:`mark_folder`) and locked
+    (:class:`RunLock`) the first time it is needed, so a command that fails its checks leaves nothing
+    behind.  A context manager: every lock is released when it ends."""
+
+    def __init__(self):
+        self._locks: dict[Path, RunLock] = {}
+
+    def take(self, path: Path, kind: str, what: str = "folder") -> Path:
+        """``path``, created, marked as ``kind`` and locked by this command (once; later calls return it)."""
+        path = Path(path)
+        if path not in self._locks:
+            self._locks[path] = RunLock(path, what).acquire()
+            mark_folder(path, kind)
+        return path
+
+    def release(self, path: Path) -> None:
+        lock = self._locks.pop(Path(path), None)
+        if lock is not None:
+            lock.release()
+
+    def __enter__(self) -> "FolderClaims":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for path in list(self._locks)[::-1]:
+            self.release(path)
