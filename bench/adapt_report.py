@@ -40,8 +40,8 @@ def mask_coverage(run_dir: Path, scene: Path, cloud_points: np.ndarray) -> float
     """Mean share of each view's object-mask pixels (at the depth map's resolution) hit by a fused point."""
     import cv2
 
-    from m3vsnet.runtime.camfile import read_cam
-    from m3vsnet.runtime.pfm import read_pfm
+    from m3vsnet.runtime.formats.camfile import read_cam
+    from m3vsnet.runtime.formats.pfm import read_pfm
 
     shares = []
     for cam_path in sorted((run_dir / "cams").glob("*_cam.txt")):
@@ -91,9 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     bf16 = args.bf16
 
     from m3vsnet.fusion.fuse import fuse_and_write, preset_options
-    from m3vsnet.runtime.inference import DepthEstimator
-    from m3vsnet.runtime.model import DEFAULT_MODEL_PATH
-    from m3vsnet.runtime.planesweep import PlaneSweepEstimator
+    from m3vsnet.runtime.engine.driver import DepthEstimator
+    from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
+    from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
 
     model_path = args.model or DEFAULT_MODEL_PATH
     bundled = DepthEstimator(model_path)
@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
             truths = {int(p.stem): p for p in sorted((scene / "gt" / "depth_4").glob("[0-9]*.pfm"))}
             compare(f"synthetic_{seed}", scene, truths, 3)
     if "scan65" in args.datasets and args.scan65.is_dir():
-        from m3vsnet.runtime.inference import model_confidence_threshold
+        from m3vsnet.runtime.engine.driver import model_confidence_threshold
 
         block = {}
         adapted, record = adapt_scene(args.scan65, args.out / "adapt" / "scan65", 0, args.scan65_minutes, 3,

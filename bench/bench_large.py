@@ -41,9 +41,9 @@ def worker(size: tuple[int, int], budget: float | None, threads: int, repeats: i
 
     from bench_runtime import views_at
 
-    from m3vsnet.runtime import tiling
-    from m3vsnet.runtime.inference import DepthEstimator, network_inputs
-    from m3vsnet.runtime.memory import GIB, estimate_view_memory, memory_budget, peak_rss
+    from m3vsnet.runtime.engine import tiling
+    from m3vsnet.runtime.engine.driver import DepthEstimator, network_inputs
+    from m3vsnet.runtime.engine.memory import GIB, estimate_view_memory, memory_budget, peak_rss
 
     width, height = size
     images, cams = views_at(width, height, 3, scene)
@@ -100,9 +100,9 @@ def head_windows(windows: list[tuple[int, int]], threads: int, repeats: int, mod
     """The head alone per window size: wall and CPU (user + system) nanoseconds per window voxel."""
     import resource
 
-    from m3vsnet.runtime.costvolume import Window
-    from m3vsnet.runtime.inference import DepthEstimator
-    from m3vsnet.runtime.tiling import window_inverse_intrinsics
+    from m3vsnet.runtime.engine.costvolume import Window
+    from m3vsnet.runtime.engine.driver import DepthEstimator
+    from m3vsnet.runtime.engine.tiling import window_inverse_intrinsics
 
     def cpu() -> float:
         usage = resource.getrusage(resource.RUSAGE_SELF)

@@ -84,7 +84,7 @@ def run_eager(scene: Path, threads: int, checkpoint: Path, model: Path, depth_nu
 
 def depth_agreement(run: Path, base: Path, ids: list[int]) -> tuple[float, float]:
     """Share of valid pixels within 0.1 % of ``base``'s depth, and the mean absolute difference."""
-    from m3vsnet.runtime.pfm import read_pfm
+    from m3vsnet.runtime.formats.pfm import read_pfm
 
     within, diffs = [], []
     for view_id in ids:
@@ -115,9 +115,9 @@ def main() -> int:
         print(f"error: {args.scene}: not an MVSNet-layout scene (no pair.txt)", file=sys.stderr)
         return 2
 
-    from m3vsnet.runtime.backends import BF16_FLAGS, cpu_flags, cpu_model_name
-    from m3vsnet.runtime.model import load_model
-    from m3vsnet.runtime.pairfile import read_pairs
+    from m3vsnet.runtime.engine.backends import BF16_FLAGS, cpu_flags, cpu_model_name
+    from m3vsnet.runtime.engine.model import load_model
+    from m3vsnet.runtime.formats.pairfile import read_pairs
 
     depth_num = load_model(args.model, threads=1, backend="onnxruntime").info.depth_num
     num_views = 3

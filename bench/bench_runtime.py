@@ -9,7 +9,7 @@ Backends, each (backend, size) in its own subprocess so that peak RSS (``ru_maxr
   chosen by the memory budget (``--max-memory``, default what is available);
 * ``untiled``: the staged path forced into one tile (only for the tiled-vs-untiled depth column);
 * ``ort-fp32``, ``ov-fp32``, ``ov-bf16``, ``ort-int8``, ``ov-int8``: the runtime's path on one backend and precision
-  (``--backend``/``--precision``, :mod:`m3vsnet.runtime.backends`), in a second table with each one's
+  (``--backend``/``--precision``, :mod:`m3vsnet.runtime.engine.backends`), in a second table with each one's
   depth agreement with ``ort-fp32`` (share of pixels within 0.1 %, mean and largest difference).
 
 ``eager`` is the network as published, run the way the published code infers: issue 15 asks for "the
@@ -54,9 +54,9 @@ VARIANTS = {"ort-fp32": ("onnxruntime", "fp32"), "ov-fp32": ("openvino", "fp32")
 def views_at(width: int, height: int, num_views: int, scene_path: str | None):
     """The first reference view of ``scene_path`` (or of a synthetic scene) and its best sources,
     brought to ``width x height`` with their cameras."""
-    from m3vsnet.runtime.images import read_image
-    from m3vsnet.runtime.preprocess import prepare_view
-    from m3vsnet.runtime.scene import load_scene
+    from m3vsnet.runtime.formats.images import read_image
+    from m3vsnet.runtime.geometry.preprocess import prepare_view
+    from m3vsnet.runtime.layouts.mvsnet import load_scene
     from m3vsnet.runtime.synthetic import make_synthetic_scene
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -94,8 +94,8 @@ def conv_flops(network, inputs) -> float:
 
 def worker(args: argparse.Namespace) -> None:
     """One backend at one size: prints a JSON line with seconds per view, peak RSS and the depth."""
-    from m3vsnet.runtime.inference import network_inputs
-    from m3vsnet.runtime.memory import check_memory, estimate_view_memory, memory_budget, peak_rss
+    from m3vsnet.runtime.engine.driver import network_inputs
+    from m3vsnet.runtime.engine.memory import check_memory, estimate_view_memory, memory_budget, peak_rss
 
     width, height = args.size
     images, cams = views_at(width, height, args.views, args.scene)
@@ -115,7 +115,7 @@ def worker(args: argparse.Namespace) -> None:
             with torch.inference_mode():
                 return network(*inputs)["depth"].numpy()
     else:
-        from m3vsnet.runtime.inference import DepthEstimator
+        from m3vsnet.runtime.engine.driver import DepthEstimator
 
         backend, precision = VARIANTS.get(args.worker, ("auto", "auto"))
         estimator = DepthEstimator(args.model, threads=args.threads, max_memory=args.max_memory, backend=backend,
@@ -175,7 +175,7 @@ def main() -> None:
     parser.add_argument("--flops", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.threads is None:
-        from m3vsnet.runtime.model import physical_cores
+        from m3vsnet.runtime.engine.model import physical_cores
 
         args.threads = physical_cores()
     if args.worker:
@@ -263,7 +263,7 @@ def main() -> None:
         print(f"| {size} | {seconds(eager)} | {seconds(whole)} | {seconds(rt)} | {ratio} | {gb(eager)} | {gb(whole)} | "
               f"{gb(rt)} | {tile if tile is not None else 'none'} | {rate} | {rel(rt, eager)} | {rel(rt, untiled)} |")
     if any(v in backends for v in VARIANTS):
-        from m3vsnet.runtime.backends import BF16_FLAGS, cpu_flags, cpu_model_name
+        from m3vsnet.runtime.engine.backends import BF16_FLAGS, cpu_flags, cpu_model_name
 
         flags = [f for f in ("avx512f", "avx512_vnni", *BF16_FLAGS, "amx_int8", "amx_tile") if f in cpu_flags()]
         print(f"\nBackends and precisions on {cpu_model_name()} (flags: {' '.join(flags) or 'none of avx512/amx'}); "

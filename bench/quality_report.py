@@ -77,9 +77,9 @@ def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
     intrinsics brought from the 160x128 depth maps to the images (first two rows times 4), the
     2-number depth line ``425 2.5`` kept (any D spans 425..902.5 mm: ``Camera.resolved_depth_max``);
     pair.txt 0 <-> 1.  Returns the scene and the GT depth per view."""
-    from m3vsnet.runtime.camfile import read_cam, write_cam
-    from m3vsnet.runtime.cameras import scale_camera
-    from m3vsnet.runtime.pairfile import write_pairs
+    from m3vsnet.runtime.formats.camfile import read_cam, write_cam
+    from m3vsnet.runtime.geometry.cameras import scale_camera
+    from m3vsnet.runtime.formats.pairfile import write_pairs
 
     names = {0: ("rect_001_0_r5000.png", "00000000_cam.txt", "depth_map_0000.pfm"),
              1: ("rect_002_0_r5000.png", "00000001_cam.txt", "depth_map_0001.pfm")}
@@ -95,8 +95,8 @@ def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
 
 # --- runs and metrics -----------------------------------------------------------------------------
 def make_estimators(model_path: Path, depth_num: int | None, threads: int | None, window: int):
-    from m3vsnet.runtime.inference import DepthEstimator
-    from m3vsnet.runtime.planesweep import PlaneSweepEstimator
+    from m3vsnet.runtime.engine.driver import DepthEstimator
+    from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
 
     model = DepthEstimator(model_path, threads)
     depth_num = depth_num or model.info.depth_num
@@ -104,7 +104,7 @@ def make_estimators(model_path: Path, depth_num: int | None, threads: int | None
 
 
 def run_method(estimator, scene: Path, run_dir: Path, num_views: int, depth_line: str = "auto") -> dict:
-    from m3vsnet.runtime.inference import InferOptions, infer_scene
+    from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
 
     summary = infer_scene(scene, run_dir, InferOptions(num_views=num_views, depth_line=depth_line), estimator=estimator)
     return summary.as_dict()
@@ -113,7 +113,7 @@ def run_method(estimator, scene: Path, run_dir: Path, num_views: int, depth_line
 def depth_scores(run_dir: Path, truths: dict[int, Path]):
     """Pooled depth counts of a run's depth maps against ground-truth depth files (same grid)."""
     from m3vsnet.fusion.metrics import depth_map_counts
-    from m3vsnet.runtime.pfm import read_pfm
+    from m3vsnet.runtime.formats.pfm import read_pfm
 
     counts = []
     for view, truth_path in truths.items():
@@ -159,7 +159,7 @@ def figure_row(image: np.ndarray, truth: np.ndarray, depths: dict[str, np.ndarra
                panel_width: int) -> np.ndarray:
     """One row: image | ground truth | baseline | model, each ``panel_width`` wide, depth coloured over
     the ground truth's range (same colours for all three)."""
-    from m3vsnet.runtime.inference import colour_depth
+    from m3vsnet.runtime.engine.driver import colour_depth
 
     valid = truth[np.isfinite(truth) & (truth > 0)]
     near, far = (float(valid.min()), float(valid.max())) if valid.size else (425.0, 935.0)
@@ -177,7 +177,7 @@ def figure_row(image: np.ndarray, truth: np.ndarray, depths: dict[str, np.ndarra
 
 
 def write_figure(path: Path, rows: list[np.ndarray]) -> None:
-    from m3vsnet.runtime.images import write_image
+    from m3vsnet.runtime.formats.images import write_image
 
     write_image(path, cv2.vconcat(rows))
 
@@ -246,11 +246,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("quality_report"), help="output folder")
     args = parser.parse_args(argv)
 
-    from m3vsnet.fusion.ply import read_ply
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.ply import read_ply
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
     from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.images import read_image
-    from m3vsnet.runtime.pfm import read_pfm
+    from m3vsnet.runtime.formats.images import read_image
+    from m3vsnet.runtime.formats.pfm import read_pfm
 
     started = time.perf_counter()
     trained_on = [seed for seed in args.seeds if seed in TRAINING_SEEDS]

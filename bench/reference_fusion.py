@@ -17,11 +17,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.images import read_image
-from m3vsnet.runtime.pairfile import read_pairs
-from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.scene import find_image
+from m3vsnet.runtime.formats.camfile import read_cam
+from m3vsnet.runtime.formats.images import read_image
+from m3vsnet.runtime.formats.pairfile import read_pairs
+from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.layouts.mvsnet import find_image
 
 
 def reproject_with_depth(depth_ref, intrinsics_ref, extrinsics_ref, depth_src, intrinsics_src, extrinsics_src):

@@ -6,7 +6,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli_types import existing_file, float_range, multiple_of, output_file
+    from m3vsnet.runtime.cli.argtypes import existing_file, float_range, multiple_of, output_file
 
     parser.add_argument("checkpoint", type=existing_file("checkpoint file"), help="training checkpoint (m3vsnet train's .pt)")
     parser.add_argument("--depth-num", type=multiple_of(8, 8), default=192, metavar="D",

@@ -7,7 +7,7 @@ import json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli_types import existing_file, int_range
+    from m3vsnet.runtime.cli.argtypes import existing_file, int_range
 
     parser.add_argument("model", type=existing_file("model file"),
                         help="an ONNX model exported by m3vsnet (rewritten atomically with the int8 head added)")
@@ -18,7 +18,7 @@ def run(args: argparse.Namespace) -> int:
     import logging
 
     from m3vsnet.export.precision import add_int8_head
-    from m3vsnet.runtime.model import describe_precision_error
+    from m3vsnet.runtime.engine.model import describe_precision_error
 
     errors = add_int8_head(args.model, threads=args.threads)
     for key, measured in sorted(errors.items()):

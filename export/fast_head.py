@@ -6,7 +6,7 @@ same weights in rewritten forms, because onnxruntime's CPU kernels differ a lot 
 640x512, D=192, 2 threads, on the project's 2-core machine):
 
 * **depth-major volume.** The variance volume comes as ``(D + 2, h, w, C)``: each depth plane is one
-  channels-last image, as :mod:`m3vsnet.runtime.costvolume` writes it, with a zero plane at each end
+  channels-last image, as :mod:`m3vsnet.runtime.engine.costvolume` writes it, with a zero plane at each end
   (the first convolution's depth padding, written once by the runtime instead of the graph copying
   the volume to add it).  The first 3D convolution (32 -> 8 channels, 2/3 of the network's work) runs
   as one 2D convolution per plane, 32 -> 3 x 8 channels (one set of 8 per depth tap), and the taps are

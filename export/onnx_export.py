@@ -2,7 +2,7 @@
 
 The exported graph is the whole inference network (features, variance cost volume, 3D U-Net,
 softmax, soft-argmin, confidence, normal-depth refinement).  Its contract
-(:mod:`m3vsnet.runtime.model` reads it):
+(:mod:`m3vsnet.runtime.engine.model` reads it):
 
 * inputs ``images`` (1, N, 3, H, W) float32 ImageNet-normalised RGB, H and W multiples of 32;
   ``proj_matrices`` (1, N-1, 4, 4) = ``P_src @ inv(P_ref)`` at the 1/4 depth-map scale;
@@ -14,7 +14,7 @@ softmax, soft-argmin, confidence, normal-depth refinement).  Its contract
   ``size_multiple``, ``depth_scale``, ``feature``, ``normal_depth``, ``alpha1``, ``checkpoint``
   (file name and sha256), ``inputs``/``outputs`` (docs), ``exporter``, ``opset``, ``verification``;
 * the runtime's stages, the same weights cut around the cost volume and before the refinement
-  (:data:`m3vsnet.runtime.model.STAGES`: features of all views; a variance-volume window to the
+  (:data:`m3vsnet.runtime.engine.model.STAGES`: features of all views; a variance-volume window to the
   initial depth and confidence, in the fast form of :mod:`m3vsnet.export.fast_head`; the normal-depth
   refinement of the whole map), as ONNX graphs in the metadata entries ``stage_features``,
   ``stage_head`` and ``stage_refine`` (base64), so that the one file still carries everything;
@@ -49,10 +49,10 @@ import torch
 
 from m3vsnet.export.fast_head import FastHead, RefineStage
 from m3vsnet.export.precision import VERIFY_CASES, add_int8_head, measure_precisions, replace_metadata
-from m3vsnet.runtime.atomic import atomic_path
-from m3vsnet.runtime.inference import file_sha256
+from m3vsnet.runtime.formats.atomic import atomic_path
+from m3vsnet.runtime.engine.driver import file_sha256
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
+from m3vsnet.runtime.engine.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
 from m3vsnet.runtime.synthetic import synthetic_views  # the verification views (also imported from here)
 
 log = logging.getLogger("m3vsnet")
@@ -141,7 +141,7 @@ def load_network(checkpoint: str | os.PathLike) -> torch.nn.Module:
 # --- verification inputs ---------------------------------------------------------------------
 def network_feeds(images, cams, depth_num: int, mean, std) -> dict[str, np.ndarray]:
     """NumPy inputs of the network for views (the runtime's own preprocessing, so it is checked too)."""
-    from m3vsnet.runtime.inference import network_inputs
+    from m3vsnet.runtime.engine.driver import network_inputs
 
     return network_inputs(images, cams, cams[0].depth_hypotheses(depth_num), mean, std)
 
@@ -159,7 +159,7 @@ def verify_onnx(onnx_path: str | os.PathLike, model: torch.nn.Module, depth_num:
     """Run the ONNX file and PyTorch on synthetic views for each ``(width, height, N)``; per case the
     relative depth error (and confidence difference) of the whole graph, and, when the file carries
     the runtime's stages, of the staged path untiled and in tiles of :data:`VERIFY_TILE` pixels."""
-    from m3vsnet.runtime.model import DepthModel
+    from m3vsnet.runtime.engine.model import DepthModel
     from m3vsnet.training.geometry import IMAGE_MEAN, IMAGE_STD
 
     runtime = DepthModel(onnx_path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
@@ -218,7 +218,7 @@ class GraphSpec:
 
 
 def graph_specs(model: torch.nn.Module, depth_num: int) -> dict[str, GraphSpec]:
-    """The whole network and the runtime's stages (:data:`m3vsnet.runtime.model.STAGES`; no refinement
+    """The whole network and the runtime's stages (:data:`m3vsnet.runtime.engine.model.STAGES`; no refinement
     stage for a model trained without normal-depth consistency)."""
     example = _example_inputs(depth_num)
     images, proj, depth_values, inv_k = example

@@ -1,7 +1,7 @@
 """The head stage below fp32: its int8 form (quantised here) and each precision's measured depth error.
 
 **int8.**  The runtime's head stage (the 3D U-Net, soft-argmin and confidence on a window's variance
-volume, :data:`m3vsnet.runtime.model.STAGES`) is quantised statically by onnxruntime's quantisation
+volume, :data:`m3vsnet.runtime.engine.model.STAGES`) is quantised statically by onnxruntime's quantisation
 tool: QDQ format, per-channel int8 weights, uint8 activations (the variance volume and the ReLU
 outputs it feeds are non-negative), the convolutions only.  The last convolution, the probability
 logits before the softmax, stays fp32: one output channel, little work, and its error goes straight
@@ -37,10 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.atomic import atomic_path
+from m3vsnet.runtime.formats.atomic import atomic_path
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.inference import network_inputs
-from m3vsnet.runtime.model import INT8_HEAD
+from m3vsnet.runtime.engine.driver import network_inputs
+from m3vsnet.runtime.engine.model import INT8_HEAD
 from m3vsnet.runtime.synthetic import synthetic_views
 
 log = logging.getLogger("m3vsnet")
@@ -60,8 +60,8 @@ INT8_RECIPE = "int8_recipe"
 def head_inputs(model, images: list[np.ndarray], cams) -> dict[str, np.ndarray]:
     """The head stage's feeds for a whole view, as the runtime builds them: ``variance`` ``(D + 2, h, w, C)``
     (zero end planes) and ``depth_values`` ``(1, D)``.  ``model``: a staged fp32
-    :class:`~m3vsnet.runtime.model.DepthModel`."""
-    from m3vsnet.runtime.costvolume import SourceFeatures, variance_volume
+    :class:`~m3vsnet.runtime.engine.model.DepthModel`."""
+    from m3vsnet.runtime.engine.costvolume import SourceFeatures, variance_volume
 
     info = model.info
     feeds = network_inputs(images, cams, cams[0].depth_hypotheses(info.depth_num), info.image_mean, info.image_std)
@@ -114,7 +114,7 @@ def add_int8_head(path: str | os.PathLike, calibration_views=CALIBRATION_VIEWS, 
     measured errors (:func:`measure_precisions`)."""
     import onnx
 
-    from m3vsnet.runtime.model import DepthModel, HEAD_VARIANCE_RANK
+    from m3vsnet.runtime.engine.model import DepthModel, HEAD_VARIANCE_RANK
 
     path = Path(path)
     model = DepthModel(path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
@@ -165,7 +165,7 @@ def _write_metadata(proto, entries: dict[str, str], out: Path) -> None:
 
 def runnable_precisions(has_int8_head: bool) -> list[tuple[str, str]]:
     """``(precision, backend)`` pairs below fp32 that this machine can run (for :func:`measure_precisions`)."""
-    from m3vsnet.runtime.backends import cpu_has_bf16, cpu_has_int8, openvino_installed
+    from m3vsnet.runtime.engine.backends import cpu_has_bf16, cpu_has_int8, openvino_installed
 
     pairs = []
     if openvino_installed() and cpu_has_bf16():
@@ -182,8 +182,8 @@ def measure_precisions(onnx_path: str | os.PathLike, depth_num: int, cases, thre
     absolute difference (``mean_abs``, ``max_abs``, depth units) and the largest relative one
     (``max_rel``); the entry of the backend ``auto`` picks for that precision also under the precision's
     own name.  Empty where none runs."""
-    from m3vsnet.runtime.backends import select
-    from m3vsnet.runtime.model import DepthModel
+    from m3vsnet.runtime.engine.backends import select
+    from m3vsnet.runtime.engine.model import DepthModel
 
     reference = DepthModel(onnx_path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
     props = reference.info.metadata

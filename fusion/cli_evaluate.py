@@ -14,7 +14,7 @@ log = logging.getLogger("m3vsnet")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli_types import (existing_dir, existing_file, finite_float, nonnegative_float, output_file,
+    from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, finite_float, nonnegative_float, output_file,
                                            positive_float)
 
     depth = parser.add_argument_group("depth maps")
@@ -56,7 +56,7 @@ def read_reconstruction(path: Path, gt, spacing: float, sample_spacing: float | 
     """The reconstruction to evaluate and, for a mesh, what was sampled: a PLY cloud as it is
     (``(cloud, None)``), or a mesh sampled uniformly on its surface (``(samples, info)``)."""
     from m3vsnet.fusion.mesh import is_mesh_file, read_mesh, sample_surface
-    from m3vsnet.fusion.ply import PointCloud, read_ply
+    from m3vsnet.runtime.formats.ply import PointCloud, read_ply
     from m3vsnet.runtime.errors import InputError
 
     if not is_mesh_file(path):
@@ -78,8 +78,8 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs, point_errors, tanks_metrics
-    from m3vsnet.fusion.ply import read_ply
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.ply import read_ply
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
     from m3vsnet.runtime.errors import InputError
 
     depth_mode = args.depth_dir is not None or args.gt_dir is not None
@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
                   f"  F-score {100 * tanks.fscore:.2f}%")
         if args.render is not None:
             from m3vsnet.fusion.render import error_colors, write_render
-            from m3vsnet.runtime.camfile import read_cam
+            from m3vsnet.runtime.formats.camfile import read_cam
 
             errors = point_errors(recon.points, gt.points)
             max_error = args.max_error or args.threshold or args.max_dist / 10.0

@@ -8,7 +8,7 @@ import argparse
 def add_threshold_arguments(parser: argparse.ArgumentParser) -> None:
     """``--preset`` and ``--photometric``, as ``fuse`` and ``reconstruct`` take them."""
     from m3vsnet.fusion.fuse import PRESETS, FusionOptions
-    from m3vsnet.runtime.cli_types import float_range
+    from m3vsnet.runtime.cli.argtypes import float_range
 
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
                         help="fusion thresholds of a kind of scene (default: dtu's geometric checks with the "
@@ -20,7 +20,7 @@ def add_threshold_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.fuse import FusionOptions
-    from m3vsnet.runtime.cli_types import (existing_dir, nonnegative_int, output_file, positive_float,
+    from m3vsnet.runtime.cli.argtypes import (existing_dir, nonnegative_int, output_file, positive_float,
                                            positive_int)
 
     defaults = FusionOptions()
@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.fusion.fuse import default_photometric, fuse_and_write, preset_options
-    from m3vsnet.runtime.cli_types import check_output_dir
+    from m3vsnet.runtime.cli.argtypes import check_output_dir
 
     photometric = default_photometric(args.run_dir, args.preset, args.photometric)
     options = preset_options(args.preset or "dtu", photometric=photometric, geo_pixel=args.geo_pixel,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.mesh import MeshOptions
-    from m3vsnet.runtime.cli_types import (existing_dir, existing_file, float_range, int_range, nonnegative_float,
+    from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, float_range, int_range, nonnegative_float,
                                            nonnegative_int, output_file, positive_int)
 
     defaults = MeshOptions()

@@ -8,7 +8,7 @@ at ``p'`` with depth ``d'``.  The pixel is consistent with that source when
 A pixel is kept when its confidence is above the photometric threshold and it is consistent with
 at least ``geo_views`` sources; its fused depth is the mean of ``d`` and the consistent ``d'``.
 
-Conventions are those of :mod:`m3vsnet.runtime.cameras` (pixel centres at integer coordinates);
+Conventions are those of :mod:`m3vsnet.runtime.geometry.cameras` (pixel centres at integer coordinates);
 the cameras here are the cameras *of the depth maps* (the 1/4 cameras of a run folder).
 
 How it is computed: only candidate pixels (valid depth, confident) are processed, as one flat
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import Camera
 
 #: Index of a 4x4 matrix with its last two rows and columns swapped (made once: np.ix_ costs microseconds).
 _SWAP_LAST_TWO = np.ix_([0, 1, 3, 2], [0, 1, 3, 2])

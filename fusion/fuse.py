@@ -28,14 +28,14 @@ import numpy as np
 
 from m3vsnet.fusion.consistency import (FilterWorkspace, ProjectedCamera, clean_depth, filter_depth_map,
                                         valid_depth_mask)
-from m3vsnet.fusion.ply import PointCloud
-from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.cameras import Camera, principal_point_outliers, scale_camera
+from m3vsnet.runtime.formats.ply import PointCloud
+from m3vsnet.runtime.formats.camfile import read_cam
+from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers, scale_camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image, stored_size
-from m3vsnet.runtime.pairfile import read_pairs, select_sources
-from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.scene import find_image
+from m3vsnet.runtime.formats.images import read_image, stored_size
+from m3vsnet.runtime.formats.pairfile import read_pairs, select_sources
+from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.layouts.mvsnet import find_image
 
 log = logging.getLogger("m3vsnet")
 
@@ -98,7 +98,7 @@ def default_photometric(run_dir: str | Path, preset: str | None, photometric: fl
     None (the preset's)."""
     if photometric is not None or preset is not None:
         return photometric
-    from m3vsnet.runtime.inference import model_confidence_threshold
+    from m3vsnet.runtime.engine.driver import model_confidence_threshold
 
     threshold = model_confidence_threshold(run_dir)
     if threshold is not None:
@@ -537,7 +537,7 @@ def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, ou
     Returns the cloud and its statistics with the paths written.  This is ``m3vsnet fuse``'s work
     and the fusion stage of ``m3vsnet reconstruct``.
     """
-    from m3vsnet.fusion.ply import write_ply
+    from m3vsnet.runtime.formats.ply import write_ply
     from m3vsnet.fusion.render import write_render
 
     run_dir = Path(run_dir)

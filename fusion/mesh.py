@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.fusion.ply import PointCloud
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.formats.ply import PointCloud
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
@@ -269,7 +269,7 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None,
 # --- files --------------------------------------------------------------------------------------
 def write_mesh(path: str | os.PathLike, mesh: Mesh) -> None:
     """Write a mesh as PLY (binary), OBJ or GLB, by extension, with vertex colours; atomically."""
-    from m3vsnet.runtime.atomic import atomic_path
+    from m3vsnet.runtime.formats.atomic import atomic_path
 
     path = Path(path)
     file_type = MESH_FORMATS.get(path.suffix.lower())
@@ -346,7 +346,7 @@ def mesh_run(run_dir: str | Path, options: MeshOptions | None = None, cloud_path
              out: str | Path | None = None, preview: bool = True) -> tuple[Mesh, Path]:
     """Mesh a reconstruction folder's fused cloud (default ``RUN/points.ply``) into ``out`` (default
     ``RUN/mesh.ply``), with a shaded rendering ``RUN/preview/mesh.png`` seen from the first view."""
-    from m3vsnet.fusion.ply import read_ply
+    from m3vsnet.runtime.formats.ply import read_ply
 
     require_mesh_libs()
     run_dir = Path(run_dir)
@@ -365,7 +365,7 @@ def mesh_run(run_dir: str | Path, options: MeshOptions | None = None, cloud_path
     mesh.stats["path"] = str(out)
     if preview and views:
         from m3vsnet.fusion.render import write_mesh_render
-        from m3vsnet.runtime.cameras import scale_camera
+        from m3vsnet.runtime.geometry.cameras import scale_camera
 
         cam, depth = views[0]
         height, width = depth.shape

@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.pfm import read_pfm
+from m3vsnet.runtime.formats.pfm import read_pfm
 
 DEFAULT_DEPTH_THRESHOLDS = (2.0, 4.0, 8.0)
 

@@ -1,6 +1,6 @@
 """Pictures of point clouds: NumPy z-buffer splatting from a camera, written as PNG with OpenCV.
 
-Each point is projected with the camera (conventions of :mod:`m3vsnet.runtime.cameras`) and
+Each point is projected with the camera (conventions of :mod:`m3vsnet.runtime.geometry.cameras`) and
 drawn as a square of ``2 * radius + 1`` pixels; at every pixel the nearest point wins.
 """
 
@@ -12,7 +12,7 @@ import sys
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import Camera
 
 BACKGROUND = (255, 255, 255)
 
@@ -119,8 +119,8 @@ def write_render(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray
     renders at that multiple of it, with the camera scaled to match (a 1/4 depth-map camera at 2: a
     picture twice the depth map's size).
     """
-    from m3vsnet.runtime.cameras import scale_camera
-    from m3vsnet.runtime.images import write_image
+    from m3vsnet.runtime.geometry.cameras import scale_camera
+    from m3vsnet.runtime.formats.images import write_image
 
     if not scale > 0:
         raise ValueError(f"the render scale must be positive, not {scale}")
@@ -171,7 +171,7 @@ def render_mesh(mesh, camera: Camera, size: tuple[int, int], colors: bool = Fals
 def write_mesh_render(path: str | os.PathLike, mesh, camera: Camera, size: tuple[int, int],
                       colors: bool = False) -> np.ndarray:
     """Render a mesh from ``camera`` (:func:`render_mesh`) and write it as a PNG (atomically); returns the image."""
-    from m3vsnet.runtime.images import write_image
+    from m3vsnet.runtime.formats.images import write_image
 
     image = render_mesh(mesh, camera, size, colors)
     write_image(path, image)

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.fusion.ply import PointCloud
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.formats.ply import PointCloud
+from m3vsnet.runtime.geometry.cameras import Camera
 
 log = logging.getLogger("m3vsnet")
 
@@ -278,7 +278,7 @@ def render_report(summary: dict, data: dict, previews: str = "", title: str | No
 
 def run_cameras(run_dir: Path) -> list[Camera]:
     """The cameras of a run folder's cams/, in id order (unreadable ones skipped)."""
-    from m3vsnet.runtime.camfile import read_cam
+    from m3vsnet.runtime.formats.camfile import read_cam
     from m3vsnet.runtime.errors import InputError
 
     cams = []
@@ -299,8 +299,8 @@ def write_run_report(run_dir: str | Path, mesh=None, extra: dict | None = None, 
     (or ``RUN/mesh.ply`` when that exists and no mesh is given), the previews.  ``fused_anew``: the
     cloud was fused anew, so the mesh file and the cloud metrics of report.json are stale and left
     out.  Returns the path."""
-    from m3vsnet.fusion.ply import read_ply
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.ply import read_ply
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
 
     run_dir = Path(run_dir)
     summary: dict = {"scene": run_dir.resolve().name}
@@ -348,7 +348,7 @@ def write_index(out_root: str | Path, rows: list[dict]) -> Path:
     """``OUT/index.html``: one row per scene (name, status, views, points, seconds, overall, note)
     with a link to its report."""
     from m3vsnet import __version__
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
 
     out_root = Path(out_root)
     lines = []

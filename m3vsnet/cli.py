@@ -18,14 +18,14 @@ from m3vsnet import __version__
 COMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("m3vsnet.reconstruct", "depth maps and a fused point cloud from scenes or image folders "
                                            "(no input: the built-in demo)"),
-    "infer": ("m3vsnet.runtime.cli_infer", "depth and confidence maps of a scene with an ONNX model"),
+    "infer": ("m3vsnet.runtime.cli.infer", "depth and confidence maps of a scene with an ONNX model"),
     "fuse": ("m3vsnet.fusion.cli_fuse", "filter and fuse a reconstruction's depth maps into a PLY point cloud"),
     "mesh": ("m3vsnet.fusion.cli_mesh", "a surface mesh from a fused cloud: screened Poisson, trimmed (needs the "
                                         "[mesh] extra)"),
     "evaluate": ("m3vsnet.fusion.cli_evaluate", "depth-map and point-cloud metrics against ground truth"),
-    "info": ("m3vsnet.runtime.cli_info", "describe a scene and list every problem found in it"),
-    "convert": ("m3vsnet.runtime.cli_convert", "convert a COLMAP project into an MVSNet-layout scene"),
-    "synth": ("m3vsnet.runtime.cli_synth", "render a synthetic scene with exact ground truth"),
+    "info": ("m3vsnet.runtime.cli.info", "describe a scene and list every problem found in it"),
+    "convert": ("m3vsnet.runtime.cli.convert", "convert a COLMAP project into an MVSNet-layout scene"),
+    "synth": ("m3vsnet.runtime.cli.synth", "render a synthetic scene with exact ground truth"),
     "train": ("m3vsnet.training.cli_train", "train M3VSNet without ground truth (needs the [train] extra)"),
     "adapt": ("m3vsnet.training.cli_adapt", "fine-tune the model on a scene's own views, without ground truth, "
                                             "and export it (needs the [train] extra)"),
@@ -40,7 +40,7 @@ TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU bu
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from m3vsnet.runtime.cli_types import OneLineParser
+    from m3vsnet.runtime.cli.argtypes import OneLineParser
 
     parser = OneLineParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
                                      "(M3VSNet): training, ONNX export, torch-free inference and fusion.")

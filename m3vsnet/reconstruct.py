@@ -81,7 +81,7 @@ def demo_scene(width: int = DEMO_SIZE[0], height: int = DEMO_SIZE[1]) -> Path:
 def find_scenes(inputs: list[Path]) -> list[SceneInput]:
     """Expand the command-line inputs into scenes: each input is a scene, or a folder of scenes."""
     from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.inputs import classify
+    from m3vsnet.runtime.sources.inputs import classify
 
     scenes: list[SceneInput] = []
     for path in inputs:
@@ -123,9 +123,9 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.cli_fuse import add_threshold_arguments
     from m3vsnet.fusion.fuse import PRESETS, FusionOptions
-    from m3vsnet.runtime.backends import add_backend_arguments
-    from m3vsnet.runtime.cli_infer import view_list
-    from m3vsnet.runtime.cli_types import (existing_file, existing_path, int_range, nonnegative_float,
+    from m3vsnet.runtime.engine.backends import add_backend_arguments
+    from m3vsnet.runtime.cli.infer import view_list
+    from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, nonnegative_float,
                                            nonnegative_int, output_dir, positive_float, positive_int)
 
     dtu = FusionOptions(**PRESETS["dtu"])
@@ -177,7 +177,7 @@ def evaluate_demo(cloud, scene_dir: Path, run_dir: Path, mesh=None) -> dict:
     """Accuracy and completeness of the demo's cloud (and mesh: points sampled on its surface as
     densely as the ground truth's) against the scene's exact ground truth."""
     from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs
-    from m3vsnet.fusion.ply import read_ply
+    from m3vsnet.runtime.formats.ply import read_ply
 
     gt_cloud = read_ply(scene_dir / "gt" / "points.ply")
     cloud_metrics = dtu_metrics(cloud.points, gt_cloud.points, spacing=0.0, max_dist=20.0)
@@ -224,10 +224,10 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     """
     from m3vsnet.fusion.fuse import fuse_and_write
     from m3vsnet.fusion.report import write_run_report
-    from m3vsnet.runtime.atomic import atomic_write_text
-    from m3vsnet.runtime.inference import InferOptions, infer_scene
-    from m3vsnet.runtime.inputs import prepare_scene
-    from m3vsnet.runtime.memory import peak_rss
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
+    from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
+    from m3vsnet.runtime.sources.inputs import prepare_scene
+    from m3vsnet.runtime.engine.memory import peak_rss
 
     outcome = SceneOutcome(scene.name, scene.kind)
     run_dir = out_root / scene.name
@@ -253,7 +253,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
         model = adaptation.model
         times["adapt"] = time.perf_counter() - t0
     elif model is None and scene.kind == "demo":
-        from m3vsnet.runtime.model import DEMO_MODEL_PATH
+        from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH
 
         model = DEMO_MODEL_PATH
     t0 = time.perf_counter()
@@ -320,7 +320,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
 
 def write_failure_report(outcome: SceneOutcome, scene: SceneInput, out_root: Path) -> None:
     """``report.json`` of a failed scene: not complete, with the reason (a resumed run retries it)."""
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
 
     run_dir = out_root / scene.name
     if not run_dir.is_dir():
@@ -395,7 +395,7 @@ def check_adapt_options(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.cli_types import check_output_dir
+    from m3vsnet.runtime.cli.argtypes import check_output_dir
     from m3vsnet.runtime.errors import InputError
 
     check_adapt_options(args)

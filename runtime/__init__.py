@@ -10,10 +10,10 @@ Deployment API::
     result.depth, result.confidence, result.camera
 """
 
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.inference import DepthEstimator, DepthResult, InferOptions, InferSummary, infer_scene
-from m3vsnet.runtime.model import DepthModel, ModelInfo, load_model
+from m3vsnet.runtime.engine.driver import DepthEstimator, DepthResult, InferOptions, InferSummary, infer_scene
+from m3vsnet.runtime.engine.model import DepthModel, ModelInfo, load_model
 
 __all__ = ["Camera", "DepthEstimator", "DepthModel", "DepthResult", "InferOptions", "InferSummary", "InputError",
            "ModelInfo", "infer_scene", "load_model"]

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.camfile import write_cam
-from m3vsnet.runtime.cameras import Camera, depth_map_camera
-from m3vsnet.runtime.images import write_image
-from m3vsnet.runtime.pairfile import write_pairs
-from m3vsnet.runtime.pfm import write_pfm
+from m3vsnet.runtime.formats.camfile import write_cam
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
+from m3vsnet.runtime.formats.images import write_image
+from m3vsnet.runtime.formats.pairfile import write_pairs
+from m3vsnet.runtime.formats.pfm import write_pfm
 
 SPHERE_CENTER = np.array([10.0, -5.0, 55.0])
 SPHERE_RADIUS = 55.0
@@ -152,7 +152,7 @@ def write_analytic_run(out: Path, num_views: int = 8, depth_size: tuple[int, int
         pairs[ref] = [(src, round(100.0 / (1.0 + angles[src]), 4)) for src in best]
     write_pairs(out / "pair.txt", pairs)
     if gt_points:
-        from m3vsnet.fusion.ply import PointCloud, write_ply
+        from m3vsnet.runtime.formats.ply import PointCloud, write_ply
 
         points = np.concatenate(gt_chunks)
         # Thin to a quarter of the depth-map footprint (much denser than any fused cloud).

@@ -33,7 +33,7 @@ def scene(tmp_path_factory):
 
 def test_adapting_lowers_the_scene_loss_writes_a_verified_model_and_resumes(scene, tmp_path):
     """Four steps from the bundled checkpoint, then a resumed run to eight (one export each)."""
-    from m3vsnet.runtime.model import DepthModel
+    from m3vsnet.runtime.engine.model import DepthModel
 
     out = tmp_path / "model.onnx"
     work = out.with_suffix(".adapt")

@@ -12,14 +12,14 @@ import sys
 import numpy as np
 import pytest
 
-from m3vsnet.runtime import backends
-from m3vsnet.runtime.backends import CUDA_PROVIDER, cpu_has_bf16, cpu_has_int8, openvino_installed, select
+from m3vsnet.runtime.engine import backends
+from m3vsnet.runtime.engine.backends import CUDA_PROVIDER, cpu_has_bf16, cpu_has_int8, openvino_installed, select
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image
-from m3vsnet.runtime.inference import network_inputs
-from m3vsnet.runtime.model import DEMO_MODEL_PATH, INT8_HEAD, DepthModel
-from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.formats.images import read_image
+from m3vsnet.runtime.engine.driver import network_inputs
+from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH, INT8_HEAD, DepthModel
+from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
 AMX = {"avx512f", "amx_bf16", "amx_tile", "amx_int8", "avx512_vnni"}

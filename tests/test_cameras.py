@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from m3vsnet.runtime.cameras import (Camera, crop_camera, depth_map_camera, relative_projections, resize_camera,
+from m3vsnet.runtime.geometry.cameras import (Camera, crop_camera, depth_map_camera, relative_projections, resize_camera,
                                      scale_camera)
-from m3vsnet.runtime.preprocess import crop_view, fit_max_side, network_size, prepare_view, resize_view, to_multiple
+from m3vsnet.runtime.geometry.preprocess import crop_view, fit_max_side, network_size, prepare_view, resize_view, to_multiple
 
 WIDTH, HEIGHT = 128, 96
 SIGMA = 2.5

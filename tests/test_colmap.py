@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from m3vsnet.cli import main as cli_main
-from m3vsnet.runtime import colmap
-from m3vsnet.runtime.colmap import ColmapCamera, Undistortion
+from m3vsnet.runtime.layouts import colmap
+from m3vsnet.runtime.layouts.colmap import ColmapCamera, Undistortion
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image
-from m3vsnet.runtime.scene import load_scene
-from m3vsnet.runtime.cameras import look_at
+from m3vsnet.runtime.formats.images import read_image
+from m3vsnet.runtime.layouts.mvsnet import load_scene
+from m3vsnet.runtime.geometry.cameras import look_at
 
 pycolmap = pytest.importorskip("pycolmap")
 

@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from m3vsnet.runtime.camfile import read_cam, write_cam
-from m3vsnet.runtime.cameras import Camera
-from m3vsnet.runtime.dtu import DTU_LIGHTINGS, depth_path, find_scans, image_path, is_dtu_training_layout, \
+from m3vsnet.runtime.formats.camfile import read_cam, write_cam
+from m3vsnet.runtime.geometry.cameras import Camera
+from m3vsnet.runtime.layouts.dtu import DTU_LIGHTINGS, depth_path, find_scans, image_path, is_dtu_training_layout, \
     load_dtu_training
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import write_image
-from m3vsnet.runtime.pairfile import write_pairs
-from m3vsnet.runtime.pfm import write_pfm
-from m3vsnet.runtime.cameras import look_at
+from m3vsnet.runtime.formats.images import write_image
+from m3vsnet.runtime.formats.pairfile import write_pairs
+from m3vsnet.runtime.formats.pfm import write_pfm
+from m3vsnet.runtime.geometry.cameras import look_at
 
 SHARED_SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "dtu" / "train_sample_2view"
 

@@ -18,11 +18,11 @@ from m3vsnet.fusion.consistency import filter_depth_map
 from m3vsnet.fusion.fuse import (FusionOptions, depth_normals, fuse_run, load_run, preset_options,
                                  statistical_outliers, voxel_thin)
 from m3vsnet.fusion.metrics import dtu_metrics
-from m3vsnet.fusion.ply import PointCloud, read_ply, write_ply
-from m3vsnet.runtime.camfile import write_cam
+from m3vsnet.runtime.formats.ply import PointCloud, read_ply, write_ply
+from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.pairfile import read_pairs, select_sources
-from m3vsnet.runtime.pfm import write_pfm
+from m3vsnet.runtime.formats.pairfile import read_pairs, select_sources
+from m3vsnet.runtime.formats.pfm import write_pfm
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCES = 7  # every other view of the 8-view scene
@@ -273,8 +273,7 @@ def test_ply_blocks_write_the_bytes_plyfile_writes(tmp_path, monkeypatch, with_n
     """write_ply's block-wise records (here 7 blocks, the last one short) equal plyfile writing the whole array."""
     from plyfile import PlyData, PlyElement
 
-    from m3vsnet.fusion import ply
-
+    from m3vsnet.runtime.formats import ply
     monkeypatch.setattr(ply, "_WRITE_BLOCK", 16)
     rng = np.random.default_rng(3)
     cloud = PointCloud(rng.normal(size=(100, 3)), rng.normal(size=(100, 3)) if with_normals else None,
@@ -324,7 +323,7 @@ def test_fuse_cli_on_a_run_folder(clean_run, tmp_path, capsys):
     assert len(cloud) > 10000 and cloud.normals is not None and cloud.colors is not None
     assert np.median(surface_distance(cloud.points)) < 0.2
     assert f"-> {out}" in capsys.readouterr().out
-    from m3vsnet.runtime.images import read_image
+    from m3vsnet.runtime.formats.images import read_image
 
     picture = read_image(preview)
     assert picture.shape == (192, 256, 3) and (picture != 255).any()
@@ -381,19 +380,20 @@ def test_pairs_of_the_scene_drive_the_sources(clean_run):
 def test_fusion_never_imports_torch(clean_run, tmp_path):
     code = (
         "import sys; sys.modules['torch'] = None\n"
-        "from m3vsnet.fusion import consistency, fuse, metrics, ply, render, cli_fuse, cli_evaluate\n"
+        "from m3vsnet.fusion import consistency, fuse, metrics, render, cli_fuse, cli_evaluate\n"
+        "from m3vsnet.runtime.formats import ply\n"
         f"cloud = fuse.fuse_run({str(clean_run.root)!r}, fuse.FusionOptions(num_sources=3, geo_views=2), progress=False)\n"
         "assert len(cloud) > 0 and 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
-# --- the team's synthetic scenes (runtime/synthetic.py) --------------------------------------------
+# --- the team's synthetic scenes (runtime/synthetic/) --------------------------------------------
 @pytest.mark.parametrize("kind", ["object", "heightfield"])
 def test_fusing_a_synthetic_scenes_ground_truth_depth(kind, tmp_path):
     synthetic = pytest.importorskip("m3vsnet.runtime.synthetic")
-    from m3vsnet.runtime.camfile import read_cam
-    from m3vsnet.runtime.cameras import depth_map_camera
+    from m3vsnet.runtime.formats.camfile import read_cam
+    from m3vsnet.runtime.geometry.cameras import depth_map_camera
 
     scene_dir = synthetic.make_synthetic_scene(tmp_path / "scene", seed=1, kind=kind, width=384, height=288,
                                                num_views=8)

@@ -18,8 +18,8 @@ from conftest_fusion import write_analytic_run
 from m3vsnet.fusion import consistency, fuse
 from m3vsnet.fusion.consistency import FilterWorkspace, ProjectedCamera, filter_depth_map
 from m3vsnet.fusion.fuse import FusionOptions, depth_normals, load_run, read_image_reduced
-from m3vsnet.fusion.ply import PointCloud, write_ply
-from m3vsnet.runtime.pairfile import select_sources
+from m3vsnet.runtime.formats.ply import PointCloud, write_ply
+from m3vsnet.runtime.formats.pairfile import select_sources
 
 SOURCES = 7
 
@@ -154,8 +154,7 @@ def test_ply_records_equal_field_by_field_records(tmp_path, monkeypatch, with_no
     """write_ply's interleaved blocks (7 of them, the last short) against records filled field by field."""
     from plyfile import PlyData, PlyElement
 
-    from m3vsnet.fusion import ply
-
+    from m3vsnet.runtime.formats import ply
     monkeypatch.setattr(ply, "_WRITE_BLOCK", 16)
     rng = np.random.default_rng(4)
     count = 100

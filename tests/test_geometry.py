@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projections as np_relative_projections
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections as np_relative_projections
 from m3vsnet.training import geometry
 
 

@@ -9,9 +9,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.images import read_image
-from m3vsnet.runtime.pfm import read_pfm
+from m3vsnet.runtime.formats.camfile import read_cam
+from m3vsnet.runtime.formats.images import read_image
+from m3vsnet.runtime.formats.pfm import read_pfm
 from m3vsnet.training.geometry import downsample_to_depth_grid
 from m3vsnet.training.loss import (TERM_NAMES, LossConfig, MultiMetricLoss, best_source_terms, smoothness_term,
                                    ssim_map)

@@ -16,7 +16,7 @@ from torchless import run_cli_without_modules
 
 from m3vsnet.cli import main
 from m3vsnet.fusion.fuse import FusionOptions, fuse_and_write
-from m3vsnet.fusion.ply import PointCloud, read_ply
+from m3vsnet.runtime.formats.ply import PointCloud, read_ply
 
 trimesh = pytest.importorskip("trimesh")
 pytest.importorskip("open3d")

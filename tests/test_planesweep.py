@@ -12,12 +12,12 @@ import pytest
 from torchless import run_cli_without_torch
 
 from m3vsnet.cli import main
-from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projections, scale_camera
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections, scale_camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image
-from m3vsnet.runtime.inference import InferOptions, infer_scene
-from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.planesweep import (PlaneSweepEstimator, aggregate_scores, box_mean, downsample_to_grid,
+from m3vsnet.runtime.formats.images import read_image
+from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
+from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.engine.planesweep import (PlaneSweepEstimator, aggregate_scores, box_mean, downsample_to_grid,
                                         plane_homography, plane_sweep, softmax_confidence, winner_take_all)
 from m3vsnet.runtime.synthetic import KINDS, make_synthetic_scene
 

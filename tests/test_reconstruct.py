@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from m3vsnet.cli import main
-from m3vsnet.fusion.ply import read_ply
-from m3vsnet.runtime.model import DEMO_MODEL_PATH
+from m3vsnet.runtime.formats.ply import read_ply
+from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
 pytestmark = pytest.mark.skipif(not DEMO_MODEL_PATH.is_file(), reason="no bundled model in this checkout")
@@ -123,8 +123,8 @@ def test_the_demo_reconstructs_and_prints_its_accuracy(tmp_path, monkeypatch, ca
 
 @pytest.mark.slow
 def test_a_plain_image_folder_goes_through_sfm_to_a_point_cloud(tmp_path):
-    from m3vsnet.runtime.camfile import read_cam
-    from m3vsnet.runtime.sfm import similarity_align
+    from m3vsnet.runtime.formats.camfile import read_cam
+    from m3vsnet.runtime.sources.sfm import similarity_align
 
     scene = make_synthetic_scene(tmp_path / "truth", seed=2002, kind="relief", width=320, height=256, num_views=10)
     photos = tmp_path / "photos"

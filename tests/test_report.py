@@ -17,7 +17,7 @@ from conftest_fusion import write_analytic_run
 
 from m3vsnet.cli import main
 from m3vsnet.fusion.fuse import FusionOptions, fuse_and_write
-from m3vsnet.fusion.ply import read_ply
+from m3vsnet.runtime.formats.ply import read_ply
 from m3vsnet.fusion.report import viewer_data, write_run_report
 
 #: The viewer's background (the page's clear colour, RGB).

@@ -14,17 +14,17 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.layouts.mvsnet import load_scene
 import pytest
 
 from m3vsnet.runtime import Camera, DepthEstimator, InferOptions, InputError, infer_scene
-from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.cameras import depth_map_camera, relative_projections
-from m3vsnet.runtime.inference import network_inputs, view_outputs
-from m3vsnet.runtime.memory import GIB, estimate_view_memory, fitting_size
-from m3vsnet.runtime.model import DepthModel
-from m3vsnet.runtime.pairfile import read_pairs
-from m3vsnet.runtime.pfm import read_pfm
+from m3vsnet.runtime.formats.camfile import read_cam
+from m3vsnet.runtime.geometry.cameras import depth_map_camera, relative_projections
+from m3vsnet.runtime.engine.driver import network_inputs, view_outputs
+from m3vsnet.runtime.engine.memory import GIB, estimate_view_memory, fitting_size
+from m3vsnet.runtime.engine.model import DepthModel
+from m3vsnet.runtime.formats.pairfile import read_pairs
+from m3vsnet.runtime.formats.pfm import read_pfm
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
 onnx = pytest.importorskip("onnx")
@@ -108,7 +108,7 @@ def test_scene_outputs_are_complete_and_consistent(scene, model_path, tmp_path):
         np.testing.assert_allclose(cam.intrinsic, expected_k, rtol=1e-6)
         assert cam.depth_num == 8 and cam.depth_min == pytest.approx(hyps[0]) and cam.depth_max == pytest.approx(hyps[-1])
         # Confidence is the stub's normalised red channel of the image the network saw.
-        from m3vsnet.runtime.images import read_image
+        from m3vsnet.runtime.formats.images import read_image
         seen = read_image(paths["image"]).astype(np.float32) / 255.0
         assert seen.shape == (64, 96, 3)
         red = ((seen[..., 0] - MEAN[0]) / STD[0]).reshape(16, 4, 24, 4).mean(axis=(1, 3))
@@ -193,7 +193,7 @@ def test_network_inputs_match_camera_algebra(scene):
 
 
 def test_estimator_on_arrays_and_the_cli(scene, model_path, tmp_path):
-    from m3vsnet.runtime.images import read_image
+    from m3vsnet.runtime.formats.images import read_image
 
     est = DepthEstimator(model_path, max_side=64)
     images = [read_image(scene / "images" / f"{i:08d}.png") for i in range(3)]

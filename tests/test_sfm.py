@@ -24,11 +24,11 @@ import cv2
 import numpy as np
 import pytest
 
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.scene import load_scene
-from m3vsnet.runtime.sfm import images_to_scene, run_sfm, similarity_align
-from m3vsnet.runtime.cameras import look_at
+from m3vsnet.runtime.layouts.mvsnet import load_scene
+from m3vsnet.runtime.sources.sfm import images_to_scene, run_sfm, similarity_align
+from m3vsnet.runtime.geometry.cameras import look_at
 
 needs_pycolmap = pytest.mark.skipif(importlib.util.find_spec("pycolmap") is None,
                                     reason="needs pycolmap (the [sfm] extra)")
@@ -360,9 +360,9 @@ def test_unrelated_images_register_too_few(tmp_path):
 @needs_pycolmap
 def test_sfm_on_the_project_synthetic_scene(tmp_path):
     synthetic_module = pytest.importorskip("m3vsnet.runtime.synthetic")
-    from m3vsnet.runtime.camfile import read_cam
-    from m3vsnet.runtime.colmap import read_model
-    from m3vsnet.runtime.pfm import read_pfm
+    from m3vsnet.runtime.formats.camfile import read_cam
+    from m3vsnet.runtime.layouts.colmap import read_model
+    from m3vsnet.runtime.formats.pfm import read_pfm
     from plyfile import PlyData
     from scipy.spatial import cKDTree
 

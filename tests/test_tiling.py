@@ -17,18 +17,18 @@ import pytest
 
 from torchless import run_cli_without_torch
 
-from m3vsnet.runtime.cameras import crop_camera
-from m3vsnet.runtime.costvolume import MIN_CAMERA_DEPTH, SourceFeatures, Window, variance_volume
+from m3vsnet.runtime.geometry.cameras import crop_camera
+from m3vsnet.runtime.engine.costvolume import MIN_CAMERA_DEPTH, SourceFeatures, Window, variance_volume
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image
-from m3vsnet.runtime.inference import DepthEstimator, network_inputs
-from m3vsnet.runtime.memory import GIB, MAX_DEFAULT_WORK, choose_tile, default_tile, estimate_view_memory, tile_work
-from m3vsnet.runtime.model import DEMO_MODEL_PATH, DepthModel
-from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.formats.images import read_image
+from m3vsnet.runtime.engine.driver import DepthEstimator, network_inputs
+from m3vsnet.runtime.engine.memory import GIB, MAX_DEFAULT_WORK, choose_tile, default_tile, estimate_view_memory, tile_work
+from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH, DepthModel
+from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
-from m3vsnet.runtime import tiling
-from m3vsnet.runtime.tiling import (DEFAULT_MARGIN, order_tiles, plan_tiles, tile_volumes, volume_work,
+from m3vsnet.runtime.engine import tiling
+from m3vsnet.runtime.engine.tiling import (DEFAULT_MARGIN, order_tiles, plan_tiles, tile_volumes, volume_work,
                                       window_size, window_step)
 
 #: The exact path (fp32 onnxruntime) for the parity checks: ``auto`` may pick bf16 on this CPU.
@@ -239,8 +239,7 @@ def test_max_work_takes_the_least_memory_within_it():
 def test_the_default_budget_grows_only_against_small_tiles(monkeypatch):
     """Without --max-memory: 4 GiB (half of what is available at most) unless its tiles cost more than
     MAX_DEFAULT_WORK times the untiled work; then more, never past half of what is available."""
-    from m3vsnet.runtime import memory
-
+    from m3vsnet.runtime.engine import memory
     monkeypatch.setattr(memory, "available_memory", lambda: 32 * GIB)
     assert default_tile(640, 512, 192, 3, DEFAULT_MARGIN) == (None, 4 * GIB)
     tile, budget = default_tile(1600, 1184, 192, 3, DEFAULT_MARGIN)

@@ -16,18 +16,18 @@ import numpy as np
 import pytest
 import torch
 
-from m3vsnet.runtime.cameras import Camera, depth_map_camera
-from m3vsnet.runtime.camfile import write_cam
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
+from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import write_image
-from m3vsnet.runtime.pairfile import write_pairs
-from m3vsnet.runtime.pfm import write_pfm
+from m3vsnet.runtime.formats.images import write_image
+from m3vsnet.runtime.formats.pairfile import write_pairs
+from m3vsnet.runtime.formats.pfm import write_pfm
 import m3vsnet.training as training
 from m3vsnet.training.checkpoint import build_model_from_checkpoint, load_checkpoint, save_checkpoint
 from m3vsnet.training.config import TrainConfig, add_config_arguments, config_overrides, merge_config
 from m3vsnet.training.datasets import DTUTrainingDataset, MVSNetScenesDataset, depth_hypotheses, detect_data_kind
 from m3vsnet.training.train import learning_rate, loss_config_from, train
-from m3vsnet.runtime.cameras import look_at
+from m3vsnet.runtime.geometry.cameras import look_at
 
 REPO = Path(__file__).resolve().parents[1]
 PLANE_DEPTH = 550.0
@@ -179,9 +179,9 @@ def test_project_synthetic_scene_loads(tmp_path):
 
 
 def test_native_crops_keep_the_scale_and_follow_the_reference_window(tmp_path):
-    from m3vsnet.runtime.images import read_image
-    from m3vsnet.runtime.pfm import read_pfm
-    from m3vsnet.runtime.scene import load_scene
+    from m3vsnet.runtime.formats.images import read_image
+    from m3vsnet.runtime.formats.pfm import read_pfm
+    from m3vsnet.runtime.layouts.mvsnet import load_scene
     from m3vsnet.runtime.synthetic import make_synthetic_scene
     from m3vsnet.training.datasets import build_dataset
 

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from m3vsnet.cli import main as cli_main
-from m3vsnet.runtime.cameras import Camera
-from m3vsnet.runtime.camfile import format_cam, parse_cam, write_cam
+from m3vsnet.runtime.geometry.cameras import Camera
+from m3vsnet.runtime.formats.camfile import format_cam, parse_cam, write_cam
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import write_image
-from m3vsnet.runtime.pairfile import parse_pairs, select_sources, write_pairs
-from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.formats.images import write_image
+from m3vsnet.runtime.formats.pairfile import parse_pairs, select_sources, write_pairs
+from m3vsnet.runtime.layouts.mvsnet import load_scene
 
 WIDTH, HEIGHT = 64, 48
 NUM_VIEWS = 4

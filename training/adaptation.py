@@ -21,7 +21,7 @@ import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
@@ -102,7 +102,7 @@ def bundled_confidence_threshold() -> float | None:
     """The fusion threshold stored in the bundled default model (None when it has none)."""
     import onnx
 
-    from m3vsnet.runtime.model import DEFAULT_MODEL_PATH
+    from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
 
     if not DEFAULT_MODEL_PATH.is_file():
         return None
@@ -127,8 +127,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     import torch
 
     from m3vsnet.export.onnx_export import export_checkpoint
-    from m3vsnet.runtime.backends import cpu_has_bf16
-    from m3vsnet.runtime.inputs import input_scene
+    from m3vsnet.runtime.engine.backends import cpu_has_bf16
+    from m3vsnet.runtime.sources.inputs import input_scene
     from m3vsnet.training.checkpoint import load_checkpoint
     from m3vsnet.training.config import TrainConfig
     from m3vsnet.training.datasets import build_dataset

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from m3vsnet.runtime.atomic import atomic_path
+from m3vsnet.runtime.formats.atomic import atomic_path
 from m3vsnet.runtime.errors import InputError
 
 CHECKPOINT_FORMAT = "m3vsnet-checkpoint"

@@ -17,7 +17,7 @@ VGG16_CACHE_FILE_NAME = "vgg16.pth"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli_types import existing_path, output_file
+    from m3vsnet.runtime.cli.argtypes import existing_path, output_file
 
     parser.add_argument("name", choices=("vgg16",), help="which weights (only vgg16: the feature loss's network)")
     parser.add_argument("--from", dest="source", type=existing_path, default=None,

@@ -11,7 +11,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli_types import existing_file, output_dir
+    from m3vsnet.runtime.cli.argtypes import existing_file, output_dir
     from m3vsnet.training.config import DATA_KINDS, add_config_arguments
 
     parser.add_argument("--data", required=False, metavar="PATH",

@@ -166,7 +166,7 @@ class TrainConfig:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the config as JSON, atomically."""
-        from m3vsnet.runtime.atomic import atomic_write_text
+        from m3vsnet.runtime.formats.atomic import atomic_write_text
 
         atomic_write_text(path, json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 

@@ -8,7 +8,7 @@ Every dataset yields the contract dict (``../shared/docs`` contracts, :mod:`m3vs
 * ``depth_gt`` ``(H/4, W/4)`` only where ground truth exists (0 = invalid).  It is for validation
   metrics only: the training loss never sees it.
 
-Images are brought to the training size with :func:`m3vsnet.runtime.preprocess.prepare_view`
+Images are brought to the training size with :func:`m3vsnet.runtime.geometry.preprocess.prepare_view`
 (scale to cover, centre crop; the camera changes with the pixels), or, with ``crop="random"``
 (``TrainConfig.native_crop``), cut at their own scale by :func:`native_crops`: the network then
 trains on windows with the texture scale of full-size inference at the cost of a small input.  Ground truth follows the
@@ -28,13 +28,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from m3vsnet.runtime.cameras import Camera, depth_map_camera
-from m3vsnet.runtime.dtu import DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTUTrainingLayout, is_dtu_training_layout, \
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
+from m3vsnet.runtime.layouts.dtu import DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTUTrainingLayout, is_dtu_training_layout, \
     load_dtu_training
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.preprocess import cover_view, crop_view, prepare_view
-from m3vsnet.runtime.scene import Scene, is_mvsnet_scene, load_scene
+from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.geometry.preprocess import cover_view, crop_view, prepare_view
+from m3vsnet.runtime.layouts.mvsnet import Scene, is_mvsnet_scene, load_scene
 
 log = logging.getLogger("m3vsnet")
 
@@ -262,7 +262,7 @@ class MVSNetScenesDataset(CroppingMixin, Dataset):
         return scene.root / "gt" / "depth_4" / f"{view:08d}.pfm"
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        from m3vsnet.runtime.images import read_image
+        from m3vsnet.runtime.formats.images import read_image
 
         scene_index, ref, sources = self.samples[index]
         scene = self.scenes[scene_index]
@@ -303,7 +303,7 @@ def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool =
     With ``config.native_crop`` the views are cut at their own scale (:func:`native_crops`): at a
     random place for training, at the centre for validation.
     """
-    from m3vsnet.runtime.dtu import DTU_VAL_SCANS, find_scans
+    from m3vsnet.runtime.layouts.dtu import DTU_VAL_SCANS, find_scans
 
     if kind == "auto":
         kind = detect_data_kind(path)

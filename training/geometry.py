@@ -1,6 +1,6 @@
 """Differentiable multi-view geometry for the network and the loss (PyTorch).
 
-Conventions are those of :mod:`m3vsnet.runtime.cameras`: extrinsics are world-to-camera 4x4,
+Conventions are those of :mod:`m3vsnet.runtime.geometry.cameras`: extrinsics are world-to-camera 4x4,
 integer pixel coordinates are pixel centres, ``grid_sample`` is called with
 ``align_corners=True``.  A *projection* ``P = [K R | K t; 0 0 0 1]`` maps a world point to
 ``(u z, v z, z, 1)``; a *relative projection* ``P_src @ inv(P_ref)`` maps a reference pixel

@@ -357,7 +357,7 @@ class M3VSNet(nn.Module):
         return self.depth_from_variance(variance, depth_values, inv_intrinsics, guide)
 
     # The two stages of :meth:`forward` around the cost volume (the runtime runs them as separate
-    # graphs, building the variance volume itself in tiles: :mod:`m3vsnet.runtime.costvolume`).
+    # graphs, building the variance volume itself in tiles: :mod:`m3vsnet.runtime.engine.costvolume`).
     def features_and_guides(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per view ``(V, 3, H, W)`` normalised: the features ``(V, 32, H/4, W/4)`` and the refinement's
         guide, the image in [0, 1] on the depth map's grid ``(V, 3, H/4, W/4)``."""

@@ -37,7 +37,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Sampler, Subset
 
-from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.training.checkpoint import load_checkpoint, load_model_state, save_checkpoint, unwrap_model
 from m3vsnet.training.config import TrainConfig

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from m3vsnet.runtime.atomic import atomic_path
+from m3vsnet.runtime.formats.atomic import atomic_path
 from m3vsnet.runtime.cache import cache_dir
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.training.geometry import normalise_images

@@ -12,8 +12,8 @@ The model contract (written by :mod:`m3vsnet.export`, read here):
 * the same network cut in two around the cost volume, as two more ONNX graphs carried in the
   metadata (``stage_features``, ``stage_head``: base64), see :data:`STAGES`.  The runtime runs
   these: the feature stage on all views, the variance volume in NumPy
-  (:mod:`m3vsnet.runtime.costvolume`, no GridSample), then the head on one window of the depth map
-  at a time (:mod:`m3vsnet.runtime.tiling`), which bounds the memory at any resolution.  A model
+  (:mod:`m3vsnet.runtime.engine.costvolume`, no GridSample), then the head on one window of the depth map
+  at a time (:mod:`m3vsnet.runtime.engine.tiling`), which bounds the memory at any resolution.  A model
   without them, or with the head of an earlier export, runs whole, through the main graph.
 """
 
@@ -53,7 +53,7 @@ OUTPUT_NAMES = ("depth", "depth_initial", "confidence")
 #: the whole map, ``depth_initial`` ``(1, h, w)``, ``inv_intrinsics`` ``(1, 3, 3)`` of the depth map's
 #: camera and the reference's ``guide`` ``(1, 3, h, w)`` -> ``depth``; absent from a model trained
 #: without it (its depth is ``depth_initial``).  The refinement has its own stage so that it runs in
-#: fp32 whatever the head's precision (:mod:`m3vsnet.runtime.backends`).
+#: fp32 whatever the head's precision (:mod:`m3vsnet.runtime.engine.backends`).
 STAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "features": (("images",), ("features", "guides")),
     "head": (("variance", "depth_values"), ("depth_initial", "confidence")),
@@ -181,19 +181,19 @@ def resolve_model_path(path: str | os.PathLike | None) -> Path:
 
 
 class DepthModel:
-    """An exported model with its stages on the selected engine (:mod:`m3vsnet.runtime.backends`),
+    """An exported model with its stages on the selected engine (:mod:`m3vsnet.runtime.engine.backends`),
     created once and reused for every view.
 
     ``backend`` (``auto``, ``onnxruntime``, ``openvino``) and ``precision`` (``auto``, ``fp32``,
     ``bf16``, ``int8``: the model's quantised head) choose the engine of the stages and the head's
-    precision (the features and the refinement stay fp32; :func:`~m3vsnet.runtime.backends.select`);
+    precision (the features and the refinement stay fp32; :func:`~m3vsnet.runtime.engine.backends.select`);
     ``selection`` says what was chosen and ``describe_run()`` what runs; ``cpu_only`` keeps it off the
     CUDA provider.
     """
 
     def __init__(self, path: str | os.PathLike | None = None, threads: int | None = None,
                  backend: str = "auto", precision: str = "auto", cpu_only: bool = False):
-        from m3vsnet.runtime.backends import OnnxRuntimeGraph, select
+        from m3vsnet.runtime.engine.backends import OnnxRuntimeGraph, select
 
         self.path = resolve_model_path(path)
         self.threads = threads or physical_cores()
@@ -221,7 +221,7 @@ class DepthModel:
         without them, or with the head of the earliest layout)."""
         import base64
 
-        from m3vsnet.runtime.backends import make_graph
+        from m3vsnet.runtime.engine.backends import make_graph
 
         if not all(f"stage_{name}" in props for name in ("features", "head")):
             return None
@@ -282,7 +282,7 @@ class DepthModel:
 
     def describe_run(self) -> str:
         """One line: the engine, device and each stage's precision, and any fallback."""
-        from m3vsnet.runtime.backends import engine_version
+        from m3vsnet.runtime.engine.backends import engine_version
 
         sel = self.selection
         engine = f"{sel.backend} {engine_version(sel.backend)}"
@@ -385,10 +385,10 @@ class DepthModel:
         """Run the network on prepared float32 inputs; returns ``{"depth", "depth_initial", "confidence"}``.
 
         With stages (and not ``whole``) the depth map is computed in tiles of ``tile`` depth-map pixels
-        (a side or ``(w, h)``; None = one tile) with ``margin`` pixels of context (:mod:`m3vsnet.runtime.tiling`); else the
+        (a side or ``(w, h)``; None = one tile) with ``margin`` pixels of context (:mod:`m3vsnet.runtime.engine.tiling`); else the
         whole graph runs at once.
         """
-        from m3vsnet.runtime.tiling import DEFAULT_MARGIN, run_tiled
+        from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN, run_tiled
 
         feeds = {"images": np.ascontiguousarray(images, dtype=np.float32),
                  "proj_matrices": np.ascontiguousarray(proj_matrices, dtype=np.float32),

@@ -9,7 +9,7 @@
 
 The cameras of this layout refer to the 160x128 depth maps; :func:`load_dtu_training` scales
 them by 4 so that :attr:`DTUTrainingLayout.cameras` refer to the 640x512 images, like every other
-camera of the project (:mod:`m3vsnet.runtime.cameras`).  The ground-truth depth maps are
+camera of the project (:mod:`m3vsnet.runtime.geometry.cameras`).  The ground-truth depth maps are
 optional (the unsupervised training never needs them; validation metrics use them).
 """
 
@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.cameras import Camera, scale_camera
+from m3vsnet.runtime.formats.camfile import read_cam
+from m3vsnet.runtime.geometry.cameras import Camera, scale_camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image
-from m3vsnet.runtime.pairfile import Pairs, read_pairs, select_sources
-from m3vsnet.runtime.pfm import read_pfm
+from m3vsnet.runtime.formats.images import read_image
+from m3vsnet.runtime.formats.pairfile import Pairs, read_pairs, select_sources
+from m3vsnet.runtime.formats.pfm import read_pfm
 
 #: Size ``(width, height)`` of the layout's rectified images.
 DTU_IMAGE_SIZE = (640, 512)

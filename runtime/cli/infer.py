@@ -1,6 +1,6 @@
 """``m3vsnet infer SCENE --model M --out OUT``: depth and confidence maps of a scene (torch-free).
 
-``--method planesweep`` uses the classical baseline (:mod:`m3vsnet.runtime.planesweep`) instead of a
+``--method planesweep`` uses the classical baseline (:mod:`m3vsnet.runtime.engine.planesweep`) instead of a
 model: same outputs, same view selection, same grid.
 """
 
@@ -25,8 +25,8 @@ def view_list(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.backends import add_backend_arguments
-    from m3vsnet.runtime.cli_types import (existing_dir, existing_file, int_range, odd_positive_int, output_dir,
+    from m3vsnet.runtime.engine.backends import add_backend_arguments
+    from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, int_range, odd_positive_int, output_dir,
                                            positive_float, positive_int)
 
     parser.add_argument("scene", type=existing_dir("scene folder"),
@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.inference import InferOptions, infer_scene
+    from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
 
     options = InferOptions(model=args.model, num_views=args.views, depth_num=args.depth_num,
                            max_side=args.max_side, inverse_depth=args.inverse_depth, resume=args.resume,
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
                            progress=not args.no_progress, backend=args.backend, precision=args.precision)
     estimator = None
     if args.method == "planesweep":
-        from m3vsnet.runtime.planesweep import DEFAULT_WINDOW, PlaneSweepEstimator
+        from m3vsnet.runtime.engine.planesweep import DEFAULT_WINDOW, PlaneSweepEstimator
 
         if args.model is not None:
             raise InputError("--model is not used by --method planesweep", args.model)

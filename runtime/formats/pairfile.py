@@ -83,7 +83,7 @@ def format_pairs(pairs: Pairs) -> str:
 
 def write_pairs(path: str | os.PathLike, pairs: Pairs) -> None:
     """Write a pair.txt file atomically."""
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
 
     atomic_write_text(path, format_pairs(pairs))
 

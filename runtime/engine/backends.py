@@ -1,6 +1,6 @@
 """Which engine runs the network's stages, at which precision: onnxruntime or OpenVINO, fp32, bf16 or int8.
 
-The runtime's stages (:data:`m3vsnet.runtime.model.STAGES`) are plain ONNX graphs; this module
+The runtime's stages (:data:`m3vsnet.runtime.engine.model.STAGES`) are plain ONNX graphs; this module
 chooses who runs them and wraps each engine behind one small interface (:class:`Graph`):
 
 * **onnxruntime** (the base install): the CPU provider, or the CUDA provider when
@@ -13,7 +13,7 @@ chooses who runs them and wraps each engine behind one small interface (:class:`
   convolutions ran the head 2.3x faster than onnxruntime fp32 (issue 15's measurements).
 
 Precision applies to the head stage (the 3D U-Net, most of the work) only: the variance volume is
-built in float32 NumPy (:mod:`m3vsnet.runtime.costvolume`), the feature stage runs in fp32 (in bf16
+built in float32 NumPy (:mod:`m3vsnet.runtime.engine.costvolume`), the feature stage runs in fp32 (in bf16
 it tripled the depth error for 0.08 s per view), and the normal-depth refinement, its own stage in
 current exports, runs in fp32 (in bf16 it carried most of the head's error).  int8 is a second head
 graph in the model (``stage_head_int8``: static QDQ with per-channel weights, calibrated at export,
@@ -214,7 +214,7 @@ class Graph:
 class OnnxRuntimeGraph(Graph):
     """An onnxruntime session of a graph (file name or serialized bytes) on the CPU or CUDA provider.
 
-    ``arena``: keep onnxruntime's memory arena (see :meth:`m3vsnet.runtime.model.DepthModel`); a feed
+    ``arena``: keep onnxruntime's memory arena (see :meth:`m3vsnet.runtime.engine.model.DepthModel`); a feed
     of another shape than the last one's gets a fresh session (:meth:`run`) so that the arena does not
     keep a larger window's buffers through a memory-bounded run of smaller ones.
     """

@@ -7,7 +7,7 @@ Its coefficients were measured with ``bench/bench_runtime.py`` and rounded up, s
 on the safe side:
 
 * the whole graph (a model without stages): peak RSS at 320x256 and 640x512, D=192, N=3: 1.1 and 4.2 GB;
-* the staged path (:mod:`m3vsnet.runtime.tiling`, the head with onnxruntime's arena): peak RSS at
+* the staged path (:mod:`m3vsnet.runtime.engine.tiling`, the head with onnxruntime's arena): peak RSS at
   320x256 and 640x512 untiled 0.69 and 2.14 GB, and at 1600x1184 in windows of 232x184 5.3 GB: after
   the fixed cost and 100 bytes per pixel and view, 310, 430 and 540 bytes per window voxel (at the
   head's first convolution the variance volume, its blocked copy and the 24-channel output are alive
@@ -27,7 +27,7 @@ import sys
 from dataclasses import dataclass
 
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.tiling import WINDOW_MULTIPLE, window_size
+from m3vsnet.runtime.engine.tiling import WINDOW_MULTIPLE, window_size
 
 GIB = 1024 ** 3
 

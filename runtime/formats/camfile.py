@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
@@ -142,6 +142,6 @@ def format_cam(cam: Camera) -> str:
 
 def write_cam(path: str | os.PathLike, cam: Camera) -> None:
     """Write an MVSNet cam file atomically."""
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
 
     atomic_write_text(path, format_cam(cam))

@@ -1,6 +1,6 @@
 """Image + camera operations: every change of the pixels changes the camera the same way.
 
-See :mod:`m3vsnet.runtime.cameras` for the conventions.  Each function takes an RGB image
+See :mod:`m3vsnet.runtime.geometry.cameras` for the conventions.  Each function takes an RGB image
 ``(H, W, C)`` and its :class:`Camera` and returns both changed.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera, crop_camera, resize_camera
+from m3vsnet.runtime.geometry.cameras import Camera, crop_camera, resize_camera
 
 #: The network input must be a multiple of this on each side (1/4 features halved three times).
 SIZE_MULTIPLE = 32

@@ -5,7 +5,7 @@ built here from the feature maps the feature stage returns, so that the rest of 
 run on spatial windows (tiles) of it and so that no graph has to sample bilinearly:
 
 * for every plane ``d`` and source ``s`` the reference pixel ``(u, v)`` of the window maps to
-  ``M_s (u d, v d, d, 1)`` (``M_s = P_s inv(P_ref)``, :func:`~m3vsnet.runtime.cameras.relative_projections`
+  ``M_s (u d, v d, d, 1)`` (``M_s = P_s inv(P_ref)``, :func:`~m3vsnet.runtime.geometry.cameras.relative_projections`
   at the depth map's scale), and the source features are sampled there bilinearly with the
   semantics of ``torch.nn.functional.grid_sample(align_corners=True, padding_mode="zeros")``
   (pixel centres at integers; taps outside the map read 0; points at or behind the source camera read 0),
@@ -144,7 +144,7 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     float32 array of at least the volume's size, is written into instead of new memory: reusing it
     saves the first-touch page faults of a fresh volume (0.5 s for 500 MB on the test machine).
     ``out``, a float32 array of the volume's shape whose channels are contiguous (any view: a strip of
-    rows or columns of a larger window's volume, :func:`m3vsnet.runtime.tiling.run_tiled`), is written
+    rows or columns of a larger window's volume, :func:`m3vsnet.runtime.engine.tiling.run_tiled`), is written
     into instead.  Every voxel's value depends only on its own pixel and plane, so a window's volume
     equals the same voxels of any window around it, bit for bit.
     """

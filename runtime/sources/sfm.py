@@ -2,7 +2,7 @@
 
 The stages are COLMAP's own, kept apart: SIFT feature extraction, feature matching (exhaustive or
 sequential), incremental mapping (the largest model is kept), and undistortion to pinhole cameras.
-The result is a COLMAP project (``images/`` + ``sparse/``) that :func:`m3vsnet.runtime.colmap.
+The result is a COLMAP project (``images/`` + ``sparse/``) that :func:`m3vsnet.runtime.layouts.colmap.
 convert_colmap` turns into an MVSNet-layout scene; :func:`images_to_scene` does both.
 
 pycolmap is the optional ``[sfm]`` extra: it is imported inside the functions that need it, so this
@@ -32,9 +32,9 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import IMAGE_SUFFIXES, is_image_file, read_image
+from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, is_image_file, read_image
 
 log = logging.getLogger("m3vsnet")
 
@@ -327,14 +327,14 @@ def images_to_scene(
     progress: bool = True,
 ) -> Path:
     """A plain folder of photos to an MVSNet-layout scene at ``out_dir``: :func:`run_sfm`, then
-    :func:`m3vsnet.runtime.colmap.convert_colmap` (depth ranges from the sparse points, view selection).
+    :func:`m3vsnet.runtime.layouts.colmap.convert_colmap` (depth ranges from the sparse points, view selection).
 
     The SfM workspace goes to ``work_dir`` (default ``out_dir/sfm``; scene loaders ignore it).
     The scene is scale-free: its units are those of the SfM reconstruction.
     ``resume=True`` reuses a finished SfM run and a finished conversion (``image_names.txt``,
     written last by the converter).
     """
-    from m3vsnet.runtime.colmap import convert_colmap
+    from m3vsnet.runtime.layouts.colmap import convert_colmap
 
     out = Path(out_dir)
     work = Path(work_dir) if work_dir is not None else out / "sfm"

@@ -3,7 +3,7 @@
 The model's feature stage runs once on all views (2D, small); then the depth map is covered by
 tiles: for each, the variance volume of a *window* (the tile grown by ``margin`` pixels of the depth
 map on every side, clipped at the map's borders) is built in NumPy
-(:func:`~m3vsnet.runtime.costvolume.variance_volume`) and the head (3D U-Net, soft-argmin,
+(:func:`~m3vsnet.runtime.engine.costvolume.variance_volume`) and the head (3D U-Net, soft-argmin,
 confidence) runs on it; only the tile's own pixels are kept.  The normal-depth refinement then runs
 once on the whole map (its own stage, in fp32).
 
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from m3vsnet.runtime.cameras import crop_intrinsic
-from m3vsnet.runtime.costvolume import SourceFeatures, Window, variance_volume
+from m3vsnet.runtime.geometry.cameras import crop_intrinsic
+from m3vsnet.runtime.engine.costvolume import SourceFeatures, Window, variance_volume
 
 #: Pixels of the depth map added around each tile (see the module docstring); a multiple of 8.
 DEFAULT_MARGIN = 32
@@ -185,7 +185,7 @@ def shift_volume(volume: np.ndarray, previous: Window, window: Window) -> tuple[
 def tile_volumes(ref_features: np.ndarray, sources: list[SourceFeatures], proj_matrices: np.ndarray,
                  depth_values: np.ndarray, tiles: list[Tile], volume: np.ndarray, threads: int = 1):
     """Yield each of ``tiles`` (in the given order) once ``volume`` ``(D, h, w, C)`` holds its window's
-    variance volume (:func:`~m3vsnet.runtime.costvolume.variance_volume`): the strip a window shares
+    variance volume (:func:`~m3vsnet.runtime.engine.costvolume.variance_volume`): the strip a window shares
     with the last one is moved (:func:`shift_volume`), only the rest is computed."""
     previous = None
     for piece in tiles:
@@ -206,7 +206,7 @@ def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values
               threads: int = 1, buffers: dict | None = None) -> dict[str, np.ndarray]:
     """The network's outputs ``(1, h, w)`` through ``model``'s stages, tile by tile.
 
-    ``model`` is a :class:`~m3vsnet.runtime.model.DepthModel` with stages; ``images`` ``(1, N, 3, H, W)``
+    ``model`` is a :class:`~m3vsnet.runtime.engine.model.DepthModel` with stages; ``images`` ``(1, N, 3, H, W)``
     normalised, ``proj_matrices`` ``(1, N-1, 4, 4)`` and ``depth_values`` ``(1, D)`` as for the whole
     network; ``intrinsic`` the depth map's K ``(3, 3)`` (each window's inverse is derived from it).
     ``buffers`` (a dict kept by the caller between views) holds the volume memory for reuse.

@@ -1,8 +1,8 @@
 """What users point the tools at, and how each kind becomes an MVSNet-layout scene.
 
 An input is an MVSNet-layout scene (``cams/`` and ``images/``), a COLMAP project (converted with
-:func:`m3vsnet.runtime.colmap.convert_colmap`) or a plain folder of photos (structure from motion
-first, :func:`m3vsnet.runtime.sfm.images_to_scene`).  ``m3vsnet reconstruct`` and ``m3vsnet adapt``
+:func:`m3vsnet.runtime.layouts.colmap.convert_colmap`) or a plain folder of photos (structure from motion
+first, :func:`m3vsnet.runtime.sources.sfm.images_to_scene`).  ``m3vsnet reconstruct`` and ``m3vsnet adapt``
 both take any of them.
 """
 
@@ -18,9 +18,9 @@ INPUT_KINDS = ("mvsnet", "colmap", "images")
 
 def classify(path: Path) -> str | None:
     """What kind of scene ``path`` is: "mvsnet", "colmap", "images" or ``None``."""
-    from m3vsnet.runtime.colmap import is_colmap_project
-    from m3vsnet.runtime.images import is_image_file
-    from m3vsnet.runtime.scene import is_mvsnet_scene
+    from m3vsnet.runtime.layouts.colmap import is_colmap_project
+    from m3vsnet.runtime.formats.images import is_image_file
+    from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
 
     if not path.is_dir():
         return None
@@ -39,7 +39,7 @@ def prepare_scene(path: Path, kind: str, scene_dir: Path, resume: bool = False, 
     if kind in ("mvsnet", "demo"):
         return path
     if kind == "colmap":
-        from m3vsnet.runtime.colmap import convert_colmap
+        from m3vsnet.runtime.layouts.colmap import convert_colmap
 
         if not (resume and (scene_dir / "pair.txt").is_file()):
             if scene_dir.exists():  # our own conversion, left half-done or to be made again
@@ -49,7 +49,7 @@ def prepare_scene(path: Path, kind: str, scene_dir: Path, resume: bool = False, 
             convert_colmap(path, scene_dir, progress=progress)
         return scene_dir
     if kind == "images":
-        from m3vsnet.runtime.sfm import images_to_scene
+        from m3vsnet.runtime.sources.sfm import images_to_scene
 
         return images_to_scene(path, scene_dir, resume=resume, progress=progress)
     raise InputError(f"unknown input kind {kind!r} (one of {', '.join(INPUT_KINDS)})", path)

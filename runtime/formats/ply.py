@@ -106,7 +106,7 @@ def write_ply(path: str | os.PathLike, cloud: PointCloud, comments: list[str] | 
     """
     from plyfile import PlyData, PlyElement
 
-    from m3vsnet.runtime.atomic import atomic_path
+    from m3vsnet.runtime.formats.atomic import atomic_path
 
     dtype = _vertex_dtype(cloud)
     described = PlyElement.describe(np.empty(0, dtype), "vertex")

@@ -17,7 +17,7 @@ KINDS = ("object", "heightfield", "relief")  # kept equal to synthetic.KINDS by 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli_types import nonnegative_int, output_dir
+    from m3vsnet.runtime.cli.argtypes import nonnegative_int, output_dir
 
     parser.add_argument("out", type=output_dir, help="output folder (new, empty, or a synthetic scene to replace)")
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed: the same seed gives the same scene "

@@ -32,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
@@ -754,12 +754,12 @@ def convert_colmap(project_dir: str | os.PathLike, out_dir: str | os.PathLike, i
     ``out_dir`` must be absent or empty: everything (images present, of their cameras' sizes) is
     checked first, and the scene is built beside it and renamed into place, so a failed or
     interrupted conversion leaves nothing half-built.  ``into_existing`` writes into a folder that
-    holds other things (the SfM workspace of :func:`m3vsnet.runtime.sfm.images_to_scene`).
+    holds other things (the SfM workspace of :func:`m3vsnet.runtime.sources.sfm.images_to_scene`).
     """
-    from m3vsnet.runtime.atomic import atomic_write_text
-    from m3vsnet.runtime.camfile import write_cam
-    from m3vsnet.runtime.images import read_image, stored_size, write_image
-    from m3vsnet.runtime.pairfile import write_pairs
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.camfile import write_cam
+    from m3vsnet.runtime.formats.images import read_image, stored_size, write_image
+    from m3vsnet.runtime.formats.pairfile import write_pairs
 
     if depth_num < 2:
         raise InputError(f"--depth-num must be at least 2, not {depth_num}")

@@ -11,7 +11,7 @@
       OUT/preview/{id:08d}_depth.png, {id:08d}_confidence.png
       OUT/pair.txt                   the view selection used
 
-Camera conventions: :mod:`m3vsnet.runtime.cameras`.  Nothing here imports torch.
+Camera conventions: :mod:`m3vsnet.runtime.geometry.cameras`.  Nothing here imports torch.
 """
 
 from __future__ import annotations
@@ -28,19 +28,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.atomic import atomic_write_text
-from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projections
-from m3vsnet.runtime.camfile import write_cam
+from m3vsnet.runtime.formats.atomic import atomic_write_text
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections
+from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image, write_image
-from m3vsnet.runtime.memory import (check_memory, choose_tile, default_tile, estimate_view_memory, memory_budget,
+from m3vsnet.runtime.formats.images import read_image, write_image
+from m3vsnet.runtime.engine.memory import (check_memory, choose_tile, default_tile, estimate_view_memory, memory_budget,
                                     peak_rss)
-from m3vsnet.runtime.model import DepthModel
-from m3vsnet.runtime.pairfile import format_pairs
-from m3vsnet.runtime.pfm import write_pfm
-from m3vsnet.runtime.preprocess import network_size, prepare_view
-from m3vsnet.runtime.scene import load_scene
-from m3vsnet.runtime.tiling import DEFAULT_MARGIN
+from m3vsnet.runtime.engine.model import DepthModel
+from m3vsnet.runtime.formats.pairfile import format_pairs
+from m3vsnet.runtime.formats.pfm import write_pfm
+from m3vsnet.runtime.geometry.preprocess import network_size, prepare_view
+from m3vsnet.runtime.layouts.mvsnet import load_scene
+from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN
 
 log = logging.getLogger("m3vsnet")
 
@@ -248,7 +248,7 @@ class InferOptions:
     depth_line: str = "auto"
     resize_mode: str = "crop"
     progress: bool = True
-    backend: str = "auto"               # see m3vsnet.runtime.backends
+    backend: str = "auto"               # see m3vsnet.runtime.engine.backends
     precision: str = "auto"
 
 
@@ -365,7 +365,7 @@ def complete_views(out_dir: Path) -> list[int]:
 
 def remove_stale_temporaries(out_dir: Path) -> int:
     """Remove the hidden temporary files an interrupted run (kill -9) left in a run's folders; returns
-    how many.  Only names of :func:`m3vsnet.runtime.atomic.atomic_path`'s form (``.NAME.XXXX.ext``)."""
+    how many.  Only names of :func:`m3vsnet.runtime.formats.atomic.atomic_path`'s form (``.NAME.XXXX.ext``)."""
     removed = 0
     for folder in (out_dir, *(out_dir / name for name in OUTPUT_FOLDERS)):
         if not folder.is_dir():
@@ -412,7 +412,7 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
     """Depth and confidence maps of every reference view of an MVSNet-layout scene, written to ``out_dir``.
 
     ``estimator`` (default: a :class:`DepthEstimator` of ``options.model``) may be any estimator with
-    its interface, e.g. :class:`m3vsnet.runtime.planesweep.PlaneSweepEstimator` (the classical baseline).
+    its interface, e.g. :class:`m3vsnet.runtime.engine.planesweep.PlaneSweepEstimator` (the classical baseline).
 
     All views are brought to one network input size (the scene's most common image size, shrunk to
     ``max_side`` and floored to a multiple of 32).  Returns a summary with timings; ``resume`` skips

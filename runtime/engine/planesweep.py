@@ -2,16 +2,16 @@
 
 Over the same ``D`` fronto-parallel depth hypotheses as the network (:meth:`Camera.depth_hypotheses`
 of the reference camera) and at the same grid (1/4 of the network input, the camera
-:func:`~m3vsnet.runtime.cameras.depth_map_camera`), each source image is warped into the reference
+:func:`~m3vsnet.runtime.geometry.cameras.depth_map_camera`), each source image is warped into the reference
 by the homography its plane induces, and compared with the reference by a zero-mean normalised
 cross-correlation over a ``window x window`` box (:func:`cv2.boxFilter`).
 
 * Grid: the depth map's pixel ``(u, v)`` is the input's ``(s u, s v)`` (``s`` = ``scale``, 4 by
-  default; the convention of :mod:`m3vsnet.runtime.cameras`), so the images are low-passed with a
+  default; the convention of :mod:`m3vsnet.runtime.geometry.cameras`), so the images are low-passed with a
   centred Gaussian (sigma ``0.5 sqrt(s^2 - 1)``) and sampled at every ``s``-th pixel: no
   half-pixel shift between image and camera.
 * Homography of the plane at depth ``d``: with ``M = P_src inv(P_ref)``
-  (:func:`~m3vsnet.runtime.cameras.relative_projections`), the reference pixel ``(u, v)`` at depth
+  (:func:`~m3vsnet.runtime.geometry.cameras.relative_projections`), the reference pixel ``(u, v)`` at depth
   ``d`` maps to ``M (u d, v d, d, 1)``, i.e. ``H_d = M[:3, :3] + M[:3, 3] e_3^T / d``.
 * Cost: per source the NCC of grey levels over the window, only where the whole window lands
   inside the source (elsewhere that source does not vote); aggregated over the sources by the mean,
@@ -29,9 +29,9 @@ cross-correlation over a ``window x window`` box (:func:`cv2.boxFilter`).
   NCC: 89% within 4 mm, by softmax mass: 82-85%): neighbouring planes 2.7 mm apart differ by only
   ~0.004 in NCC, so the mass over four planes says little about the match.
 
-:class:`PlaneSweepEstimator` has the interface of :class:`~m3vsnet.runtime.inference.DepthEstimator`
+:class:`PlaneSweepEstimator` has the interface of :class:`~m3vsnet.runtime.engine.driver.DepthEstimator`
 (``estimate(images, cams) -> DepthResult``; views prepared the same way), so
-:func:`~m3vsnet.runtime.inference.infer_scene` runs it on a scene folder with the same outputs.
+:func:`~m3vsnet.runtime.engine.driver.infer_scene` runs it on a scene folder with the same outputs.
 """
 
 from __future__ import annotations
@@ -43,12 +43,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projections
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.inference import DepthEstimator, DepthResult, output_camera
-from m3vsnet.runtime.memory import GIB, memory_budget
-from m3vsnet.runtime.model import ModelInfo
-from m3vsnet.runtime.preprocess import SIZE_MULTIPLE
+from m3vsnet.runtime.engine.driver import DepthEstimator, DepthResult, output_camera
+from m3vsnet.runtime.engine.memory import GIB, memory_budget
+from m3vsnet.runtime.engine.model import ModelInfo
+from m3vsnet.runtime.geometry.preprocess import SIZE_MULTIPLE
 
 #: Default window side (pixels of the depth map) of the NCC (5 beat 7 and 9 on the synthetic scenes at 320x256).
 DEFAULT_WINDOW = 5
@@ -71,7 +71,7 @@ def downsample_to_grid(image: np.ndarray, factor: int) -> np.ndarray:
     low-passed first by a centred Gaussian; shape ``(H // f, W // f)``.
 
     The result's pixel ``(u, v)`` is the input's ``(f u, f v)``, matching
-    :func:`~m3vsnet.runtime.cameras.depth_map_camera`.
+    :func:`~m3vsnet.runtime.geometry.cameras.depth_map_camera`.
     """
     image = np.asarray(image)
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image

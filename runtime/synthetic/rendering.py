@@ -10,7 +10,7 @@ A scene is analytic, textured geometry at DTU scale (millimetres, visible depths
 * ``"relief"``: a vertical wall facing the cameras with smooth relief along its normal.
 
 Rendering is exact: every pixel casts the ray through its centre (the conventions of
-:mod:`m3vsnet.runtime.cameras`: pixel ``(u, v)`` is at integer coordinates) and its depth is the
+:mod:`m3vsnet.runtime.geometry.cameras`: pixel ``(u, v)`` is at integer coordinates) and its depth is the
 camera ``z`` of the first intersection, solved in closed form (planes, spheres, boxes,
 cylinders) or by safeguarded Newton iteration to ``1e-9`` mm (height fields; their slope is kept
 below the grazing angle of every camera ray, so each ray meets the surface exactly once and the
@@ -43,8 +43,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from m3vsnet.runtime.cameras import Camera, depth_map_camera, look_at
-from m3vsnet.runtime.colmap import triangulation_score  # MVSNet's view-selection score
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, look_at
+from m3vsnet.runtime.layouts.colmap import triangulation_score  # MVSNet's view-selection score
 from m3vsnet.runtime.errors import InputError
 
 KINDS = ("object", "heightfield", "relief")
@@ -954,7 +954,7 @@ def write_points_ply(path: str | os.PathLike, points: np.ndarray, normals: np.nd
     """Write a binary little-endian PLY ``x y z nx ny nz red green blue`` atomically."""
     from plyfile import PlyData, PlyElement
 
-    from m3vsnet.runtime.atomic import atomic_path
+    from m3vsnet.runtime.formats.atomic import atomic_path
 
     vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"),
                                           ("nz", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
@@ -1001,11 +1001,11 @@ def make_synthetic_scene(out: str | os.PathLike, seed: int, kind: str | None = N
     """
     from tqdm import tqdm
 
-    from m3vsnet.runtime.atomic import atomic_write_text
-    from m3vsnet.runtime.camfile import write_cam
-    from m3vsnet.runtime.images import write_image
-    from m3vsnet.runtime.pairfile import write_pairs
-    from m3vsnet.runtime.pfm import write_pfm
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.camfile import write_cam
+    from m3vsnet.runtime.formats.images import write_image
+    from m3vsnet.runtime.formats.pairfile import write_pairs
+    from m3vsnet.runtime.formats.pfm import write_pfm
 
     out = Path(out)
     _check_size(width, height, MIN_SIZE)
@@ -1044,8 +1044,8 @@ def synthetic_views(width: int, height: int, num_views: int, seed: int = 7) -> t
     scene (the export's verification and calibration views: real surfaces, textures, a DTU-like rig)."""
     import tempfile
 
-    from m3vsnet.runtime.images import read_image
-    from m3vsnet.runtime.scene import load_scene
+    from m3vsnet.runtime.formats.images import read_image
+    from m3vsnet.runtime.layouts.mvsnet import load_scene
 
     with tempfile.TemporaryDirectory(prefix="m3vsnet-views-") as tmp:
         root = make_synthetic_scene(Path(tmp) / "scene", seed=seed, width=width, height=height,

@@ -94,7 +94,7 @@ def stored_size(path: str | os.PathLike) -> tuple[int, int]:
 
 def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Write an RGB (or grayscale) uint8 image atomically; the format follows the suffix."""
-    from m3vsnet.runtime.atomic import atomic_path
+    from m3vsnet.runtime.formats.atomic import atomic_path
 
     rgb = np.asarray(rgb)
     bgr = rgb[..., ::-1] if rgb.ndim == 3 else rgb

@@ -70,6 +70,6 @@ def encode_pfm(array: np.ndarray, little_endian: bool = True) -> bytes:
 
 def write_pfm(path: str | os.PathLike, array: np.ndarray, little_endian: bool = True) -> None:
     """Write a PFM file atomically."""
-    from m3vsnet.runtime.atomic import atomic_write_bytes
+    from m3vsnet.runtime.formats.atomic import atomic_write_bytes
 
     atomic_write_bytes(path, encode_pfm(array, little_endian))

@@ -16,7 +16,7 @@ SHOWN_SOURCES = 6
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli_types import existing_file, positive_int
+    from m3vsnet.runtime.cli.argtypes import existing_file, positive_int
 
     parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt), COLMAP project, "
                         "or an exported .onnx model")
@@ -55,7 +55,7 @@ def _sizes(sizes: list[tuple[int, int]]) -> str:
 
 def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources: int) -> tuple[str, list]:
     """The description of an MVSNet-layout scene and its problems."""
-    from m3vsnet.runtime.scene import load_scene
+    from m3vsnet.runtime.layouts.mvsnet import load_scene
 
     scene = load_scene(root, depth_line=depth_line, strict=False, pair_path=pair)
     rows = []
@@ -103,9 +103,9 @@ def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources:
 
 def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
     """The description of a COLMAP project (what ``convert`` would write) and its problems."""
-    from m3vsnet.runtime.colmap import find_images_dir, plan_views, read_model
+    from m3vsnet.runtime.layouts.colmap import find_images_dir, plan_views, read_model
     from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.images import stored_size
+    from m3vsnet.runtime.formats.images import stored_size
 
     model = read_model(root)
     views = plan_views(model)
@@ -155,7 +155,7 @@ def describe_model(path: Path) -> str:
     """An exported model: D, views, network, fusion threshold, where it came from and its verification."""
     import json
 
-    from m3vsnet.runtime.model import INT8_HEAD, DepthModel, describe_precision_error
+    from m3vsnet.runtime.engine.model import INT8_HEAD, DepthModel, describe_precision_error
 
     info = DepthModel(path, threads=1).info
     lines = [info.describe()]
@@ -177,9 +177,9 @@ def describe_model(path: Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.colmap import is_colmap_project
+    from m3vsnet.runtime.layouts.colmap import is_colmap_project
     from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.scene import is_mvsnet_scene
+    from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
 
     root: Path = args.scene
     if root.suffix.lower() == ".onnx" and root.is_file():
@@ -192,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
     elif is_colmap_project(root):
         text, problems = describe_colmap(root, args.sources)
     else:
-        from m3vsnet.runtime.colmap import find_model_dir
+        from m3vsnet.runtime.layouts.colmap import find_model_dir
 
         if (root / "sparse").is_dir():
             find_model_dir(root)  # says what the sparse model lacks (e.g. cameras.txt)

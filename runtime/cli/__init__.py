@@ -1,0 +1,1 @@
+"""The runtime's command modules (m3vsnet infer, info, convert, synth) and their argument types."""

@@ -1,0 +1,1 @@
+"""The inference engine: model file, backends, cost volume, tiling, memory, estimators and the scene driver."""

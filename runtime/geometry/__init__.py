@@ -1,0 +1,1 @@
+"""Cameras, view preprocessing and the shared constants of the network's grid."""
