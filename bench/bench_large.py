@@ -42,7 +42,8 @@ def worker(size: tuple[int, int], budget: float | None, threads: int, repeats: i
     from bench_runtime import views_at
 
     from m3vsnet.runtime.engine import tiling
-    from m3vsnet.runtime.engine.driver import DepthEstimator, network_inputs
+    from m3vsnet.runtime.engine.estimator import DepthEstimator
+    from m3vsnet.runtime.engine.inputs import network_inputs
     from m3vsnet.runtime.engine.memory import GIB, estimate_view_memory, memory_budget, peak_rss
 
     width, height = size
@@ -101,7 +102,7 @@ def head_windows(windows: list[tuple[int, int]], threads: int, repeats: int, mod
     import resource
 
     from m3vsnet.runtime.engine.costvolume import Window
-    from m3vsnet.runtime.engine.driver import DepthEstimator
+    from m3vsnet.runtime.engine.estimator import DepthEstimator
     from m3vsnet.runtime.engine.tiling import window_inverse_intrinsics
 
     def cpu() -> float:

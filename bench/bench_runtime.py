@@ -94,7 +94,7 @@ def conv_flops(network, inputs) -> float:
 
 def worker(args: argparse.Namespace) -> None:
     """One backend at one size: prints a JSON line with seconds per view, peak RSS and the depth."""
-    from m3vsnet.runtime.engine.driver import network_inputs
+    from m3vsnet.runtime.engine.inputs import network_inputs
     from m3vsnet.runtime.engine.memory import check_memory, estimate_view_memory, memory_budget, peak_rss
 
     width, height = args.size
@@ -115,7 +115,7 @@ def worker(args: argparse.Namespace) -> None:
             with torch.inference_mode():
                 return network(*inputs)["depth"].numpy()
     else:
-        from m3vsnet.runtime.engine.driver import DepthEstimator
+        from m3vsnet.runtime.engine.estimator import DepthEstimator
 
         backend, precision = VARIANTS.get(args.worker, ("auto", "auto"))
         estimator = DepthEstimator(args.model, threads=args.threads, max_memory=args.max_memory, backend=backend,

@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"seeds {sorted(set(args.seeds) & set(qr.TRAINING_SEEDS))} were used in training")
 
     from m3vsnet.runtime.formats.ply import read_ply
-    from m3vsnet.runtime.engine.driver import DepthEstimator
+    from m3vsnet.runtime.engine.estimator import DepthEstimator
 
     estimator = DepthEstimator(args.model, args.threads)
     per_seed = {}

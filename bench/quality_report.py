@@ -95,7 +95,7 @@ def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
 
 # --- runs and metrics -----------------------------------------------------------------------------
 def make_estimators(model_path: Path, depth_num: int | None, threads: int | None, window: int):
-    from m3vsnet.runtime.engine.driver import DepthEstimator
+    from m3vsnet.runtime.engine.estimator import DepthEstimator
     from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
 
     model = DepthEstimator(model_path, threads)
@@ -159,7 +159,7 @@ def figure_row(image: np.ndarray, truth: np.ndarray, depths: dict[str, np.ndarra
                panel_width: int) -> np.ndarray:
     """One row: image | ground truth | baseline | model, each ``panel_width`` wide, depth coloured over
     the ground truth's range (same colours for all three)."""
-    from m3vsnet.runtime.engine.driver import colour_depth
+    from m3vsnet.runtime.formats.runfolder import colour_depth
 
     valid = truth[np.isfinite(truth) & (truth > 0)]
     near, far = (float(valid.min()), float(valid.max())) if valid.size else (425.0, 935.0)

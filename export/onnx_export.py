@@ -50,7 +50,7 @@ import torch
 from m3vsnet.export.fast_head import FastHead, RefineStage
 from m3vsnet.export.precision import VERIFY_CASES, add_int8_head, measure_precisions, replace_metadata
 from m3vsnet.runtime.formats.atomic import atomic_path
-from m3vsnet.runtime.engine.driver import file_sha256
+from m3vsnet.runtime.formats.runfolder import file_sha256
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.engine.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
 from m3vsnet.runtime.synthetic import synthetic_views  # the verification views (also imported from here)
@@ -141,7 +141,7 @@ def load_network(checkpoint: str | os.PathLike) -> torch.nn.Module:
 # --- verification inputs ---------------------------------------------------------------------
 def network_feeds(images, cams, depth_num: int, mean, std) -> dict[str, np.ndarray]:
     """NumPy inputs of the network for views (the runtime's own preprocessing, so it is checked too)."""
-    from m3vsnet.runtime.engine.driver import network_inputs
+    from m3vsnet.runtime.engine.inputs import network_inputs
 
     return network_inputs(images, cams, cams[0].depth_hypotheses(depth_num), mean, std)
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from m3vsnet.runtime.formats.atomic import atomic_path
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.engine.driver import network_inputs
+from m3vsnet.runtime.engine.inputs import network_inputs
 from m3vsnet.runtime.engine.model import INT8_HEAD
 from m3vsnet.runtime.synthetic import synthetic_views
 

@@ -98,7 +98,7 @@ def default_photometric(run_dir: str | Path, preset: str | None, photometric: fl
     None (the preset's)."""
     if photometric is not None or preset is not None:
         return photometric
-    from m3vsnet.runtime.engine.driver import model_confidence_threshold
+    from m3vsnet.runtime.formats.runfolder import model_confidence_threshold
 
     threshold = model_confidence_threshold(run_dir)
     if threshold is not None:

@@ -326,19 +326,12 @@ def write_run_report(run_dir: str | Path, mesh=None, extra: dict | None = None, 
 
 
 def _read_ply_mesh(path: Path):
-    """A PLY mesh read with plyfile (the base install), or None when it cannot be read."""
-    from plyfile import PlyData
-
+    """A PLY mesh (:func:`~m3vsnet.runtime.formats.ply.read_ply_mesh`), or None when it cannot be read."""
     from m3vsnet.fusion.mesh import Mesh
+    from m3vsnet.runtime.formats.ply import read_ply_mesh
 
     try:
-        data = PlyData.read(str(path))
-        vertex = data["vertex"].data
-        faces = np.stack(data["face"].data["vertex_indices"]) if len(data["face"].data) else np.zeros((0, 3))
-        names = vertex.dtype.names or ()
-        colors = (np.stack([vertex["red"], vertex["green"], vertex["blue"]], -1)
-                  if {"red", "green", "blue"} <= set(names) else None)
-        return Mesh(np.stack([vertex["x"], vertex["y"], vertex["z"]], -1), faces, colors)
+        return Mesh(*read_ply_mesh(path))
     except Exception as exc:  # a stale or foreign file must not stop the report
         log.warning("%s is not a readable triangle mesh (%s); the report leaves it out", path, exc)
         return None

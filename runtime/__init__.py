@@ -12,7 +12,8 @@ Deployment API::
 
 from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.engine.driver import DepthEstimator, DepthResult, InferOptions, InferSummary, infer_scene
+from m3vsnet.runtime.engine.driver import InferOptions, InferSummary, infer_scene
+from m3vsnet.runtime.engine.estimator import DepthEstimator, DepthResult
 from m3vsnet.runtime.engine.model import DepthModel, ModelInfo, load_model
 
 __all__ = ["Camera", "DepthEstimator", "DepthModel", "DepthResult", "InferOptions", "InferSummary", "InputError",

@@ -16,7 +16,7 @@ from m3vsnet.runtime.engine import backends
 from m3vsnet.runtime.engine.backends import CUDA_PROVIDER, cpu_has_bf16, cpu_has_int8, openvino_installed, select
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import read_image
-from m3vsnet.runtime.engine.driver import network_inputs
+from m3vsnet.runtime.engine.inputs import network_inputs
 from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH, INT8_HEAD, DepthModel
 from m3vsnet.runtime.formats.pfm import read_pfm
 from m3vsnet.runtime.layouts.mvsnet import load_scene

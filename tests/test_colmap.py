@@ -11,7 +11,9 @@ import pytest
 
 from m3vsnet.cli import main as cli_main
 from m3vsnet.runtime.layouts import colmap
-from m3vsnet.runtime.layouts.colmap import ColmapCamera, Undistortion
+from m3vsnet.runtime.layouts.colmap import ColmapCamera
+from m3vsnet.runtime.sources import convert, undistort, views
+from m3vsnet.runtime.sources.undistort import Undistortion
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.layouts.mvsnet import load_scene
@@ -179,7 +181,7 @@ def test_bad_model_files_name_the_file(tmp_path):
 
 
 # --- undistortion -----------------------------------------------------------------------------
-@pytest.mark.parametrize("model", sorted(colmap.UNDISTORTABLE_MODELS))
+@pytest.mark.parametrize("model", sorted(undistort.UNDISTORTABLE_MODELS))
 def test_undistortion_maps_follow_colmap_projection(model):
     """Each pixel of the undistorted image samples where COLMAP projects its ray (pycolmap)."""
     params = camera_params(model)
@@ -206,10 +208,10 @@ def test_unsupported_model_is_an_input_error():
 # --- depth ranges and view selection -----------------------------------------------------------
 def test_depth_range_percentiles():
     depths = np.concatenate([np.linspace(10, 20, 1001), [-3.0, 0.0, np.nan]])  # invalid ones ignored
-    near, far = colmap.depth_range(depths, margin=0.25)
+    near, far = views.depth_range(depths, margin=0.25)
     assert near == pytest.approx(np.percentile(np.linspace(10, 20, 1001), 1) * 0.75)
     assert far == pytest.approx(np.percentile(np.linspace(10, 20, 1001), 99) * 1.25)
-    assert colmap.depth_range(np.array([-1.0])) is None
+    assert views.depth_range(np.array([-1.0])) is None
 
 
 def test_view_selection_score_is_the_triangulation_angle_recipe():
@@ -224,7 +226,7 @@ def test_view_selection_score_is_the_triangulation_angle_recipe():
                                            np.zeros((1, 2)), np.array([7]))
     points = colmap.ColmapPoints(np.array([7]), np.zeros((1, 3)), np.zeros((1, 3), np.uint8), np.zeros(1), [])
     model = colmap.ColmapModel(Path("."), "text", {1: ColmapCamera(1, "PINHOLE", 9, 9, np.ones(4))}, images, points)
-    scores = colmap.view_selection_scores(model, [1, 2, 3, 4])
+    scores = views.view_selection_scores(model, [1, 2, 3, 4])
 
     def expected(theta):
         sigma = 1.0 if theta <= 5.0 else 10.0
@@ -235,7 +237,7 @@ def test_view_selection_score_is_the_triangulation_angle_recipe():
             want = 0.0 if a == b else expected(abs(angles[a] - angles[b]))
             assert scores[a, b] == pytest.approx(want, rel=1e-9, abs=1e-12)
     # view 0: 5 deg (score 1) before 30 deg (exp(-3.125)) before 3 deg (exp(-2) with sigma1... = 0.135)
-    order = [s for s, _ in colmap.plan_views(model)[0].sources]
+    order = [s for s, _ in views.plan_views(model)[0].sources]
     assert order == [2, 1, 3]
 
 
@@ -246,7 +248,7 @@ def test_converted_cams_project_points_like_colmap(tmp_path, model, fmt):
     both geometrically and in the undistorted pixels (blob centroids)."""
     rec = build_reconstruction(model, num_views=4, num_points=16)
     project = write_project(tmp_path / "project", rec, fmt, blobs=True)
-    out = colmap.convert_colmap(project, tmp_path / "scene", max_sources=2, depth_num=64, image_format="png",
+    out = convert.convert_colmap(project, tmp_path / "scene", max_sources=2, depth_num=64, image_format="png",
                                 progress=False)
     scene = load_scene(out)
     names = dict(line.split() for line in (out / "image_names.txt").read_text().splitlines())

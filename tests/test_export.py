@@ -28,7 +28,7 @@ from m3vsnet.runtime.engine.backends import cpu_has_int8  # noqa: E402
 from m3vsnet.runtime.engine.model import INT8_HEAD, DepthModel  # noqa: E402
 from m3vsnet.runtime.synthetic import synthetic_views  # noqa: E402
 from m3vsnet.runtime.formats.images import read_image  # noqa: E402
-from m3vsnet.runtime.engine.driver import network_inputs  # noqa: E402
+from m3vsnet.runtime.engine.inputs import network_inputs  # noqa: E402
 from m3vsnet.runtime.formats.pfm import read_pfm  # noqa: E402
 from m3vsnet.runtime.layouts.mvsnet import load_scene  # noqa: E402
 from m3vsnet.runtime.synthetic import make_synthetic_scene  # noqa: E402

@@ -8,6 +8,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from m3vsnet.runtime.layouts import colmap
+from m3vsnet.runtime.sources import undistort
 from m3vsnet.runtime.formats.camfile import format_cam, parse_cam
 from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
@@ -157,7 +158,7 @@ def test_read_image_mutated(tmp_path_factory, ext, data):
     only_input_errors(read_image, path)
 
 
-UNDISTORTED_MODELS = sorted(colmap.UNDISTORTABLE_MODELS)
+UNDISTORTED_MODELS = sorted(undistort.UNDISTORTABLE_MODELS)
 
 
 @FUZZ
@@ -167,7 +168,7 @@ def test_undistortion_of_arbitrary_parameters(model, data):
     params = data.draw(st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=count, max_size=count))
     size = data.draw(st.tuples(st.integers(1, 40), st.integers(1, 40)))
     try:
-        undistortion = colmap.Undistortion(colmap.ColmapCamera(1, model, size[0], size[1], np.array(params)))
+        undistortion = undistort.Undistortion(colmap.ColmapCamera(1, model, size[0], size[1], np.array(params)))
         undistortion.undistort_image(np.zeros((size[1], size[0], 3), np.uint8))
     except InputError:
         pass

@@ -17,7 +17,7 @@ from plyfile import PlyData
 from torchless import run_cli_without_torch
 
 from m3vsnet.cli import main
-from m3vsnet.runtime.cli import synth
+from m3vsnet.runtime.cli import synth as cli_synth
 from m3vsnet.runtime.geometry.cameras import depth_map_camera
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import read_image

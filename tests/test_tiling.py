@@ -21,7 +21,8 @@ from m3vsnet.runtime.geometry.cameras import crop_camera
 from m3vsnet.runtime.engine.costvolume import MIN_CAMERA_DEPTH, SourceFeatures, Window, variance_volume
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import read_image
-from m3vsnet.runtime.engine.driver import DepthEstimator, network_inputs
+from m3vsnet.runtime.engine.estimator import DepthEstimator
+from m3vsnet.runtime.engine.inputs import network_inputs
 from m3vsnet.runtime.engine.memory import GIB, MAX_DEFAULT_WORK, choose_tile, default_tile, estimate_view_memory, tile_work
 from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH, DepthModel
 from m3vsnet.runtime.formats.pfm import read_pfm

@@ -7,6 +7,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
     from m3vsnet.runtime.cli.argtypes import existing_dir, float_range, fraction, int_range, new_output_dir, positive_int
 
     parser.add_argument("colmap_dir", type=existing_dir("COLMAP project folder"),
@@ -17,8 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder of the images named in the model (default: the project's images/)")
     parser.add_argument("--max-sources", type=positive_int, default=10,
                         help="source views kept per view in pair.txt (default 10)")
-    parser.add_argument("--depth-num", type=int_range(2), default=192,
-                        help="DEPTH_NUM written to the cam files (default 192)")
+    parser.add_argument("--depth-num", type=int_range(2), default=DEFAULT_DEPTH_NUM,
+                        help=f"DEPTH_NUM written to the cam files (default {DEFAULT_DEPTH_NUM})")
     parser.add_argument("--margin", type=float_range(0.0, 1.0, high_open=True), default=0.25,
                         help="depth range = [p1 * (1 - margin), p99 * (1 + margin)] of each view's sparse points, "
                              "margin in [0, 1) (default 0.25)")
@@ -30,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.layouts.colmap import convert_colmap
+    from m3vsnet.runtime.sources.convert import convert_colmap
     from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.layouts.mvsnet import load_scene
 

@@ -85,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
     estimator = None
     if args.method == "planesweep":
         from m3vsnet.runtime.engine.planesweep import DEFAULT_WINDOW, PlaneSweepEstimator
+        from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 
         if args.model is not None:
             raise InputError("--model is not used by --method planesweep", args.model)
@@ -92,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--tile belongs to the network (--method model)")
         if (args.backend, args.precision) != ("auto", "auto"):
             raise InputError("--backend and --precision belong to the network (--method model)")
-        estimator = PlaneSweepEstimator(depth_num=args.depth_num or 192, window=args.window or DEFAULT_WINDOW,
+        estimator = PlaneSweepEstimator(depth_num=args.depth_num or DEFAULT_DEPTH_NUM, window=args.window or DEFAULT_WINDOW,
                                         best_k=args.best_k, inverse_depth=args.inverse_depth,
                                         max_side=args.max_side, max_memory=args.max_memory,
                                         resize_mode=options.resize_mode)

@@ -103,7 +103,8 @@ def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources:
 
 def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
     """The description of a COLMAP project (what ``convert`` would write) and its problems."""
-    from m3vsnet.runtime.layouts.colmap import find_images_dir, plan_views, read_model
+    from m3vsnet.runtime.layouts.colmap import find_images_dir, read_model
+    from m3vsnet.runtime.sources.views import plan_views
     from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.formats.images import stored_size
 

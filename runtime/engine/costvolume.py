@@ -165,16 +165,7 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size, np.float32)])           # (3, P)
     rays = [np.ascontiguousarray(m[:3, :3] @ pixels) for m in proj_matrices]
     inv_views = np.float32(1.0 / views)
-    shape = (len(depth_values), window.height, window.width, channels)
-    size = int(np.prod(shape))
-    if out is not None:
-        if out.shape != shape or out.dtype != np.float32 or out.strides[-1] != out.itemsize:
-            raise ValueError(f"out must be a float32 {shape} array with contiguous channels, not {out.dtype} {out.shape}")
-        volume = out
-    elif buffer is not None and buffer.dtype == np.float32 and buffer.ndim == 1 and buffer.size >= size:
-        volume = buffer[:size].reshape(shape)
-    else:
-        volume = np.empty(shape, np.float32)
+    volume = _output_volume((len(depth_values), window.height, window.width, channels), out, buffer)
     # blocks of whole rows: a block of each plane is a (rows, width, C) view of the volume, strided or not
     block_rows = max(1, BLOCK_PIXELS // window.width)
     blocks = [slice(r, min(r + block_rows, window.height)) for r in range(0, window.height, block_rows)]
@@ -211,11 +202,29 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
                     total *= inv_views
                     np.subtract(squares[k, :n].reshape(block_shape), total, out=total)
 
-    count = len(depth_values)
+    _over_planes(planes, len(depth_values), threads)
+    return volume
+
+
+def _output_volume(shape: tuple[int, int, int, int], out: np.ndarray | None, buffer: np.ndarray | None
+                   ) -> np.ndarray:
+    """Where a volume of ``shape`` is written: ``out`` (checked), else the start of ``buffer`` when it
+    is a large enough flat float32 array, else new memory."""
+    size = int(np.prod(shape))
+    if out is not None:
+        if out.shape != shape or out.dtype != np.float32 or out.strides[-1] != out.itemsize:
+            raise ValueError(f"out must be a float32 {shape} array with contiguous channels, not {out.dtype} {out.shape}")
+        return out
+    if buffer is not None and buffer.dtype == np.float32 and buffer.ndim == 1 and buffer.size >= size:
+        return buffer[:size].reshape(shape)
+    return np.empty(shape, np.float32)
+
+
+def _over_planes(planes, count: int, threads: int) -> None:
+    """Call ``planes(range)`` over ``range(count)``: at once, or split in ``threads`` contiguous ranges."""
     if threads <= 1 or count < 2:
         planes(range(count))
     else:
         bounds = np.linspace(0, count, min(threads, count) + 1).round().astype(int)
         with ThreadPoolExecutor(max_workers=len(bounds) - 1) as pool:
             list(pool.map(planes, [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]))
-    return volume

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.engine.tiling import WINDOW_MULTIPLE, window_size
+from m3vsnet.runtime.geometry.constants import DEPTH_SCALE, SIZE_MULTIPLE
 
 GIB = 1024 ** 3
 
@@ -68,7 +69,7 @@ class MemoryEstimate:
         return self.bytes / GIB
 
 
-def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int, depth_scale: int = 4,
+def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int, depth_scale: int = DEPTH_SCALE,
                          window: tuple[int, int] | None = None, staged: bool = False) -> MemoryEstimate:
     """Peak memory of running one ``width x height`` view with ``depth_num`` planes and ``num_views`` views.
 
@@ -86,7 +87,7 @@ def estimate_view_memory(width: int, height: int, depth_num: int, num_views: int
     return MemoryEstimate(width, height, depth_num, num_views, int(total))
 
 
-def tile_work(width: int, height: int, tile: tuple[int, int] | None, margin: int, depth_scale: int = 4) -> float:
+def tile_work(width: int, height: int, tile: tuple[int, int] | None, margin: int, depth_scale: int = DEPTH_SCALE) -> float:
     """The work of a tile plan over the untiled one: the windows' total area (margins included) over
     the depth map's (1.0 untiled)."""
     if tile is None:
@@ -97,7 +98,7 @@ def tile_work(width: int, height: int, tile: tuple[int, int] | None, margin: int
 
 
 def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget: int, margin: int,
-                depth_scale: int = 4, max_tiles: int = 16, max_work: float | None = None) -> tuple[int, int] | None:
+                depth_scale: int = DEPTH_SCALE, max_tiles: int = 16, max_work: float | None = None) -> tuple[int, int] | None:
     """The tile size ``(w, h)`` (depth-map pixels) of the staged path within ``budget``: None when the
     whole map fits at once, else, over grids of up to ``max_tiles`` tiles per axis, the one whose
     windows fit and whose total window area (the work, margins included) is least.
@@ -137,7 +138,7 @@ def choose_tile(width: int, height: int, depth_num: int, num_views: int, budget:
 
 
 def default_tile(width: int, height: int, depth_num: int, num_views: int, margin: int,
-                 depth_scale: int = 4) -> tuple[tuple[int, int] | None, int]:
+                 depth_scale: int = DEPTH_SCALE) -> tuple[tuple[int, int] | None, int]:
     """The tile plan without ``--max-memory``, and the budget it was planned in.
 
     The default budget (:func:`memory_budget`: half of what is available, at most :data:`DEFAULT_CAP`)
@@ -197,8 +198,8 @@ def peak_rss() -> int:
     return int(peak if sys.platform == "darwin" else peak * 1024)
 
 
-def fitting_size(width: int, height: int, depth_num: int, num_views: int, budget: int, multiple: int = 32,
-                 depth_scale: int = 4) -> tuple[int, int] | None:
+def fitting_size(width: int, height: int, depth_num: int, num_views: int, budget: int, multiple: int = SIZE_MULTIPLE,
+                 depth_scale: int = DEPTH_SCALE) -> tuple[int, int] | None:
     """The largest size with the aspect of ``width x height`` (multiples of ``multiple``) whose estimate
     fits ``budget``; ``None`` when not even the smallest does."""
     lo, hi = 0.0, 1.0
@@ -217,7 +218,7 @@ def fitting_size(width: int, height: int, depth_num: int, num_views: int, budget
     return w, h
 
 
-def check_memory(estimate: MemoryEstimate, budget: int, multiple: int = 32, depth_scale: int = 4,
+def check_memory(estimate: MemoryEstimate, budget: int, multiple: int = SIZE_MULTIPLE, depth_scale: int = DEPTH_SCALE,
                  path=None) -> None:
     """:class:`InputError` before a view starts when its estimate exceeds ``budget``, saying what would fit."""
     if estimate.bytes <= budget:

@@ -29,7 +29,8 @@ cross-correlation over a ``window x window`` box (:func:`cv2.boxFilter`).
   NCC: 89% within 4 mm, by softmax mass: 82-85%): neighbouring planes 2.7 mm apart differ by only
   ~0.004 in NCC, so the mass over four planes says little about the match.
 
-:class:`PlaneSweepEstimator` has the interface of :class:`~m3vsnet.runtime.engine.driver.DepthEstimator`
+:class:`PlaneSweepEstimator` is an :class:`~m3vsnet.runtime.engine.estimator.Estimator`, as the network's
+:class:`~m3vsnet.runtime.engine.estimator.DepthEstimator` is
 (``estimate(images, cams) -> DepthResult``; views prepared the same way), so
 :func:`~m3vsnet.runtime.engine.driver.infer_scene` runs it on a scene folder with the same outputs.
 """
@@ -45,10 +46,10 @@ import numpy as np
 
 from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.engine.driver import DepthEstimator, DepthResult, output_camera
+from m3vsnet.runtime.engine.estimator import DepthResult, Estimator, output_camera
 from m3vsnet.runtime.engine.memory import GIB, memory_budget
 from m3vsnet.runtime.engine.model import ModelInfo
-from m3vsnet.runtime.geometry.preprocess import SIZE_MULTIPLE
+from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM, DEPTH_SCALE, SIZE_MULTIPLE
 
 #: Default window side (pixels of the depth map) of the NCC (5 beat 7 and 9 on the synthetic scenes at 320x256).
 DEFAULT_WINDOW = 5
@@ -223,8 +224,8 @@ def plane_sweep(ref_image: np.ndarray, ref_cam: Camera, src_images: list[np.ndar
 
 
 # --- the estimator ------------------------------------------------------------------------------
-class PlaneSweepEstimator(DepthEstimator):
-    """Depth maps by plane sweep + NCC + winner-take-all, with :class:`DepthEstimator`'s interface.
+class PlaneSweepEstimator(Estimator):
+    """Depth maps by plane sweep + NCC + winner-take-all, an :class:`Estimator` like the network's.
 
     ``depth_num`` hypotheses over the reference camera's range (the network's ``D``); views are
     prepared to the same input size as the network's (a multiple of ``size_multiple``) and the depth
@@ -234,9 +235,9 @@ class PlaneSweepEstimator(DepthEstimator):
     >>> result = est.estimate([ref_rgb, src1_rgb, src2_rgb], [ref_cam, cam1, cam2])  # doctest: +SKIP
     """
 
-    def __init__(self, depth_num: int = 192, window: int = DEFAULT_WINDOW, best_k: int | None = None,
+    def __init__(self, depth_num: int = DEFAULT_DEPTH_NUM, window: int = DEFAULT_WINDOW, best_k: int | None = None,
                  refine: bool = True, confidence: str = "ncc", temperature: float = DEFAULT_TEMPERATURE,
-                 scale: int = 4,
+                 scale: int = DEPTH_SCALE,
                  inverse_depth: bool = False, max_side: int | None = None, max_memory: float | None = None,
                  resize_mode: str = "crop", size_multiple: int = SIZE_MULTIPLE):
         if depth_num < 2:
@@ -300,7 +301,7 @@ class PlaneSweepEstimator(DepthEstimator):
 
     def estimate_prepared(self, images: list[np.ndarray], cams: list[Camera],
                           depth_values: np.ndarray | None = None) -> DepthResult:
-        """Like :meth:`DepthEstimator.estimate_prepared`: views at one input size, reference first."""
+        """Like :meth:`Estimator.estimate_prepared`: views at one input size, reference first."""
         if len(images) < 2:
             raise InputError(f"at least 2 views (reference + 1 source) are needed, not {len(images)}")
         height, width = images[0].shape[:2]

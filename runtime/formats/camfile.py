@@ -19,6 +19,7 @@ import numpy as np
 
 from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 
 log = logging.getLogger("m3vsnet")
 
@@ -134,7 +135,7 @@ def format_cam(cam: Camera) -> str:
         if cam.depth_max is not None:
             depth.append(cam.depth_max)
     elif cam.depth_max is not None:  # min..max without a plane count: write it explicitly as 4 numbers
-        num = 192
+        num = DEFAULT_DEPTH_NUM
         depth = [cam.depth_min, (cam.depth_max - cam.depth_min) / (num - 1), num, cam.depth_max]
     rows += ["", " ".join(f"{v:.9g}" for v in depth), ""]
     return "\n".join(rows)

@@ -1,4 +1,4 @@
-"""Point clouds in PLY files: binary little-endian, ``x y z nx ny nz red green blue``.
+"""Point clouds (and triangle meshes, read) in PLY files: binary little-endian, ``x y z nx ny nz red green blue``.
 
 That layout (float32 positions and normals, uchar colours named ``red green blue``) is what
 open3d, trimesh, MeshLab and CloudCompare all read.  Writes are atomic (temporary file, then
@@ -154,3 +154,17 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
     if not np.all(np.isfinite(points)):
         raise InputError("PLY file has non-finite point coordinates", path)
     return PointCloud(points, normals, colors)
+
+
+def read_ply_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The vertices ``(V, 3)``, triangles ``(F, 3)`` and vertex colours (``(V, 3)`` or None) of a PLY
+    mesh, read with plyfile (the base install); plyfile's own errors when the file is no such mesh."""
+    from plyfile import PlyData
+
+    data = PlyData.read(str(path))
+    vertex = data["vertex"].data
+    faces = np.stack(data["face"].data["vertex_indices"]) if len(data["face"].data) else np.zeros((0, 3))
+    names = vertex.dtype.names or ()
+    colors = (np.stack([vertex["red"], vertex["green"], vertex["blue"]], -1)
+              if {"red", "green", "blue"} <= set(names) else None)
+    return np.stack([vertex["x"], vertex["y"], vertex["z"]], -1), faces, colors

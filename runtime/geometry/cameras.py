@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM, DEPTH_SCALE
 
 #: How far (in image sizes) the principal point may lie outside its image before it is an error.
 PRINCIPAL_POINT_TOLERANCE = 0.5
@@ -38,7 +39,7 @@ PRINCIPAL_POINT_SPREAD = 0.2
 ORTHONORMAL_TOLERANCE = 1e-3
 #: Plane count a ``DEPTH_MIN DEPTH_INTERVAL`` cam line refers to when it gives no DEPTH_NUM (MVSNet's D):
 #: the range it describes is ``min .. min + interval * (192 - 1)``.
-REFERENCE_DEPTH_NUM = 192
+REFERENCE_DEPTH_NUM = DEFAULT_DEPTH_NUM
 
 
 @dataclass(frozen=True)
@@ -220,7 +221,7 @@ def crop_camera(cam: Camera, x0: float, y0: float) -> Camera:
     return replace(cam, intrinsic=crop_intrinsic(cam.intrinsic, x0, y0))
 
 
-def depth_map_camera(cam: Camera, factor: int = 4) -> Camera:
+def depth_map_camera(cam: Camera, factor: int = DEPTH_SCALE) -> Camera:
     """The camera of the depth map the network writes, at ``1/factor`` of its input."""
     return scale_camera(cam, 1.0 / factor)
 

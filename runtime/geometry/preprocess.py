@@ -10,9 +10,7 @@ import cv2
 import numpy as np
 
 from m3vsnet.runtime.geometry.cameras import Camera, crop_camera, resize_camera
-
-#: The network input must be a multiple of this on each side (1/4 features halved three times).
-SIZE_MULTIPLE = 32
+from m3vsnet.runtime.geometry.constants import SIZE_MULTIPLE
 
 
 def resize_view(image: np.ndarray, cam: Camera, width: int, height: int) -> tuple[np.ndarray, Camera]:

@@ -1,41 +1,27 @@
-"""COLMAP sparse models: reading (text and binary), undistortion, and conversion to MVSNet layout.
+"""COLMAP sparse models: reading them (text and binary) and finding them in a project.
 
 A COLMAP project is a folder with ``images/`` and a sparse model in ``sparse/0/`` or ``sparse/``
 (``cameras``, ``images``, ``points3D`` as ``.bin`` or ``.txt``; binary is preferred when both
 exist, as COLMAP does).  The readers here are small and self-contained (numpy + struct), so the
 runtime needs no pycolmap; the tests check them against pycolmap's own reader.
 
-Conversion (:func:`convert_colmap`) follows the usual MVSNet recipe (``colmap2mvsnet``):
-
-* non-pinhole cameras are undistorted through OpenCV to a pinhole ``K`` (:class:`Undistortion`);
-* each view's depth range is the 1st..99th percentile of the depths of the sparse points it
-  observes, widened by a margin (:func:`depth_range`);
-* source views are ranked by a triangulation-angle score summed over shared points,
-  ``exp(-(theta - theta0)^2 / (2 sigma^2))`` with ``sigma1`` for ``theta <= theta0`` and
-  ``sigma2`` above (:func:`view_selection_scores`).
-
 COLMAP's poses are world-to-camera (``x_cam = R(q) x_world + t``) and its pixel convention puts
-the centre of the top-left pixel at ``(0.5, 0.5)``; the MVSNet cams written here follow the
-project's convention (centre of the top-left pixel at ``(0, 0)``, see :mod:`cameras`), so the
-principal point is shifted by half a pixel on conversion.
+the centre of the top-left pixel at ``(0.5, 0.5)``.  Undistortion, view selection and the
+conversion to MVSNet layout are :mod:`m3vsnet.runtime.sources.undistort`,
+:mod:`m3vsnet.runtime.sources.views` and :mod:`m3vsnet.runtime.sources.convert`.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
-
-log = logging.getLogger("m3vsnet")
 
 #: COLMAP camera models: id -> (name, number of parameters).
 CAMERA_MODELS: dict[int, tuple[str, int]] = {
@@ -64,10 +50,6 @@ MODEL_PARAM_COUNTS = {name: count for name, count in CAMERA_MODELS.values()}
 #: COLMAP's "no 3D point" id (-1 in text, 2^64 - 1 in binary).
 INVALID_POINT3D = -1
 
-#: The view-selection recipe of MVSNet's colmap2mvsnet.
-THETA0_DEG = 5.0
-SIGMA1_DEG = 1.0
-SIGMA2_DEG = 10.0
 
 
 # --- the model ---------------------------------------------------------------------------------
@@ -487,347 +469,9 @@ def read_model(path: str | os.PathLike) -> ColmapModel:
     return ColmapModel(folder, fmt, cameras, images, points)
 
 
-# --- distortion models and undistortion ---------------------------------------------------------
-_OPENCV_STANDARD = {"SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"}
-_OPENCV_FISHEYE = {"OPENCV_FISHEYE", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "SIMPLE_FISHEYE", "FISHEYE"}
-_NUMPY_MODELS = {"FOV", "SIMPLE_DIVISION", "DIVISION"}
-#: Models whose images :class:`Undistortion` can bring to a pinhole camera.
-UNDISTORTABLE_MODELS = {"SIMPLE_PINHOLE", "PINHOLE"} | _OPENCV_STANDARD | _OPENCV_FISHEYE | _NUMPY_MODELS
-
-
-def opencv_distortion(camera: ColmapCamera) -> np.ndarray:
-    """OpenCV distortion coefficients of a COLMAP camera (``k1 k2 p1 p2 [k3 k4 k5 k6]`` for the
-    standard model, ``k1 k2 k3 k4`` for the fisheye model)."""
-    p, m = camera.params, camera.model
-    if m in ("SIMPLE_PINHOLE", "PINHOLE"):
-        return np.zeros(4)
-    if m == "SIMPLE_RADIAL":
-        return np.array([p[3], 0, 0, 0])
-    if m == "RADIAL":
-        return np.array([p[3], p[4], 0, 0])
-    if m == "OPENCV":
-        return p[4:8].copy()
-    if m == "FULL_OPENCV":
-        k1, k2, p1, p2, k3, k4, k5, k6 = p[4:12]
-        return np.array([k1, k2, p1, p2, k3, k4, k5, k6])
-    if m == "OPENCV_FISHEYE":
-        return p[4:8].copy()
-    if m == "SIMPLE_RADIAL_FISHEYE":
-        return np.array([p[3], 0, 0, 0])
-    if m == "RADIAL_FISHEYE":
-        return np.array([p[3], p[4], 0, 0])
-    if m in ("SIMPLE_FISHEYE", "FISHEYE"):
-        return np.zeros(4)
-    raise InputError(f"camera model {m} has no OpenCV distortion coefficients")
-
-
-def distort_normalized(camera: ColmapCamera, xy: np.ndarray) -> np.ndarray:
-    """COLMAP's forward model for the models OpenCV lacks: normalised image-plane points
-    ``(..., 2)`` (``x/z, y/z``) to distorted normalised points (before ``K``)."""
-    p, m = camera.params, camera.model
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
-    if m == "FOV":
-        omega = p[4]
-        if omega * omega < 1e-4:
-            factor = (omega * omega * r2) / 3 - omega * omega / 12 + 1
-        else:
-            tan_half = math.tan(omega / 2)
-            r = np.sqrt(r2)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                factor = np.where(r2 < 1e-4, (-2 * tan_half * (4 * r2 * tan_half ** 2 - 3)) / (3 * omega),
-                                  np.arctan(r * 2 * tan_half) / (r * omega))
-        return np.stack([x * factor, y * factor], axis=-1)
-    if m in ("SIMPLE_DIVISION", "DIVISION"):
-        # COLMAP's division model maps undistorted (u, v) to distorted ones by
-        # u_d = u * 2 / (1 + sqrt(1 - 4 k r^2)), the inverse of u = u_d / (1 + k r_d^2).
-        k = p[3] if m == "SIMPLE_DIVISION" else p[4]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            disc = 1 - 4 * k * r2
-            factor = np.where(np.abs(k * r2) < 1e-12, 1.0, 2 / (1 + np.sqrt(np.maximum(disc, 0))))
-            factor = np.where(disc < 0, np.nan, factor)
-        return np.stack([x * factor, y * factor], axis=-1)
-    raise InputError(f"camera model {m}: no forward model here")
-
-
-class Undistortion:
-    """Undistort the images of one COLMAP camera to a pinhole camera of the same size.
-
-    ``alpha`` (0..1) picks the new ``K`` as OpenCV does: 0 keeps only valid pixels (no black
-    border), 1 keeps every source pixel.  Pinhole cameras pass through unchanged.  Intrinsics
-    here are in the project's pixel convention (top-left pixel centre at ``(0, 0)``).
-    """
-
-    def __init__(self, camera: ColmapCamera, alpha: float = 0.0) -> None:
-        if camera.model not in UNDISTORTABLE_MODELS:
-            raise InputError(f"camera {camera.camera_id}: undistortion of the {camera.model} model is not supported; "
-                             f"undistort with 'colmap image_undistorter' first")
-        self.camera = camera
-        self.size = (camera.width, camera.height)
-        self.intrinsic = camera.pinhole()
-        self.intrinsic[:2, 2] -= 0.5  # COLMAP's (0.5, 0.5) pixel centre -> ours (0, 0)
-        self.kind = ("pinhole" if camera.is_pinhole else "opencv" if camera.model in _OPENCV_STANDARD
-                     else "fisheye" if camera.model in _OPENCV_FISHEYE else "numpy")
-        self.new_intrinsic = self._new_intrinsic(alpha)
-        self._maps: tuple[np.ndarray, np.ndarray] | None = None
-
-    def _new_intrinsic(self, alpha: float) -> np.ndarray:
-        k = self.intrinsic
-        if self.kind == "opencv":
-            new_k, _ = cv2.getOptimalNewCameraMatrix(k, opencv_distortion(self.camera), self.size, alpha, self.size)
-        elif self.kind == "fisheye":
-            new_k = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(
-                k, opencv_distortion(self.camera), self.size, np.eye(3), balance=alpha)
-        else:
-            new_k = k.copy()
-        new_k = np.asarray(new_k, dtype=np.float64)
-        if not np.all(np.isfinite(new_k)) or new_k[0, 0] <= 0 or new_k[1, 1] <= 0:
-            raise InputError(f"camera {self.camera.camera_id}: its {self.camera.model} distortion cannot be undone "
-                             f"into a pinhole camera (parameters {self.camera.params.tolist()})")
-        return new_k
-
-    def maps(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(map_x, map_y)`` float32 ``(H, W)``: where in the distorted image each new pixel samples."""
-        if self._maps is None:
-            w, h = self.size
-            k, new_k = self.intrinsic, self.new_intrinsic
-            if self.kind in ("opencv", "pinhole"):
-                dist = opencv_distortion(self.camera)
-                map_x, map_y = cv2.initUndistortRectifyMap(k, dist, None, new_k, self.size, cv2.CV_32FC1)
-            elif self.kind == "fisheye":
-                map_x, map_y = cv2.fisheye.initUndistortRectifyMap(
-                    k, opencv_distortion(self.camera), np.eye(3), new_k, self.size, cv2.CV_32FC1)
-            else:
-                u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-                pix = self.distort_pixels(np.stack([u, v], axis=-1))
-                map_x, map_y = pix[..., 0].astype(np.float32), pix[..., 1].astype(np.float32)
-            self._maps = (map_x, map_y)
-        return self._maps
-
-    def distort_pixels(self, pixels: np.ndarray) -> np.ndarray:
-        """Pixels ``(..., 2)`` of the undistorted image to the distorted (original) image's pixels."""
-        pixels = np.asarray(pixels, dtype=np.float64)
-        homog = np.concatenate([pixels, np.ones_like(pixels[..., :1])], axis=-1)
-        norm = (homog @ np.linalg.inv(self.new_intrinsic).T)[..., :2]
-        if self.kind == "pinhole":
-            dist_norm = norm
-        elif self.kind == "opencv":
-            pts = np.concatenate([norm, np.ones_like(norm[..., :1])], axis=-1).reshape(-1, 1, 3)
-            out, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.intrinsic, opencv_distortion(self.camera))
-            return out.reshape(pixels.shape)
-        elif self.kind == "fisheye":
-            pts = np.concatenate([norm, np.ones_like(norm[..., :1])], axis=-1).reshape(-1, 1, 3)
-            out, _ = cv2.fisheye.projectPoints(pts, np.zeros(3), np.zeros(3), self.intrinsic,
-                                               opencv_distortion(self.camera))
-            return out.reshape(pixels.shape)
-        else:
-            dist_norm = distort_normalized(self.camera, norm)
-        homog = np.concatenate([dist_norm, np.ones_like(dist_norm[..., :1])], axis=-1)
-        return (homog @ self.intrinsic.T)[..., :2]
-
-    def undistort_image(self, image: np.ndarray) -> np.ndarray:
-        """The undistorted image (bilinear; pixels from outside the source are black)."""
-        if self.kind == "pinhole":
-            return image
-        h, w = image.shape[:2]
-        if (w, h) != self.size:
-            raise InputError(f"image is {w}x{h} but its COLMAP camera {self.camera.camera_id} is "
-                             f"{self.size[0]}x{self.size[1]}")
-        map_x, map_y = self.maps()
-        return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-
-
-# --- depth ranges and view selection ----------------------------------------------------------
-def observed_points(model: ColmapModel, image: ColmapImage, index: dict[int, int] | None = None) -> np.ndarray:
-    """Rows into ``model.points`` of the 3D points ``image`` observes (each once)."""
-    index = model.point_index() if index is None else index
-    rows = {index[pid] for pid in image.point3d_ids.tolist() if pid != INVALID_POINT3D and pid in index}
-    return np.array(sorted(rows), dtype=np.int64)
-
-
-def depth_range(depths: np.ndarray, margin: float = 0.25, low: float = 1.0, high: float = 99.0
-                ) -> tuple[float, float] | None:
-    """``(depth_min, depth_max)`` from the ``low``/``high`` percentiles of positive depths,
-    widened to ``p_low * (1 - margin)`` and ``p_high * (1 + margin)``; ``None`` without depths."""
-    depths = np.asarray(depths, dtype=np.float64)
-    depths = depths[np.isfinite(depths) & (depths > 0)]
-    if depths.size == 0:
-        return None
-    near, far = np.percentile(depths, [low, high])
-    near, far = near * (1 - margin), far * (1 + margin)
-    if far <= near:
-        far = near * (1 + 2 * max(margin, 0.01))
-    return float(near), float(far)
-
-
-def view_selection_scores(model: ColmapModel, image_ids: list[int], theta0: float = THETA0_DEG,
-                          sigma1: float = SIGMA1_DEG, sigma2: float = SIGMA2_DEG) -> np.ndarray:
-    """``(N, N)`` symmetric scores: for each pair of images, the sum over their shared 3D points
-    of ``exp(-(theta - theta0)^2 / (2 sigma^2))``, ``theta`` the triangulation angle in degrees,
-    ``sigma = sigma1`` for ``theta <= theta0`` else ``sigma2`` (MVSNet's colmap2mvsnet)."""
-    index = model.point_index()
-    xyz = model.points.xyz
-    rows = [observed_points(model, model.images[i], index) for i in image_ids]
-    centers = [model.images[i].center for i in image_ids]
-    count = len(image_ids)
-    scores = np.zeros((count, count))
-    for a in range(count):
-        for b in range(a + 1, count):
-            shared = np.intersect1d(rows[a], rows[b], assume_unique=True)
-            if shared.size == 0:
-                continue
-            scores[a, b] = scores[b, a] = triangulation_score(centers[a] - xyz[shared], centers[b] - xyz[shared],
-                                                              theta0, sigma1, sigma2)
-    return scores
-
-
-def triangulation_score(ray_a: np.ndarray, ray_b: np.ndarray, theta0: float = THETA0_DEG,
-                        sigma1: float = SIGMA1_DEG, sigma2: float = SIGMA2_DEG) -> float:
-    """MVSNet's view-selection score of shared points seen along rays ``(P, 3)`` from two cameras:
-    the sum of ``exp(-(theta - theta0)^2 / (2 sigma^2))`` over the points' triangulation angles
-    (degrees), ``sigma1`` below ``theta0`` and ``sigma2`` above; zero-length rays are left out."""
-    norms = np.linalg.norm(ray_a, axis=1) * np.linalg.norm(ray_b, axis=1)
-    ok = norms > 0
-    cos = np.clip(np.sum(ray_a * ray_b, axis=1)[ok] / norms[ok], -1.0, 1.0)
-    theta = np.degrees(np.arccos(cos))
-    sigma = np.where(theta <= theta0, sigma1, sigma2)
-    return float(np.sum(np.exp(-((theta - theta0) ** 2) / (2 * sigma ** 2))))
-
-
-# --- planning and writing the conversion ----------------------------------------------------------
-@dataclass
-class PlannedView:
-    """One view of the converted scene."""
-
-    view_id: int
-    image: ColmapImage
-    camera: ColmapCamera
-    num_points: int
-    depth_range: tuple[float, float] | None
-    sources: list[tuple[int, float]]  # every view sharing points, best first (view id, score)
-    problems: list[str] = field(default_factory=list)
-
-
-def plan_views(model: ColmapModel, margin: float = 0.25) -> list[PlannedView]:
-    """Views of the converted scene, in image-name order: depth range and ranked sources of each."""
-    ordered = sorted(model.images.values(), key=lambda im: (im.name, im.image_id))
-    ids = [im.image_id for im in ordered]
-    index = model.point_index()
-    scores = view_selection_scores(model, ids)
-    views = []
-    for view_id, image in enumerate(ordered):
-        rows = observed_points(model, image, index)
-        depths = (model.points.xyz[rows] @ image.rotation.T + image.tvec)[:, 2] if rows.size else np.zeros(0)
-        rng = depth_range(depths, margin)
-        problems = []
-        if rows.size == 0:
-            problems.append("observes no 3D points (no depth range)")
-        elif rng is None:
-            problems.append("all its 3D points are behind the camera")
-        order = [j for j in np.argsort(-scores[view_id], kind="stable") if j != view_id and scores[view_id, j] > 0]
-        sources = [(int(j), float(scores[view_id, j])) for j in order]
-        camera = model.cameras[image.camera_id]
-        if camera.model not in UNDISTORTABLE_MODELS:
-            problems.append(f"camera model {camera.model} cannot be undistorted here")
-        views.append(PlannedView(view_id, image, camera, int(rows.size), rng, sources, problems))
-    return views
-
-
 def find_images_dir(project: Path, model_dir: Path) -> Path:
     """The images folder of a COLMAP project: ``images/`` beside ``sparse/`` (or above the model)."""
     for folder in (project, *model_dir.parents):
         if (folder / "images").is_dir():
             return folder / "images"
     return project / "images"
-
-
-def convert_colmap(project_dir: str | os.PathLike, out_dir: str | os.PathLike, images_dir: str | os.PathLike | None = None,
-                   max_sources: int = 10, depth_num: int = 192, margin: float = 0.25, alpha: float = 0.0,
-                   image_format: str = "jpg", progress: bool = True, into_existing: bool = False) -> Path:
-    """Convert a COLMAP project to an MVSNet-layout scene at ``out_dir`` (images/, cams/, pair.txt).
-
-    Views are numbered in image-name order; ``out_dir/image_names.txt`` maps each id to the
-    COLMAP image name.  Images are undistorted to pinhole cameras; cam files carry the 4-number
-    depth line ``DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX``.  Views whose depth range cannot be
-    estimated are skipped with a warning.  Every file is written atomically.
-
-    ``out_dir`` must be absent or empty: everything (images present, of their cameras' sizes) is
-    checked first, and the scene is built beside it and renamed into place, so a failed or
-    interrupted conversion leaves nothing half-built.  ``into_existing`` writes into a folder that
-    holds other things (the SfM workspace of :func:`m3vsnet.runtime.sources.sfm.images_to_scene`).
-    """
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-    from m3vsnet.runtime.formats.camfile import write_cam
-    from m3vsnet.runtime.formats.images import read_image, stored_size, write_image
-    from m3vsnet.runtime.formats.pairfile import write_pairs
-
-    if depth_num < 2:
-        raise InputError(f"--depth-num must be at least 2, not {depth_num}")
-    if image_format not in ("jpg", "png"):
-        raise InputError(f"image format must be jpg or png, not {image_format!r}")
-    project = Path(project_dir)
-    model = read_model(project)
-    if not model.images:
-        raise InputError("the COLMAP model has no registered images", model.path)
-    images_root = Path(images_dir) if images_dir is not None else find_images_dir(project, model.path)
-    if not images_root.is_dir():
-        raise InputError("images folder of the COLMAP project is missing (pass --images)", images_root)
-    views = plan_views(model, margin)
-    kept = [v for v in views if not v.problems]
-    for view in views:
-        if view.problems:
-            log.warning("%s: skipped (%s)", view.image.name, "; ".join(view.problems))
-    if not kept:
-        raise InputError("no view of the COLMAP model can be converted", model.path)
-    new_ids = {v.view_id: i for i, v in enumerate(kept)}
-    out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not into_existing)):
-        raise InputError("output folder is not empty (give a new or empty folder)" if out.is_dir()
-                         else "is a file, not a folder", out)
-    for view in kept:  # everything checked before anything is written
-        image_path = images_root / view.image.name
-        if not image_path.is_file():
-            raise InputError("image file named by the COLMAP model is missing", image_path)
-        height, width = stored_size(image_path)
-        if (width, height) != (view.camera.width, view.camera.height):
-            raise InputError(f"the image is {width}x{height} but its COLMAP camera {view.camera.camera_id} is "
-                             f"{view.camera.width}x{view.camera.height}", image_path)
-    # Built beside the target and renamed at the end: an interrupted conversion leaves no half scene.
-    final = out
-    if not into_existing:
-        out = out.parent / f".{out.name}.partial"
-        if out.exists():
-            import shutil
-
-            shutil.rmtree(out)
-    undistortions: dict[int, Undistortion] = {}
-    pairs = {}
-    iterator = kept
-    if progress:
-        from tqdm import tqdm
-        iterator = tqdm(kept, desc="convert", unit="view", leave=False)
-    for view in iterator:
-        view_id = new_ids[view.view_id]
-        image_path = images_root / view.image.name
-        undistortion = undistortions.get(view.camera.camera_id)
-        if undistortion is None:
-            undistortion = undistortions[view.camera.camera_id] = Undistortion(view.camera, alpha)
-        image = read_image(image_path)
-        try:
-            image = undistortion.undistort_image(image)
-        except InputError as err:
-            raise InputError(err.message, image_path) from None
-        near, far = view.depth_range
-        cam = Camera(view.image.extrinsic, undistortion.new_intrinsic, near, (far - near) / (depth_num - 1),
-                     depth_num, far)
-        write_image(out / "images" / f"{view_id:08d}.{image_format}", image)
-        write_cam(out / "cams" / f"{view_id:08d}_cam.txt", cam)
-        pairs[view_id] = [(new_ids[src], score) for src, score in view.sources if src in new_ids][:max_sources]
-    write_pairs(out / "pair.txt", pairs)
-    atomic_write_text(out / "image_names.txt",
-                      "".join(f"{new_ids[v.view_id]:08d} {v.image.name}\n" for v in kept))
-    if not into_existing:
-        if final.is_dir():
-            final.rmdir()  # empty (checked above)
-        os.replace(out, final)
-    return final

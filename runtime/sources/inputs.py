@@ -1,7 +1,7 @@
 """What users point the tools at, and how each kind becomes an MVSNet-layout scene.
 
 An input is an MVSNet-layout scene (``cams/`` and ``images/``), a COLMAP project (converted with
-:func:`m3vsnet.runtime.layouts.colmap.convert_colmap`) or a plain folder of photos (structure from motion
+:func:`m3vsnet.runtime.sources.convert.convert_colmap`) or a plain folder of photos (structure from motion
 first, :func:`m3vsnet.runtime.sources.sfm.images_to_scene`).  ``m3vsnet reconstruct`` and ``m3vsnet adapt``
 both take any of them.
 """
@@ -39,7 +39,7 @@ def prepare_scene(path: Path, kind: str, scene_dir: Path, resume: bool = False, 
     if kind in ("mvsnet", "demo"):
         return path
     if kind == "colmap":
-        from m3vsnet.runtime.layouts.colmap import convert_colmap
+        from m3vsnet.runtime.sources.convert import convert_colmap
 
         if not (resume and (scene_dir / "pair.txt").is_file()):
             if scene_dir.exists():  # our own conversion, left half-done or to be made again

@@ -2,7 +2,7 @@
 
 The stages are COLMAP's own, kept apart: SIFT feature extraction, feature matching (exhaustive or
 sequential), incremental mapping (the largest model is kept), and undistortion to pinhole cameras.
-The result is a COLMAP project (``images/`` + ``sparse/``) that :func:`m3vsnet.runtime.layouts.colmap.
+The result is a COLMAP project (``images/`` + ``sparse/``) that :func:`m3vsnet.runtime.sources.convert.
 convert_colmap` turns into an MVSNet-layout scene; :func:`images_to_scene` does both.
 
 pycolmap is the optional ``[sfm]`` extra: it is imported inside the functions that need it, so this
@@ -35,6 +35,7 @@ import numpy as np
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, is_image_file, read_image
+from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 
 log = logging.getLogger("m3vsnet")
 
@@ -132,6 +133,53 @@ def run_sfm(
     """
     image_dir = Path(image_dir)
     work_dir = Path(work_dir)
+    _check_options(image_dir, matcher, camera_model, max_image_size)
+    project = work_dir / "dense"
+    summary_path = work_dir / SUMMARY_NAME
+    if resume and summary_path.is_file() and (project / "sparse").is_dir():
+        return project
+    names = list_images(image_dir)
+    readable, unreadable, shared_camera = _usable_images(image_dir, names, single_camera)
+    pycolmap = _import_pycolmap(image_dir)
+    database, mapping_dir, sparse_dir = _fresh_workspace(work_dir, project, summary_path)
+    options = {"max_image_size": max_image_size, "camera_model": camera_model, "single_camera": shared_camera,
+               "matcher": matcher, "max_num_features": max_num_features,
+               "refine_principal_point": refine_principal_point, "seed": seed}
+    cpu = pycolmap.Device.cpu
+    times: dict[str, float] = {}
+    bar = _stage_bar(progress, 4)
+    try:
+        with _colmap_log_level(pycolmap, verbose):
+            pycolmap.set_random_seed(seed)
+            with _stage(bar, times, "features", f"features ({len(readable)} images)"):
+                _extract_features(pycolmap, database, image_dir, readable, options, num_threads, cpu)
+            with _stage(bar, times, "matching", f"matching ({matcher})"):
+                _match_features(pycolmap, database, matcher, num_threads, cpu)
+            with _stage(bar, times, "mapping", "incremental mapping"):
+                models = _map(pycolmap, database, image_dir, mapping_dir, num_threads, seed, refine_principal_point)
+            best = _keep_largest(models, mapping_dir, sparse_dir, len(readable), matcher, image_dir)
+            with _stage(bar, times, "undistortion", "undistortion"):
+                undistort = pycolmap.UndistortCameraOptions()
+                undistort.max_image_size = max_image_size
+                pycolmap.undistort_images(project, sparse_dir, image_dir, output_type="COLMAP",
+                                          undistort_options=undistort, num_threads=num_threads)
+    except InputError:
+        raise
+    except (RuntimeError, ValueError) as err:
+        # COLMAP's own failures (a broken database, an image it cannot decode...): one line, no traceback.
+        raise InputError(f"structure from motion failed: {err}", image_dir) from None
+    finally:
+        bar.close()
+    summary = _summary(image_dir, names, readable, unreadable, models, best, options, times, pycolmap.__version__)
+    if summary["unregistered"]:
+        log.warning("%s: %d image(s) not registered: %s", image_dir, len(summary["unregistered"]),
+                    ", ".join(summary["unregistered"]))
+    atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
+    return project
+
+
+def _check_options(image_dir: Path, matcher: str, camera_model: str, max_image_size: int) -> None:
+    """:class:`InputError` for an unknown matcher or camera model, or too small a ``max_image_size``."""
     if matcher not in MATCHERS:
         raise InputError(f"unknown matcher {matcher!r}; choose one of {', '.join(MATCHERS)}", image_dir)
     if camera_model not in CAMERA_MODELS:
@@ -140,12 +188,12 @@ def run_sfm(
     if max_image_size < MIN_IMAGE_SIZE:
         raise InputError(f"max_image_size must be at least {MIN_IMAGE_SIZE} pixels, not {max_image_size}",
                          image_dir)
-    project = work_dir / "dense"
-    summary_path = work_dir / SUMMARY_NAME
-    if resume and summary_path.is_file() and (project / "sparse").is_dir():
-        return project
 
-    names = list_images(image_dir)
+
+def _usable_images(image_dir: Path, names: list[str], single_camera: bool
+                   ) -> tuple[list[str], dict[str, str], bool]:
+    """The readable images among ``names``, the unreadable ones (name -> reason) and whether they can
+    share one camera; :class:`InputError` when fewer than :data:`MIN_IMAGES` are readable."""
     if len(names) < MIN_IMAGES:
         raise InputError(f"structure from motion needs at least {MIN_IMAGES} images, found {len(names)}"
                          f" (image files: {' '.join(IMAGE_SUFFIXES)})", image_dir)
@@ -163,12 +211,14 @@ def run_sfm(
     if single_camera and not shared_camera:
         log.warning("%s: the images have %d different sizes; using one camera per image instead of "
                     "one shared camera", image_dir, len(sizes))
+    return readable, unreadable, shared_camera
 
-    pycolmap = _import_pycolmap(image_dir)
+
+def _fresh_workspace(work_dir: Path, project: Path, summary_path: Path) -> tuple[Path, Path, Path]:
+    """``work_dir`` emptied of an earlier run's results; returns the database, mapping and model paths."""
     work_dir.mkdir(parents=True, exist_ok=True)
     database = work_dir / "database.db"
     mapping_dir = work_dir / ".mapping"
-    sparse_dir = work_dir / "sparse" / "0"
     summary_path.unlink(missing_ok=True)
     # A fresh run: features from an earlier, different run must not leak into this one.
     for stale in (database, mapping_dir, work_dir / "sparse", project):
@@ -176,87 +226,84 @@ def run_sfm(
             shutil.rmtree(stale)
         elif stale.exists():
             stale.unlink()
+    return database, mapping_dir, work_dir / "sparse" / "0"
 
-    cpu = pycolmap.Device.cpu
-    times: dict[str, float] = {}
-    bar = _stage_bar(progress, 4)
-    try:
-        with _colmap_log_level(pycolmap, verbose):
-            pycolmap.set_random_seed(seed)
 
-            start = time.perf_counter()
-            bar.set_postfix_str(f"features ({len(readable)} images)")
-            extraction = pycolmap.FeatureExtractionOptions()
-            extraction.use_gpu = False
-            extraction.max_image_size = max_image_size
-            extraction.num_threads = num_threads
-            extraction.sift.max_num_features = max_num_features
-            reader = pycolmap.ImageReaderOptions()
-            reader.camera_model = camera_model
-            pycolmap.extract_features(
-                database, image_dir, image_names=readable,
-                camera_mode=pycolmap.CameraMode.SINGLE if shared_camera else pycolmap.CameraMode.PER_IMAGE,
-                reader_options=reader, extraction_options=extraction, device=cpu)
-            times["features"] = time.perf_counter() - start
-            bar.update()
+@contextlib.contextmanager
+def _stage(bar, times: dict[str, float], key: str, label: str) -> Iterator[None]:
+    """One SfM stage: shown on the bar as ``label``, its seconds recorded as ``times[key]`` once it is done."""
+    start = time.perf_counter()
+    bar.set_postfix_str(label)
+    yield
+    times[key] = time.perf_counter() - start
+    bar.update()
 
-            start = time.perf_counter()
-            bar.set_postfix_str(f"matching ({matcher})")
-            matching = pycolmap.FeatureMatchingOptions()
-            matching.use_gpu = False
-            matching.num_threads = num_threads
-            if matcher == "exhaustive":
-                pycolmap.match_exhaustive(database, matching_options=matching, device=cpu)
-            else:
-                pycolmap.match_sequential(database, matching_options=matching, device=cpu)
-            times["matching"] = time.perf_counter() - start
-            bar.update()
 
-            start = time.perf_counter()
-            bar.set_postfix_str("incremental mapping")
-            mapping = pycolmap.IncrementalPipelineOptions()
-            mapping.num_threads = num_threads
-            mapping.random_seed = seed
-            mapping.ba_use_gpu = False
-            mapping.ba_refine_principal_point = refine_principal_point
-            # Small sets (a handful of photos) are still worth a model.
-            mapping.min_model_size = MIN_IMAGES
-            mapping_dir.mkdir(parents=True)
-            models = pycolmap.incremental_mapping(database, image_dir, mapping_dir, options=mapping)
-            times["mapping"] = time.perf_counter() - start
-            bar.update()
+def _extract_features(pycolmap, database: Path, image_dir: Path, readable: list[str], options: dict,
+                      num_threads: int, device) -> None:
+    """SIFT features of the readable images into the database (one camera, or one per image)."""
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.use_gpu = False
+    extraction.max_image_size = options["max_image_size"]
+    extraction.num_threads = num_threads
+    extraction.sift.max_num_features = options["max_num_features"]
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options["camera_model"]
+    pycolmap.extract_features(
+        database, image_dir, image_names=readable,
+        camera_mode=pycolmap.CameraMode.SINGLE if options["single_camera"] else pycolmap.CameraMode.PER_IMAGE,
+        reader_options=reader, extraction_options=extraction, device=device)
 
-            best = max(models.values(), key=lambda rec: rec.num_reg_images(), default=None)
-            registered = 0 if best is None else best.num_reg_images()
-            if registered < MIN_IMAGES:
-                shutil.rmtree(mapping_dir, ignore_errors=True)
-                hint = " (or use the exhaustive matcher)" if matcher == "sequential" else ""
-                raise InputError(
-                    f"structure from motion registered {registered} of {len(readable)} images "
-                    f"(at least {MIN_IMAGES} are needed); the photos need more overlap and texture{hint}",
-                    image_dir)
-            sparse_dir.mkdir(parents=True)
-            best.write(sparse_dir)
-            shutil.rmtree(mapping_dir)
 
-            start = time.perf_counter()
-            bar.set_postfix_str("undistortion")
-            undistort = pycolmap.UndistortCameraOptions()
-            undistort.max_image_size = max_image_size
-            pycolmap.undistort_images(project, sparse_dir, image_dir, output_type="COLMAP",
-                                      undistort_options=undistort, num_threads=num_threads)
-            times["undistortion"] = time.perf_counter() - start
-            bar.update()
-    except InputError:
-        raise
-    except (RuntimeError, ValueError) as err:
-        # COLMAP's own failures (a broken database, an image it cannot decode...): one line, no traceback.
-        raise InputError(f"structure from motion failed: {err}", image_dir) from None
-    finally:
-        bar.close()
+def _match_features(pycolmap, database: Path, matcher: str, num_threads: int, device) -> None:
+    """Feature matches of every pair (exhaustive) or of neighbours in file-name order (sequential)."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.use_gpu = False
+    matching.num_threads = num_threads
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, matching_options=matching, device=device)
+    else:
+        pycolmap.match_sequential(database, matching_options=matching, device=device)
 
+
+def _map(pycolmap, database: Path, image_dir: Path, mapping_dir: Path, num_threads: int, seed: int,
+         refine_principal_point: bool) -> dict:
+    """COLMAP's incremental mapping: every reconstruction it makes, by index."""
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.num_threads = num_threads
+    mapping.random_seed = seed
+    mapping.ba_use_gpu = False
+    mapping.ba_refine_principal_point = refine_principal_point
+    # Small sets (a handful of photos) are still worth a model.
+    mapping.min_model_size = MIN_IMAGES
+    mapping_dir.mkdir(parents=True)
+    return pycolmap.incremental_mapping(database, image_dir, mapping_dir, options=mapping)
+
+
+def _keep_largest(models: dict, mapping_dir: Path, sparse_dir: Path, num_readable: int, matcher: str,
+                  image_dir: Path):
+    """The reconstruction with the most registered images, written to ``sparse_dir``; :class:`InputError`
+    when it registers fewer than :data:`MIN_IMAGES`."""
+    best = max(models.values(), key=lambda rec: rec.num_reg_images(), default=None)
+    registered = 0 if best is None else best.num_reg_images()
+    if registered < MIN_IMAGES:
+        shutil.rmtree(mapping_dir, ignore_errors=True)
+        hint = " (or use the exhaustive matcher)" if matcher == "sequential" else ""
+        raise InputError(
+            f"structure from motion registered {registered} of {num_readable} images "
+            f"(at least {MIN_IMAGES} are needed); the photos need more overlap and texture{hint}",
+            image_dir)
+    sparse_dir.mkdir(parents=True)
+    best.write(sparse_dir)
+    shutil.rmtree(mapping_dir)
+    return best
+
+
+def _summary(image_dir: Path, names: list[str], readable: list[str], unreadable: dict[str, str], models: dict,
+             best, options: dict, times: dict[str, float], version: str) -> dict[str, Any]:
+    """What ``sfm.json`` records of a finished run."""
     registered_names = sorted(img.name for img in best.images.values() if img.has_pose)
-    summary: dict[str, Any] = {
+    return {
         "image_dir": str(image_dir.resolve()),
         "images_found": len(names),
         "images_readable": len(readable),
@@ -266,18 +313,10 @@ def run_sfm(
         "models": len(models),
         "points3D": best.num_points3D(),
         "mean_reprojection_error_px": best.compute_mean_reprojection_error(),
-        "options": {"max_image_size": max_image_size, "camera_model": camera_model,
-                    "single_camera": shared_camera, "matcher": matcher,
-                    "max_num_features": max_num_features, "refine_principal_point": refine_principal_point,
-                    "seed": seed},
+        "options": options,
         "seconds": times,
-        "pycolmap_version": pycolmap.__version__,
+        "pycolmap_version": version,
     }
-    if summary["unregistered"]:
-        log.warning("%s: %d image(s) not registered: %s", image_dir, len(summary["unregistered"]),
-                    ", ".join(summary["unregistered"]))
-    atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
-    return project
 
 
 def similarity_align(src_points: np.ndarray, dst_points: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -320,21 +359,21 @@ def images_to_scene(
     num_threads: int = -1,
     seed: int = 0,
     max_sources: int = 10,
-    depth_num: int = 192,
+    depth_num: int = DEFAULT_DEPTH_NUM,
     margin: float = 0.25,
     image_format: str = "jpg",
     resume: bool = False,
     progress: bool = True,
 ) -> Path:
     """A plain folder of photos to an MVSNet-layout scene at ``out_dir``: :func:`run_sfm`, then
-    :func:`m3vsnet.runtime.layouts.colmap.convert_colmap` (depth ranges from the sparse points, view selection).
+    :func:`m3vsnet.runtime.sources.convert.convert_colmap` (depth ranges from the sparse points, view selection).
 
     The SfM workspace goes to ``work_dir`` (default ``out_dir/sfm``; scene loaders ignore it).
     The scene is scale-free: its units are those of the SfM reconstruction.
     ``resume=True`` reuses a finished SfM run and a finished conversion (``image_names.txt``,
     written last by the converter).
     """
-    from m3vsnet.runtime.layouts.colmap import convert_colmap
+    from m3vsnet.runtime.sources.convert import convert_colmap
 
     out = Path(out_dir)
     work = Path(work_dir) if work_dir is not None else out / "sfm"
