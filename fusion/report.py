@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.fusion.ply import PointCloud
-from m3vsnet.runtime.cameras import Camera
+from m3vsnet.runtime.formats.ply import PointCloud
+from m3vsnet.runtime.geometry.cameras import Camera
 
 log = logging.getLogger("m3vsnet")
 
@@ -278,7 +278,7 @@ def render_report(summary: dict, data: dict, previews: str = "", title: str | No
 
 def run_cameras(run_dir: Path) -> list[Camera]:
     """The cameras of a run folder's cams/, in id order (unreadable ones skipped)."""
-    from m3vsnet.runtime.camfile import read_cam
+    from m3vsnet.runtime.formats.camfile import read_cam
     from m3vsnet.runtime.errors import InputError
 
     cams = []
@@ -299,8 +299,8 @@ def write_run_report(run_dir: str | Path, mesh=None, extra: dict | None = None, 
     (or ``RUN/mesh.ply`` when that exists and no mesh is given), the previews.  ``fused_anew``: the
     cloud was fused anew, so the mesh file and the cloud metrics of report.json are stale and left
     out.  Returns the path."""
-    from m3vsnet.fusion.ply import read_ply
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.ply import read_ply
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
 
     run_dir = Path(run_dir)
     summary: dict = {"scene": run_dir.resolve().name}
@@ -326,19 +326,12 @@ def write_run_report(run_dir: str | Path, mesh=None, extra: dict | None = None, 
 
 
 def _read_ply_mesh(path: Path):
-    """A PLY mesh read with plyfile (the base install), or None when it cannot be read."""
-    from plyfile import PlyData
-
+    """A PLY mesh (:func:`~m3vsnet.runtime.formats.ply.read_ply_mesh`), or None when it cannot be read."""
     from m3vsnet.fusion.mesh import Mesh
+    from m3vsnet.runtime.formats.ply import read_ply_mesh
 
     try:
-        data = PlyData.read(str(path))
-        vertex = data["vertex"].data
-        faces = np.stack(data["face"].data["vertex_indices"]) if len(data["face"].data) else np.zeros((0, 3))
-        names = vertex.dtype.names or ()
-        colors = (np.stack([vertex["red"], vertex["green"], vertex["blue"]], -1)
-                  if {"red", "green", "blue"} <= set(names) else None)
-        return Mesh(np.stack([vertex["x"], vertex["y"], vertex["z"]], -1), faces, colors)
+        return Mesh(*read_ply_mesh(path))
     except Exception as exc:  # a stale or foreign file must not stop the report
         log.warning("%s is not a readable triangle mesh (%s); the report leaves it out", path, exc)
         return None
@@ -348,7 +341,7 @@ def write_index(out_root: str | Path, rows: list[dict]) -> Path:
     """``OUT/index.html``: one row per scene (name, status, views, points, seconds, overall, note)
     with a link to its report."""
     from m3vsnet import __version__
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
 
     out_root = Path(out_root)
     lines = []

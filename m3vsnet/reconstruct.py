@@ -1,8 +1,8 @@
 """``m3vsnet reconstruct``: scenes or image folders to depth maps and fused point clouds.
 
 This is the composition of the stages, each of which also runs alone on files:
-structure from motion (``runtime.sfm``, plain image folders only) or COLMAP conversion
-(``runtime.colmap``), inference (``runtime.inference``, ``m3vsnet infer``), fusion
+structure from motion (``runtime.sources.sfm``, plain image folders only) or COLMAP conversion
+(``runtime.sources.convert``), inference (``runtime.engine.driver``, ``m3vsnet infer``), fusion
 (``fusion.fuse``, ``m3vsnet fuse``) and evaluation (``fusion.metrics``).
 
 With no input it runs the built-in demo: a synthetic scene (made once, then reused from the
@@ -81,7 +81,7 @@ def demo_scene(width: int = DEMO_SIZE[0], height: int = DEMO_SIZE[1]) -> Path:
 def find_scenes(inputs: list[Path]) -> list[SceneInput]:
     """Expand the command-line inputs into scenes: each input is a scene, or a folder of scenes."""
     from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.inputs import classify
+    from m3vsnet.runtime.sources.inputs import classify
 
     scenes: list[SceneInput] = []
     seen: set[str] = set()
@@ -128,9 +128,9 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.cli_fuse import add_threshold_arguments
     from m3vsnet.fusion.fuse import PRESETS, FusionOptions
-    from m3vsnet.runtime.backends import add_backend_arguments
-    from m3vsnet.runtime.cli_infer import view_list
-    from m3vsnet.runtime.cli_types import (existing_file, existing_path, int_range, nonnegative_float,
+    from m3vsnet.runtime.engine.backends import add_backend_arguments
+    from m3vsnet.runtime.cli.infer import view_list
+    from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, nonnegative_float,
                                            nonnegative_int, output_dir, positive_float, positive_int)
 
     dtu = FusionOptions(**PRESETS["dtu"])
@@ -188,7 +188,7 @@ def evaluate_ground_truth(cloud, scene_dir: Path, run_dir: Path, mesh=None) -> d
     ground truth's) against the scene's exact ground truth (:func:`has_ground_truth`), and its depth maps'
     errors where they are at the ground truth's size."""
     from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs
-    from m3vsnet.fusion.ply import read_ply
+    from m3vsnet.runtime.formats.ply import read_ply
     from m3vsnet.runtime.errors import InputError
 
     gt_cloud = read_ply(scene_dir / "gt" / "points.ply")
@@ -239,7 +239,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     scene where nothing changed is skipped.  Nothing is written before the scene's checks pass; then the
     batch folder and the scene's run folder are claimed (made, marked, locked: ``claims``).
     """
-    from m3vsnet.runtime.guard import FolderClaims
+    from m3vsnet.runtime.formats.guard import FolderClaims
 
     if claims is None:
         with FolderClaims() as own:
@@ -262,7 +262,7 @@ class SceneJob:
 
     def claim(self) -> None:
         """The batch folder and this scene's run folder, made, marked and locked (once)."""
-        from m3vsnet.runtime.guard import BATCH_KIND, RUN_KIND
+        from m3vsnet.runtime.formats.guard import BATCH_KIND, RUN_KIND
 
         self.claims.take(self.out_root, BATCH_KIND, "batch folder")
         self.claims.take(self.run_dir, RUN_KIND, "scene's run folder")
@@ -300,7 +300,7 @@ class SceneJob:
 
     def input_scene(self) -> Path:
         """The MVSNet-layout scene: the input itself, or its conversion (COLMAP) or SfM (photos) in the run folder."""
-        from m3vsnet.runtime.inputs import prepare_scene
+        from m3vsnet.runtime.sources.inputs import prepare_scene
 
         if self.scene.kind not in ("colmap", "images"):
             return self.scene.path
@@ -321,13 +321,13 @@ class SceneJob:
                                          resume=args.resume, progress=not args.quiet)
             return self.adaptation.model
         if args.model is None and self.scene.kind == "demo":
-            from m3vsnet.runtime.model import DEMO_MODEL_PATH
+            from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH
 
             return DEMO_MODEL_PATH
         return args.model
 
     def infer(self, scene_dir: Path, model):
-        from m3vsnet.runtime.inference import InferOptions, infer_scene
+        from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
 
         args = self.args
         options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
@@ -374,8 +374,8 @@ class SceneJob:
     def write_report(self, summary, fusion_settings: dict, fusion: dict, cloud, mesh) -> None:
         """``report.json`` (complete: a resumed run may skip the scene) and ``report.html``."""
         from m3vsnet.fusion.report import write_run_report
-        from m3vsnet.runtime.atomic import atomic_write_text
-        from m3vsnet.runtime.memory import peak_rss
+        from m3vsnet.runtime.formats.atomic import atomic_write_text
+        from m3vsnet.runtime.engine.memory import peak_rss
 
         o, scene = self.outcome, self.scene
         report = {"complete": True, "status": "done", "scene": scene.name, "input": str(scene.path),
@@ -393,7 +393,7 @@ class SceneJob:
 
 def write_failure_report(outcome: SceneOutcome, scene: SceneInput, out_root: Path) -> None:
     """``report.json`` of a failed scene: not complete, with the reason (a resumed run retries it)."""
-    from m3vsnet.runtime.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
 
     run_dir = out_root / scene.name
     if not run_dir.is_dir():
@@ -480,10 +480,10 @@ def check_adapt_options(args: argparse.Namespace) -> None:
 
 def plan_batch(args: argparse.Namespace) -> tuple[Path, list[SceneInput]]:
     """The output folder and the scenes of the run, with every check that needs no scene's work done first:
-    options, inputs, and the output guards (:func:`m3vsnet.runtime.guard.check_output_folder`)."""
-    from m3vsnet.runtime.cli_types import check_output_dir
+    options, inputs, and the output guards (:func:`m3vsnet.runtime.formats.guard.check_output_folder`)."""
+    from m3vsnet.runtime.cli.argtypes import check_output_dir
     from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.guard import BATCH_KIND, RUN_KIND, check_output_folder
+    from m3vsnet.runtime.formats.guard import BATCH_KIND, RUN_KIND, check_output_folder
 
     check_adapt_options(args)
     if args.mesh:  # before any work: without the [mesh] extra, one line says what to install
@@ -528,7 +528,7 @@ def run_batch(scenes: list[SceneInput], out_root: Path, args: argparse.Namespace
               claims) -> list[SceneOutcome]:
     """Every scene in turn; a scene that fails (bad input, a full disk, memory, an engine error) is
     reported with its reason and the batch goes on."""
-    from m3vsnet.runtime.guard import FolderLocked
+    from m3vsnet.runtime.formats.guard import FolderLocked
 
     outcomes = []
     for number, scene in enumerate(scenes, 1):
@@ -551,15 +551,15 @@ def run_batch(scenes: list[SceneInput], out_root: Path, args: argparse.Namespace
 
 def write_batch_record(outcomes: list[SceneOutcome], out_root: Path) -> None:
     """``OUT/batch.json``: the batch folder's marker and its scenes' outcomes (one row each)."""
-    from m3vsnet.runtime.atomic import atomic_write_text
-    from m3vsnet.runtime.guard import BATCH_KIND
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.guard import BATCH_KIND
 
     record = {"kind": BATCH_KIND, "scenes": [asdict(o) for o in outcomes]}
     atomic_write_text(out_root / "batch.json", json.dumps(record, indent=1, default=str) + "\n")
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.guard import BATCH_KIND, FolderClaims
+    from m3vsnet.runtime.formats.guard import BATCH_KIND, FolderClaims
 
     demo = not args.inputs
     out_root, scenes = plan_batch(args)

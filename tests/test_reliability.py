@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 
 from m3vsnet.cli import main
-from m3vsnet.fusion.ply import read_ply
-from m3vsnet.runtime.model import DEFAULT_MODEL_PATH, DEMO_MODEL_PATH
-from m3vsnet.runtime.pfm import read_pfm
+from m3vsnet.runtime.formats.ply import read_ply
+from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH, DEMO_MODEL_PATH
+from m3vsnet.runtime.formats.pfm import read_pfm
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
 pytestmark = pytest.mark.skipif(not DEMO_MODEL_PATH.is_file(), reason="no bundled model in this checkout")
@@ -96,7 +96,7 @@ def files(tmp_path_factory) -> Files:
 
     run_resized = root / "run_resized"
     shutil.copytree(run, run_resized)
-    from m3vsnet.runtime.pfm import write_pfm
+    from m3vsnet.runtime.formats.pfm import write_pfm
 
     depth = read_pfm(run_resized / "depth" / "00000001.pfm")
     write_pfm(run_resized / "depth" / "00000001.pfm", np.ascontiguousarray(depth[::2, ::2]))
@@ -128,7 +128,7 @@ def files(tmp_path_factory) -> Files:
     notes.mkdir()
     (notes / "todo.txt").write_text("my notes\n")
     run_line = _copy(run, root / "run_line")
-    from m3vsnet.fusion.ply import PointCloud, write_ply
+    from m3vsnet.runtime.formats.ply import PointCloud, write_ply
 
     line = np.linspace(0, 1, 200, dtype=np.float32)[:, None] * np.array([[10.0, 5.0, 600.0]], np.float32)
     write_ply(run_line / "points.ply", PointCloud(line, np.tile(np.float32([[0, 0, -1]]), (200, 1)),
@@ -576,7 +576,7 @@ def _truncate_depth(run: Path, view: int) -> None:
 
 
 def _reorder_pair(run_scene: Path, view: int) -> None:
-    from m3vsnet.runtime.pairfile import format_pairs, read_pairs
+    from m3vsnet.runtime.formats.pairfile import format_pairs, read_pairs
 
     pairs = read_pairs(run_scene / "pair.txt")
     pairs[view] = pairs[view][::-1]
@@ -585,7 +585,7 @@ def _reorder_pair(run_scene: Path, view: int) -> None:
 
 def _readers(scene: Path, changed: int, num_views: int = 3) -> list[int]:
     """The views whose depth map reads view ``changed``: itself and the views that take it as a source."""
-    from m3vsnet.runtime.scene import load_scene
+    from m3vsnet.runtime.layouts.mvsnet import load_scene
 
     loaded = load_scene(scene)
     return sorted(v for v in loaded.view_ids if v == changed or changed in loaded.sources(v, num_views - 1))
@@ -636,7 +636,7 @@ def test_a_reconstruct_resumed_after_its_input_changed_serves_no_stale_cloud(fil
 
 # --- one run per folder -------------------------------------------------------------------------------
 def test_a_second_run_into_a_locked_folder_is_one_line_and_touches_nothing(files, tmp_path, capsys):
-    from m3vsnet.runtime.guard import RunLock
+    from m3vsnet.runtime.formats.guard import RunLock
 
     run = _copy(files.run, tmp_path / "run")
     before = tree_digest(run)
@@ -658,7 +658,7 @@ def test_a_second_run_into_a_locked_folder_is_one_line_and_touches_nothing(files
 
 def test_the_lock_of_a_killed_run_is_taken_over(files, tmp_path):
     run = tmp_path / "run"
-    code = ("import os, sys\nfrom pathlib import Path\nfrom m3vsnet.runtime.guard import RunLock\n"
+    code = ("import os, sys\nfrom pathlib import Path\nfrom m3vsnet.runtime.formats.guard import RunLock\n"
             "RunLock(Path(sys.argv[1])).acquire()\nos._exit(0)\n")  # dies holding it: no release
     subprocess.run([sys.executable, "-c", code, str(run)], check=True, timeout=60)
     assert (run / ".m3vsnet.lock").is_file()
@@ -668,7 +668,7 @@ def test_the_lock_of_a_killed_run_is_taken_over(files, tmp_path):
 
 # --- faults of one scene are that scene's, and the batch goes on ---------------------------------------
 def _engine_fault(monkeypatch):
-    from m3vsnet.runtime import inference
+    from m3vsnet.runtime.engine import estimator as inference
 
     real = inference.DepthEstimator.estimate_prepared
 
@@ -805,7 +805,7 @@ def test_adapt_resumed_with_another_window_size_is_refused(files, tmp_path, caps
 def test_photos_with_an_exif_rotation_are_found(tmp_path):
     import struct
 
-    from m3vsnet.runtime.images import exif_rotated
+    from m3vsnet.runtime.formats.images import exif_rotated
 
     image = (np.random.default_rng(0).random((64, 96, 3)) * 255).astype(np.uint8)
     jpeg = cv2.imencode(".jpg", image)[1].tobytes()
