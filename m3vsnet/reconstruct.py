@@ -327,15 +327,31 @@ class SceneJob:
         return args.model
 
     def infer(self, scene_dir: Path, model):
-        from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
+        """Plan the inference and check that fusion can use what it will make (both before anything is
+        written), then claim the folders and run it."""
+        from m3vsnet.runtime.engine.driver import InferOptions, plan_inference, run_inference
 
         args = self.args
         options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
                                inverse_depth=args.inverse_depth, resume=args.resume, views=args.only,
                                threads=args.threads, max_memory=args.max_memory, tile=args.tile,
                                progress=not args.quiet, backend=args.backend, precision=args.precision)
+        plan = plan_inference(scene_dir, self.run_dir, options)
+        self.check_fusion(plan)
         self.claim()
-        return infer_scene(scene_dir, self.run_dir, options)
+        return run_inference(plan, self.claims)
+
+    def check_fusion(self, plan) -> None:
+        """:class:`InputError` now, not after the inference, when ``--geo-views`` asks more agreeing sources
+        than the views will have depth maps for (a default is lowered instead, when the fusion runs)."""
+        from m3vsnet.fusion.fuse import fit_geo_views, fusion_sources
+        from m3vsnet.runtime.formats.runfolder import views_on_disk
+
+        options = fusion_options_of(self.args, self.scene.kind == "demo")
+        available = set(plan.sources) | set(views_on_disk(self.run_dir))
+        sources = fusion_sources(plan.run_pairs(), available, options.num_sources)
+        if self.args.geo_views is not None or not any(sources.values()):
+            fit_geo_views(sources, options, explicit=self.args.geo_views is not None, where=self.scene.path)
 
     def unchanged(self, previous: dict | None, summary, fusion_settings: dict) -> bool:
         """Whether a resumed scene is complete as it is: no view computed, the same views and fusion settings,

@@ -233,7 +233,7 @@ CASES: list[tuple[str, list[str], list[str]]] = [
     ("reconstruct-two-images-for-a-view", ["reconstruct", "{twin}", "--out", "{out}", "--model", MODEL],
      ["view 0 has 2 images (00000000.jpg, 00000000.png)"]),
     ("reconstruct-quarter-cams", ["reconstruct", "{quarter}", "--out", "{out}", "--model", MODEL],
-     ["_cam.txt", "outside its central part", "not of this image's size"]),
+     ["its camera (0000000", "_cam.txt)", "outside its central part", "not of this image's size"]),
     # infer
     ("infer-scene-is-a-file", ["infer", "{file}", "--out", "{out}"], ["{file}", "is a file, not a scene folder"]),
     ("infer-out-is-a-file", ["infer", "{scene}", "--out", "{file}"], ["--out", "{file}", "is a file"]),
@@ -259,8 +259,8 @@ CASES: list[tuple[str, list[str], list[str]]] = [
      ["{resized}", "is an MVSNet-layout scene", "would be overwritten"]),
     ("infer-out-inside-the-scene", ["infer", "{scene}", "--out", "{scene}/run"], ["--out lies inside the input"]),
     ("infer-out-holds-the-scene", ["infer", "{scene}", "--out", "{root}"], ["--out contains the input"]),
-    ("infer-out-is-a-colmap-project", ["infer", "{scene}", "--out", "{colmap_no_cameras}"],
-     ["is a COLMAP project, not an m3vsnet output folder"]),
+    ("infer-out-is-a-broken-colmap-project", ["infer", "{scene}", "--out", "{colmap_no_cameras}"],
+     ["{colmap_no_cameras}", "not empty and not an m3vsnet output folder"]),
     ("infer-out-not-ours", ["infer", "{scene}", "--out", "{notes}"],
      ["{notes}", "not empty and not an m3vsnet output folder (no settings.json)"]),
     ("infer-two-images-for-a-view", ["infer", "{twin}", "--out", "{out}", "--model", MODEL],
@@ -310,7 +310,6 @@ CASES: list[tuple[str, list[str], list[str]]] = [
     ("info-sources", ["info", "{scene}", "--sources", "0"], ["--sources", "positive"]),
     ("info-two-images-for-a-view", ["info", "{twin}"], ["problem:", "view 0 has 2 images"]),
     ("info-camera-overflows", ["info", "{huge}"], ["problem:", "00000004_cam.txt", "overflow float32"]),
-    ("info-quarter-cams", ["info", "{quarter}"], ["problem:", "not of this image's size"]),
     ("info-colmap-without-cameras", ["info", "{colmap_no_cameras}"],
      ["colmap_no_cameras/sparse", "no cameras.bin or cameras.txt"]),
     # convert
@@ -432,12 +431,19 @@ def test_libpng_messages_do_not_reach_the_terminal(files, tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_info_names_every_view_whose_camera_is_of_another_size(files, capsys):
+    assert main(["info", str(files.quarter)]) == 2
+    problems = [line for line in capsys.readouterr().err.splitlines() if "problem:" in line]
+    assert len(problems) == 6 and all("not of this image's size" in line for line in problems), problems
+
+
 def test_a_cloud_of_no_point_fails_the_scene_with_the_reason(files, tmp_path, capsys):
     out = tmp_path / "out"
-    assert reconstruct(str(files.scene), "--out", str(out), "--geo-views", "10") == 2
+    assert main(["reconstruct", "--model", MODEL, "--quiet", str(files.scene), "--out", str(out),
+                 "--photometric", "0.9999"]) == 2
     captured = capsys.readouterr()
     row = next(line for line in captured.out.splitlines() if " mvsnet " in line)
-    assert "failed" in row and "fusion kept no point: no pixel agreed with --geo-views 10 sources" in row
+    assert "failed" in row and "fusion kept no point: the confidence threshold (--photometric 0.9999) kept no" in row
     assert "1 of 1 scenes failed" in captured.err
     report = json.loads((out / files.scene.name / "report.json").read_text())
     assert report["complete"] is False and "fusion kept no point" in report["error"]
@@ -768,7 +774,7 @@ def test_a_view_named_twice_is_one_scene_and_a_scene_with_ground_truth_is_scored
     out = tmp_path / "out"
     assert reconstruct(str(files.scene), str(files.scene), "--out", str(out)) == 0
     captured = capsys.readouterr().out
-    assert sum(1 for line in captured.splitlines() if line.startswith("scene ")) == 1, captured
+    assert sum(1 for line in captured.splitlines() if " mvsnet " in line) == 1, captured
     assert "scene: accuracy" in captured and "scene: depth maps" in captured
     report = json.loads((out / "scene" / "report.json").read_text())
     assert report["metrics"]["cloud"]["overall"] > 0 and "depth" in report["metrics"]

@@ -9,6 +9,7 @@ Nothing here imports torch.
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import logging
 import os
@@ -26,8 +27,11 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pairfile import format_pairs
-from m3vsnet.runtime.formats.runfolder import (SETTINGS_FILE, complete_views, read_settings, remove_stale_temporaries,
-                                               settings_differences, view_outputs, write_model_record, write_view)
+from m3vsnet.runtime.formats.fingerprint import SceneFingerprints, outputs_record, view_changes
+from m3vsnet.runtime.formats.guard import RUN_KIND, FolderClaims
+from m3vsnet.runtime.formats.runfolder import (SETTINGS_FILE, read_run_record, remove_stale_temporaries,
+                                               settings_differences, view_outputs, views_on_disk, write_model_record,
+                                               write_view)
 from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.layouts.mvsnet import Scene, load_scene
 
@@ -109,7 +113,7 @@ def _common_size(sizes: list[tuple[int, int]]) -> tuple[int, int]:
 
 
 def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, options: InferOptions | None = None,
-                estimator: Estimator | None = None) -> InferSummary:
+                estimator: Estimator | None = None, claims: FolderClaims | None = None) -> InferSummary:
     """Depth and confidence maps of every reference view of an MVSNet-layout scene, written to ``out_dir``.
 
     ``estimator`` (default: a :class:`DepthEstimator` of ``options.model``) may be any
@@ -118,24 +122,61 @@ def infer_scene(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, option
 
     All views are brought to one network input size (the scene's most common image size, shrunk to
     ``max_side`` and floored to a multiple of 32).  Returns a summary with timings; ``resume`` skips
-    views whose outputs are complete.
+    views whose outputs are complete and whose inputs are unchanged.  This is :func:`plan_inference`
+    (every check, nothing written) followed by :func:`run_inference`.
     """
+    return run_inference(plan_inference(scene_dir, out_dir, options, estimator), claims)
+
+
+@dataclass
+class InferencePlan:
+    """What :func:`plan_inference` decided: the scene, the estimator, each reference view's sources and the
+    summary so far.  Nothing is written until :func:`run_inference`."""
+
+    scene: Scene
+    estimator: Estimator
+    options: InferOptions
+    sources: dict[int, list[int]]
+    summary: InferSummary
+    started: float
+
+    def run_pairs(self) -> dict[int, list[tuple[int, float]]]:
+        """The run's ``pair.txt``: every usable source of each reference view, best first, with its score
+        (the network uses the first N-1; fusion checks consistency against up to ten)."""
+        scores = {ref: dict(self.scene.pairs.get(ref, [])) for ref in self.sources}
+        return {ref: [(src, scores[ref].get(src, 0.0)) for src in self.scene.sources(ref)] for ref in self.sources}
+
+
+def plan_inference(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, options: InferOptions | None = None,
+                   estimator: Estimator | None = None) -> InferencePlan:
+    """Load the scene and check the request against it and the model (views, sources, memory); writes nothing."""
     options = options or InferOptions()
-    start = time.perf_counter()
-    out_dir = Path(out_dir)
+    started = time.perf_counter()
     scene = load_scene(scene_dir, depth_line=options.depth_line)
     if estimator is None:
         estimator = DepthEstimator(options.model, options.threads, options.inverse_depth, options.max_side,
                                    options.max_memory, options.resize_mode, options.tile, options.backend,
                                    options.precision)
-    summary, plan = plan_scene(scene, estimator, options, out_dir)
-    stale = reconcile_run_folder(out_dir, plan, summary, options.resume)
-    prepare_run_folder(out_dir, scene, plan, stale, summary.settings, estimator.info)
-    todo = [ref for ref in plan
-            if not (options.resume and all(p.is_file() for p in view_outputs(out_dir, ref).values()))]
-    summary.views_skipped = [ref for ref in plan if ref not in todo]
-    run_views(scene, estimator, plan, todo, summary, options.progress)
-    summary.seconds_total = time.perf_counter() - start
+    summary, sources = plan_scene(scene, estimator, options, Path(out_dir))
+    return InferencePlan(scene, estimator, options, sources, summary, started)
+
+
+def run_inference(plan: InferencePlan, claims: FolderClaims | None = None) -> InferSummary:
+    """Run a plan into its run folder, claimed first (made, marked, locked: ``claims``, or a lock of its own
+    for the run): reconciled with what the folder holds, then every view to do, each recorded as written."""
+    out_dir, summary, options = plan.summary.out_dir, plan.summary, plan.options
+    with contextlib.ExitStack() as stack:
+        if claims is None:
+            claims = stack.enter_context(FolderClaims())
+        claims.take(out_dir, RUN_KIND, "run folder")
+        records = RunRecords(out_dir, summary.settings, view_inputs(plan))
+        stale = reconcile_run_folder(records, plan.sources, summary, options.resume)
+        prepare_run_folder(out_dir, plan, stale, records)
+        todo = [ref for ref in plan.sources
+                if not (options.resume and all(p.is_file() for p in view_outputs(out_dir, ref).values()))]
+        summary.views_skipped = [ref for ref in plan.sources if ref not in todo]
+        run_views(plan.scene, plan.estimator, plan.sources, todo, summary, options.progress, records)
+    summary.seconds_total = time.perf_counter() - plan.started
     summary.peak_memory = peak_rss()
     return summary
 
@@ -150,6 +191,10 @@ def plan_scene(scene: Scene, estimator: Estimator, options: InferOptions, out_di
     log.info("model %s", info.describe())
     estimator.check_request(depth_num=options.depth_num, num_views=options.num_views)
     num_views = options.num_views or info.num_views or DEFAULT_NUM_VIEWS
+    if options.num_views is None and info.num_views is None and 2 <= len(scene.views) < num_views:
+        log.info("%s: %d views: each depth map from %d views (the default is %d)", scene.name, len(scene.views),
+                 len(scene.views), num_views)
+        num_views = len(scene.views)
     width, height = estimator.input_size(*_common_size([v.size for v in scene.views.values()]))
     summary = InferSummary(out_dir=out_dir, input_size=(width, height), depth_num=info.depth_num,
                            num_views=num_views, memory_budget=memory_budget(options.max_memory))
@@ -195,15 +240,57 @@ def reference_sources(scene: Scene, views: list[int] | None, num_views: int, fix
 
 
 # --- reconcile with the run folder ----------------------------------------------------------------
-def reconcile_run_folder(out_dir: Path, plan: dict[int, list[int]], summary: InferSummary, resume: bool
+def view_inputs(plan: InferencePlan) -> dict[int, dict]:
+    """Each reference view's inputs as they are now: the fingerprints of the image and cam files of the view
+    and of the sources the network reads, and its line of the run's pair.txt (:mod:`..formats.fingerprint`)."""
+    scene, fingerprints = plan.scene, SceneFingerprints(plan.scene.root)
+    pairs = plan.run_pairs()
+    inputs = {}
+    for ref, sources in plan.sources.items():
+        views = [scene.views[v] for v in [ref, *sources]]
+        files = [path for view in views for path in (view.image_path, view.cam_path) if path is not None]
+        inputs[ref] = {"inputs": fingerprints.view_inputs(files), "pair": [list(entry) for entry in pairs[ref]]}
+    return inputs
+
+
+class RunRecords:
+    """The run folder's ``settings.json``: the settings, and per written view what it was made from and
+    what it wrote; rewritten (atomically) as each view completes."""
+
+    def __init__(self, out_dir: Path, settings: dict, current: dict[int, dict]):
+        self.out_dir, self.settings, self.current = out_dir, settings, current
+        recorded = read_run_record(out_dir)
+        self.recorded_settings = recorded.get("inference") if recorded else None
+        self.recorded_views = {int(k): v for k, v in (recorded or {}).get("views", {}).items() if k.isdigit()}
+        self.views: dict[int, dict] = {}
+
+    def keep(self, view_ids: list[int]) -> None:
+        """Carry these views' records over from the folder's earlier run."""
+        self.views.update({v: self.recorded_views[v] for v in view_ids if v in self.recorded_views})
+
+    def written(self, view_id: int) -> None:
+        """Record a view just written: its inputs and the fingerprints of its outputs."""
+        self.views[view_id] = {**self.current[view_id], "outputs": outputs_record(view_outputs(self.out_dir, view_id))}
+        self.save()
+
+    def save(self) -> None:
+        record = {"kind": RUN_KIND, "inference": self.settings,
+                  "views": {str(v): self.views[v] for v in sorted(self.views)}}
+        atomic_write_text(self.out_dir / SETTINGS_FILE, json.dumps(record, indent=1) + "\n")
+
+
+def reconcile_run_folder(records: RunRecords, plan: dict[int, list[int]], summary: InferSummary, resume: bool
                          ) -> list[int]:
     """The views on disk that must be computed again: all of them when the run folder records other
-    settings (``summary.redone`` says which), none otherwise.  :class:`InputError` when views made
-    with other settings lie outside the plan (they could neither be kept nor redone)."""
-    on_disk = complete_views(out_dir)
-    recorded = read_settings(out_dir)
-    if on_disk and recorded is not None:
-        differences = settings_differences(recorded, summary.settings)
+    settings (``summary.redone`` says which); else those whose inputs, pair line or outputs changed since
+    they were written, or that have no record.  :class:`InputError` when such views lie outside the plan
+    (they could neither be kept nor redone).  The views kept keep their records."""
+    out_dir = records.out_dir
+    on_disk = views_on_disk(out_dir)
+    if not on_disk:
+        return []
+    if records.recorded_settings is not None:
+        differences = settings_differences(records.recorded_settings, summary.settings)
         if differences:
             outside = [v for v in on_disk if v not in plan]
             if outside:
@@ -214,30 +301,40 @@ def reconcile_run_folder(out_dir: Path, plan: dict[int, list[int]], summary: Inf
                 log.warning("%s: made with other settings (%s): every view is computed again", out_dir,
                             summary.redone)
             return on_disk
-    elif on_disk and resume:
-        log.warning("%s: no %s records what its %d views were made with; they are kept as they are", out_dir,
-                    SETTINGS_FILE, len(on_disk))
-    return []
+    reasons = {}
+    for view_id in on_disk:
+        current = records.current.get(view_id)
+        if current is None:  # not in this run's plan: its record stands as it is unless it has none
+            reason = None if view_id in records.recorded_views else "no record of what it was made from"
+        else:
+            reason = view_changes(records.recorded_views.get(view_id), current["inputs"], current["pair"],
+                                  view_outputs(out_dir, view_id))
+        if reason:
+            reasons[view_id] = reason
+    outside = sorted(v for v in reasons if v not in plan)
+    if outside:
+        raise InputError(f"views {outside} are out of date ({reasons[outside[0]]}) but not to be run; run them "
+                         f"again (include them in --only, or no --only) or give another --out", out_dir)
+    records.keep([v for v in on_disk if v not in reasons])
+    if reasons and resume:
+        shown = "; ".join(f"view {v} ({r})" for v, r in sorted(reasons.items())[:5])
+        log.warning("%s: %d view%s computed again: %s%s", out_dir, len(reasons), "s" if len(reasons) > 1 else "",
+                    shown, "; ..." if len(reasons) > 5 else "")
+        summary.redone = "; ".join(f"view {v}: {r}" for v, r in sorted(reasons.items()))
+    return sorted(reasons)
 
 
-def prepare_run_folder(out_dir: Path, scene: Scene, plan: dict[int, list[int]], stale: list[int], settings: dict,
-                       info) -> None:
+def prepare_run_folder(out_dir: Path, plan: InferencePlan, stale: list[int], records: RunRecords) -> None:
     """Make the run folder ready: temporaries of an interrupted run removed, ``stale`` views no longer
-    complete, the settings, the model record and the run's pair.txt written."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    complete, the settings with the kept views' records, the model record and the run's pair.txt written."""
     removed = remove_stale_temporaries(out_dir)
     if removed:
         log.info("%s: removed %d temporary files of an interrupted run", out_dir, removed)
-    for view_id in stale:  # a view made with the old settings must not look complete once they are recorded
-        view_outputs(out_dir, view_id)["depth"].unlink()
-    atomic_write_text(out_dir / SETTINGS_FILE, json.dumps({"inference": settings}, indent=1) + "\n")
-    write_model_record(out_dir, info)
-    # The run's pair.txt keeps every usable source, best first: the network used the first N-1,
-    # fusion checks consistency against up to ten of them.
-    scores = {ref: dict(scene.pairs.get(ref, [])) for ref in plan}
-    atomic_write_text(out_dir / "pair.txt",
-                      format_pairs({ref: [(src, scores[ref].get(src, 0.0)) for src in scene.sources(ref)]
-                                    for ref in plan}))
+    for view_id in stale:  # a stale view must not look complete once the new settings are recorded
+        view_outputs(out_dir, view_id)["depth"].unlink(missing_ok=True)
+    records.save()
+    write_model_record(out_dir, plan.estimator.info)
+    atomic_write_text(out_dir / "pair.txt", format_pairs(plan.run_pairs()))
 
 
 # --- run ------------------------------------------------------------------------------------------
@@ -261,8 +358,8 @@ class _PreparedViews:
 
 
 def run_views(scene: Scene, estimator: Estimator, plan: dict[int, list[int]], todo: list[int],
-              summary: InferSummary, progress: bool) -> None:
-    """Estimate and write each view of ``todo`` with its planned sources; timings go to ``summary``."""
+              summary: InferSummary, progress: bool, records: RunRecords) -> None:
+    """Estimate, write and record each view of ``todo`` with its planned sources; timings go to ``summary``."""
     prepared = _PreparedViews(scene, estimator, summary.input_size, 2 * summary.num_views + 4)
     bar = _progress(len(todo), progress and bool(todo), scene.name)
     try:
@@ -273,6 +370,7 @@ def run_views(scene: Scene, estimator: Estimator, plan: dict[int, list[int]], to
             result = estimator.estimate_prepared([v[0] for v in views], [v[1] for v in views])
             t2 = time.perf_counter()
             write_view(summary.out_dir, ref, result)
+            records.written(ref)
             t3 = time.perf_counter()
             summary.seconds_read += t1 - t0
             summary.seconds_network += t2 - t1

@@ -39,7 +39,8 @@ def folder_kind(path: Path) -> str | None:
     """The kind of m3vsnet output folder ``path`` is (:data:`RUN_KIND`, :data:`BATCH_KIND`) or None.
 
     Folders written before the markers existed are recognised by what they hold: a run folder by a
-    ``settings.json`` with an ``inference`` record, a batch folder by its ``index.html`` above run folders.
+    ``settings.json`` with an ``inference`` record, a batch folder by holding nothing but run folders
+    (and its ``index.html``).
     """
     for kind, name in MARKER_FILES.items():
         try:
@@ -49,9 +50,17 @@ def folder_kind(path: Path) -> str | None:
         if isinstance(record, dict) and (record.get("kind") == kind
                                          or (kind == RUN_KIND and "kind" not in record and "inference" in record)):
             return kind
-    if (path / "index.html").is_file() and any(folder_kind(p) == RUN_KIND for p in path.iterdir() if p.is_dir()):
-        return BATCH_KIND
+    entries = [p for p in path.iterdir() if p.name != LOCK_FILE]
+    folders = [p for p in entries if p.is_dir()]
+    if folders and all(p.name in ("index.html", "batch.json") or (p.is_dir() and folder_kind(p) == RUN_KIND)
+                       for p in entries):
+        return BATCH_KIND  # nothing in it but run folders (and the batch's index): an earlier batch
     return None
+
+
+def is_empty(path: Path) -> bool:
+    """Whether a folder holds nothing but, perhaps, a lock file."""
+    return not any(p.name != LOCK_FILE for p in path.iterdir())
 
 
 def _resolved(path: Path) -> Path:
@@ -86,7 +95,7 @@ def check_output_folder(path: Path, kind: str, inputs: list[Path] = (), option: 
             raise InputError(f"{option} contains the input {source}: the outputs would overwrite it{hint}", path)
         if _within(target, source_real):
             raise InputError(f"{option} lies inside the input {source}: outputs never go into an input{hint}", path)
-    if not path.is_dir() or not any(path.iterdir()):
+    if not path.is_dir() or is_empty(path):
         return
     found = folder_kind(path)
     if found == kind:
@@ -99,8 +108,8 @@ def check_output_folder(path: Path, kind: str, inputs: list[Path] = (), option: 
         what = {"mvsnet": "an MVSNet-layout scene", "colmap": "a COLMAP project", "images": "a folder of images"}
         raise InputError(f"{option} is {what[scene]}, not an m3vsnet output folder: its files would be "
                          f"overwritten{hint}", path)
-    raise InputError(f"{option} is not empty and not an m3vsnet output folder (no {MARKER_FILES[kind]}); give a "
-                     f"new or empty folder{hint}", path)
+    raise InputError(f"{option} is not empty and not an m3vsnet output folder (no {MARKER_FILES[kind]}): its files "
+                     f"could be overwritten{hint or '; give a new or empty folder'}", path)
 
 
 def _article(kind: str) -> str:

@@ -89,13 +89,14 @@ def file_sha256(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
-def read_settings(out_dir: Path) -> dict | None:
-    """The inference settings a run folder records (None when it records none or the file is unreadable)."""
+def read_run_record(out_dir: Path) -> dict | None:
+    """A run folder's ``settings.json`` as a dict: ``kind``, the ``inference`` settings and the ``views``
+    records (None when there is none or it is unreadable)."""
     try:
         recorded = json.loads((out_dir / SETTINGS_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    return recorded.get("inference") if isinstance(recorded, dict) else None
+    return recorded if isinstance(recorded, dict) else None
 
 
 def settings_differences(old: dict, new: dict) -> list[str]:
@@ -116,13 +117,12 @@ def settings_differences(old: dict, new: dict) -> list[str]:
     return differences
 
 
-def complete_views(out_dir: Path) -> list[int]:
-    """Ids of the views whose every output exists in a run folder."""
+def views_on_disk(out_dir: Path) -> list[int]:
+    """Ids of the views that have a depth map in a run folder (complete or not)."""
     depth_dir = out_dir / "depth"
     if not depth_dir.is_dir():
         return []
-    ids = sorted(int(p.stem) for p in depth_dir.glob("*.pfm") if p.stem.isdigit() and not p.name.startswith("."))
-    return [i for i in ids if all(p.is_file() for p in view_outputs(out_dir, i).values())]
+    return sorted(int(p.stem) for p in depth_dir.glob("*.pfm") if p.stem.isdigit() and not p.name.startswith("."))
 
 
 def remove_stale_temporaries(out_dir: Path) -> int:

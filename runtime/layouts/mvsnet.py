@@ -29,12 +29,13 @@ _CAM_NAME = re.compile(r"^(\d+)_cam\.txt$")
 
 @dataclass
 class View:
-    """One view: its id, image file, camera and the image's ``(width, height)``."""
+    """One view: its id, image file, camera, the image's ``(width, height)`` and the cam file."""
 
     id: int
     image_path: Path
     cam: Camera
     size: tuple[int, int]
+    cam_path: Path | None = None
 
 
 @dataclass
@@ -108,20 +109,23 @@ def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
     with collected_depth_line_notes(cams_dir):  # one warning for the scene, not one per cam file
         for view_id in sorted(set(cam_ids) | set(image_ids)):
             cam_path = cams_dir / f"{view_id:08d}_cam.txt"
-            image_path = find_image(images_dir, view_id)
             try:
+                image_path = find_image(images_dir, view_id)
                 if image_path is None:
                     raise InputError(f"no image {view_id:08d}.jpg/.png/... for view {view_id} "
                                      f"(its cam file exists)", images_dir)
                 cam = read_cam(cam_path, depth_line)
                 height, width = read_image(image_path).shape[:2]
-                bad = cam.problems((width, height)) or cam.scale_problems((width, height))
+                bad = cam.problems((width, height))
                 if bad:
                     raise InputError("; ".join(bad), cam_path)
+                bad = cam.scale_problems((width, height))
+                if bad:  # the image and its camera disagree: both named
+                    raise InputError(f"its camera ({cam_path.name}): {'; '.join(bad)}", image_path)
             except InputError as err:
                 fault(err)
                 continue
-            views[view_id] = View(view_id, image_path, cam, (width, height))
+            views[view_id] = View(view_id, image_path, cam, (width, height), cam_path)
 
     for view_id, message in principal_point_outliers({i: (v.cam, v.size) for i, v in views.items()}).items():
         fault(InputError(message, views.pop(view_id).image_path))
