@@ -39,8 +39,8 @@ from reference_fusion import reference_fusion  # noqa: E402
 
 from m3vsnet.fusion.consistency import filter_depth_map  # noqa: E402
 from m3vsnet.fusion.fuse import FusionOptions, fuse_and_write, fuse_run, load_run  # noqa: E402
-from m3vsnet.runtime.formats.ply import write_ply  # noqa: E402
 from m3vsnet.runtime.formats.pairfile import select_sources  # noqa: E402
+from m3vsnet.runtime.formats.ply import write_ply  # noqa: E402
 
 
 def ensure_scene(data: Path, exact: bool = False) -> Path:

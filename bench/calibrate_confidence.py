@@ -58,8 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     if set(args.seeds) & set(qr.TRAINING_SEEDS):
         parser.error(f"seeds {sorted(set(args.seeds) & set(qr.TRAINING_SEEDS))} were used in training")
 
-    from m3vsnet.runtime.formats.ply import read_ply
     from m3vsnet.runtime.engine.estimator import DepthEstimator
+    from m3vsnet.runtime.formats.ply import read_ply
 
     estimator = DepthEstimator(args.model, args.threads)
     per_seed = {}

@@ -53,10 +53,10 @@ def pictures(run_dir: Path, scene: Path, results: Path, report_run: Path) -> Non
     from browser import find_browser, screenshot
 
     from m3vsnet.fusion.mesh import read_mesh
-    from m3vsnet.runtime.formats.ply import read_ply
     from m3vsnet.fusion.render import render_mesh, render_points
     from m3vsnet.runtime.formats.camfile import read_cam
     from m3vsnet.runtime.formats.images import read_image
+    from m3vsnet.runtime.formats.ply import read_ply
 
     cam = read_cam(scene / "cams" / "00000000_cam.txt")
     height, width = read_image(scene / "images" / "00000000.png").shape[:2]

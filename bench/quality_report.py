@@ -78,8 +78,8 @@ def dtu_two_view_scene(sample: Path, out: Path) -> tuple[Path, dict[int, Path]]:
     2-number depth line ``425 2.5`` kept (any D spans 425..902.5 mm: ``Camera.resolved_depth_max``);
     pair.txt 0 <-> 1.  Returns the scene and the GT depth per view."""
     from m3vsnet.runtime.formats.camfile import read_cam, write_cam
-    from m3vsnet.runtime.geometry.cameras import scale_camera
     from m3vsnet.runtime.formats.pairfile import write_pairs
+    from m3vsnet.runtime.geometry.cameras import scale_camera
 
     names = {0: ("rect_001_0_r5000.png", "00000000_cam.txt", "depth_map_0000.pfm"),
              1: ("rect_002_0_r5000.png", "00000001_cam.txt", "depth_map_0001.pfm")}
@@ -246,11 +246,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("quality_report"), help="output folder")
     args = parser.parse_args(argv)
 
-    from m3vsnet.runtime.formats.ply import read_ply
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
     from m3vsnet.runtime.formats.images import read_image
     from m3vsnet.runtime.formats.pfm import read_pfm
+    from m3vsnet.runtime.formats.ply import read_ply
 
     started = time.perf_counter()
     trained_on = [seed for seed in args.seeds if seed in TRAINING_SEEDS]

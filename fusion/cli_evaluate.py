@@ -15,7 +15,7 @@ log = logging.getLogger("m3vsnet")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, finite_float, nonnegative_float, output_file,
-                                           positive_float)
+                                              positive_float)
 
     depth = parser.add_argument_group("depth maps")
     depth.add_argument("--depth-dir", type=existing_dir("depth folder"), help="folder of predicted depth maps {id:08d}.pfm")
@@ -56,8 +56,8 @@ def read_reconstruction(path: Path, gt, spacing: float, sample_spacing: float | 
     """The reconstruction to evaluate and, for a mesh, what was sampled: a PLY cloud as it is
     (``(cloud, None)``), or a mesh sampled uniformly on its surface (``(samples, info)``)."""
     from m3vsnet.fusion.mesh import is_mesh_file, read_mesh, sample_surface
-    from m3vsnet.runtime.formats.ply import PointCloud, read_ply
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.formats.ply import PointCloud, read_ply
 
     if not is_mesh_file(path):
         return read_ply(path), None
@@ -78,9 +78,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs, point_errors, tanks_metrics
-    from m3vsnet.runtime.formats.ply import read_ply
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.ply import read_ply
 
     depth_mode = args.depth_dir is not None or args.gt_dir is not None
     cloud_mode = args.cloud is not None or args.gt_cloud is not None

@@ -21,7 +21,7 @@ def add_threshold_arguments(parser: argparse.ArgumentParser) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.fuse import FusionOptions
     from m3vsnet.runtime.cli.argtypes import (existing_dir, nonnegative_int, output_file, positive_float,
-                                           positive_int)
+                                              positive_int)
 
     defaults = FusionOptions()
     parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",

@@ -9,7 +9,7 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.mesh import MeshOptions
     from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, float_range, int_range, nonnegative_float,
-                                           nonnegative_int, output_file, positive_int)
+                                              nonnegative_int, output_file, positive_int)
 
     defaults = MeshOptions()
     parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",

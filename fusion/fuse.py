@@ -28,13 +28,13 @@ import numpy as np
 
 from m3vsnet.fusion.consistency import (FilterWorkspace, ProjectedCamera, clean_depth, filter_depth_map,
                                         valid_depth_mask)
-from m3vsnet.runtime.formats.ply import PointCloud
-from m3vsnet.runtime.formats.camfile import read_cam
-from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers, scale_camera
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import read_cam
 from m3vsnet.runtime.formats.images import read_image, stored_size
 from m3vsnet.runtime.formats.pairfile import read_pairs, select_sources
 from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.formats.ply import PointCloud
+from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers, scale_camera
 from m3vsnet.runtime.layouts.mvsnet import find_image
 
 log = logging.getLogger("m3vsnet")
@@ -393,7 +393,7 @@ def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
 def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Colours ``(N, 3)`` of depth-map pixels from the view's image of any size.
 
-    The image's pixel is the depth map's ``(u, v)`` times the size ratio (runtime/cameras.py); a
+    The image's pixel is the depth map's ``(u, v)`` times the size ratio (runtime/geometry/cameras.py); a
     reduced decode at 1/f puts full-size ``x`` at ``(x - (f - 1) / 2) / f``.
     """
     full_height, full_width = stored_size(image_path)
@@ -537,8 +537,8 @@ def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, ou
     Returns the cloud and its statistics with the paths written.  This is ``m3vsnet fuse``'s work
     and the fusion stage of ``m3vsnet reconstruct``.
     """
-    from m3vsnet.runtime.formats.ply import write_ply
     from m3vsnet.fusion.render import write_render
+    from m3vsnet.runtime.formats.ply import write_ply
 
     run_dir = Path(run_dir)
     options = (options or FusionOptions()).validate()

@@ -32,9 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
+from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.ply import PointCloud
 from m3vsnet.runtime.geometry.cameras import Camera
-from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
 

@@ -119,8 +119,8 @@ def write_render(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray
     renders at that multiple of it, with the camera scaled to match (a 1/4 depth-map camera at 2: a
     picture twice the depth map's size).
     """
-    from m3vsnet.runtime.geometry.cameras import scale_camera
     from m3vsnet.runtime.formats.images import write_image
+    from m3vsnet.runtime.geometry.cameras import scale_camera
 
     if not scale > 0:
         raise ValueError(f"the render scale must be positive, not {scale}")

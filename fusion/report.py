@@ -278,8 +278,8 @@ def render_report(summary: dict, data: dict, previews: str = "", title: str | No
 
 def run_cameras(run_dir: Path) -> list[Camera]:
     """The cameras of a run folder's cams/, in id order (unreadable ones skipped)."""
-    from m3vsnet.runtime.formats.camfile import read_cam
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.formats.camfile import read_cam
 
     cams = []
     for path in sorted((run_dir / "cams").glob("*_cam.txt")) if (run_dir / "cams").is_dir() else []:
@@ -299,8 +299,8 @@ def write_run_report(run_dir: str | Path, mesh=None, extra: dict | None = None, 
     (or ``RUN/mesh.ply`` when that exists and no mesh is given), the previews.  ``fused_anew``: the
     cloud was fused anew, so the mesh file and the cloud metrics of report.json are stale and left
     out.  Returns the path."""
-    from m3vsnet.runtime.formats.ply import read_ply
     from m3vsnet.runtime.formats.atomic import atomic_write_text
+    from m3vsnet.runtime.formats.ply import read_ply
 
     run_dir = Path(run_dir)
     summary: dict = {"scene": run_dir.resolve().name}

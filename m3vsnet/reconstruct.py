@@ -126,7 +126,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.engine.backends import add_backend_arguments
     from m3vsnet.runtime.cli.infer import view_list
     from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, nonnegative_float,
-                                           nonnegative_int, output_dir, positive_float, positive_int)
+                                              nonnegative_int, output_dir, positive_float, positive_int)
 
     dtu = FusionOptions(**PRESETS["dtu"])
     parser.add_argument("inputs", nargs="*", type=existing_path, metavar="INPUT",

@@ -10,11 +10,11 @@ Deployment API::
     result.depth, result.confidence, result.camera
 """
 
-from m3vsnet.runtime.geometry.cameras import Camera
-from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.engine.driver import InferOptions, InferSummary, infer_scene
 from m3vsnet.runtime.engine.estimator import DepthEstimator, DepthResult
 from m3vsnet.runtime.engine.model import DepthModel, ModelInfo, load_model
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.cameras import Camera
 
 __all__ = ["Camera", "DepthEstimator", "DepthModel", "DepthResult", "InferOptions", "InferSummary", "InputError",
            "ModelInfo", "infer_scene", "load_model"]

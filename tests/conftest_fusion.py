@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.formats.camfile import write_cam
-from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
 from m3vsnet.runtime.formats.images import write_image
 from m3vsnet.runtime.formats.pairfile import write_pairs
 from m3vsnet.runtime.formats.pfm import write_pfm
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
 
 SPHERE_CENTER = np.array([10.0, -5.0, 55.0])
 SPHERE_RADIUS = 55.0
@@ -116,7 +116,7 @@ def write_analytic_run(out: Path, num_views: int = 8, depth_size: tuple[int, int
     gt_chunks = []
     for view in range(num_views):
         image_cam = look_at_camera(centers[view], focal, image_width, image_height)
-        # The depth map's pixel u is the image's pixel image_scale * u (runtime/cameras.py), so
+        # The depth map's pixel u is the image's pixel image_scale * u (runtime/geometry/cameras.py), so
         # its principal point is the image's divided by the scale, exactly as depth_map_camera does.
         depth_cam = depth_map_camera(image_cam, image_scale)
         image_cams[view], depth_cams[view] = image_cam, depth_cam

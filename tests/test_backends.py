@@ -1,4 +1,4 @@
-"""Backend and precision selection (runtime/backends.py), the CUDA path with its provider list mocked,
+"""Backend and precision selection (runtime/engine/backends.py), the CUDA path with its provider list mocked,
 and bf16's and int8's depth agreement with fp32 on a synthetic scene (where OpenVINO and a bf16 CPU,
 or an int8 CPU, are here)."""
 
@@ -14,10 +14,10 @@ import pytest
 
 from m3vsnet.runtime.engine import backends
 from m3vsnet.runtime.engine.backends import CUDA_PROVIDER, cpu_has_bf16, cpu_has_int8, openvino_installed, select
-from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.engine.inputs import network_inputs
 from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH, INT8_HEAD, DepthModel
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pfm import read_pfm
 from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene

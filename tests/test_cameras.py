@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from m3vsnet.runtime.geometry.cameras import (Camera, crop_camera, depth_map_camera, relative_projections, resize_camera,
-                                     scale_camera)
+                                              scale_camera)
 from m3vsnet.runtime.geometry.preprocess import crop_view, fit_max_side, network_size, prepare_view, resize_view, to_multiple
 
 WIDTH, HEIGHT = 128, 96

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from m3vsnet.cli import main as cli_main
-from m3vsnet.runtime.layouts import colmap
-from m3vsnet.runtime.layouts.colmap import ColmapCamera
-from m3vsnet.runtime.sources import convert, undistort, views
-from m3vsnet.runtime.sources.undistort import Undistortion
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import read_image
-from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.geometry.cameras import look_at
+from m3vsnet.runtime.layouts import colmap
+from m3vsnet.runtime.layouts.colmap import ColmapCamera
+from m3vsnet.runtime.layouts.mvsnet import load_scene
+from m3vsnet.runtime.sources import convert, undistort, views
+from m3vsnet.runtime.sources.undistort import Undistortion
 
 pycolmap = pytest.importorskip("pycolmap")
 

@@ -1,4 +1,4 @@
-"""The DTU training layout loader (runtime/dtu.py): file names, cameras at 640x512, 7 lightings, errors."""
+"""The DTU training layout loader (runtime/layouts/dtu.py): file names, cameras at 640x512, 7 lightings, errors."""
 
 from __future__ import annotations
 
@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from m3vsnet.runtime.formats.camfile import read_cam, write_cam
-from m3vsnet.runtime.geometry.cameras import Camera
-from m3vsnet.runtime.layouts.dtu import DTU_LIGHTINGS, depth_path, find_scans, image_path, is_dtu_training_layout, \
-    load_dtu_training
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import read_cam, write_cam
 from m3vsnet.runtime.formats.images import write_image
 from m3vsnet.runtime.formats.pairfile import write_pairs
 from m3vsnet.runtime.formats.pfm import write_pfm
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.geometry.cameras import look_at
+from m3vsnet.runtime.layouts.dtu import DTU_LIGHTINGS, depth_path, find_scans, image_path, is_dtu_training_layout, \
+    load_dtu_training
 
 SHARED_SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "dtu" / "train_sample_2view"
 

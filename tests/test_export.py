@@ -25,13 +25,13 @@ from torchless import run_cli_without_torch  # noqa: E402
 from m3vsnet.export.onnx_export import DEPTH_TOLERANCE, export_checkpoint, export_model, relative_error  # noqa: E402
 from m3vsnet.runtime import DepthEstimator, InputError  # noqa: E402
 from m3vsnet.runtime.engine.backends import cpu_has_int8  # noqa: E402
-from m3vsnet.runtime.engine.model import INT8_HEAD, DepthModel  # noqa: E402
-from m3vsnet.runtime.synthetic import synthetic_views  # noqa: E402
-from m3vsnet.runtime.formats.images import read_image  # noqa: E402
 from m3vsnet.runtime.engine.inputs import network_inputs  # noqa: E402
+from m3vsnet.runtime.engine.model import INT8_HEAD, DepthModel  # noqa: E402
+from m3vsnet.runtime.formats.images import read_image  # noqa: E402
 from m3vsnet.runtime.formats.pfm import read_pfm  # noqa: E402
 from m3vsnet.runtime.layouts.mvsnet import load_scene  # noqa: E402
 from m3vsnet.runtime.synthetic import make_synthetic_scene  # noqa: E402
+from m3vsnet.runtime.synthetic import synthetic_views  # noqa: E402
 from m3vsnet.training.checkpoint import save_checkpoint  # noqa: E402
 from m3vsnet.training.geometry import IMAGE_MEAN, IMAGE_STD, network_inputs as torch_network_inputs  # noqa: E402
 from m3vsnet.training.loss import LossConfig, MultiMetricLoss  # noqa: E402

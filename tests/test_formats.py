@@ -8,12 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from m3vsnet.runtime.geometry.cameras import Camera
-from m3vsnet.runtime.formats.camfile import format_cam, read_cam, write_cam
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import format_cam, read_cam, write_cam
 from m3vsnet.runtime.formats.images import read_image, write_image
 from m3vsnet.runtime.formats.pairfile import format_pairs, read_pairs, write_pairs
 from m3vsnet.runtime.formats.pfm import encode_pfm, parse_pfm, read_pfm, write_pfm
+from m3vsnet.runtime.geometry.cameras import Camera
 
 
 def rotation(seed: int) -> np.ndarray:

@@ -18,11 +18,11 @@ from m3vsnet.fusion.consistency import filter_depth_map
 from m3vsnet.fusion.fuse import (FusionOptions, depth_normals, fuse_run, load_run, preset_options,
                                  statistical_outliers, voxel_thin)
 from m3vsnet.fusion.metrics import dtu_metrics
-from m3vsnet.runtime.formats.ply import PointCloud, read_ply, write_ply
-from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.formats.pairfile import read_pairs, select_sources
 from m3vsnet.runtime.formats.pfm import write_pfm
+from m3vsnet.runtime.formats.ply import PointCloud, read_ply, write_ply
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCES = 7  # every other view of the 8-view scene

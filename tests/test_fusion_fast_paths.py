@@ -18,8 +18,8 @@ from conftest_fusion import write_analytic_run
 from m3vsnet.fusion import consistency, fuse
 from m3vsnet.fusion.consistency import FilterWorkspace, ProjectedCamera, filter_depth_map
 from m3vsnet.fusion.fuse import FusionOptions, depth_normals, load_run, read_image_reduced
-from m3vsnet.runtime.formats.ply import PointCloud, write_ply
 from m3vsnet.runtime.formats.pairfile import select_sources
+from m3vsnet.runtime.formats.ply import PointCloud, write_ply
 
 SOURCES = 7
 

@@ -7,14 +7,14 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from m3vsnet.runtime.layouts import colmap
-from m3vsnet.runtime.sources import undistort
-from m3vsnet.runtime.formats.camfile import format_cam, parse_cam
-from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import format_cam, parse_cam
 from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pairfile import parse_pairs
 from m3vsnet.runtime.formats.pfm import encode_pfm, parse_pfm
+from m3vsnet.runtime.geometry.cameras import Camera
+from m3vsnet.runtime.layouts import colmap
+from m3vsnet.runtime.sources import undistort
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

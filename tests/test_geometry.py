@@ -1,4 +1,4 @@
-"""training/geometry.py against analytic projections (runtime.cameras.Camera)."""
+"""training/geometry.py against analytic projections (runtime.geometry.cameras.Camera)."""
 
 from __future__ import annotations
 

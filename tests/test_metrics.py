@@ -10,11 +10,11 @@ import pytest
 from conftest_fusion import DEPTH_INTERVAL, write_analytic_run
 from m3vsnet.cli import main
 from m3vsnet.fusion.metrics import depth_map_metrics, dtu_metrics, tanks_metrics, thin_to_spacing
-from m3vsnet.runtime.formats.ply import PointCloud, write_ply
 from m3vsnet.fusion.render import error_colors, render_points
-from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pfm import read_pfm, write_pfm
+from m3vsnet.runtime.formats.ply import PointCloud, write_ply
+from m3vsnet.runtime.geometry.cameras import Camera
 
 
 def brute_nearest(queries: np.ndarray, targets: np.ndarray) -> np.ndarray:

@@ -33,8 +33,8 @@ def test_runtime_and_fusion_import_without_torch():
 import pkgutil, importlib
 import m3vsnet.runtime, m3vsnet.fusion
 for pkg in (m3vsnet.runtime, m3vsnet.fusion):
-    for info in pkgutil.iter_modules(pkg.__path__):
-        importlib.import_module(f"{pkg.__name__}.{info.name}")
+    for info in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):  # every room and module in it
+        importlib.import_module(info.name)
 assert 'torch' not in sys.modules
 print('ok')
 """

@@ -12,13 +12,14 @@ import pytest
 from torchless import run_cli_without_torch
 
 from m3vsnet.cli import main
-from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections, scale_camera
+from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
+from m3vsnet.runtime.engine.estimator import DepthEstimator, Estimator
+from m3vsnet.runtime.engine.planesweep import (PlaneSweepEstimator, aggregate_scores, box_mean, downsample_to_grid,
+                                               plane_homography, plane_sweep, softmax_confidence, winner_take_all)
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import read_image
-from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
 from m3vsnet.runtime.formats.pfm import read_pfm
-from m3vsnet.runtime.engine.planesweep import (PlaneSweepEstimator, aggregate_scores, box_mean, downsample_to_grid,
-                                        plane_homography, plane_sweep, softmax_confidence, winner_take_all)
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections, scale_camera
 from m3vsnet.runtime.synthetic import KINDS, make_synthetic_scene
 
 GRID_W, GRID_H = 64, 48          # depth-map grid of the analytic tests
@@ -129,6 +130,17 @@ def test_downsampling_keeps_the_pixel_grid_of_the_quarter_camera():
     assert grey.shape == (16, 16)
     assert np.unravel_index(np.argmax(grey), grey.shape) == (9, 5)
     assert grey[9, 4] == pytest.approx(grey[9, 6], rel=1e-5) and grey[8, 5] == pytest.approx(grey[10, 5], rel=1e-5)
+
+
+def test_both_estimators_implement_the_estimator_base():
+    """The network and the plane sweep share one base: infer_scene asks each the same things, probing nothing."""
+    sweep = PlaneSweepEstimator(depth_num=16)
+    assert isinstance(sweep, Estimator) and not isinstance(sweep, DepthEstimator)
+    assert issubclass(DepthEstimator, Estimator)
+    assert sweep.describe_run() == "" and sweep.planned_budget is None
+    assert sweep.settings()["method"] == "planesweep"
+    with pytest.raises(TypeError):  # the abstract methods must be given
+        Estimator()
 
 
 def test_bad_settings_raise_input_error():

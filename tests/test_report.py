@@ -17,8 +17,8 @@ from conftest_fusion import write_analytic_run
 
 from m3vsnet.cli import main
 from m3vsnet.fusion.fuse import FusionOptions, fuse_and_write
-from m3vsnet.runtime.formats.ply import read_ply
 from m3vsnet.fusion.report import viewer_data, write_run_report
+from m3vsnet.runtime.formats.ply import read_ply
 
 #: The viewer's background (the page's clear colour, RGB).
 BACKGROUND = np.array([27, 29, 34])

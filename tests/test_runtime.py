@@ -18,14 +18,14 @@ from m3vsnet.runtime.layouts.mvsnet import load_scene
 import pytest
 
 from m3vsnet.runtime import Camera, DepthEstimator, InferOptions, InputError, infer_scene
-from m3vsnet.runtime.formats.camfile import read_cam
-from m3vsnet.runtime.geometry.cameras import depth_map_camera, relative_projections
 from m3vsnet.runtime.engine.inputs import network_inputs
-from m3vsnet.runtime.formats.runfolder import view_outputs
 from m3vsnet.runtime.engine.memory import GIB, estimate_view_memory, fitting_size
 from m3vsnet.runtime.engine.model import DepthModel
+from m3vsnet.runtime.formats.camfile import read_cam
 from m3vsnet.runtime.formats.pairfile import read_pairs
 from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.formats.runfolder import view_outputs
+from m3vsnet.runtime.geometry.cameras import depth_map_camera, relative_projections
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
 onnx = pytest.importorskip("onnx")

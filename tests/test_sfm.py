@@ -1,4 +1,4 @@
-"""Structure from motion on a plain folder of images (runtime/sfm.py), checked against ground truth.
+"""Structure from motion on a plain folder of images (runtime/sources/sfm.py), checked against ground truth.
 
 Two scenes, SfM seeing only their images (cameras withheld); its result is scale-free, so it is
 compared after a similarity alignment of the camera centres:
@@ -6,7 +6,7 @@ compared after a similarity alignment of the camera centres:
 * one rendered here (a textured ground plane with spheres, a half ring of views sharing one
   pinhole camera with a centred principal point: what one camera taking photos gives), on which
   COLMAP's model fits exactly and the tolerances are tight;
-* the project's synthetic scene (runtime/synthetic.py), whose views each have their own focal
+* the project's synthetic scene (runtime/synthetic/), whose views each have their own focal
   length and off-centre principal point (like DTU's rectified images) over a narrow ring: SfM
   cannot recover per-view intrinsics from 10 such photos, so its tolerances are looser.
 """
@@ -24,11 +24,11 @@ import cv2
 import numpy as np
 import pytest
 
-from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import look_at
 from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.sources.sfm import images_to_scene, run_sfm, similarity_align
-from m3vsnet.runtime.geometry.cameras import look_at
 
 needs_pycolmap = pytest.mark.skipif(importlib.util.find_spec("pycolmap") is None,
                                     reason="needs pycolmap (the [sfm] extra)")
@@ -361,8 +361,8 @@ def test_unrelated_images_register_too_few(tmp_path):
 def test_sfm_on_the_project_synthetic_scene(tmp_path):
     synthetic_module = pytest.importorskip("m3vsnet.runtime.synthetic")
     from m3vsnet.runtime.formats.camfile import read_cam
-    from m3vsnet.runtime.layouts.colmap import read_model
     from m3vsnet.runtime.formats.pfm import read_pfm
+    from m3vsnet.runtime.layouts.colmap import read_model
     from plyfile import PlyData
     from scipy.spatial import cKDTree
 

@@ -18,10 +18,10 @@ from torchless import run_cli_without_torch
 
 from m3vsnet.cli import main
 from m3vsnet.runtime.cli import synth as cli_synth
-from m3vsnet.runtime.geometry.cameras import depth_map_camera
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.geometry.cameras import depth_map_camera
 from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.synthetic import (DEPTH_MAX, DEPTH_MIN, DEPTH_NUM, KINDS, SyntheticScene,
                                        make_synthetic_scene, to_uint8)

@@ -17,20 +17,20 @@ import pytest
 
 from torchless import run_cli_without_torch
 
-from m3vsnet.runtime.geometry.cameras import crop_camera
+from m3vsnet.runtime.engine import tiling
 from m3vsnet.runtime.engine.costvolume import MIN_CAMERA_DEPTH, SourceFeatures, Window, variance_volume
-from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.engine.estimator import DepthEstimator
 from m3vsnet.runtime.engine.inputs import network_inputs
 from m3vsnet.runtime.engine.memory import GIB, MAX_DEFAULT_WORK, choose_tile, default_tile, estimate_view_memory, tile_work
 from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH, DepthModel
+from m3vsnet.runtime.engine.tiling import (DEFAULT_MARGIN, order_tiles, plan_tiles, tile_volumes, volume_work,
+                                           window_size, window_step)
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.geometry.cameras import crop_camera
 from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
-from m3vsnet.runtime.engine import tiling
-from m3vsnet.runtime.engine.tiling import (DEFAULT_MARGIN, order_tiles, plan_tiles, tile_volumes, volume_work,
-                                      window_size, window_step)
 
 #: The exact path (fp32 onnxruntime) for the parity checks: ``auto`` may pick bf16 on this CPU.
 EXACT = {"backend": "onnxruntime", "precision": "fp32"}

@@ -16,18 +16,18 @@ import numpy as np
 import pytest
 import torch
 
-from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
-from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.formats.images import write_image
 from m3vsnet.runtime.formats.pairfile import write_pairs
 from m3vsnet.runtime.formats.pfm import write_pfm
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
 import m3vsnet.training as training
+from m3vsnet.runtime.geometry.cameras import look_at
 from m3vsnet.training.checkpoint import build_model_from_checkpoint, load_checkpoint, save_checkpoint
 from m3vsnet.training.config import TrainConfig, add_config_arguments, config_overrides, merge_config
 from m3vsnet.training.datasets import DTUTrainingDataset, MVSNetScenesDataset, depth_hypotheses, detect_data_kind
 from m3vsnet.training.train import learning_rate, loss_config_from, train
-from m3vsnet.runtime.geometry.cameras import look_at
 
 REPO = Path(__file__).resolve().parents[1]
 PLANE_DEPTH = 550.0

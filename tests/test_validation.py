@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from m3vsnet.cli import main as cli_main
-from m3vsnet.runtime.geometry.cameras import Camera
-from m3vsnet.runtime.formats.camfile import format_cam, parse_cam, write_cam
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import format_cam, parse_cam, write_cam
 from m3vsnet.runtime.formats.images import write_image
 from m3vsnet.runtime.formats.pairfile import parse_pairs, select_sources, write_pairs
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.layouts.mvsnet import load_scene
 
 WIDTH, HEIGHT = 64, 48

@@ -8,8 +8,8 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
-                                           nonnegative_int, output_file, positive_float, positive_int,
-                                           size_wxh)
+                                              nonnegative_int, output_file, positive_float, positive_int,
+                                              size_wxh)
     from m3vsnet.training.adaptation import DEFAULT_LR, DEFAULT_STEPS
 
     parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")

@@ -7,8 +7,8 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
     from m3vsnet.runtime.cli.argtypes import existing_dir, float_range, fraction, int_range, new_output_dir, positive_int
+    from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 
     parser.add_argument("colmap_dir", type=existing_dir("COLMAP project folder"),
                         help="COLMAP project (images/ and sparse/ or sparse/0/) or a sparse model folder")
@@ -31,9 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.sources.convert import convert_colmap
     from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.layouts.mvsnet import load_scene
+    from m3vsnet.runtime.sources.convert import convert_colmap
 
     out = convert_colmap(args.colmap_dir, args.out, images_dir=args.images, max_sources=args.max_sources,
                          depth_num=args.depth_num, margin=args.margin, alpha=args.alpha,

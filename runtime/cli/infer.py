@@ -25,9 +25,9 @@ def view_list(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.engine.backends import add_backend_arguments
     from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, int_range, odd_positive_int, output_dir,
-                                           positive_float, positive_int)
+                                              positive_float, positive_int)
+    from m3vsnet.runtime.engine.backends import add_backend_arguments
 
     parser.add_argument("scene", type=existing_dir("scene folder"),
                         help="MVSNet-layout scene folder (images/, cams/, pair.txt)")
@@ -74,8 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
+    from m3vsnet.runtime.errors import InputError
 
     options = InferOptions(model=args.model, num_views=args.views, depth_num=args.depth_num,
                            max_side=args.max_side, inverse_depth=args.inverse_depth, resume=args.resume,

@@ -103,10 +103,10 @@ def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources:
 
 def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
     """The description of a COLMAP project (what ``convert`` would write) and its problems."""
-    from m3vsnet.runtime.layouts.colmap import find_images_dir, read_model
-    from m3vsnet.runtime.sources.views import plan_views
     from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.formats.images import stored_size
+    from m3vsnet.runtime.layouts.colmap import find_images_dir, read_model
+    from m3vsnet.runtime.sources.views import plan_views
 
     model = read_model(root)
     views = plan_views(model)
@@ -178,8 +178,8 @@ def describe_model(path: Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.layouts.colmap import is_colmap_project
     from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.layouts.colmap import is_colmap_project
     from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
 
     root: Path = args.scene

@@ -26,8 +26,8 @@ import resource
 import sys
 from dataclasses import dataclass
 
-from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.engine.tiling import WINDOW_MULTIPLE, window_size
+from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.geometry.constants import DEPTH_SCALE, SIZE_MULTIPLE
 
 GIB = 1024 ** 3

@@ -32,7 +32,7 @@ from m3vsnet.runtime.errors import InputError
 log = logging.getLogger("m3vsnet")
 
 #: The model bundled with the package (absent until a trained model is shipped).
-BUNDLED_MODELS_DIR = Path(__file__).resolve().parent / "models"
+BUNDLED_MODELS_DIR = Path(__file__).resolve().parents[1] / "models"  # runtime/models (package data)
 #: The default model: the paper's D=192 hypotheses.
 DEFAULT_MODEL_PATH = BUNDLED_MODELS_DIR / "m3vsnet_d192.onnx"
 #: The recipe's first stage (whole views, D=48; ``training/configs/default_model_stage1.pt``) exported

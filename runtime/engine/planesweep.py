@@ -44,11 +44,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections
-from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.engine.estimator import DepthResult, Estimator, output_camera
 from m3vsnet.runtime.engine.memory import GIB, memory_budget
 from m3vsnet.runtime.engine.model import ModelInfo
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM, DEPTH_SCALE, SIZE_MULTIPLE
 
 #: Default window side (pixels of the depth map) of the NCC (5 beat 7 and 9 on the synthetic scenes at 320x256).

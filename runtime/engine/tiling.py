@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from m3vsnet.runtime.geometry.cameras import crop_intrinsic
 from m3vsnet.runtime.engine.costvolume import SourceFeatures, Window, variance_volume
+from m3vsnet.runtime.geometry.cameras import crop_intrinsic
 
 #: Pixels of the depth map added around each tile (see the module docstring); a multiple of 8.
 DEFAULT_MARGIN = 32

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 
 log = logging.getLogger("m3vsnet")

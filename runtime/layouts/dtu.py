@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.formats.camfile import read_cam
-from m3vsnet.runtime.geometry.cameras import Camera, scale_camera
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import read_cam
 from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pairfile import Pairs, read_pairs, select_sources
 from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.geometry.cameras import Camera, scale_camera
 
 #: Size ``(width, height)`` of the layout's rectified images.
 DTU_IMAGE_SIZE = (640, 512)

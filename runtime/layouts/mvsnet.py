@@ -18,11 +18,11 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from m3vsnet.runtime.formats.camfile import collected_depth_line_notes, read_cam
-from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.camfile import collected_depth_line_notes, read_cam
 from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, read_image
 from m3vsnet.runtime.formats.pairfile import Pairs, read_pairs, select_sources
+from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers
 
 _CAM_NAME = re.compile(r"^(\d+)_cam\.txt$")
 

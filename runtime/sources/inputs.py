@@ -18,8 +18,8 @@ INPUT_KINDS = ("mvsnet", "colmap", "images")
 
 def classify(path: Path) -> str | None:
     """What kind of scene ``path`` is: "mvsnet", "colmap", "images" or ``None``."""
-    from m3vsnet.runtime.layouts.colmap import is_colmap_project
     from m3vsnet.runtime.formats.images import is_image_file
+    from m3vsnet.runtime.layouts.colmap import is_colmap_project
     from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
 
     if not path.is_dir():

@@ -32,8 +32,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, is_image_file, read_image
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 

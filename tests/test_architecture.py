@@ -1,0 +1,184 @@
+"""Imports run one way (read from the source tree with ast, every import statement, wherever it sits).
+
+Between the packages: ``export -> training -> runtime``, ``fusion -> runtime``, and the app
+(``m3vsnet.cli``, ``m3vsnet.reconstruct``) on top of everything.  runtime and fusion never import
+torch; training never imports export; runtime imports nothing of fusion, training or export.
+
+Inside runtime, rooms depend downwards only::
+
+    cli        -> everything
+    synthetic  -> sources, layouts, formats, geometry
+    engine     -> layouts, formats, geometry
+    sources    -> layouts, formats, geometry
+    layouts    -> formats, geometry
+    formats    -> geometry
+    geometry   -> (nothing)
+
+The top-level modules (``errors``, ``cache``) may be imported from any room.  A failure names
+every offending ``file:line``.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: Source folder of each package (pyproject's package-dir).
+PACKAGES = {"m3vsnet.runtime": REPO / "runtime", "m3vsnet.fusion": REPO / "fusion",
+            "m3vsnet.training": REPO / "training", "m3vsnet.export": REPO / "export", "m3vsnet": REPO / "m3vsnet"}
+#: The packages each package may import (besides itself and the root package ``m3vsnet``, which
+#: holds only the version).
+ALLOWED_PACKAGES = {
+    "m3vsnet.runtime": set(),
+    "m3vsnet.fusion": {"m3vsnet.runtime"},
+    "m3vsnet.training": {"m3vsnet.runtime"},
+    "m3vsnet.export": {"m3vsnet.training", "m3vsnet.runtime"},
+    "m3vsnet": {"m3vsnet.runtime", "m3vsnet.fusion", "m3vsnet.training", "m3vsnet.export"},
+}
+#: Third-party packages a package never imports.
+FORBIDDEN_THIRD_PARTY = {"m3vsnet.runtime": {"torch", "torchvision"}, "m3vsnet.fusion": {"torch", "torchvision"}}
+#: The one known backwards import: adaptation (fine-tune, then export) imports export from training.
+#: It is to be moved out of training (next to the app or into export); until then it is the only exception.
+KNOWN_EXCEPTIONS = {("training/adaptation.py", "m3vsnet.export")}
+
+#: The rooms of runtime each room may import (besides itself and the top-level modules).
+RUNTIME_ROOMS = {
+    "geometry": set(),
+    "formats": {"geometry"},
+    "layouts": {"formats", "geometry"},
+    "sources": {"layouts", "formats", "geometry"},
+    "engine": {"layouts", "formats", "geometry"},
+    "synthetic": {"sources", "layouts", "formats", "geometry"},
+    "cli": {"synthetic", "engine", "sources", "layouts", "formats", "geometry"},
+}
+#: runtime's top-level modules, importable from every room; they import no room themselves.
+RUNTIME_SHARED = {"errors", "cache"}
+#: What runtime's own ``__init__`` (the public API) may import.
+RUNTIME_API = {"engine", "geometry"}
+
+
+def _package_of(module: str) -> str | None:
+    """The project package a dotted module belongs to (the longest match), or None for a third party."""
+    for package in sorted(PACKAGES, key=len, reverse=True):
+        if module == package or module.startswith(package + "."):
+            return package
+    return None
+
+
+def _imports(path: Path, package: str, folder: Path) -> list[tuple[int, str]]:
+    """``(line, dotted module)`` of every import in a file; ``from a import b`` gives ``a.b`` (``b``
+    may be a module), relative imports resolved."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    here = [package, *path.relative_to(folder).parts[:-1]]  # the package the file is in
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, alias.name) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = ".".join(here[:len(here) - node.level + 1] if node.level > 1 else here)
+                module = f"{base}.{node.module}" if node.module else base
+            else:
+                module = node.module or ""
+            found += [(node.lineno, f"{module}.{alias.name}") for alias in node.names]
+    return found
+
+
+def _runtime_room(module: str) -> str | None:
+    """The room (``engine``, ...) or top-level module of runtime a dotted module is in; None for the package."""
+    rest = module[len("m3vsnet.runtime"):].lstrip(".")
+    return rest.split(".")[0] if rest else None
+
+
+def _sources(package: str) -> list[Path]:
+    folder = PACKAGES[package]
+    files = sorted(folder.rglob("*.py"))
+    if package == "m3vsnet":
+        files = sorted(folder.glob("*.py"))
+    return [f for f in files if "__pycache__" not in f.parts]
+
+
+def _room_rules(path: Path, folder: Path) -> tuple[str, set[str]]:
+    """The room of a runtime file (``engine``, or ``errors`` for a top-level module) and what it may import."""
+    parts = path.relative_to(folder).parts
+    room = parts[0] if len(parts) > 1 else path.stem
+    if room == "__init__":
+        return room, RUNTIME_API
+    return room, RUNTIME_ROOMS.get(room, set())
+
+
+def _shown(path: Path) -> str:
+    return path.relative_to(REPO).as_posix() if path.is_relative_to(REPO) else str(path)
+
+
+def _violations() -> list[str]:
+    problems = []
+    for package, folder in PACKAGES.items():
+        for path in _sources(package):
+            where = _shown(path)
+            room, may_import = _room_rules(path, folder) if package == "m3vsnet.runtime" else ("", set())
+            for line, module in _imports(path, package, folder):
+                target = _package_of(module)
+                if target is None:
+                    top = module.split(".")[0]
+                    if top in FORBIDDEN_THIRD_PARTY.get(package, set()):
+                        problems.append(f"{where}:{line}: {package} imports {top}")
+                    continue
+                if target == "m3vsnet" and package != "m3vsnet":
+                    if module not in ("m3vsnet", "m3vsnet.__version__"):
+                        problems.append(f"{where}:{line}: {package} imports the app ({module})")
+                    continue
+                if target != package and target not in ALLOWED_PACKAGES[package]:
+                    if (where, target) not in KNOWN_EXCEPTIONS:
+                        problems.append(f"{where}:{line}: {package} imports {target} ({module})")
+                    continue
+                if package == "m3vsnet.runtime" and target == package:
+                    other = _runtime_room(module)
+                    if other is None:
+                        problems.append(f"{where}:{line}: runtime/{room} imports the m3vsnet.runtime package "
+                                        "(its public API); import the module itself")
+                    elif other == room or other in may_import:
+                        continue
+                    elif other in RUNTIME_SHARED and room not in RUNTIME_SHARED:
+                        continue
+                    else:
+                        problems.append(f"{where}:{line}: runtime/{room} imports runtime/{other} ({module})")
+    return problems
+
+
+def test_imports_run_the_documented_way():
+    problems = _violations()
+    assert not problems, "imports against the documented direction:\n" + "\n".join(problems)
+
+
+def test_the_known_exception_is_still_needed():
+    """Once adaptation no longer imports export, its exception must go too."""
+    for where, target in KNOWN_EXCEPTIONS:
+        imported = {module for _, module in _imports(REPO / where, "m3vsnet.training", PACKAGES["m3vsnet.training"])}
+        assert any(_package_of(m) == target for m in imported), f"{where} no longer imports {target}: drop it " \
+                                                               "from KNOWN_EXCEPTIONS"
+
+
+def test_every_runtime_room_is_listed():
+    """A new room of runtime/ gets its place in RUNTIME_ROOMS (else nothing checks its imports)."""
+    folder = PACKAGES["m3vsnet.runtime"]
+    rooms = {p.parent.name for p in folder.glob("*/__init__.py")}
+    assert rooms == set(RUNTIME_ROOMS), f"rooms {sorted(rooms ^ set(RUNTIME_ROOMS))} are not in RUNTIME_ROOMS"
+    top = {p.stem for p in folder.glob("*.py")} - {"__init__"}
+    assert top <= RUNTIME_SHARED, f"runtime's top-level modules {sorted(top - RUNTIME_SHARED)} are not listed"
+
+
+def test_the_checker_catches_a_backwards_import(tmp_path, monkeypatch):
+    """The check itself works: a formats module importing the engine is reported with its file:line."""
+    fake = tmp_path / "runtime"
+    (fake / "formats").mkdir(parents=True)
+    (fake / "formats" / "__init__.py").write_text("")
+    (fake / "formats" / "bad.py").write_text("import numpy\n\nfrom m3vsnet.runtime.engine.model import DepthModel\n")
+    (fake / "errors.py").write_text("")
+    monkeypatch.setitem(PACKAGES, "m3vsnet.runtime", fake)
+    for package in ("m3vsnet.fusion", "m3vsnet.training", "m3vsnet.export", "m3vsnet"):
+        monkeypatch.setitem(PACKAGES, package, tmp_path / "absent")
+    problems = _violations()
+    assert len(problems) == 1 and "formats/bad.py:3:" in problems[0] and "runtime/engine" in problems[0]
