@@ -8,7 +8,7 @@ import argparse
 def add_threshold_arguments(parser: argparse.ArgumentParser) -> None:
     """``--preset`` and ``--photometric``, as ``fuse`` and ``reconstruct`` take them."""
     from m3vsnet.fusion.fuse import PRESETS, FusionOptions
-    from m3vsnet.runtime.cli_types import float_range
+    from m3vsnet.runtime.cli.argtypes import float_range
 
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
                         help="fusion thresholds of a kind of scene (default: dtu's geometric checks with the "
@@ -20,8 +20,8 @@ def add_threshold_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.fuse import FusionOptions
-    from m3vsnet.runtime.cli_types import (existing_dir, nonnegative_int, output_file, positive_float,
-                                           positive_int)
+    from m3vsnet.runtime.cli.argtypes import (existing_dir, nonnegative_int, output_file, positive_float,
+                                              positive_int)
 
     defaults = FusionOptions()
     parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",
@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.fusion.fuse import default_photometric, fuse_and_write, preset_options
-    from m3vsnet.runtime.cli_types import check_output_dir
+    from m3vsnet.runtime.cli.argtypes import check_output_dir
 
     photometric = default_photometric(args.run_dir, args.preset, args.photometric)
     options = preset_options(args.preset or "dtu", photometric=photometric, geo_pixel=args.geo_pixel,
@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
         check_output_dir(args.run_dir, "RUN_DIR")  # the default PLY goes into it
     preview = False if args.no_preview else (args.preview or True)
     cloud, stats = fuse_and_write(args.run_dir, options, out=args.out, preview=preview, progress=not args.quiet,
-                                  comment=f"preset={args.preset or 'dtu'}")
+                                  comment=f"preset={args.preset or 'dtu'}",
+                                  explicit_geo_views=args.geo_views is not None)
     print(f"{stats['points']} points from {stats['views']} views ({stats['points_fused']} fused) "
           f"in {stats['seconds']:.2f} s -> {stats['ply']}")
     if "preview" in stats:
@@ -76,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
         from m3vsnet.fusion.report import write_run_report
 
-        fusion = {"preset": args.preset, **asdict(options), **stats}
+        fusion = {"preset": args.preset, **asdict(options), **stats}  # stats: the geo_views used
         report = write_run_report(args.run_dir, cloud=cloud, extra={"points": len(cloud), "fusion": fusion},
                                   fused_anew=True)
         print(f"report -> {report}")

@@ -28,14 +28,14 @@ import numpy as np
 
 from m3vsnet.fusion.consistency import (FilterWorkspace, ProjectedCamera, clean_depth, filter_depth_map,
                                         valid_depth_mask)
-from m3vsnet.fusion.ply import PointCloud
-from m3vsnet.runtime.camfile import read_cam
-from m3vsnet.runtime.cameras import Camera, principal_point_outliers, scale_camera
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.images import read_image, stored_size
-from m3vsnet.runtime.pairfile import read_pairs, select_sources
-from m3vsnet.runtime.pfm import read_pfm
-from m3vsnet.runtime.scene import find_image
+from m3vsnet.runtime.formats.camfile import read_cam
+from m3vsnet.runtime.formats.images import read_image, stored_size
+from m3vsnet.runtime.formats.pairfile import read_pairs, select_sources
+from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.formats.ply import PointCloud
+from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers, scale_camera
+from m3vsnet.runtime.layouts.mvsnet import find_image
 
 log = logging.getLogger("m3vsnet")
 
@@ -98,10 +98,10 @@ def default_photometric(run_dir: str | Path, preset: str | None, photometric: fl
     None (the preset's)."""
     if photometric is not None or preset is not None:
         return photometric
-    from m3vsnet.runtime.inference import model_confidence_threshold
+    from m3vsnet.runtime.formats.runfolder import model_confidence_threshold
 
     threshold = model_confidence_threshold(run_dir)
-    if threshold is not None:
+    if threshold is not None and (Path(run_dir) / "confidence").is_dir():
         log.info("fusing with the model's confidence threshold %g (--photometric or --preset to change it)", threshold)
     return threshold
 
@@ -184,6 +184,9 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
     if not ids:
         raise InputError("depth/ holds no depth maps ({id:08d}.pfm)", depth_dir)
     confidence_dir = run_dir / "confidence"
+    if not confidence_dir.is_dir() and options.photometric > 0:
+        log.warning("%s: no confidence/ folder: the photometric filter (--photometric %g) is off, only the "
+                    "geometric check filters", run_dir, options.photometric)
     views: dict[int, DepthView] = {}
     cams_dir = run_dir / "cams"
     with_cams = sorted(int(p.name[:8]) for p in cams_dir.glob("*_cam.txt")
@@ -393,7 +396,7 @@ def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
 def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Colours ``(N, 3)`` of depth-map pixels from the view's image of any size.
 
-    The image's pixel is the depth map's ``(u, v)`` times the size ratio (runtime/cameras.py); a
+    The image's pixel is the depth map's ``(u, v)`` times the size ratio (runtime/geometry/cameras.py); a
     reduced decode at 1/f puts full-size ``x`` at ``(x - (f - 1) / 2) / f``.
     """
     full_height, full_width = stored_size(image_path)
@@ -499,7 +502,7 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
         keep = statistical_outliers(cloud.points, options.outlier_neighbors, options.outlier_std)
         cloud = FusedCloud(cloud.points[keep], None if cloud.normals is None else cloud.normals[keep],
                            cloud.colors[keep], cloud.view_ids[keep])
-    cloud.stats = {"views": len(views), "points_fused": fused_count, "points_after_voxel": after_voxel,
+    cloud.stats = {"views": len(views), "geo_views": options.geo_views, "points_fused": fused_count, "points_after_voxel": after_voxel,
                    "points": len(cloud), "seconds": round(time.perf_counter() - started, 3), "per_view": per_view}
     if views:
         first = views[min(views)]
@@ -507,10 +510,47 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
     return cloud
 
 
-def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress: bool = True) -> FusedCloud:
-    """Fuse the depth maps of a reconstruction's output folder into one cloud."""
+def fusion_sources(pairs: dict, available: set[int], num_sources: int) -> dict[int, list[int]]:
+    """Each available view's sources for the geometric check: its best ``num_sources`` in ``pairs``
+    among the ``available`` views."""
+    return {ref: select_sources(pairs, ref, num_sources, available) for ref in sorted(available)}
+
+
+def fit_geo_views(sources: dict[int, list[int]], options: FusionOptions, explicit: bool,
+                  where: str | Path | None = None) -> FusionOptions:
+    """The options with ``geo_views`` the views' sources can meet, checked before any work.
+
+    A ``geo_views`` no view can meet (more agreeing sources than any view has: a two-view scene, a
+    pair.txt with one source per view, ``--only`` a single view) is an :class:`InputError` when the user
+    asked for it (``explicit``); the default is lowered to what the views have, and the log says so.
+    """
+    most = max((len(s) for s in sources.values()), default=0)
+    if options.geo_views <= most:
+        return options
+    if most == 0:
+        raise InputError("no view has a source view with a depth map for the geometric check (pair.txt names "
+                         "none, or only views without depth maps were computed); compute more views or fuse "
+                         "with --geo-views 0", where)
+    if explicit:
+        raise InputError(f"--geo-views {options.geo_views} asks for {options.geo_views} agreeing sources, but no "
+                         f"view has more than {most} source{'s' if most > 1 else ''} with a depth map; give "
+                         f"--geo-views {most} or less", where)
+    log.info("%s: each view has at most %d source%s with a depth map: the geometric check asks %d to agree "
+             "(default %d)", where or "fusion", most, "s" if most > 1 else "", most, options.geo_views)
+    return replace(options, geo_views=most)
+
+
+def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress: bool = True,
+             explicit_geo_views: bool = True) -> FusedCloud:
+    """Fuse the depth maps of a reconstruction's output folder into one cloud.
+
+    ``options.geo_views`` more than the views' sources can meet is an :class:`InputError` before any work,
+    or, with ``explicit_geo_views=False`` (the option was a default), lowered to what they can meet
+    (:func:`fit_geo_views`); ``cloud.stats["geo_views"]`` is the number used."""
     options = (options or FusionOptions()).validate()
     views, pairs = load_run(run_dir, options)
+    options = fit_geo_views(fusion_sources(pairs, set(views), options.num_sources), options, explicit_geo_views,
+                            run_dir)
     return fuse_views(views, pairs, options, progress)
 
 
@@ -530,19 +570,20 @@ def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:
 
 def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, out: str | Path | None = None,
                    preview: str | Path | None | bool = True, progress: bool = True,
-                   comment: str | None = None) -> tuple[FusedCloud, dict]:
+                   comment: str | None = None, explicit_geo_views: bool = True) -> tuple[FusedCloud, dict]:
     """Fuse a run folder, write the PLY (default ``RUN/points.ply``) and a rendering of the cloud seen
     from the first view (default ``RUN/preview/points.png``; ``preview=False`` for none).
 
     Returns the cloud and its statistics with the paths written.  This is ``m3vsnet fuse``'s work
     and the fusion stage of ``m3vsnet reconstruct``.
     """
-    from m3vsnet.fusion.ply import write_ply
     from m3vsnet.fusion.render import write_render
+    from m3vsnet.runtime.formats.ply import write_ply
 
     run_dir = Path(run_dir)
     options = (options or FusionOptions()).validate()
-    cloud = fuse_run(run_dir, options, progress)
+    cloud = fuse_run(run_dir, options, progress, explicit_geo_views)
+    options = replace(options, geo_views=cloud.stats["geo_views"])
     if len(cloud) == 0:
         raise InputError(f"fusion kept no point: {empty_cloud_reason(cloud.stats, options)}", run_dir)
     out = Path(out) if out is not None else run_dir / "points.ply"

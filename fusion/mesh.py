@@ -32,9 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.fusion.ply import PointCloud
-from m3vsnet.runtime.cameras import Camera
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.ply import PointCloud
+from m3vsnet.runtime.geometry.cameras import Camera
 
 log = logging.getLogger("m3vsnet")
 
@@ -189,6 +189,16 @@ def thin_to_limit(cloud: PointCloud, max_points: int) -> tuple[PointCloud, float
         voxel *= 1.1
 
 
+#: A cloud whose second principal spread is at most this share of its first is a line, not a surface.
+FLAT_RATIO = 1e-3
+
+
+def cloud_extent(points: np.ndarray) -> np.ndarray:
+    """The standard deviations of ``points`` along their three principal axes, largest first."""
+    centred = np.asarray(points, np.float64) - np.mean(points, axis=0)
+    return np.linalg.svd(centred, compute_uv=False) / np.sqrt(max(len(points), 1))
+
+
 def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None,
                views: list[tuple[Camera, np.ndarray]] | None = None) -> Mesh:
     """Screened Poisson surface of a cloud, trimmed and optionally decimated (module docstring).
@@ -202,6 +212,10 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None,
     stats: dict = {"input_points": len(cloud)}
     if len(cloud) < 100:
         raise InputError(f"the cloud has {len(cloud)} points; a surface needs at least 100")
+    extent = cloud_extent(cloud.points)
+    if extent[1] <= FLAT_RATIO * extent[0]:
+        raise InputError(f"the cloud's {len(cloud)} points lie on a line (spread {extent[0]:.4g} along it, "
+                         f"{extent[1]:.2g} across): there is no surface to mesh")
     support = cloud.points  # trimming measures support against every point, thinned or not
     support_spacing = point_spacing(support)
     cloud, voxel = thin_to_limit(cloud, options.max_points)
@@ -269,7 +283,7 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None,
 # --- files --------------------------------------------------------------------------------------
 def write_mesh(path: str | os.PathLike, mesh: Mesh) -> None:
     """Write a mesh as PLY (binary), OBJ or GLB, by extension, with vertex colours; atomically."""
-    from m3vsnet.runtime.atomic import atomic_path
+    from m3vsnet.runtime.formats.atomic import atomic_path
 
     path = Path(path)
     file_type = MESH_FORMATS.get(path.suffix.lower())
@@ -346,7 +360,7 @@ def mesh_run(run_dir: str | Path, options: MeshOptions | None = None, cloud_path
              out: str | Path | None = None, preview: bool = True) -> tuple[Mesh, Path]:
     """Mesh a reconstruction folder's fused cloud (default ``RUN/points.ply``) into ``out`` (default
     ``RUN/mesh.ply``), with a shaded rendering ``RUN/preview/mesh.png`` seen from the first view."""
-    from m3vsnet.fusion.ply import read_ply
+    from m3vsnet.runtime.formats.ply import read_ply
 
     require_mesh_libs()
     run_dir = Path(run_dir)
@@ -365,7 +379,7 @@ def mesh_run(run_dir: str | Path, options: MeshOptions | None = None, cloud_path
     mesh.stats["path"] = str(out)
     if preview and views:
         from m3vsnet.fusion.render import write_mesh_render
-        from m3vsnet.runtime.cameras import scale_camera
+        from m3vsnet.runtime.geometry.cameras import scale_camera
 
         cam, depth = views[0]
         height, width = depth.shape

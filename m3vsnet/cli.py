@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
+import threading
 
 from m3vsnet import __version__
 
@@ -18,14 +20,14 @@ from m3vsnet import __version__
 COMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("m3vsnet.reconstruct", "depth maps and a fused point cloud from scenes or image folders "
                                            "(no input: the built-in demo)"),
-    "infer": ("m3vsnet.runtime.cli_infer", "depth and confidence maps of a scene with an ONNX model"),
+    "infer": ("m3vsnet.runtime.cli.infer", "depth and confidence maps of a scene with an ONNX model"),
     "fuse": ("m3vsnet.fusion.cli_fuse", "filter and fuse a reconstruction's depth maps into a PLY point cloud"),
     "mesh": ("m3vsnet.fusion.cli_mesh", "a surface mesh from a fused cloud: screened Poisson, trimmed (needs the "
                                         "[mesh] extra)"),
     "evaluate": ("m3vsnet.fusion.cli_evaluate", "depth-map and point-cloud metrics against ground truth"),
-    "info": ("m3vsnet.runtime.cli_info", "describe a scene and list every problem found in it"),
-    "convert": ("m3vsnet.runtime.cli_convert", "convert a COLMAP project into an MVSNet-layout scene"),
-    "synth": ("m3vsnet.runtime.cli_synth", "render a synthetic scene with exact ground truth"),
+    "info": ("m3vsnet.runtime.cli.info", "describe a scene and list every problem found in it"),
+    "convert": ("m3vsnet.runtime.cli.convert", "convert a COLMAP project into an MVSNet-layout scene"),
+    "synth": ("m3vsnet.runtime.cli.synth", "render a synthetic scene with exact ground truth"),
     "train": ("m3vsnet.training.cli_train", "train M3VSNet without ground truth (needs the [train] extra)"),
     "adapt": ("m3vsnet.training.cli_adapt", "fine-tune the model on a scene's own views, without ground truth, "
                                             "and export it (needs the [train] extra)"),
@@ -42,7 +44,7 @@ TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU bu
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from m3vsnet.runtime.cli_types import OneLineParser
+    from m3vsnet.runtime.cli.argtypes import OneLineParser
 
     parser = OneLineParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
                                      "(M3VSNet): training, ONNX export, torch-free inference and fusion.")
@@ -53,8 +55,25 @@ def build_parser() -> argparse.ArgumentParser:
         command = sub.add_parser(name, help=help_text, description=help_text)
         module = importlib.import_module(module_name)
         module.add_arguments(command)
-        command.set_defaults(func=module.run)
+        command.set_defaults(func=module.run, parser=command)
     return parser
+
+
+def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse ``argv``; an option the subcommand does not know is reported by the subcommand's parser
+    (``m3vsnet infer: error: unrecognized arguments: --bogus``), not by the top-level one."""
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        (getattr(args, "parser", None) or parser).error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
+class Terminated(Exception):
+    """SIGTERM arrived (a scheduler or ``kill``): the command stops as it would on Ctrl-C."""
+
+
+def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise Terminated()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parse(parser, argv)
     except SystemExit as stop:  # a bad option (one line printed, status 2), or --help / --version (0)
         return stop.code if isinstance(stop.code, int) else 0
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
@@ -72,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.func(args) or 0)
     except InputError as err:
@@ -90,13 +111,25 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         # A file system fault the checks up front could not foresee (disk full, a folder made read-only
         # mid-run): one line naming the file, not a traceback.
-        if err.filename is None or err.strerror is None:
+        if err.strerror is None:
             raise
-        print(f"m3vsnet {args.command}: error: {err.filename}: {err.strerror}", file=sys.stderr)
+        where = f"{err.filename}: " if err.filename is not None else ""
+        print(f"m3vsnet {args.command}: error: {where}{err.strerror}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print(f"m3vsnet {args.command}: error: out of memory (try --max-memory with a smaller budget, or "
+              f"--max-side)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"m3vsnet {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"m3vsnet {args.command}: terminated (SIGTERM); what was complete is kept (--resume goes on)",
+              file=sys.stderr)
+        return 143
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 For every view of every scene of ``DATA`` (an MVSNet-layout scene or a folder of them, the training
 data of ``m3vsnet train``), the depth map is computed at the training scale (the images at their own
 size, floored to a multiple of 32, the depth at 1/4 of that) by the exported model through the
-torch-free runtime (OpenVINO bf16 where available, :mod:`m3vsnet.runtime.inference`), by the
+torch-free runtime (OpenVINO bf16 where available, :mod:`m3vsnet.runtime.engine.driver`), by the
 classical plane sweep (``--method planesweep``), or by both (``--method both``: kept only where the
 two agree).  Each depth map is then filtered against its sources from ``pair.txt`` by fusion's
 geometric check (:func:`m3vsnet.fusion.consistency.filter_depth_map`): a pixel becomes a label when
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
@@ -119,7 +119,7 @@ def labels_from_run(run_dir: str | os.PathLike, scene_out: str | os.PathLike, op
     ``confidence/``): ``{view id: (label depth, weight, camera of the depth map)}``."""
     from m3vsnet.fusion.consistency import FilterWorkspace, ProjectedCamera
     from m3vsnet.fusion.fuse import FusionOptions, load_run
-    from m3vsnet.runtime.pairfile import select_sources
+    from m3vsnet.runtime.formats.pairfile import select_sources
 
     views, pairs = load_run(run_dir, FusionOptions(photometric=options.photometric, geo_views=0))
     projected = {view_id: ProjectedCamera.of(view.camera) for view_id, view in views.items()}
@@ -148,8 +148,8 @@ def combine_labels(model: tuple[np.ndarray, np.ndarray], sweep: tuple[np.ndarray
 
 def write_view_labels(scene_out: Path, view_id: int, depth: np.ndarray, weight: np.ndarray, camera) -> dict:
     """Write one view's labels (atomically; the depth last) and return its summary row."""
-    from m3vsnet.runtime.camfile import write_cam
-    from m3vsnet.runtime.pfm import write_pfm
+    from m3vsnet.runtime.formats.camfile import write_cam
+    from m3vsnet.runtime.formats.pfm import write_pfm
 
     name = f"{view_id:08d}"
     for folder in ("depth", "weight", "cams"):
@@ -165,7 +165,7 @@ def write_view_labels(scene_out: Path, view_id: int, depth: np.ndarray, weight: 
 # --- a folder of scenes ----------------------------------------------------------------------------
 def find_label_scenes(data: Path) -> list[Path]:
     """``data`` itself if it is an MVSNet-layout scene, else its sub-folders that are (the training rule)."""
-    from m3vsnet.runtime.scene import is_mvsnet_scene
+    from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
 
     if not data.is_dir():
         raise InputError("data folder does not exist", data)
@@ -179,8 +179,8 @@ def find_label_scenes(data: Path) -> list[Path]:
 
 def resolve_model(model: Path | None, out: Path, depth_num: int) -> tuple[Path, dict]:
     """The ONNX model to label with (a checkpoint is exported first) and what to record of it."""
-    from m3vsnet.runtime.inference import file_sha256
-    from m3vsnet.runtime.model import resolve_model_path
+    from m3vsnet.runtime.formats.runfolder import file_sha256
+    from m3vsnet.runtime.engine.model import resolve_model_path
 
     record: dict = {}
     if model is not None and model.suffix.lower() in (".pt", ".pth", ".ckpt"):
@@ -209,7 +209,8 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
                        threads: int | None = None, backend: str = "auto", precision: str = "auto") -> dict:
     """Labels for every view of every scene of ``data`` into ``out`` (see the module docstring); returns
     the summary (also written to ``out/summary.json``)."""
-    from m3vsnet.runtime.inference import DepthEstimator, InferOptions, infer_scene
+    from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
+    from m3vsnet.runtime.engine.estimator import DepthEstimator
 
     options = (options or LabelOptions()).validate()
     data, out = Path(data), Path(out)
@@ -238,7 +239,7 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
                                              precision=precision)
         log.info("labelling with %s", estimators["model"].describe_run())
     if options.method in ("planesweep", "both"):
-        from m3vsnet.runtime.planesweep import PlaneSweepEstimator
+        from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
 
         estimators["planesweep"] = PlaneSweepEstimator(depth_num=options.depth_num, max_side=options.max_side)
     summary: dict = {"scenes": {}}
@@ -283,8 +284,8 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
 
 # --- command line ------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.backends import add_backend_arguments
-    from m3vsnet.runtime.cli_types import (existing_dir, existing_file, float_range, int_range, multiple_of,
+    from m3vsnet.runtime.engine.backends import add_backend_arguments
+    from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, float_range, int_range, multiple_of,
                                            output_dir, positive_float, positive_int)
 
     defaults = LabelOptions()

@@ -1,4 +1,4 @@
-"""training/geometry.py against analytic projections (runtime.cameras.Camera)."""
+"""training/geometry.py against analytic projections (runtime.geometry.cameras.Camera)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from m3vsnet.runtime.cameras import Camera, depth_map_camera, relative_projections as np_relative_projections
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, relative_projections as np_relative_projections
 from m3vsnet.training import geometry
 
 

@@ -17,12 +17,12 @@ import pytest
 from m3vsnet.cli import main
 from m3vsnet.fusion.consistency import filter_depth_map
 from m3vsnet.pseudo_labels import LabelOptions, labels_from_run
-from m3vsnet.runtime.camfile import read_cam, write_cam
-from m3vsnet.runtime.cameras import depth_map_camera
-from m3vsnet.runtime.inference import file_sha256
-from m3vsnet.runtime.pairfile import read_pairs, select_sources, write_pairs
-from m3vsnet.runtime.pfm import read_pfm, write_pfm
-from m3vsnet.runtime.scene import load_scene
+from m3vsnet.runtime.formats.camfile import read_cam, write_cam
+from m3vsnet.runtime.geometry.cameras import depth_map_camera
+from m3vsnet.runtime.formats.runfolder import file_sha256
+from m3vsnet.runtime.formats.pairfile import read_pairs, select_sources, write_pairs
+from m3vsnet.runtime.formats.pfm import read_pfm, write_pfm
+from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -205,7 +205,7 @@ def test_loss_term_is_zero_at_the_labels_and_its_gradient_points_toward_them():
 def write_labels(scene: Path, labels: Path, crop: tuple[int, int, int, int]) -> None:
     """Labels of every view = its exact depth, on the depth grid of the window ``(x0, y0, w, h)`` of the image
     (as the labelling network would have seen a cropped input)."""
-    from m3vsnet.runtime.cameras import crop_camera
+    from m3vsnet.runtime.geometry.cameras import crop_camera
 
     x0, y0, width, height = crop
     for view_id, view in load_scene(scene).views.items():
@@ -271,7 +271,7 @@ def test_training_with_labels_adds_the_weighted_term_beside_the_unchanged_loss(s
 
 def test_adapt_with_pseudo_rounds_lowers_the_scene_loss_and_writes_a_verified_model(scene, tmp_path):
     """Two rounds (labels from the bundled checkpoint, then from round 1's) of three steps each."""
-    from m3vsnet.runtime.model import DepthModel
+    from m3vsnet.runtime.engine.model import DepthModel
     from m3vsnet.training import adapt
     from m3vsnet.training.adaptation import BUNDLED_CHECKPOINT
     from m3vsnet.training.vgg import default_vgg16_path

@@ -28,7 +28,7 @@ import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
@@ -105,6 +105,22 @@ def _log_column(path: Path, column: str) -> list[float]:
     return [float(row[column]) for row in csv.DictReader(path.open(newline="")) if row.get(column)]
 
 
+def _check_same_run(work: Path, size: tuple[int, int], depth_num: int, num_views: int) -> None:
+    """:class:`InputError` when ``--resume`` asks for another window size, D or number of views than the
+    run in ``work`` was made with (its ``config.json``): a resumed run goes on as it started."""
+    try:
+        before = json.loads((work / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    asked = {"--size": f"{size[0]}x{size[1]}", "--depth-num": depth_num, "--views": num_views}
+    made = {"--size": f"{before.get('width')}x{before.get('height')}", "--depth-num": before.get("depth_num"),
+            "--views": before.get("num_views")}
+    changed = [f"{name} {made[name]} (asked {asked[name]})" for name in asked if made[name] != asked[name]]
+    if changed:
+        raise InputError(f"--resume continues the adaptation run here, made with {', '.join(changed)}; give the "
+                         f"same options, or another --work to start anew", work)
+
+
 def _training_minutes(work: Path) -> float:
     return sum(_log_column(work / "train_log.csv", "seconds")) / 60.0
 
@@ -113,7 +129,7 @@ def bundled_confidence_threshold() -> float | None:
     """The fusion threshold stored in the bundled default model (None when it has none)."""
     import onnx
 
-    from m3vsnet.runtime.model import DEFAULT_MODEL_PATH
+    from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
 
     if not DEFAULT_MODEL_PATH.is_file():
         return None
@@ -141,8 +157,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     import torch
 
     from m3vsnet.export.onnx_export import export_checkpoint
-    from m3vsnet.runtime.backends import cpu_has_bf16
-    from m3vsnet.runtime.inputs import input_scene
+    from m3vsnet.runtime.engine.backends import cpu_has_bf16
+    from m3vsnet.runtime.sources.inputs import input_scene
     from m3vsnet.training.checkpoint import load_checkpoint
     from m3vsnet.training.config import TrainConfig
     from m3vsnet.training.datasets import build_dataset
@@ -178,6 +194,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     continuing = resume and (work / "last.pt").is_file()
     if not continuing and (work / "last.pt").is_file():
         raise InputError("holds an earlier adaptation run: pass --resume to continue it, or remove the folder", work)
+    if continuing:
+        _check_same_run(work, size, depth_num, num_views)
 
     config = TrainConfig.load(RECIPE_CONFIG)
     config = TrainConfig.from_dict({
@@ -229,8 +247,8 @@ def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: b
     from dataclasses import replace
 
     from m3vsnet.pseudo_labels import LabelOptions, make_pseudo_labels
-    from m3vsnet.runtime.model import DEFAULT_MODEL_PATH, DepthModel
-    from m3vsnet.runtime.scene import load_scene
+    from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH, DepthModel
+    from m3vsnet.runtime.layouts.mvsnet import load_scene
     from m3vsnet.training.train import train
 
     views = len(load_scene(scene_dir).views)

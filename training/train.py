@@ -37,7 +37,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Sampler, Subset
 
-from m3vsnet.runtime.atomic import atomic_write_text
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.training.checkpoint import load_checkpoint, load_model_state, save_checkpoint, unwrap_model
 from m3vsnet.training.config import TrainConfig
@@ -455,8 +455,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
             board = _tensorboard(out_dir)
             if config.validate:
                 val_set = validation_dataset(config, train_set, kind)
-            log.info("training on %d samples (%s), %d steps per epoch, %d steps in all; run folder %s",
-                     len(train_set), kind, steps_per_epoch, total_steps, out_dir)
+            budget = (f"{total_steps} steps in all" if config.max_steps or not config.max_minutes
+                      else f"for {config.max_minutes:g} minutes")
+            log.info("training on %d samples (%s), %d steps per epoch, %s; run folder %s",
+                     len(train_set), kind, steps_per_epoch, budget, out_dir)
 
         history: list[dict] = []
         validations: list[dict] = []
