@@ -68,7 +68,7 @@ def mask_coverage(run_dir: Path, scene: Path, cloud_points: np.ndarray) -> float
 
 def adapt_scene(scene: Path, out: Path, steps: int, minutes: float, num_views: int, size,
                 bf16: bool = False) -> tuple[Path, dict]:
-    from m3vsnet.training.adaptation import adapt
+    from m3vsnet.adaptation import adapt
 
     result = adapt(scene, out / "adapted.onnx", steps=steps, minutes=minutes, num_views=num_views, size=size,
                    resume=True, bf16=bf16, progress=False)

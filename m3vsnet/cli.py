@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("m3vsnet.runtime.cli.convert", "convert a COLMAP project into an MVSNet-layout scene"),
     "synth": ("m3vsnet.runtime.cli.synth", "render a synthetic scene with exact ground truth"),
     "train": ("m3vsnet.training.cli_train", "train M3VSNet without ground truth (needs the [train] extra)"),
-    "adapt": ("m3vsnet.training.cli_adapt", "fine-tune the model on a scene's own views, without ground truth, "
+    "adapt": ("m3vsnet.cli_adapt", "fine-tune the model on a scene's own views, without ground truth, "
                                             "and export it (needs the [train] extra)"),
     "pseudo-label": ("m3vsnet.pseudo_labels", "multi-view-consistent pseudo-labels of training scenes from a model's "
                                               "(or the plane sweep's) depth, for self-training (train --pseudo-labels)"),

@@ -239,7 +239,7 @@ def reconstruct_scene(scene: SceneInput, out_root: Path, args: argparse.Namespac
     scene where nothing changed is skipped.  Nothing is written before the scene's checks pass; then the
     batch folder and the scene's run folder are claimed (made, marked, locked: ``claims``).
     """
-    from m3vsnet.runtime.formats.guard import FolderClaims
+    from m3vsnet.runtime.formats.ownership import FolderClaims
 
     if claims is None:
         with FolderClaims() as own:
@@ -262,7 +262,7 @@ class SceneJob:
 
     def claim(self) -> None:
         """The batch folder and this scene's run folder, made, marked and locked (once)."""
-        from m3vsnet.runtime.formats.guard import BATCH_KIND, RUN_KIND
+        from m3vsnet.runtime.formats.ownership import BATCH_KIND, RUN_KIND
 
         self.claims.take(self.out_root, BATCH_KIND, "batch folder")
         self.claims.take(self.run_dir, RUN_KIND, "scene's run folder")
@@ -313,7 +313,7 @@ class SceneJob:
         """The model to infer with: ``--model``, the scene's adaptation (``--adapt``), the demo's, or the default."""
         args = self.args
         if args.adapt or args.adapt_minutes:
-            from m3vsnet.training.adaptation import adapt
+            from m3vsnet.adaptation import adapt
 
             self.claim()
             self.adaptation = self.timed("adapt", adapt, scene_dir, self.run_dir / "adapted" / "model.onnx",
@@ -496,10 +496,11 @@ def check_adapt_options(args: argparse.Namespace) -> None:
 
 def plan_batch(args: argparse.Namespace) -> tuple[Path, list[SceneInput]]:
     """The output folder and the scenes of the run, with every check that needs no scene's work done first:
-    options, inputs, and the output guards (:func:`m3vsnet.runtime.formats.guard.check_output_folder`)."""
+    options, inputs, and the output guards (:func:`m3vsnet.runtime.sources.guard.check_output_folder`)."""
     from m3vsnet.runtime.cli.argtypes import check_output_dir
     from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.formats.guard import BATCH_KIND, RUN_KIND, check_output_folder
+    from m3vsnet.runtime.formats.ownership import BATCH_KIND, RUN_KIND
+    from m3vsnet.runtime.sources.guard import check_output_folder
 
     check_adapt_options(args)
     if args.mesh:  # before any work: without the [mesh] extra, one line says what to install
@@ -544,7 +545,7 @@ def run_batch(scenes: list[SceneInput], out_root: Path, args: argparse.Namespace
               claims) -> list[SceneOutcome]:
     """Every scene in turn; a scene that fails (bad input, a full disk, memory, an engine error) is
     reported with its reason and the batch goes on."""
-    from m3vsnet.runtime.formats.guard import FolderLocked
+    from m3vsnet.runtime.formats.ownership import FolderLocked
 
     outcomes = []
     for number, scene in enumerate(scenes, 1):
@@ -568,14 +569,14 @@ def run_batch(scenes: list[SceneInput], out_root: Path, args: argparse.Namespace
 def write_batch_record(outcomes: list[SceneOutcome], out_root: Path) -> None:
     """``OUT/batch.json``: the batch folder's marker and its scenes' outcomes (one row each)."""
     from m3vsnet.runtime.formats.atomic import atomic_write_text
-    from m3vsnet.runtime.formats.guard import BATCH_KIND
+    from m3vsnet.runtime.formats.ownership import BATCH_KIND
 
     record = {"kind": BATCH_KIND, "scenes": [asdict(o) for o in outcomes]}
     atomic_write_text(out_root / "batch.json", json.dumps(record, indent=1, default=str) + "\n")
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.formats.guard import BATCH_KIND, FolderClaims
+    from m3vsnet.runtime.formats.ownership import BATCH_KIND, FolderClaims
 
     demo = not args.inputs
     out_root, scenes = plan_batch(args)

@@ -1,4 +1,4 @@
-"""training/adaptation.py and ``m3vsnet adapt`` / ``reconstruct --adapt``: self-supervised fine-tuning
+"""m3vsnet/adaptation.py and ``m3vsnet adapt`` / ``reconstruct --adapt``: self-supervised fine-tuning
 on the scene itself, its export, resume, and the errors a user meets first."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 from m3vsnet.cli import main  # noqa: E402
 from m3vsnet.runtime.errors import InputError  # noqa: E402
 from m3vsnet.runtime.synthetic import make_synthetic_scene  # noqa: E402
-from m3vsnet.training import adapt  # noqa: E402
+from m3vsnet.adaptation import adapt  # noqa: E402
 from m3vsnet.training.checkpoint import load_checkpoint  # noqa: E402
 from m3vsnet.training.vgg import default_vgg16_path  # noqa: E402
 

@@ -39,9 +39,8 @@ ALLOWED_PACKAGES = {
 }
 #: Third-party packages a package never imports.
 FORBIDDEN_THIRD_PARTY = {"m3vsnet.runtime": {"torch", "torchvision"}, "m3vsnet.fusion": {"torch", "torchvision"}}
-#: The one known backwards import: adaptation (fine-tune, then export) imports export from training.
-#: It is to be moved out of training (next to the app or into export); until then it is the only exception.
-KNOWN_EXCEPTIONS = {("training/adaptation.py", "m3vsnet.export")}
+#: Known backwards imports, ``(file relative to the repository, package)``: none.
+KNOWN_EXCEPTIONS: set[tuple[str, str]] = set()
 
 #: The rooms of runtime each room may import (besides itself and the top-level modules).
 RUNTIME_ROOMS = {
@@ -151,14 +150,6 @@ def _violations() -> list[str]:
 def test_imports_run_the_documented_way():
     problems = _violations()
     assert not problems, "imports against the documented direction:\n" + "\n".join(problems)
-
-
-def test_the_known_exception_is_still_needed():
-    """Once adaptation no longer imports export, its exception must go too."""
-    for where, target in KNOWN_EXCEPTIONS:
-        imported = {module for _, module in _imports(REPO / where, "m3vsnet.training", PACKAGES["m3vsnet.training"])}
-        assert any(_package_of(m) == target for m in imported), f"{where} no longer imports {target}: drop it " \
-                                                               "from KNOWN_EXCEPTIONS"
 
 
 def test_every_runtime_room_is_listed():

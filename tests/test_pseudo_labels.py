@@ -272,8 +272,8 @@ def test_training_with_labels_adds_the_weighted_term_beside_the_unchanged_loss(s
 def test_adapt_with_pseudo_rounds_lowers_the_scene_loss_and_writes_a_verified_model(scene, tmp_path):
     """Two rounds (labels from the bundled checkpoint, then from round 1's) of three steps each."""
     from m3vsnet.runtime.engine.model import DepthModel
-    from m3vsnet.training import adapt
-    from m3vsnet.training.adaptation import BUNDLED_CHECKPOINT
+    from m3vsnet.adaptation import adapt
+    from m3vsnet.adaptation import BUNDLED_CHECKPOINT
     from m3vsnet.training.vgg import default_vgg16_path
 
     if not default_vgg16_path().is_file():

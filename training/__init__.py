@@ -1,6 +1,2 @@
-"""PyTorch room: the M3VSNet network, the unsupervised multi-metric loss, datasets, training and
-self-supervised adaptation to a scene (:func:`adapt`)."""
-
-from m3vsnet.training.adaptation import AdaptResult, adapt
-
-__all__ = ["AdaptResult", "adapt"]
+"""PyTorch room: the M3VSNet network, the unsupervised multi-metric loss, datasets and the training loop.
+Adaptation to one scene (train, then export) is the app's :mod:`m3vsnet.adaptation`."""

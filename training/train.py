@@ -15,7 +15,7 @@ checkpoints and the validation results.  A run directory holds::
 random states and the position in the epoch's (seeded) data order; the learning rate is a function
 of the epoch (:func:`learning_rate`).  ``init_from`` starts a new run (step 0, a fresh schedule) from
 another checkpoint's weights and, with ``init_optimizer``, its optimiser moments (fine-tuning,
-:mod:`m3vsnet.training.adaptation`).  The ground truth
+:mod:`m3vsnet.adaptation`).  The ground truth
 of a dataset is never given to the loss; it only feeds the validation metrics.
 """
 

@@ -28,7 +28,7 @@ from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pairfile import format_pairs
 from m3vsnet.runtime.formats.fingerprint import SceneFingerprints, outputs_record, view_changes
-from m3vsnet.runtime.formats.guard import RUN_KIND, FolderClaims
+from m3vsnet.runtime.formats.ownership import RUN_KIND, FolderClaims
 from m3vsnet.runtime.formats.runfolder import (SETTINGS_FILE, read_run_record, remove_stale_temporaries,
                                                settings_differences, view_outputs, views_on_disk, write_model_record,
                                                write_view)

@@ -9,7 +9,7 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
                                               nonnegative_int, output_file, positive_float, positive_int, size_wxh)
-    from m3vsnet.training.adaptation import DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS
+    from m3vsnet.adaptation import DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS
 
     parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")
     parser.add_argument("--out", type=output_file, required=True, metavar="MODEL.onnx", help="the adapted, exported model")
@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.training.adaptation import adapt
+    from m3vsnet.adaptation import adapt
 
     adapt(args.scene, args.out, checkpoint=args.checkpoint, steps=args.steps, minutes=args.minutes,
                    size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,

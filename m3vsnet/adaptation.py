@@ -28,15 +28,16 @@ import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from m3vsnet import training
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
 
 #: The bundled model's checkpoint (shipped with the package): the default starting point.
-BUNDLED_CHECKPOINT = Path(__file__).resolve().parent / "configs" / "default_model.pt"
+BUNDLED_CHECKPOINT = Path(training.__file__).resolve().parent / "configs" / "default_model.pt"
 #: The recipe whose loss and network settings adaptation keeps (its data, size and schedule are replaced).
-RECIPE_CONFIG = Path(__file__).resolve().parent / "configs" / "default_model_mixed.json"
+RECIPE_CONFIG = Path(training.__file__).resolve().parent / "configs" / "default_model_mixed.json"
 #: Steps when neither steps nor minutes are given (about 10 minutes on two CPU cores).
 DEFAULT_STEPS = 400
 #: Window size (at the images' own scale) and learning rate of the adaptation.
