@@ -112,8 +112,11 @@ def provenance(command: list[str] | str, model: str | os.PathLike | None, load_b
                load_after: float | None = None, seconds: float | None = None) -> dict:
     """What a result was measured with (module docstring)."""
     commit, dirty = git_state()
-    model_path = Path(model) if model is not None else None
-    if model_path is None:
+    if model == "none":  # the command uses no trained model (e.g. training speed with random weights)
+        model_path = None
+    elif model is not None:
+        model_path = Path(model)
+    else:
         from m3vsnet.runtime.model import DEFAULT_MODEL_PATH
 
         model_path = DEFAULT_MODEL_PATH
@@ -126,8 +129,8 @@ def provenance(command: list[str] | str, model: str | os.PathLike | None, load_b
         "git_commit": commit,
         "git_tree_changed": dirty,
         "versions": versions(),
-        "model": relative_path(str(model_path.resolve()), []),
-        "model_sha256": sha256(model_path) if model_path.is_file() else None,
+        "model": relative_path(str(model_path.resolve()), []) if model_path else None,
+        "model_sha256": sha256(model_path) if model_path and model_path.is_file() else None,
     }
     if seconds is not None:
         record["seconds"] = round(seconds, 1)
@@ -143,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, required=True, help="the results file (.txt or .json)")
     parser.add_argument("--json", type=Path, help="the JSON file the command writes (for a .json --out)")
-    parser.add_argument("--model", help="the model the command measures (default: the bundled default model)")
+    parser.add_argument("--model", help="the model the command measures (default: the bundled default model; "
+                        "none: it uses no trained model)")
     parser.add_argument("--scratch", type=Path, action="append", default=[],
                         help="the command's output folder: paths under it are written relative to it")
     args = parser.parse_args(argv[:split])

@@ -66,3 +66,28 @@ def test_input_error_is_one_line_and_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert status == 2
     assert len(err) >= 1 and "Traceback" not in "\n".join(err)
+
+
+def test_licence_citation_and_binary_files():
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    project = pyproject["project"]
+    assert project["license"] == "MIT"  # an SPDX expression (setuptools >= 77), not the deprecated table
+    assert project["license-files"] == ["LICENSE"] and project["authors"]
+    assert any(r.replace(" ", "").startswith("setuptools>=77") for r in pyproject["build-system"]["requires"])
+    licence = (REPO / "LICENSE").read_text()
+    assert licence.startswith("MIT License") and "the m3vsnet authors" in licence
+    citation = (REPO / "CITATION.cff").read_text()
+    assert "cff-version:" in citation and "preferred-citation:" in citation and "Huang" in citation
+    attributes = (REPO / ".gitattributes").read_text().split("\n")
+    for pattern in ("*.onnx", "*.pt", "*.png"):
+        assert f"{pattern} binary" in attributes
+
+
+def test_the_data_folders_are_listed_so_the_models_and_configs_ship():
+    setuptools = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    for package in ("m3vsnet.runtime.models", "m3vsnet.training.configs", "m3vsnet.fusion.templates"):
+        assert package in setuptools["packages"]  # else setuptools warns and may stop shipping the files
+    data = setuptools["package-data"]
+    assert "models/*.onnx" in data["m3vsnet.runtime"] and "configs/default_model.pt" in data["m3vsnet.training"]
+    assert sorted(p.name for p in (REPO / "runtime" / "models").glob("*.onnx")) == ["m3vsnet_d192.onnx",
+                                                                                     "m3vsnet_d48.onnx"]
