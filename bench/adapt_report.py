@@ -1,4 +1,4 @@
-"""Self-supervised adaptation measured (issue 14): depth before and after ``m3vsnet adapt``, against the
+"""Self-supervised adaptation measured: depth before and after ``m3vsnet adapt``, against the
 plane-sweep baseline, and the minutes it took.
 
 * ``dtu``: the real DTU two-view sample (N=2, 640x512, D=192): adapt on its two views (no ground truth

@@ -1,4 +1,4 @@
-"""Seconds per view and peak memory: the runtime against the same network in PyTorch eager (issue 7).
+"""Seconds per view and peak memory: the runtime against the same network in PyTorch eager.
 
 Backends, each (backend, size) in its own subprocess so that peak RSS (``ru_maxrss``) is its own:
 
@@ -12,7 +12,7 @@ Backends, each (backend, size) in its own subprocess so that peak RSS (``ru_maxr
   (``--backend``/``--precision``, :mod:`m3vsnet.runtime.engine.backends`), in a second table with each one's
   depth agreement with ``ort-fp32`` (share of pixels within 0.1 %, mean and largest difference).
 
-``eager`` is the network as published, run the way the published code infers: issue 15 asks for "the
+``eager`` is the network as published, run the way the published code infers: the baseline is "the
 published network's forward in PyTorch eager, inference mode"; ``M3VSNet.forward`` under
 ``torch.inference_mode()`` is that path (the paper's network, written from the paper and the published
 code's description; the volume accumulated in place one source at a time as the published code does).

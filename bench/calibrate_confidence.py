@@ -1,4 +1,4 @@
-"""The fusion confidence threshold of a model, measured on held-out synthetic scenes (issue 12, step 5).
+"""The fusion confidence threshold of a model, measured on held-out synthetic scenes.
 
 An unsupervised model's probability volumes are flatter than a supervised MVSNet's, so DTU's 0.8 keeps
 a small share of its pixels.  This script runs the model on held-out seeds (never used in training),

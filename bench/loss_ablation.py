@@ -1,4 +1,4 @@
-"""Step-2 ablations of issue 12: short fine-tuning runs that differ in one loss or precision switch.
+"""Loss ablations: short fine-tuning runs that differ in one loss or precision switch.
 
 Every variant starts from the same checkpoint (the bundled one by default), trains the same number of
 steps on the same data in the same order (seed 0) at a constant learning rate, and is validated on

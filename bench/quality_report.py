@@ -1,4 +1,4 @@
-"""The quality report (issue 6): the learned model against the classical plane-sweep baseline on scenes
+"""The quality report: the learned model against the classical plane-sweep baseline on scenes
 never used in training, through the same inference driver, the same fusion and the same metrics.
 
 * Synthetic scenes of held-out seeds (training used seeds 0..39; default 1000 1001 1002): depth maps

@@ -155,7 +155,7 @@ def _share_within(depth: np.ndarray, reference: np.ndarray, relative: float) -> 
 @bf16_here
 def test_bf16_depth_agrees_with_fp32(feeds, fp32):
     """bf16 in the head, the features and the refinement in fp32: the depth within 0.1 % of fp32's on
-    nearly every pixel (issue 15 measured 100 % at D=192 on DTU), and the export's measurement is in the
+    nearly every pixel (measured 100 % at D=192 on DTU), and the export's measurement is in the
     model and printed."""
     model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="openvino", precision="bf16")
     if "refine" not in model.stages:

@@ -1,6 +1,6 @@
 """Fusion's optimised paths against straightforward ones on the small analytic scene.
 
-The speed work of issue 15 (reused filter buffers, projections inverted once per view, a uint8
+The fusion speed work (reused filter buffers, projections inverted once per view, a uint8
 agreement counter, JPEG decoded straight to RGB, normals gathered from a zero-bordered map, PLY
 records interleaved with cv2.merge) must not change a bit of the output; each is checked here
 against a plain way of computing the same thing.

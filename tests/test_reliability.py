@@ -482,7 +482,7 @@ def test_changed_fusion_options_redo_the_fusion_only(files, tmp_path):
 def test_a_changed_input_size_redoes_inference(files, tmp_path):
     out = tmp_path / "out"
     run = out / files.scene.name
-    # The reproduction: two views at a smaller size, then the whole scene resumed at full size.
+    # The reported failure: two views at a smaller size, then the whole scene resumed at full size.
     assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--max-side", "96", "--only", "0,1",
                  "--no-progress"]) == 0
     assert read_pfm(run / "depth" / "00000000.pfm").shape == (16, 24)

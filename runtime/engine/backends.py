@@ -10,7 +10,7 @@ chooses who runs them and wraps each engine behind one small interface (:class:`
   the static shape it is fed and the compiled model cached per shape (a dynamic-shape head ran
   1.7x slower), inputs shared instead of copied (``share_inputs``: the head's volume is 0.5 GB at
   640x512), bf16 through the inference-precision hint.  On a CPU with AMX or AVX512-BF16 the bf16
-  convolutions ran the head 2.3x faster than onnxruntime fp32 (issue 15's measurements).
+  convolutions ran the head 2.3x faster than onnxruntime fp32 (docs/benchmarks.md).
 
 Precision applies to the head stage (the 3D U-Net, most of the work) only: the variance volume is
 built in float32 NumPy (:mod:`m3vsnet.runtime.engine.costvolume`), the feature stage runs in fp32 (in bf16
