@@ -225,50 +225,12 @@ def margins(block: dict) -> dict:
 
 
 # --- main -----------------------------------------------------------------------------------------
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", required=True, type=Path, help="exported ONNX model")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1000, 1001, 1002],
-                        help="held-out synthetic seeds (training used 0..39)")
-    parser.add_argument("--size", type=parse_size, default=(320, 256), help="synthetic input size WxH (multiple of 32)")
-    parser.add_argument("--views", type=int, default=3, help="views per depth map, reference included")
-    parser.add_argument("--scene-views", type=int, default=10, help="views of each synthetic scene (fusion needs >= 4)")
-    parser.add_argument("--depth-num", type=int, default=None, help="planes of the baseline (default: the model's D)")
-    parser.add_argument("--window", type=int, default=5, help="baseline NCC window (depth-map pixels)")
-    parser.add_argument("--preset", default="dtu", help="fusion preset (dtu, tanks, eth3d, generic)")
-    parser.add_argument("--photometric", type=float, default=None,
-                        help="fusion confidence threshold (default: the preset's, 0.8 for dtu)")
-    parser.add_argument("--spacing", type=float, default=0.0, help="DTU-metric thinning spacing (mm; 0 = none)")
-    parser.add_argument("--max-dist", type=float, default=20.0, help="DTU-metric distance cap (mm)")
-    parser.add_argument("--dtu", type=Path, default=DEFAULT_DTU_SAMPLE, help="DTU two-view sample folder")
-    parser.add_argument("--no-dtu", action="store_true", help="skip the DTU two-view sample")
-    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
-    parser.add_argument("--out", type=Path, default=Path("quality_report"), help="output folder")
-    args = parser.parse_args(argv)
-
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
+def synthetic_block(args, estimators: dict, figure_rows: list, panel_width: int) -> dict:
+    """Depth and cloud scores of each method on the held-out synthetic scenes (and the figure's first row)."""
     from m3vsnet.runtime.formats.images import read_image
     from m3vsnet.runtime.formats.pfm import read_pfm
     from m3vsnet.runtime.formats.ply import read_ply
 
-    started = time.perf_counter()
-    trained_on = [seed for seed in args.seeds if seed in TRAINING_SEEDS]
-    if trained_on:
-        log(f"warning: seeds {trained_on} were used in training; the report is then not on held-out scenes")
-    try:
-        estimators, depth_num = make_estimators(args.model, args.depth_num, args.threads, args.window)
-    except InputError as exc:
-        print(f"quality_report: {exc}", file=sys.stderr)
-        return 2
-    args.out.mkdir(parents=True, exist_ok=True)
-    report = {"model": str(args.model), "model_info": estimators["model"].info.describe(), "depth_num": depth_num,
-              "views": args.views, "size": list(args.size), "seeds": args.seeds, "preset": args.preset, "photometric": args.photometric,
-              "spacing": args.spacing, "max_dist": args.max_dist, "window": args.window, "datasets": {}}
-    figure_rows = []
-    panel_width = 320
-
-    # (1) held-out synthetic scenes.
     counts = {m: [] for m in METHODS}
     clouds = {m: [] for m in METHODS}
     per_scene = {}
@@ -300,26 +262,77 @@ def main(argv: list[str] | None = None) -> int:
         block[method] = {"depth": summarise_depth(counts[method]), "cloud": mean_cloud}
     block["model_minus_baseline"] = margins(block)
     block["per_scene"] = per_scene
-    report["datasets"][f"synthetic held-out ({len(args.seeds)} seeds)"] = block
+    return block
 
-    # (2) the real DTU two-view sample.
+
+def dtu_block(args, estimators: dict, depth_num: int, figure_rows: list, panel_width: int) -> dict:
+    """Depth scores of each method on the real DTU two-view sample (N=2, 640x512; and the figure's row)."""
+    from m3vsnet.runtime.formats.images import read_image
+    from m3vsnet.runtime.formats.pfm import read_pfm
+
+    scene, truths = dtu_two_view_scene(args.dtu, args.out / "scenes" / "dtu_train_sample_2view")
+    block = {}
+    for method in METHODS:
+        run_dir = args.out / "runs" / method / scene.name
+        log(f"DTU two-view sample: {method} depth maps (640x512, N=2, D={depth_num})")
+        infer = run_method(estimators[method], scene, run_dir, 2, depth_line="interval")
+        block[method] = {"depth": summarise_depth(depth_scores(run_dir, truths)), "infer": infer}
+    block["paper_within_percent"] = PAPER_DTU_WITHIN
+    block["model_minus_baseline"] = margins(block)
+    depths = {m: read_pfm(args.out / "runs" / m / scene.name / "depth" / "00000000.pfm") for m in METHODS}
+    figure_rows.append(figure_row(read_image(scene / "images" / "00000000.png"), read_pfm(truths[0]), depths,
+                                  "DTU two-view view 0", panel_width))
+    return block
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", required=True, type=Path, help="exported ONNX model")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1000, 1001, 1002],
+                        help="held-out synthetic seeds (training used 0..39)")
+    parser.add_argument("--size", type=parse_size, default=(320, 256), help="synthetic input size WxH (multiple of 32)")
+    parser.add_argument("--views", type=int, default=3, help="views per depth map, reference included")
+    parser.add_argument("--scene-views", type=int, default=10, help="views of each synthetic scene (fusion needs >= 4)")
+    parser.add_argument("--depth-num", type=int, default=None, help="planes of the baseline (default: the model's D)")
+    parser.add_argument("--window", type=int, default=5, help="baseline NCC window (depth-map pixels)")
+    parser.add_argument("--preset", default="dtu", help="fusion preset (dtu, tanks, eth3d, generic)")
+    parser.add_argument("--photometric", type=float, default=None,
+                        help="fusion confidence threshold (default: the preset's, 0.8 for dtu)")
+    parser.add_argument("--spacing", type=float, default=0.0, help="DTU-metric thinning spacing (mm; 0 = none)")
+    parser.add_argument("--max-dist", type=float, default=20.0, help="DTU-metric distance cap (mm)")
+    parser.add_argument("--dtu", type=Path, default=DEFAULT_DTU_SAMPLE, help="DTU two-view sample folder")
+    parser.add_argument("--no-dtu", action="store_true", help="skip the DTU two-view sample")
+    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
+    parser.add_argument("--out", type=Path, default=Path("quality_report"), help="output folder")
+    args = parser.parse_args(argv)
+
+    from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.formats.atomic import atomic_write_text
+
+    started = time.perf_counter()
+    trained_on = [seed for seed in args.seeds if seed in TRAINING_SEEDS]
+    if trained_on:
+        log(f"warning: seeds {trained_on} were used in training; the report is then not on held-out scenes")
+    try:
+        estimators, depth_num = make_estimators(args.model, args.depth_num, args.threads, args.window)
+    except InputError as exc:
+        print(f"quality_report: {exc}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    report = {"model": str(args.model), "model_info": estimators["model"].info.describe(), "depth_num": depth_num,
+              "views": args.views, "size": list(args.size), "seeds": args.seeds, "preset": args.preset, "photometric": args.photometric,
+              "spacing": args.spacing, "max_dist": args.max_dist, "window": args.window, "datasets": {}}
+    figure_rows = []
+    panel_width = 320
+
+    report["datasets"][f"synthetic held-out ({len(args.seeds)} seeds)"] = synthetic_block(args, estimators,
+                                                                                           figure_rows, panel_width)
     if not args.no_dtu:
         if not args.dtu.is_dir():
             log(f"no DTU two-view sample at {args.dtu}: skipped")
         else:
-            scene, truths = dtu_two_view_scene(args.dtu, args.out / "scenes" / "dtu_train_sample_2view")
-            block = {}
-            for method in METHODS:
-                run_dir = args.out / "runs" / method / scene.name
-                log(f"DTU two-view sample: {method} depth maps (640x512, N=2, D={depth_num})")
-                infer = run_method(estimators[method], scene, run_dir, 2, depth_line="interval")
-                block[method] = {"depth": summarise_depth(depth_scores(run_dir, truths)), "infer": infer}
-            block["paper_within_percent"] = PAPER_DTU_WITHIN
-            block["model_minus_baseline"] = margins(block)
-            report["datasets"]["DTU two-view sample (real)"] = block
-            depths = {m: read_pfm(args.out / "runs" / m / scene.name / "depth" / "00000000.pfm") for m in METHODS}
-            figure_rows.append(figure_row(read_image(scene / "images" / "00000000.png"), read_pfm(truths[0]), depths,
-                                          "DTU two-view view 0", panel_width))
+            report["datasets"]["DTU two-view sample (real)"] = dtu_block(args, estimators, depth_num, figure_rows,
+                                                                         panel_width)
 
     table = markdown_table(report)
     report["seconds"] = round(time.perf_counter() - started, 1)

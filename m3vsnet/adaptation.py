@@ -161,7 +161,6 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     from m3vsnet.runtime.engine.backends import cpu_has_bf16
     from m3vsnet.runtime.sources.inputs import input_scene
     from m3vsnet.training.checkpoint import load_checkpoint
-    from m3vsnet.training.config import TrainConfig
     from m3vsnet.training.datasets import build_dataset
     from m3vsnet.training.train import load_feature_vgg, train
 
@@ -182,34 +181,18 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     source = Path(checkpoint) if checkpoint is not None else BUNDLED_CHECKPOINT
     state = load_checkpoint(source)                 # a clear error for a missing or foreign file
     summary_path = work / SUMMARY_NAME
-    if resume and summary_path.is_file() and out.is_file():
-        done = json.loads(summary_path.read_text())
-        if done.get("complete") and done.get("target_steps") == steps and done.get("target_minutes") == minutes \
-                and done.get("source_checkpoint") == str(source) and done.get("depth_num") == depth_num \
-                and done.get("pseudo_rounds", 0) == pseudo_rounds:
-            log.info("adaptation already complete: %s", out)
-            return AdaptResult(out, Path(done["checkpoint"]), Path(done["scene"]), done["source_checkpoint"],
-                               done["steps"], done["minutes"], done["loss_before"], done["loss_after"],
-                               done["depth_num"], tuple(done["size"]), done["export_error"],
-                               done.get("pseudo_rounds", 0), done.get("labelled"))
+    done = _completed_run(summary_path, out, steps, minutes, source, depth_num, pseudo_rounds) if resume else None
+    if done is not None:
+        log.info("adaptation already complete: %s", out)
+        return done
     continuing = resume and (work / "last.pt").is_file()
     if not continuing and (work / "last.pt").is_file():
         raise InputError("holds an earlier adaptation run: pass --resume to continue it, or remove the folder", work)
     if continuing:
         _check_same_run(work, size, depth_num, num_views)
 
-    config = TrainConfig.load(RECIPE_CONFIG)
-    config = TrainConfig.from_dict({
-        **config.to_dict(), **state["model_config"],
-        "width": size[0], "height": size[1], "depth_num": depth_num, "num_views": num_views, "native_crop": True,
-        "lr": lr, "lr_decay": 1.0, "epochs": 10 ** 6, "max_steps": steps, "max_minutes": minutes,
-        "init_from": str(source), "checkpoint_every": 10 ** 9, "checkpoint_minutes": 2.0,
-        "epoch_checkpoints": False, "validate": True, "val_every_epochs": 10 ** 6, "val_max_samples": LOSS_WINDOWS,
-        "val_data": "", "data_kind": "mvsnet", "workers": 0, "threads": threads,
-        "bf16": bool(bf16) and (cpu_has_bf16() or torch.cuda.is_available()),
-        "synthesize": 0, "seed": 0,
-        # the loss of the bundled model's last stage (the pixel-wise terms at the input resolution)
-        "pixel_loss_resolution": "input"})
+    config = _adaptation_config(state, source, size, depth_num, num_views, lr, steps, minutes, threads,
+                                bool(bf16) and (cpu_has_bf16() or torch.cuda.is_available()))
     if continuing and minutes:  # the time limit counts the minutes of the earlier runs too
         config.max_minutes = max(minutes - _training_minutes(work), 1e-6)
     config.validate_values()
@@ -238,6 +221,41 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
                                                 "target_minutes": minutes, "bf16": config.bf16}, indent=1) + "\n")
     log.info("%s", adapted.format())
     return adapted
+
+
+def _completed_run(summary_path: Path, out: Path, steps: int, minutes: float, source: Path, depth_num: int,
+                   pseudo_rounds: int) -> "AdaptResult | None":
+    """The result of an adaptation in this work folder that completed with the same settings, or None."""
+    if not (summary_path.is_file() and out.is_file()):
+        return None
+    done = json.loads(summary_path.read_text())
+    same = (done.get("complete") and done.get("target_steps") == steps and done.get("target_minutes") == minutes
+            and done.get("source_checkpoint") == str(source) and done.get("depth_num") == depth_num
+            and done.get("pseudo_rounds", 0) == pseudo_rounds)
+    if not same:
+        return None
+    return AdaptResult(out, Path(done["checkpoint"]), Path(done["scene"]), done["source_checkpoint"],
+                       done["steps"], done["minutes"], done["loss_before"], done["loss_after"],
+                       done["depth_num"], tuple(done["size"]), done["export_error"],
+                       done.get("pseudo_rounds", 0), done.get("labelled"))
+
+
+def _adaptation_config(state: dict, source: Path, size: tuple[int, int], depth_num: int, num_views: int, lr: float,
+                       steps: int, minutes: float, threads: int, bf16: bool):
+    """The recipe's loss and network settings with the adaptation's data, size and schedule."""
+    from m3vsnet.training.config import TrainConfig
+
+    config = TrainConfig.load(RECIPE_CONFIG)
+    return TrainConfig.from_dict({
+        **config.to_dict(), **state["model_config"],
+        "width": size[0], "height": size[1], "depth_num": depth_num, "num_views": num_views, "native_crop": True,
+        "lr": lr, "lr_decay": 1.0, "epochs": 10 ** 6, "max_steps": steps, "max_minutes": minutes,
+        "init_from": str(source), "checkpoint_every": 10 ** 9, "checkpoint_minutes": 2.0,
+        "epoch_checkpoints": False, "validate": True, "val_every_epochs": 10 ** 6, "val_max_samples": LOSS_WINDOWS,
+        "val_data": "", "data_kind": "mvsnet", "workers": 0, "threads": threads, "bf16": bf16,
+        "synthesize": 0, "seed": 0,
+        # the loss of the bundled model's last stage (the pixel-wise terms at the input resolution)
+        "pixel_loss_resolution": "input"})
 
 
 def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: bool, rounds: int, weight: float,

@@ -372,11 +372,202 @@ class TrainResult:
     validations: list[dict]
 
 
+@dataclass
+class StepPlan:
+    """How many steps a run takes: per epoch (a possibly capped pass over the sampler) and in all."""
+
+    batch_per_rank: int
+    steps_per_epoch: int
+    total_steps: int
+
+
+def plan_steps(config: TrainConfig, sampler: "ResumableSampler", batch_per_rank: int) -> StepPlan:
+    """The run's steps per epoch and in all, from the data, ``steps_per_epoch``, ``epochs`` and ``max_steps``."""
+    steps_per_epoch = sampler.batches_per_epoch
+    if config.steps_per_epoch > 0:
+        steps_per_epoch = min(steps_per_epoch, config.steps_per_epoch)
+    total_steps = steps_per_epoch * config.epochs
+    if config.max_steps > 0:
+        total_steps = min(total_steps, config.max_steps)
+    return StepPlan(batch_per_rank, steps_per_epoch, total_steps)
+
+
+def restore_start(config: TrainConfig, model, optimizer, last_path: Path, resume: bool,
+                  info: Distributed) -> tuple[int, int, int]:
+    """Load ``init_from`` (a new run) or ``last.pt`` (``resume``) into the model and optimiser; returns the
+    (step, epoch, step within the epoch) to go on from."""
+    if config.init_from and not resume:
+        start = load_checkpoint(config.init_from, map_location=info.device)
+        load_model_state(model, start, config.init_from)
+        if config.init_optimizer and start.get("optimizer_state"):
+            # Adam's moments carried over: a fresh Adam's first updates are ~lr on every weight at once
+            optimizer.load_state_dict(start["optimizer_state"])
+            _set_learning_rate(optimizer, config.lr)
+    if not resume:
+        return 0, 0, 0
+    if not last_path.is_file():
+        raise InputError("nothing to resume: the run folder has no last.pt", last_path.parent)
+    state = load_checkpoint(last_path, map_location=info.device)
+    saved = state.get("train_config") or {}
+    changed = [key for key in MODEL_FIELDS if key in saved and saved[key] != getattr(config, key)]
+    if changed:
+        raise InputError(f"cannot resume with another model ({', '.join(changed)} differ from the checkpoint)",
+                         last_path)
+    load_model_state(model, state, last_path)
+    optimizer.load_state_dict(state["optimizer_state"])
+    step, epoch, epoch_step = int(state["step"]), int(state["epoch"]), int(state.get("epoch_step", 0))
+    if "rng" in state and info.is_main:
+        set_rng_state(state["rng"])
+    else:
+        seed_everything(config.seed + info.rank + 7919 * step)
+    return step, epoch, epoch_step
+
+
+class RunRecords:
+    """Rank 0's records of a run: ``config.json``, the CSV logs, TensorBoard, validations and checkpoints.
+
+    On other ranks every method does nothing, so the loop calls them unconditionally.
+    """
+
+    def __init__(self, config: TrainConfig, out_dir: Path, resume_step: int | None, val_set: Dataset | None,
+                 info: Distributed):
+        self.config, self.out_dir, self.info, self.val_set = config, out_dir, info, val_set
+        self.history: list[dict] = []
+        self.validations: list[dict] = []
+        self.train_log = self.val_log = self.board = None
+        self.last_saved = time.monotonic()
+        if info.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            config.save(out_dir / "config.json")
+            self.train_log = CsvLog(out_dir / "train_log.csv", resume_step)
+            self.val_log = CsvLog(out_dir / "validation.csv", resume_step)
+            self.board = _tensorboard(out_dir)
+
+    def validation(self, model, loss_fn, step: int, at_epoch: float, batch_size: int) -> None:
+        """Validate now (when there is a validation set) and log the result."""
+        if self.val_set is None or not self.info.is_main:
+            return
+        result = {"step": step, "epoch": at_epoch,
+                  **validate(model, loss_fn, self.val_set, batch_size, self.info.device)}
+        self.validations.append(result)
+        self.val_log.write(result)
+        if self.board is not None:
+            for key, value in result.items():
+                if key not in ("step", "epoch", "samples"):
+                    self.board.add_scalar(f"val/{key}", value, step)
+        metrics = "".join(f", {k} {result[k]:.4g}" for k in ("mae", "within_2", "within_4", "within_8") if k in result)
+        log.info("validation at step %d: loss %.4f%s", step, result.get("loss", float("nan")), metrics)
+
+    def step_row(self, row: dict, step: int) -> None:
+        """Keep one step's row; every ``log_every``-th goes to the CSV log and TensorBoard."""
+        if not self.info.is_main:
+            return
+        self.history.append(row)
+        if step % self.config.log_every == 0:
+            self.train_log.write(row)
+            if self.board is not None:
+                for key, value in row.items():
+                    if key.startswith("loss") or key == "lr":
+                        self.board.add_scalar(f"train/{key}", value, step)
+
+    def checkpoint(self, path: Path, model, optimizer, step: int, epoch: int, epoch_step: int,
+                   steps_per_epoch: int) -> None:
+        """Save the model, optimiser, position and random states (rank 0)."""
+        if not self.info.is_main:
+            return
+        save_checkpoint(path, model, optimizer, None, step, epoch, self.config,
+                        extra={"epoch_step": epoch_step, "rng": rng_state(), "steps_per_epoch": steps_per_epoch})
+        self.last_saved = time.monotonic()
+
+    def checkpoint_due(self, step: int) -> bool:
+        """Whether ``checkpoint_every`` steps or ``checkpoint_minutes`` have passed since the last one."""
+        minutes = self.config.checkpoint_minutes
+        return step % self.config.checkpoint_every == 0 or (
+            minutes > 0 and time.monotonic() - self.last_saved >= 60.0 * minutes)
+
+    def close(self) -> None:
+        if self.board is not None:
+            self.board.close()
+
+
+def optimisation_step(model, loss_fn, optimizer, batch: dict, config: TrainConfig, info: Distributed,
+                      step: int) -> tuple[dict, list[str], torch.Tensor]:
+    """One step: forward, the loss (ground truth kept out of it), backward, update.  Returns the step's terms,
+    their names (plus ``depth_mae`` where the batch has ground truth, for the log) and the mean over ranks
+    of the total followed by the terms."""
+    batch = to_device(batch, info.device)
+    depth_gt = batch.pop("depth_gt", None)  # ground truth never reaches the loss
+    total, terms, outputs = forward_and_loss(model, loss_fn, batch, config.pseudo_label_weight)
+    if not torch.isfinite(total):
+        raise FloatingPointError(f"the loss is {float(total)} at step {step + 1}")
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    optimizer.step()
+    names = list(terms)
+    if depth_gt is not None:  # a metric of the training batch, for the log only
+        counts = depth_error_counts(outputs["depth"].detach(), depth_gt)
+        terms = {**terms, "depth_mae": outputs["depth"].new_tensor(
+            counts["abs_error_sum"] / max(counts["valid_pixels"], 1.0))}
+        names.append("depth_mae")
+    values = _all_mean(torch.stack([total.detach()] + [terms[n].detach().reshape(()) for n in names]), info)
+    return terms, names, values
+
+
+def build_training(config: TrainConfig, last_path: Path, resume: bool, info: Distributed):
+    """The network (wrapped for DistributedDataParallel when several processes run), the loss, the optimiser
+    and the (step, epoch, step within the epoch) the run starts from (:func:`restore_start`)."""
+    model = build_model(config).to(info.device)
+    model.bf16 = config.bf16
+    loss_fn = build_loss(config, info.device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    position = restore_start(config, model, optimizer, last_path, resume, info)
+    if info.active:
+        from torch.nn.parallel import DistributedDataParallel
+
+        model = DistributedDataParallel(model, device_ids=[info.device.index] if info.device.type == "cuda" else None)
+    model.train()
+    return model, loss_fn, optimizer, position
+
+
+def prepare_data(config: TrainConfig, info: Distributed) -> tuple[str, Dataset, "ResumableSampler", StepPlan]:
+    """Threads, determinism and seeds; the training set, its sampler and the run's step plan."""
+    from m3vsnet.training.datasets import build_dataset, detect_data_kind
+
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    if config.batch_size % info.world_size:
+        raise InputError(f"batch_size {config.batch_size} must be divisible by the {info.world_size} processes")
+    batch_per_rank = config.batch_size // info.world_size
+    if config.deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+    seed_everything(config.seed + info.rank)
+    kind = config.data_kind if config.data_kind != "auto" else detect_data_kind(config.data)
+    if kind == "synthetic" and config.synthesize > 0:
+        ensure_synthetic_scenes(config, info)
+    train_set = build_dataset(config.data, kind, config)
+    sampler = ResumableSampler(len(train_set), batch_per_rank, info.rank, info.world_size, config.seed)
+    if sampler.batches_per_epoch == 0:
+        raise InputError(f"{len(train_set)} samples do not make one batch of {batch_per_rank} "
+                         f"on each of {info.world_size} processes", config.data)
+    return kind, train_set, sampler, plan_steps(config, sampler, batch_per_rank)
+
+
+def _show_progress(bar, config: TrainConfig, epoch: int, row: dict, names: list[str], values: torch.Tensor,
+                   began: float, steps_done: int) -> None:
+    """The bar's loss terms; with a time limit only, its total from the pace so far (the time left)."""
+    bar.set_postfix_str(f"ep {epoch + 1} loss {row['loss']:.4f} " + " ".join(
+        f"{n} {float(v):.3f}" for n, v in zip(names, values[1:]) if n in PROGRESS_TERMS), refresh=False)
+    bar.update(1)
+    if config.max_minutes > 0 and not config.max_steps:
+        pace = (time.monotonic() - began) / max(steps_done, 1)
+        step = int(row["step"])
+        bar.total = max(step, step + int((60.0 * config.max_minutes - (time.monotonic() - began)) / pace))
+
+
 def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train M3VSNet without ground truth; see the module docstring for what the run directory holds."""
     from tqdm import tqdm
-
-    from m3vsnet.training.datasets import build_dataset, detect_data_kind
 
     config.validate_values()
     out_dir = Path(out_dir)
@@ -384,199 +575,86 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
         raise InputError("no training data given (--data PATH)")
     info = setup_distributed(config.device)
     try:
-        if config.threads > 0:
-            torch.set_num_threads(config.threads)
-        if config.batch_size % info.world_size:
-            raise InputError(f"batch_size {config.batch_size} must be divisible by the {info.world_size} processes")
-        batch_per_rank = config.batch_size // info.world_size
-        if config.deterministic:
-            torch.use_deterministic_algorithms(True, warn_only=True)
-            torch.backends.cudnn.benchmark = False
-        seed_everything(config.seed + info.rank)
+        kind, train_set, sampler, plan = prepare_data(config, info)
+        batch_per_rank = plan.batch_per_rank
 
-        kind = config.data_kind if config.data_kind != "auto" else detect_data_kind(config.data)
-        if kind == "synthetic" and config.synthesize > 0:
-            ensure_synthetic_scenes(config, info)
-        train_set = build_dataset(config.data, kind, config)
-        sampler = ResumableSampler(len(train_set), batch_per_rank, info.rank, info.world_size, config.seed)
-        if sampler.batches_per_epoch == 0:
-            raise InputError(f"{len(train_set)} samples do not make one batch of {batch_per_rank} "
-                             f"on each of {info.world_size} processes", config.data)
-        steps_per_epoch = sampler.batches_per_epoch
-        if config.steps_per_epoch > 0:
-            steps_per_epoch = min(steps_per_epoch, config.steps_per_epoch)
-        total_steps = steps_per_epoch * config.epochs
-        if config.max_steps > 0:
-            total_steps = min(total_steps, config.max_steps)
-
-        model = build_model(config).to(info.device)
-        model.bf16 = config.bf16
-        loss_fn = build_loss(config, info.device)
-        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-
-        step, epoch, epoch_step = 0, 0, 0
         last_path = out_dir / "last.pt"
-        if config.init_from and not resume:
-            start = load_checkpoint(config.init_from, map_location=info.device)
-            load_model_state(model, start, config.init_from)
-            if config.init_optimizer and start.get("optimizer_state"):
-                # Adam's moments carried over: a fresh Adam's first updates are ~lr on every weight at once
-                optimizer.load_state_dict(start["optimizer_state"])
-                _set_learning_rate(optimizer, config.lr)
-        if resume:
-            if not last_path.is_file():
-                raise InputError("nothing to resume: the run folder has no last.pt", out_dir)
-            state = load_checkpoint(last_path, map_location=info.device)
-            saved = state.get("train_config") or {}
-            changed = [key for key in MODEL_FIELDS if key in saved and saved[key] != getattr(config, key)]
-            if changed:
-                raise InputError(f"cannot resume with another model ({', '.join(changed)} differ from the checkpoint)",
-                                 last_path)
-            load_model_state(model, state, last_path)
-            optimizer.load_state_dict(state["optimizer_state"])
-            step, epoch, epoch_step = int(state["step"]), int(state["epoch"]), int(state.get("epoch_step", 0))
-            if "rng" in state and info.is_main:
-                set_rng_state(state["rng"])
-            else:
-                seed_everything(config.seed + info.rank + 7919 * step)
-        if info.active:
-            from torch.nn.parallel import DistributedDataParallel
-
-            model = DistributedDataParallel(model, device_ids=[info.device.index] if info.device.type == "cuda" else None)
-        model.train()
-
-        val_set = None
-        train_log = val_log = board = None
+        model, loss_fn, optimizer, (step, epoch, epoch_step) = build_training(config, last_path, resume, info)
+        val_set = validation_dataset(config, train_set, kind) if info.is_main and config.validate else None
+        records = RunRecords(config, out_dir, step if resume else None, val_set, info)
         if info.is_main:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            config.save(out_dir / "config.json")
-            train_log = CsvLog(out_dir / "train_log.csv", step if resume else None)
-            val_log = CsvLog(out_dir / "validation.csv", step if resume else None)
-            board = _tensorboard(out_dir)
-            if config.validate:
-                val_set = validation_dataset(config, train_set, kind)
-            budget = (f"{total_steps} steps in all" if config.max_steps or not config.max_minutes
+            budget = (f"{plan.total_steps} steps in all" if config.max_steps or not config.max_minutes
                       else f"for {config.max_minutes:g} minutes")
             log.info("training on %d samples (%s), %d steps per epoch, %s; run folder %s",
-                     len(train_set), kind, steps_per_epoch, budget, out_dir)
+                     len(train_set), kind, plan.steps_per_epoch, budget, out_dir)
 
-        history: list[dict] = []
-        validations: list[dict] = []
+        def save(path: Path) -> None:
+            records.checkpoint(path, model, optimizer, step, epoch, epoch_step, plan.steps_per_epoch)
 
-        def run_validation(at_epoch: float) -> None:
-            if val_set is None:
-                return
-            result = {"step": step, "epoch": at_epoch,
-                      **validate(model, loss_fn, val_set, batch_per_rank, info.device)}
-            validations.append(result)
-            val_log.write(result)
-            if board is not None:
-                for key, value in result.items():
-                    if key not in ("step", "epoch", "samples"):
-                        board.add_scalar(f"val/{key}", value, step)
-            metrics = "".join(f", {k} {result[k]:.4g}" for k in ("mae", "within_2", "within_4", "within_8") if k in result)
-            log.info("validation at step %d: loss %.4f%s", step, result.get("loss", float("nan")), metrics)
-
-        def checkpoint(path: Path) -> None:
-            nonlocal last_saved
-            save_checkpoint(path, model, optimizer, None, step, epoch, config,
-                            extra={"epoch_step": epoch_step, "rng": rng_state(), "steps_per_epoch": steps_per_epoch})
-            last_saved = time.monotonic()
-
-        began = last_saved = time.monotonic()
-
-        def out_of_time() -> bool:
-            return config.max_minutes > 0 and time.monotonic() - began >= 60.0 * config.max_minutes
-
-        if info.is_main and not resume:
-            run_validation(0.0)
+        began = time.monotonic()
+        if not resume:
+            records.validation(model, loss_fn, step, 0.0, batch_per_rank)
         if info.active:
             dist.barrier()
 
-        bar = tqdm(total=total_steps, initial=step, file=sys.stderr, disable=not (progress and info.is_main),
+        bar = tqdm(total=plan.total_steps, initial=step, file=sys.stderr, disable=not (progress and info.is_main),
                    dynamic_ncols=True, desc="train", unit="step")
-        finished = step >= total_steps
+        finished = step >= plan.total_steps
         while not finished and epoch < config.epochs:
-            _set_learning_rate(optimizer, learning_rate(config, epoch))
-            sampler.set_epoch(epoch, epoch_step, steps_per_epoch)
-            if hasattr(train_set, "set_epoch"):  # the epoch's crop windows
-                train_set.set_epoch(epoch)
-            loader = DataLoader(train_set, batch_size=batch_per_rank, sampler=sampler, num_workers=config.workers,
-                                pin_memory=info.device.type == "cuda", drop_last=True,
-                                worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(config.seed + epoch))
+            loader = _epoch_loader(config, optimizer, sampler, train_set, epoch, epoch_step, plan, info)
             started = time.perf_counter()
             for batch in loader:
-                batch = to_device(batch, info.device)
-                depth_gt = batch.pop("depth_gt", None)  # ground truth never reaches the loss
-                total, terms, outputs = forward_and_loss(model, loss_fn, batch, config.pseudo_label_weight)
-                if not torch.isfinite(total):
-                    raise FloatingPointError(f"the loss is {float(total)} at step {step + 1}")
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                optimizer.step()
+                _terms, names, values = optimisation_step(model, loss_fn, optimizer, batch, config, info, step)
                 step += 1
                 epoch_step += 1
-                names = list(terms)
-                if depth_gt is not None:  # a metric of the training batch, for the log only
-                    counts = depth_error_counts(outputs["depth"].detach(), depth_gt)
-                    terms = {**terms, "depth_mae": outputs["depth"].new_tensor(
-                        counts["abs_error_sum"] / max(counts["valid_pixels"], 1.0))}
-                    names.append("depth_mae")
-                values = _all_mean(torch.stack([total.detach()] + [terms[n].detach().reshape(()) for n in names]), info)
-                seconds = time.perf_counter() - started
-                started = time.perf_counter()
-                row = {"step": step, "epoch": epoch + epoch_step / steps_per_epoch,
+                seconds, started = time.perf_counter() - started, time.perf_counter()
+                row = {"step": step, "epoch": epoch + epoch_step / plan.steps_per_epoch,
                        "lr": optimizer.param_groups[0]["lr"], "loss": float(values[0]),
                        **{(n if n == "depth_mae" else f"loss_{n}"): float(v) for n, v in zip(names, values[1:])},
                        "seconds": seconds}
+                records.step_row(row, step)
                 if info.is_main:
-                    history.append(row)
-                    if step % config.log_every == 0:
-                        train_log.write(row)
-                        if board is not None:
-                            for key, value in row.items():
-                                if key.startswith("loss") or key == "lr":
-                                    board.add_scalar(f"train/{key}", value, step)
-                    bar.set_postfix_str(f"ep {epoch + 1} loss {row['loss']:.4f} " + " ".join(
-                        f"{n} {float(v):.3f}" for n, v in zip(names, values[1:]) if n in PROGRESS_TERMS),
-                        refresh=False)
-                    bar.update(1)
-                    if config.max_minutes > 0 and not config.max_steps:  # time left from the pace so far
-                        pace = (time.monotonic() - began) / max(len(history), 1)
-                        bar.total = max(step, step + int((60.0 * config.max_minutes - (time.monotonic() - began)) / pace))
-                    if step % config.checkpoint_every == 0 or (
-                            config.checkpoint_minutes > 0 and time.monotonic() - last_saved >= 60.0 * config.checkpoint_minutes):
-                        checkpoint(last_path)
-                stop = out_of_time()
+                    _show_progress(bar, config, epoch, row, names, values, began, len(records.history))
+                    if records.checkpoint_due(step):
+                        save(last_path)
+                stop = config.max_minutes > 0 and time.monotonic() - began >= 60.0 * config.max_minutes
                 if info.active:  # every rank stops at the same step
                     stop = bool(_all_mean(torch.tensor(float(stop), device=info.device), info) > 0)
-                if step >= total_steps or stop:
+                if step >= plan.total_steps or stop:
                     finished = True
                     break
-            if epoch_step >= steps_per_epoch:  # the epoch is complete
+            if epoch_step >= plan.steps_per_epoch:  # the epoch is complete
                 epoch += 1
                 epoch_step = 0
-                if info.is_main:
-                    checkpoint(last_path)
-                    if config.epoch_checkpoints:
-                        checkpoint(out_dir / f"epoch_{epoch:03d}.pt")
-                    if config.validate and (epoch % config.val_every_epochs == 0 or epoch == config.epochs
-                                            or finished):
-                        run_validation(float(epoch))
-            elif finished and info.is_main:
-                checkpoint(last_path)
-                if config.validate:
-                    run_validation(epoch + epoch_step / steps_per_epoch)
+                save(last_path)
+                if config.epoch_checkpoints:
+                    save(out_dir / f"epoch_{epoch:03d}.pt")
+                if config.validate and (epoch % config.val_every_epochs == 0 or epoch == config.epochs or finished):
+                    records.validation(model, loss_fn, step, float(epoch), batch_per_rank)
+            elif finished:
+                save(last_path)
+                records.validation(model, loss_fn, step, epoch + epoch_step / plan.steps_per_epoch, batch_per_rank)
             if info.active:
                 dist.barrier()
         bar.close()
-        if board is not None:
-            board.close()
+        records.close()
         return TrainResult(step, epoch, last_path if info.is_main and last_path.exists() else None,
-                           history, validations)
+                           records.history, records.validations)
     finally:
         if info.initialised:
             dist.destroy_process_group()
+
+
+def _epoch_loader(config: TrainConfig, optimizer, sampler: "ResumableSampler", train_set: Dataset, epoch: int,
+                  epoch_step: int, plan: StepPlan, info: Distributed) -> DataLoader:
+    """The epoch's learning rate, data order (from ``epoch_step`` on) and crop windows, and its loader."""
+    _set_learning_rate(optimizer, learning_rate(config, epoch))
+    sampler.set_epoch(epoch, epoch_step, plan.steps_per_epoch)
+    if hasattr(train_set, "set_epoch"):  # the epoch's crop windows
+        train_set.set_epoch(epoch)
+    return DataLoader(train_set, batch_size=plan.batch_per_rank, sampler=sampler, num_workers=config.workers,
+                      pin_memory=info.device.type == "cuda", drop_last=True,
+                      worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(config.seed + epoch))
 
 
 def _seed_worker(worker_id: int) -> None:
