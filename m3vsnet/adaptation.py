@@ -99,6 +99,14 @@ def _check_options(out: Path, steps: int, minutes: float, size: tuple[int, int],
         raise InputError(f"the learning rate must be positive, not {lr}")
 
 
+def _check_pseudo_options(steps: int, minutes: float, pseudo_rounds: int, weight: float) -> None:
+    if pseudo_rounds < 0 or not weight >= 0:
+        raise InputError(f"pseudo_rounds and the pseudo-label weight must not be negative ({pseudo_rounds}, {weight})")
+    if pseudo_rounds and (minutes or steps < pseudo_rounds):
+        raise InputError(f"--pseudo-rounds {pseudo_rounds} splits --steps into rounds: give at least as many steps "
+                         "(not --minutes)")
+
+
 def _log_column(path: Path, column: str) -> list[float]:
     """A numeric column of one of the run's CSV logs (empty when there is no log yet)."""
     if not path.is_file():
@@ -142,18 +150,18 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
           steps: int = 0, minutes: float = 0.0, size: tuple[int, int] = DEFAULT_SIZE, depth_num: int = 192,
           num_views: int = 3, lr: float = DEFAULT_LR, resume: bool = False, work_dir: str | os.PathLike | None = None,
           threads: int = 0, bf16: bool = False, int8: bool = False, progress: bool = True,
-          pseudo_rounds: int = 0, pseudo_label_weight: float = DEFAULT_PSEUDO_WEIGHT) -> AdaptResult:
+          pseudo_rounds: int = 0, pseudo_label_weight: float = DEFAULT_PSEUDO_WEIGHT,
+          pseudo_method: str = "model", pseudo_geo_depth: float | None = None) -> AdaptResult:
     """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export it to ``out``.
 
-    ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first).
-    ``steps`` and/or ``minutes`` bound the training (neither: :data:`DEFAULT_STEPS`); ``size``
-    is the training window (W, H) at the images' own scale; ``depth_num`` the D of training
-    and export; ``bf16``: bfloat16 autocast where the CPU has bf16 units (off by default: on the DTU
-    two-view sample it adapted less, 14.0/24.2/37.2 % within 2/4/8 mm against 15.6/26.6/39.6 in
-    fp32 after 400 steps); ``int8``: the export also carries an int8 head (``--precision int8``; about
-    20 s more); ``pseudo_rounds``: rounds of self-training on the scene's own pseudo-labels (module
-    docstring) with the term's weight ``pseudo_label_weight``.  Bad input raises :class:`InputError`
-    before any training starts.
+    ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first). ``steps`` and/or
+    ``minutes`` bound the training (neither: :data:`DEFAULT_STEPS`); ``size`` is the training window (W, H)
+    at the images' own scale; ``depth_num`` the D of training and export; ``bf16``: bfloat16 autocast where
+    the CPU has bf16 units (off by default: it adapted less on the DTU sample); ``int8``: the export also
+    carries an int8 head; ``pseudo_rounds``: rounds of self-training on the scene's own pseudo-labels
+    (module docstring), the term weighted ``pseudo_label_weight``, labels made by ``pseudo_method``
+    (``model``, ``planesweep`` or ``both``) within the relative depth ``pseudo_geo_depth`` (None: the label
+    maker's default).  Bad input raises :class:`InputError` before any training starts.
     """
     import torch
 
@@ -171,12 +179,7 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
         steps = DEFAULT_STEPS
     size = (int(size[0]), int(size[1]))
     _check_options(out, steps, minutes, size, depth_num, num_views, lr)
-    if pseudo_rounds < 0 or not pseudo_label_weight >= 0:
-        raise InputError(f"pseudo_rounds and the pseudo-label weight must not be negative "
-                         f"({pseudo_rounds}, {pseudo_label_weight})")
-    if pseudo_rounds and (minutes or steps < pseudo_rounds):
-        raise InputError(f"--pseudo-rounds {pseudo_rounds} splits --steps into rounds: give at least as many steps "
-                         "(not --minutes)")
+    _check_pseudo_options(steps, minutes, pseudo_rounds, pseudo_label_weight)
     work = Path(work_dir) if work_dir is not None else out.with_suffix(".adapt")
     source = Path(checkpoint) if checkpoint is not None else BUNDLED_CHECKPOINT
     state = load_checkpoint(source)                 # a clear error for a missing or foreign file
@@ -204,8 +207,9 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
 
     labelled = None
     if pseudo_rounds:
+        label_choice = {"method": pseudo_method, **({"geo_depth": pseudo_geo_depth} if pseudo_geo_depth else {})}
         result, labelled = _pseudo_rounds(config, work, scene_dir, source, checkpoint is None, pseudo_rounds,
-                                          pseudo_label_weight, steps, continuing, threads, progress)
+                                          pseudo_label_weight, steps, continuing, threads, progress, label_choice)
     else:
         result = train(config, work, resume=continuing, progress=progress)
     if result.checkpoint is None:
@@ -259,7 +263,7 @@ def _adaptation_config(state: dict, source: Path, size: tuple[int, int], depth_n
 
 
 def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: bool, rounds: int, weight: float,
-                   steps: int, continuing: bool, threads: int, progress: bool):
+                   steps: int, continuing: bool, threads: int, progress: bool, label_choice: dict):
     """The rounds of :func:`adapt` with ``pseudo_rounds``: labels of the scene from the current model, then
     that round's steps with the pseudo-label term; returns the last training result and the labelled shares."""
     import shutil
@@ -273,7 +277,7 @@ def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: b
     views = len(load_scene(scene_dir).views)
     options = LabelOptions(num_views=min(config.num_views, views), depth_num=config.depth_num,
                            geo_views=min(LabelOptions.geo_views, views - 1),
-                           num_sources=min(LabelOptions.num_sources, views - 1))
+                           num_sources=min(LabelOptions.num_sources, views - 1), **label_choice).validate()
     labelled = []
     result = None
     for round_index in range(1, rounds + 1):

@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "labels beside the unsupervised loss (default 0: none)")
     parser.add_argument("--pseudo-label-weight", type=nonnegative_float, default=DEFAULT_PSEUDO_WEIGHT, metavar="W",
                         help=f"weight of the pseudo-label term in those rounds (default {DEFAULT_PSEUDO_WEIGHT:g})")
+    parser.add_argument("--pseudo-method", choices=("model", "planesweep", "both"), default="model",
+                        help="what makes the labels of those rounds: the current model, the plane sweep, or both "
+                             "where they agree (default model)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -45,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     from m3vsnet.adaptation import adapt
 
     adapt(args.scene, args.out, checkpoint=args.checkpoint, steps=args.steps, minutes=args.minutes,
-                   size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
-                   resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16, int8=args.int8,
-          progress=not args.no_progress, pseudo_rounds=args.pseudo_rounds, pseudo_label_weight=args.pseudo_label_weight)
+          size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
+          resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16, int8=args.int8,
+          progress=not args.no_progress, pseudo_rounds=args.pseudo_rounds, pseudo_label_weight=args.pseudo_label_weight,
+          pseudo_method=args.pseudo_method)
     return 0

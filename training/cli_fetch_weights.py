@@ -10,7 +10,6 @@ or ``$XDG_CACHE_HOME`` move it).  ``--from`` takes the sdist, a folder holding i
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 #: The cached weights' file name (equal to ``training.vgg.CACHE_FILE_NAME``, checked by a test).
 VGG16_CACHE_FILE_NAME = "vgg16.pth"

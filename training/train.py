@@ -21,118 +21,31 @@ of a dataset is never given to the loss; it only feeds the validation metrics.
 
 from __future__ import annotations
 
-import copy
-import csv
-import io
 import logging
 import os
-import random
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, Dataset, Sampler, Subset
+from torch.utils.data import DataLoader, Dataset
 
-from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.training.checkpoint import load_checkpoint, load_model_state, save_checkpoint, unwrap_model
+from m3vsnet.training.checkpoint import load_checkpoint, load_model_state
 from m3vsnet.training.config import TrainConfig
-from m3vsnet.training.geometry import network_inputs, normalise_images
+from m3vsnet.training.distributed import Distributed, all_mean, setup_distributed
+from m3vsnet.training.evaluation import depth_error_counts, forward_and_loss, to_device, validation_dataset
+from m3vsnet.training.records import RunRecords
+from m3vsnet.training.sampling import ResumableSampler, seed_everything, seed_worker, set_rng_state
 
 log = logging.getLogger("m3vsnet")
 
-#: Thresholds (in depth units, mm on DTU) of the "share of pixels within" metrics (table 3 of the paper).
-DEPTH_THRESHOLDS = (2.0, 4.0, 8.0)
 #: Model fields of TrainConfig: a resumed run must not change them.
 MODEL_FIELDS = ("feature", "normal_depth", "alpha1")
 #: Terms shown on the progress bar (the CSV log has all of them).
 PROGRESS_TERMS = ("photo", "gradient", "ssim", "smooth", "feature", "pseudo", "depth_mae")
-
-
-# --- distributed --------------------------------------------------------------------------------
-@dataclass
-class Distributed:
-    """Where this process stands: rank, world size, its device, whether it set up the process group."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
-    initialised: bool = False
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def active(self) -> bool:
-        return self.world_size > 1
-
-
-def setup_distributed(device: str = "auto") -> Distributed:
-    """Join the process group when started by ``torchrun`` (``WORLD_SIZE`` > 1), pick the device."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = torch.cuda.is_available() if device == "auto" else device.startswith("cuda")
-    if use_cuda and not torch.cuda.is_available():
-        raise InputError("--device cuda was asked for but no CUDA device is available")
-    if use_cuda:
-        torch.cuda.set_device(local_rank % torch.cuda.device_count())
-        chosen = torch.device("cuda", local_rank % torch.cuda.device_count())
-    else:
-        chosen = torch.device("cpu")
-    initialised = False
-    if world_size > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo", init_method="env://")
-        initialised = True
-    return Distributed(rank, world_size, local_rank, chosen, initialised)
-
-
-def _all_mean(values: torch.Tensor, info: Distributed) -> torch.Tensor:
-    if info.active:
-        values = values.clone()
-        dist.all_reduce(values)
-        values /= info.world_size
-    return values
-
-
-# --- data order ---------------------------------------------------------------------------------
-class ResumableSampler(Sampler[int]):
-    """Seeded epoch order, split over ranks, that can start part-way through an epoch.
-
-    The order of epoch ``e`` is ``randperm(len, seed + e)``; rank ``r`` of ``w`` takes every
-    ``w``-th index from ``r``.  Only whole batches are kept (like ``drop_last``).
-    """
-
-    def __init__(self, length: int, batch_size: int, rank: int = 0, world_size: int = 1, seed: int = 0,
-                 shuffle: bool = True):
-        self.length, self.batch_size, self.rank, self.world_size = length, batch_size, rank, world_size
-        self.seed, self.shuffle = seed, shuffle
-        self.batches_per_epoch = (length // world_size) // batch_size
-        self.epoch, self.start_batch, self.num_batches = 0, 0, self.batches_per_epoch
-
-    def set_epoch(self, epoch: int, start_batch: int = 0, num_batches: int | None = None) -> None:
-        self.epoch, self.start_batch = epoch, start_batch
-        self.num_batches = self.batches_per_epoch if num_batches is None else min(num_batches, self.batches_per_epoch)
-
-    def indices(self) -> list[int]:
-        if self.shuffle:
-            order = torch.randperm(self.length, generator=torch.Generator().manual_seed(self.seed + self.epoch))
-        else:
-            order = torch.arange(self.length)
-        mine = order[: (self.length // self.world_size) * self.world_size][self.rank::self.world_size].tolist()
-        return mine[self.start_batch * self.batch_size: self.num_batches * self.batch_size]
-
-    def __iter__(self):
-        return iter(self.indices())
-
-    def __len__(self) -> int:
-        return max(0, (self.num_batches - self.start_batch) * self.batch_size)
 
 
 # --- the run's parts ----------------------------------------------------------------------------
@@ -193,173 +106,6 @@ def build_model(config: TrainConfig):
     return M3VSNet(feature=config.feature, normal_depth=config.normal_depth, alpha1=config.alpha1)
 
 
-def validation_dataset(config: TrainConfig, train_set: Dataset, kind: str) -> Dataset:
-    """``val_data`` if given; on DTU the validation scans present; else a spread subset of ``train_set``.
-
-    Evaluating on training scenes is sound here: the training never saw their ground truth.
-    """
-    from m3vsnet.training.datasets import build_dataset
-
-    if config.val_data:
-        dataset = build_dataset(config.val_data, "auto", config, validation=True)
-    else:
-        dataset = train_set
-        if getattr(train_set, "crop", None) == "random":  # validation windows stay put
-            dataset = copy.copy(train_set)
-            dataset.set_crop("centre", config.seed)
-        if kind == "dtu":
-            try:
-                dataset = build_dataset(config.data, "dtu", config, validation=True)
-            except InputError:
-                dataset = train_set
-    if config.val_max_samples and len(dataset) > config.val_max_samples:
-        picks = np.linspace(0, len(dataset) - 1, config.val_max_samples).round().astype(int)
-        dataset = Subset(dataset, sorted(set(picks.tolist())))
-    return dataset
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2 ** 32)
-    torch.manual_seed(seed)
-
-
-def rng_state() -> dict:
-    """Random states of Python, NumPy and torch (CPU and CUDA) as checkpoint-safe values."""
-    np_state = np.random.get_state()
-    state = {"python": random.getstate(), "torch": torch.get_rng_state(),
-             "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]),
-                       int(np_state[3]), float(np_state[4])]}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: dict) -> None:
-    random.setstate(_as_tuple(state["python"]))
-    torch.set_rng_state(state["torch"])
-    name, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _as_tuple(value):
-    return tuple(_as_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value
-
-
-def to_device(batch: dict, device: torch.device) -> dict:
-    return {key: value.to(device, non_blocking=True) for key, value in batch.items()}
-
-
-def forward_and_loss(model, loss_fn, batch: dict, pseudo_label_weight: float = 0.0) -> tuple[torch.Tensor, dict, dict]:
-    """Run the network on a batch and the unsupervised loss on its refined depth (no ground truth).
-
-    With ``pseudo_label_weight`` > 0 and the batch's ``label_depth`` / ``label_weight`` (self-training),
-    the loss adds that weight times the mean of :func:`~m3vsnet.training.loss.pseudo_label_term` on the
-    initial and on the refined depth; ``terms`` then has ``pseudo`` (that mean) and ``pseudo_fraction``
-    (the share of labelled pixels).
-    """
-    images01 = batch["images"]
-    proj, inv_k = network_inputs(batch["intrinsics"], batch["extrinsics"])
-    outputs = model(normalise_images(images01), proj, batch["depth_values"], inv_k)
-    total, terms = loss_fn(images01, batch["intrinsics"], batch["extrinsics"], outputs["depth"])
-    if pseudo_label_weight > 0 and "label_depth" in batch:
-        from m3vsnet.training.loss import pseudo_label_term
-
-        labels, weights, values = batch["label_depth"], batch["label_weight"], batch["depth_values"]
-        term = 0.5 * (pseudo_label_term(outputs["depth"], labels, weights, values)
-                      + pseudo_label_term(outputs["depth_initial"], labels, weights, values))
-        total = total + pseudo_label_weight * term
-        terms = {**terms, "pseudo": term.detach(),
-                 "pseudo_fraction": ((labels > 0) & (weights > 0)).float().mean().detach(), "total": total.detach()}
-    return total, terms, outputs
-
-
-def depth_error_counts(depth: torch.Tensor, depth_gt: torch.Tensor) -> dict[str, float]:
-    """Sums over the valid ground-truth pixels: count, |error|, and counts within each threshold."""
-    valid = depth_gt > 0
-    error = (depth - depth_gt).abs()[valid]
-    counts = {"valid_pixels": float(valid.sum()), "abs_error_sum": float(error.sum())}
-    for threshold in DEPTH_THRESHOLDS:
-        counts[f"within_{threshold:g}"] = float((error < threshold).sum())
-    return counts
-
-
-@torch.no_grad()
-def validate(model, loss_fn, dataset: Dataset, batch_size: int, device: torch.device, workers: int = 0) -> dict:
-    """Mean losses over ``dataset`` and, where it has ground truth, the depth metrics:
-    ``mae`` (mean absolute error) and ``within_2/4/8`` (share of valid pixels under each threshold)."""
-    bare = unwrap_model(model)
-    was_training = bare.training
-    bare.eval()
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers)
-    sums: dict[str, float] = {}
-    batches = 0
-    counts = {"valid_pixels": 0.0, "abs_error_sum": 0.0, **{f"within_{t:g}": 0.0 for t in DEPTH_THRESHOLDS}}
-    for batch in loader:
-        batch = to_device(batch, device)
-        total, terms, outputs = forward_and_loss(bare, loss_fn, batch)
-        batches += 1
-        sums["loss"] = sums.get("loss", 0.0) + float(total)
-        for key, value in terms.items():
-            sums[f"loss_{key}"] = sums.get(f"loss_{key}", 0.0) + float(value)
-        if "depth_gt" in batch:
-            for key, value in depth_error_counts(outputs["depth"], batch["depth_gt"]).items():
-                counts[key] += value
-    bare.train(was_training)
-    result = {key: value / max(batches, 1) for key, value in sums.items()}
-    result["samples"] = len(dataset)
-    if counts["valid_pixels"] > 0:
-        result["mae"] = counts["abs_error_sum"] / counts["valid_pixels"]
-        for threshold in DEPTH_THRESHOLDS:
-            result[f"within_{threshold:g}"] = counts[f"within_{threshold:g}"] / counts["valid_pixels"]
-        result["valid_pixels"] = counts["valid_pixels"]
-    return result
-
-
-# --- logs ---------------------------------------------------------------------------------------
-class CsvLog:
-    """Append-only CSV with a header fixed by the first row; on resume, rows after the resumed step are dropped."""
-
-    def __init__(self, path: Path, resume_step: int | None = None):
-        self.path = path
-        self.columns: list[str] | None = None
-        if resume_step is not None and path.is_file():
-            rows = list(csv.DictReader(path.open(newline="")))
-            kept = [row for row in rows if row.get("step") and int(float(row["step"])) <= resume_step]
-            if rows:
-                self.columns = list(rows[0].keys())
-                buffer = io.StringIO()
-                writer = csv.DictWriter(buffer, self.columns)
-                writer.writeheader()
-                writer.writerows(kept)
-                atomic_write_text(path, buffer.getvalue())
-        elif path.exists():
-            path.unlink()
-
-    def write(self, row: dict) -> None:
-        if self.columns is None:
-            self.columns = list(row.keys())
-            with self.path.open("w", newline="") as handle:
-                csv.DictWriter(handle, self.columns).writeheader()
-        with self.path.open("a", newline="") as handle:
-            csv.DictWriter(handle, self.columns, extrasaction="ignore").writerow(
-                {key: _fmt(row.get(key, "")) for key in self.columns})
-
-
-def _fmt(value):
-    return f"{value:.6g}" if isinstance(value, float) else value
-
-
-def _tensorboard(out_dir: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except Exception:  # tensorboard is optional
-        return None
-    return SummaryWriter(str(out_dir / "tensorboard"))
-
-
 # --- the loop -----------------------------------------------------------------------------------
 @dataclass
 class TrainResult:
@@ -381,7 +127,7 @@ class StepPlan:
     total_steps: int
 
 
-def plan_steps(config: TrainConfig, sampler: "ResumableSampler", batch_per_rank: int) -> StepPlan:
+def plan_steps(config: TrainConfig, sampler: ResumableSampler, batch_per_rank: int) -> StepPlan:
     """The run's steps per epoch and in all, from the data, ``steps_per_epoch``, ``epochs`` and ``max_steps``."""
     steps_per_epoch = sampler.batches_per_epoch
     if config.steps_per_epoch > 0:
@@ -423,73 +169,6 @@ def restore_start(config: TrainConfig, model, optimizer, last_path: Path, resume
     return step, epoch, epoch_step
 
 
-class RunRecords:
-    """Rank 0's records of a run: ``config.json``, the CSV logs, TensorBoard, validations and checkpoints.
-
-    On other ranks every method does nothing, so the loop calls them unconditionally.
-    """
-
-    def __init__(self, config: TrainConfig, out_dir: Path, resume_step: int | None, val_set: Dataset | None,
-                 info: Distributed):
-        self.config, self.out_dir, self.info, self.val_set = config, out_dir, info, val_set
-        self.history: list[dict] = []
-        self.validations: list[dict] = []
-        self.train_log = self.val_log = self.board = None
-        self.last_saved = time.monotonic()
-        if info.is_main:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            config.save(out_dir / "config.json")
-            self.train_log = CsvLog(out_dir / "train_log.csv", resume_step)
-            self.val_log = CsvLog(out_dir / "validation.csv", resume_step)
-            self.board = _tensorboard(out_dir)
-
-    def validation(self, model, loss_fn, step: int, at_epoch: float, batch_size: int) -> None:
-        """Validate now (when there is a validation set) and log the result."""
-        if self.val_set is None or not self.info.is_main:
-            return
-        result = {"step": step, "epoch": at_epoch,
-                  **validate(model, loss_fn, self.val_set, batch_size, self.info.device)}
-        self.validations.append(result)
-        self.val_log.write(result)
-        if self.board is not None:
-            for key, value in result.items():
-                if key not in ("step", "epoch", "samples"):
-                    self.board.add_scalar(f"val/{key}", value, step)
-        metrics = "".join(f", {k} {result[k]:.4g}" for k in ("mae", "within_2", "within_4", "within_8") if k in result)
-        log.info("validation at step %d: loss %.4f%s", step, result.get("loss", float("nan")), metrics)
-
-    def step_row(self, row: dict, step: int) -> None:
-        """Keep one step's row; every ``log_every``-th goes to the CSV log and TensorBoard."""
-        if not self.info.is_main:
-            return
-        self.history.append(row)
-        if step % self.config.log_every == 0:
-            self.train_log.write(row)
-            if self.board is not None:
-                for key, value in row.items():
-                    if key.startswith("loss") or key == "lr":
-                        self.board.add_scalar(f"train/{key}", value, step)
-
-    def checkpoint(self, path: Path, model, optimizer, step: int, epoch: int, epoch_step: int,
-                   steps_per_epoch: int) -> None:
-        """Save the model, optimiser, position and random states (rank 0)."""
-        if not self.info.is_main:
-            return
-        save_checkpoint(path, model, optimizer, None, step, epoch, self.config,
-                        extra={"epoch_step": epoch_step, "rng": rng_state(), "steps_per_epoch": steps_per_epoch})
-        self.last_saved = time.monotonic()
-
-    def checkpoint_due(self, step: int) -> bool:
-        """Whether ``checkpoint_every`` steps or ``checkpoint_minutes`` have passed since the last one."""
-        minutes = self.config.checkpoint_minutes
-        return step % self.config.checkpoint_every == 0 or (
-            minutes > 0 and time.monotonic() - self.last_saved >= 60.0 * minutes)
-
-    def close(self) -> None:
-        if self.board is not None:
-            self.board.close()
-
-
 def optimisation_step(model, loss_fn, optimizer, batch: dict, config: TrainConfig, info: Distributed,
                       step: int) -> tuple[dict, list[str], torch.Tensor]:
     """One step: forward, the loss (ground truth kept out of it), backward, update.  Returns the step's terms,
@@ -509,7 +188,7 @@ def optimisation_step(model, loss_fn, optimizer, batch: dict, config: TrainConfi
         terms = {**terms, "depth_mae": outputs["depth"].new_tensor(
             counts["abs_error_sum"] / max(counts["valid_pixels"], 1.0))}
         names.append("depth_mae")
-    values = _all_mean(torch.stack([total.detach()] + [terms[n].detach().reshape(()) for n in names]), info)
+    values = all_mean(torch.stack([total.detach()] + [terms[n].detach().reshape(()) for n in names]), info)
     return terms, names, values
 
 
@@ -529,7 +208,7 @@ def build_training(config: TrainConfig, last_path: Path, resume: bool, info: Dis
     return model, loss_fn, optimizer, position
 
 
-def prepare_data(config: TrainConfig, info: Distributed) -> tuple[str, Dataset, "ResumableSampler", StepPlan]:
+def prepare_data(config: TrainConfig, info: Distributed) -> tuple[str, Dataset, ResumableSampler, StepPlan]:
     """Threads, determinism and seeds; the training set, its sampler and the run's step plan."""
     from m3vsnet.training.datasets import build_dataset, detect_data_kind
 
@@ -619,7 +298,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
                         save(last_path)
                 stop = config.max_minutes > 0 and time.monotonic() - began >= 60.0 * config.max_minutes
                 if info.active:  # every rank stops at the same step
-                    stop = bool(_all_mean(torch.tensor(float(stop), device=info.device), info) > 0)
+                    stop = bool(all_mean(torch.tensor(float(stop), device=info.device), info) > 0)
                 if step >= plan.total_steps or stop:
                     finished = True
                     break
@@ -645,7 +324,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
             dist.destroy_process_group()
 
 
-def _epoch_loader(config: TrainConfig, optimizer, sampler: "ResumableSampler", train_set: Dataset, epoch: int,
+def _epoch_loader(config: TrainConfig, optimizer, sampler: ResumableSampler, train_set: Dataset, epoch: int,
                   epoch_step: int, plan: StepPlan, info: Distributed) -> DataLoader:
     """The epoch's learning rate, data order (from ``epoch_step`` on) and crop windows, and its loader."""
     _set_learning_rate(optimizer, learning_rate(config, epoch))
@@ -654,13 +333,7 @@ def _epoch_loader(config: TrainConfig, optimizer, sampler: "ResumableSampler", t
         train_set.set_epoch(epoch)
     return DataLoader(train_set, batch_size=plan.batch_per_rank, sampler=sampler, num_workers=config.workers,
                       pin_memory=info.device.type == "cuda", drop_last=True,
-                      worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(config.seed + epoch))
-
-
-def _seed_worker(worker_id: int) -> None:
-    seed = torch.initial_seed() % 2 ** 32
-    np.random.seed(seed)
-    random.seed(seed)
+                      worker_init_fn=seed_worker, generator=torch.Generator().manual_seed(config.seed + epoch))
 
 
 def ensure_synthetic_scenes(config: TrainConfig, info: Distributed) -> None:
