@@ -208,12 +208,25 @@ def build_training(config: TrainConfig, last_path: Path, resume: bool, info: Dis
     return model, loss_fn, optimizer, position
 
 
+def check_bf16(config: TrainConfig, info: Distributed) -> None:
+    """Turn ``bf16`` off, with a warning, on a CPU without bf16 units (AMX or AVX512-BF16): there the
+    autocast emulates bfloat16 and a step takes several times longer than in float32 (8x for a 3D
+    convolution on an AVX2 CPU)."""
+    from m3vsnet.runtime.engine.backends import cpu_has_bf16
+
+    if config.bf16 and info.device.type == "cpu" and not cpu_has_bf16():
+        log.warning("bf16 was asked for, but this CPU has no bf16 units (AMX or AVX512-BF16), where bfloat16 is "
+                    "emulated and slower: training in float32")
+        config.bf16 = False
+
+
 def prepare_data(config: TrainConfig, info: Distributed) -> tuple[str, Dataset, ResumableSampler, StepPlan]:
     """Threads, determinism and seeds; the training set, its sampler and the run's step plan."""
     from m3vsnet.training.datasets import build_dataset, detect_data_kind
 
     if config.threads > 0:
         torch.set_num_threads(config.threads)
+    check_bf16(config, info)
     if config.batch_size % info.world_size:
         raise InputError(f"batch_size {config.batch_size} must be divisible by the {info.world_size} processes")
     batch_per_rank = config.batch_size // info.world_size
