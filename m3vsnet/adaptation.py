@@ -249,10 +249,10 @@ def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: b
 
     from m3vsnet.pseudo_labels import LabelOptions, make_pseudo_labels
     from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH, DepthModel
-    from m3vsnet.runtime.layouts.mvsnet import load_scene
+    from m3vsnet.runtime.layouts.scenes import read_scene
     from m3vsnet.training.train import train
 
-    views = len(load_scene(scene_dir).views)
+    views = len(read_scene(scene_dir).views)
     options = LabelOptions(num_views=min(config.num_views, views), depth_num=config.depth_num,
                            geo_views=min(LabelOptions.geo_views, views - 1),
                            num_sources=min(LabelOptions.num_sources, views - 1))

@@ -164,17 +164,11 @@ def write_view_labels(scene_out: Path, view_id: int, depth: np.ndarray, weight: 
 
 # --- a folder of scenes ----------------------------------------------------------------------------
 def find_label_scenes(data: Path) -> list[Path]:
-    """``data`` itself if it is an MVSNet-layout scene, else its sub-folders that are (the training rule)."""
-    from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
+    """``data`` itself if it is a scene (any layout training reads), else its sub-folders that are (the
+    training rule)."""
+    from m3vsnet.runtime.layouts.scenes import find_scene_folders
 
-    if not data.is_dir():
-        raise InputError("data folder does not exist", data)
-    if is_mvsnet_scene(data):
-        return [data]
-    scenes = sorted(p for p in data.iterdir() if p.is_dir() and not p.name.startswith(".") and is_mvsnet_scene(p))
-    if not scenes:
-        raise InputError("neither an MVSNet-layout scene (cams/, images/) nor a folder of them", data)
-    return scenes
+    return find_scene_folders(data)
 
 
 def resolve_model(model: Path | None, out: Path, depth_num: int) -> tuple[Path, dict]:

@@ -42,7 +42,7 @@ class SceneInput:
     """One scene of a batch: its name, what kind of input it is, and where it is."""
 
     name: str
-    kind: str  # "mvsnet" | "colmap" | "images" | "demo"
+    kind: str  # one of runtime.sources.inputs.INPUT_KINDS, or "demo"
     path: Path
 
 
@@ -89,8 +89,8 @@ def find_scenes(inputs: list[Path]) -> list[SceneInput]:
         if not path.exists():
             raise InputError("input does not exist", path)
         if not path.is_dir():
-            raise InputError("is a file; an input is a scene folder (MVSNet layout, COLMAP project, folder of "
-                             "images) or a folder of scenes", path)
+            raise InputError("is a file; an input is a scene folder (MVSNet layout, IDR / NeuS, COLMAP project, "
+                             "folder of images) or a folder of scenes", path)
         kind = classify(path)
         if kind is not None:
             inner = [SceneInput(path.name, kind, path)]
@@ -98,7 +98,7 @@ def find_scenes(inputs: list[Path]) -> list[SceneInput]:
             inner = [SceneInput(p.name, k, p) for p in sorted(path.iterdir())
                      if not p.name.startswith(".") and (k := classify(p)) is not None]
         if not inner:
-            raise InputError("neither a scene (MVSNet layout, COLMAP project, folder of images) "
+            raise InputError("neither a scene (MVSNet layout, IDR / NeuS, COLMAP project, folder of images) "
                              "nor a folder of scenes", path)
         for scene in inner:  # the same scene named twice (or through a link) is one scene
             real = os.path.realpath(scene.path)
@@ -135,8 +135,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     dtu = FusionOptions(**PRESETS["dtu"])
     parser.add_argument("inputs", nargs="*", type=existing_path, metavar="INPUT",
-                        help="MVSNet-layout scenes, COLMAP projects, folders of images, or folders of these; "
-                             "none: the built-in demo")
+                        help="scenes (MVSNet layout, IDR / NeuS), COLMAP projects, folders of images, or folders "
+                             "of these; none: the built-in demo")
     parser.add_argument("--out", type=output_dir,
                         help="output folder (default ./m3vsnet-out, or ./m3vsnet-demo for the demo)")
     parser.add_argument("--model", type=existing_file("ONNX model file"),

@@ -40,7 +40,8 @@ from m3vsnet.runtime.layouts.dtu import DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTUTra
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.pfm import read_pfm
 from m3vsnet.runtime.geometry.preprocess import cover_view, crop_view, prepare_view
-from m3vsnet.runtime.layouts.mvsnet import Scene, is_mvsnet_scene, load_scene
+from m3vsnet.runtime.layouts.mvsnet import Scene
+from m3vsnet.runtime.layouts.scenes import find_scene_folders, read_scene
 
 log = logging.getLogger("m3vsnet")
 
@@ -258,20 +259,14 @@ class DTUTrainingDataset(CroppingMixin, Dataset):
 
 
 def find_scenes(path: str | os.PathLike) -> list[Path]:
-    """``path`` itself if it is an MVSNet-layout scene, else its sub-folders that are (sorted)."""
-    path = Path(path)
-    if not path.is_dir():
-        raise InputError("data folder does not exist", path)
-    if is_mvsnet_scene(path):
-        return [path]
-    scenes = sorted(p for p in path.iterdir() if p.is_dir() and not p.name.startswith(".") and is_mvsnet_scene(p))
-    if not scenes:
-        raise InputError("neither an MVSNet-layout scene (cams/, images/) nor a folder of them", path)
-    return scenes
+    """``path`` itself if it is a scene (any layout :func:`read_scene` reads: MVSNet, IDR / NeuS), else its
+    sub-folders that are (sorted)."""
+    return find_scene_folders(path)
 
 
 class MVSNetScenesDataset(CroppingMixin, Dataset):
-    """MVSNet-layout scenes (one, or a folder of them): one sample per reference view with enough sources.
+    """Scenes (one, or a folder of them) of any layout :func:`read_scene` reads, each as it is (the MVSNet
+    layout, IDR / NeuS): one sample per reference view with enough sources.
 
     Views are brought to ``width x height`` (cameras adjusted); the hypotheses come from the
     reference's cam file (:func:`depth_hypotheses`).  Ground truth is read where a scene has
@@ -289,7 +284,7 @@ class MVSNetScenesDataset(CroppingMixin, Dataset):
         self.labels = Path(labels) if labels else None
         if self.labels is not None and not self.labels.is_dir():
             raise InputError("pseudo-label folder does not exist", self.labels)
-        self.scenes: list[Scene] = [load_scene(root) for root in find_scenes(path)]
+        self.scenes: list[Scene] = [read_scene(root) for root in find_scenes(path)]
         self.samples: list[tuple[int, int, list[int]]] = []
         skipped = 0
         for index, scene in enumerate(self.scenes):
@@ -318,12 +313,10 @@ class MVSNetScenesDataset(CroppingMixin, Dataset):
         return scene.root / "gt" / "depth_4" / f"{view:08d}.pfm"
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        from m3vsnet.runtime.formats.images import read_image
-
         scene_index, ref, sources = self.samples[index]
         scene = self.scenes[scene_index]
         views = [scene.views[v] for v in [ref] + sources]
-        images = [read_image(view.image_path) for view in views]
+        images = [view.read_image() for view in views]
         cams = [view.cam for view in views]
         gt = None
         gt_file = self.gt_path(scene, ref)

@@ -1,4 +1,4 @@
-"""``m3vsnet info SCENE``: describe an MVSNet-layout scene or a COLMAP project, list every problem.
+"""``m3vsnet info SCENE``: describe a scene (MVSNet layout, IDR / NeuS) or a COLMAP project, list every problem.
 
 The description goes to stdout as aligned tables; each problem is one line on stderr
 (``m3vsnet info: problem: <file>: <fault>``) and the exit status is 2 when there is any.
@@ -18,8 +18,8 @@ SHOWN_SOURCES = 6
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.cli.argtypes import existing_file, positive_int
 
-    parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt), COLMAP project, "
-                        "or an exported .onnx model")
+    parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt), IDR / NeuS scene "
+                        "(image/, cameras.npz), COLMAP project, or an exported .onnx model")
     parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
                         help="how to read a 2-number depth line (default auto: detect DEPTH_MIN DEPTH_MAX)")
     parser.add_argument("--pair", type=existing_file("pair file"), default=None,
@@ -54,10 +54,11 @@ def _sizes(sizes: list[tuple[int, int]]) -> str:
 
 
 def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources: int) -> tuple[str, list]:
-    """The description of an MVSNet-layout scene and its problems."""
-    from m3vsnet.runtime.layouts.mvsnet import load_scene
+    """The description of a scene of any layout read as it is (MVSNet, IDR / NeuS) and its problems."""
+    from m3vsnet.runtime.layouts.scenes import LAYOUT_NAMES, read_scene, scene_layout
 
-    scene = load_scene(root, depth_line=depth_line, strict=False, pair_path=pair)
+    layout = LAYOUT_NAMES.get(scene_layout(root) or "mvsnet")
+    scene = read_scene(root, depth_line=depth_line, strict=False, pair_path=pair)
     rows = []
     for view_id in scene.view_ids:
         view = scene.views[view_id]
@@ -82,7 +83,7 @@ def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources:
         pair_text = f"{len(entries)} entries, {listed} sources listed per view"
     if with_self:
         pair_text += f", {with_self} list the reference itself (skipped)"
-    fields = [("scene", f"{root}  (MVSNet layout)"),
+    fields = [("scene", f"{root}  ({layout})"),
               ("views", f"{len(scene.views)} valid" + (f", {len(scene.problems)} problems" if scene.problems else "")),
               ("image sizes", _sizes([v.size for v in scene.views.values()]) or "-"),
               ("pairs", pair_text)]
@@ -180,7 +181,7 @@ def describe_model(path: Path) -> str:
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.errors import InputError
     from m3vsnet.runtime.layouts.colmap import is_colmap_project
-    from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
+    from m3vsnet.runtime.layouts.scenes import is_scene
 
     root: Path = args.scene
     if root.suffix.lower() == ".onnx" and root.is_file():
@@ -188,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not root.is_dir():
         raise InputError("is a file, not a scene folder" if root.exists() else "scene folder does not exist", root)
-    if is_mvsnet_scene(root):
+    if is_scene(root):
         text, problems = describe_mvsnet(root, args.depth_line, args.pair, args.sources)
     elif is_colmap_project(root):
         text, problems = describe_colmap(root, args.sources)
@@ -197,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
 
         if (root / "sparse").is_dir():
             find_model_dir(root)  # says what the sparse model lacks (e.g. cameras.txt)
-        raise InputError("neither an MVSNet-layout scene (images/, cams/) nor a COLMAP project (sparse/)", root)
+        raise InputError("neither an MVSNet-layout scene (images/, cams/), an IDR / NeuS scene (image/, cameras.npz) "
+                         "nor a COLMAP project (sparse/)", root)
     print(text)
     if problems:
         print(f"\n{len(problems)} problem{'s' if len(problems) != 1 else ''} found", file=sys.stdout)

@@ -1,4 +1,4 @@
-"""The scene driver: every reference view of an MVSNet-layout scene through an estimator, into a run folder.
+"""The scene driver: every reference view of a scene (any layout of :mod:`m3vsnet.runtime.layouts.scenes`) through an estimator, into a run folder.
 
 :func:`infer_scene` plans the run (input size, views, sources, tiles), reconciles it with what the
 run folder already holds (settings recorded by an earlier run, complete views, temporaries of an
@@ -25,7 +25,6 @@ from m3vsnet.runtime.engine.memory import GIB, memory_budget, peak_rss
 from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
-from m3vsnet.runtime.formats.images import read_image
 from m3vsnet.runtime.formats.pairfile import format_pairs
 from m3vsnet.runtime.formats.fingerprint import SceneFingerprints, outputs_record, view_changes
 from m3vsnet.runtime.formats.ownership import RUN_KIND, FolderClaims
@@ -33,7 +32,8 @@ from m3vsnet.runtime.formats.runfolder import (SETTINGS_FILE, read_run_record, r
                                                settings_differences, view_outputs, views_on_disk, write_model_record,
                                                write_view)
 from m3vsnet.runtime.geometry.cameras import Camera
-from m3vsnet.runtime.layouts.mvsnet import Scene, load_scene
+from m3vsnet.runtime.layouts.mvsnet import Scene
+from m3vsnet.runtime.layouts.scenes import read_scene
 
 log = logging.getLogger("m3vsnet")
 
@@ -152,7 +152,7 @@ def plan_inference(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, opt
     """Load the scene and check the request against it and the model (views, sources, memory); writes nothing."""
     options = options or InferOptions()
     started = time.perf_counter()
-    scene = load_scene(scene_dir, depth_line=options.depth_line)
+    scene = read_scene(scene_dir, depth_line=options.depth_line)
     if estimator is None:
         estimator = DepthEstimator(options.model, options.threads, options.inverse_depth, options.max_side,
                                    options.max_memory, options.resize_mode, options.tile, options.backend,
@@ -350,7 +350,7 @@ class _PreparedViews:
             self.cache.move_to_end(view_id)
             return self.cache[view_id]
         view = self.scene.views[view_id]
-        item = self.estimator.prepare(read_image(view.image_path), view.cam, self.size)
+        item = self.estimator.prepare(view.read_image(), view.cam, self.size)
         self.cache[view_id] = item
         if len(self.cache) > self.keep:
             self.cache.popitem(last=False)

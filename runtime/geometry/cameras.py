@@ -293,3 +293,29 @@ def principal_point_outliers(views: dict[int, tuple[Camera, tuple[int, int]]],
                         f"({rx:.2f}, {ry:.2f}) of the {width}x{height} {what}, the other views' at ({centre[0]:.2f}, "
                         f"{centre[1]:.2f}) of theirs: the size does not match the camera (resized after calibration?)")
     return found
+
+
+def decompose_projection(projection: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(K, extrinsic, scale)`` of a 3x4 projection ``P = scale K [R | t]`` (OpenCV's
+    ``decomposeProjectionMatrix``): K with ``K[2, 2] = 1`` and a positive diagonal, R a proper rotation,
+    ``t = -R C`` with C the camera centre, ``scale`` P's own factor (negative when P was written with the
+    opposite sign).  :class:`InputError` for a singular or non-finite ``P``."""
+    import cv2
+
+    p = np.asarray(projection, dtype=np.float64)[:3, :4]
+    if not np.all(np.isfinite(p)) or abs(np.linalg.det(p[:, :3])) < 1e-300:
+        raise InputError("the projection matrix is singular or has a non-finite number")
+    sign = 1.0
+    if np.linalg.det(p[:, :3]) < 0:  # P is defined up to scale: the sign that gives det(K R) > 0
+        p, sign = -p, -1.0
+    k, rot, centre = cv2.decomposeProjectionMatrix(p)[:3]
+    signs = np.diag(np.sign(np.diag(k)))  # RQ leaves the diagonal's signs free: K positive, R follows
+    k, rot = k @ signs, signs @ rot
+    scale = k[2, 2]
+    if np.linalg.det(rot) < 0:  # then k[2, 2] < 0: P = (-k22) K (-R) [...]
+        rot, scale = -rot, -scale
+    centre = centre[:3, 0] / centre[3, 0]
+    extrinsic = np.eye(4)
+    extrinsic[:3, :3] = rot
+    extrinsic[:3, 3] = -rot @ centre
+    return k / k[2, 2], extrinsic, float(sign * scale)

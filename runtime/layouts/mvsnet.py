@@ -17,6 +17,9 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
+
+import numpy as np
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.camfile import collected_depth_line_notes, read_cam
@@ -27,15 +30,29 @@ from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers
 _CAM_NAME = re.compile(r"^(\d+)_cam\.txt$")
 
 
+class ImageCorrection(Protocol):
+    """What a layout's view may apply to its stored image before use (an undistortion to its pinhole camera)."""
+
+    def undistort_image(self, image: np.ndarray) -> np.ndarray: ...
+
+
 @dataclass
 class View:
-    """One view: its id, image file, camera, the image's ``(width, height)`` and the cam file."""
+    """One view: its id, image file, camera, the image's ``(width, height)`` and the file its camera is in
+    (a cam file, or the layout's camera file).  ``correction`` is applied to the stored image by
+    :meth:`read_image` (None: the image is used as stored)."""
 
     id: int
     image_path: Path
     cam: Camera
     size: tuple[int, int]
     cam_path: Path | None = None
+    correction: ImageCorrection | None = None
+
+    def read_image(self) -> np.ndarray:
+        """The view's RGB uint8 image as its camera describes it (undistorted where the layout says so)."""
+        image = read_image(self.image_path)
+        return image if self.correction is None else self.correction.undistort_image(image)
 
 
 @dataclass
@@ -77,6 +94,18 @@ def find_image(images_dir: Path, view_id: int) -> Path | None:
     return candidates[0] if candidates else None
 
 
+def check_camera(cam: Camera, size: tuple[int, int], cam_path: Path, image_path: Path, label: str | None = None) -> None:
+    """:class:`InputError` when the camera is invalid (naming ``cam_path``) or not of its ``(width, height)``
+    image (naming the image); ``label`` says which camera of a file holding several (``view 3``)."""
+    prefix = f"{label}: " if label else ""
+    bad = cam.problems(size)
+    if bad:
+        raise InputError(prefix + "; ".join(bad), cam_path)
+    bad = cam.scale_problems(size)
+    if bad:  # the image and its camera disagree: both named
+        raise InputError(f"its camera ({label or cam_path.name}): {'; '.join(bad)}", image_path)
+
+
 def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool = True,
                pair_path: str | os.PathLike | None = None) -> Scene:
     """Load and validate an MVSNet-layout scene.
@@ -116,12 +145,7 @@ def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
                                      f"(its cam file exists)", images_dir)
                 cam = read_cam(cam_path, depth_line)
                 height, width = read_image(image_path).shape[:2]
-                bad = cam.problems((width, height))
-                if bad:
-                    raise InputError("; ".join(bad), cam_path)
-                bad = cam.scale_problems((width, height))
-                if bad:  # the image and its camera disagree: both named
-                    raise InputError(f"its camera ({cam_path.name}): {'; '.join(bad)}", image_path)
+                check_camera(cam, (width, height), cam_path, image_path)
             except InputError as err:
                 fault(err)
                 continue

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.ownership import MARKER_FILES, RUN_KIND, folder_kind, is_empty
-from m3vsnet.runtime.sources.inputs import classify
+from m3vsnet.runtime.sources.inputs import KIND_NAMES, classify
 
 
 def _resolved(path: Path) -> Path:
@@ -60,8 +60,7 @@ def check_output_folder(path: Path, kind: str, inputs: list[Path] = (), option: 
         raise InputError(f"{option} is {other} of m3vsnet, not {_article(kind)}; give another folder{hint}", path)
     scene = classify(path)
     if scene is not None:
-        what = {"mvsnet": "an MVSNet-layout scene", "colmap": "a COLMAP project", "images": "a folder of images"}
-        raise InputError(f"{option} is {what[scene]}, not an m3vsnet output folder: its files would be "
+        raise InputError(f"{option} is {KIND_NAMES.get(scene, 'a scene')}, not an m3vsnet output folder: its files would be "
                          f"overwritten{hint}", path)
     raise InputError(f"{option} is not empty and not an m3vsnet output folder (no {MARKER_FILES[kind]}): its files "
                      f"could be overwritten{hint or '; give a new or empty folder'}", path)

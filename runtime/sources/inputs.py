@@ -1,6 +1,7 @@
 """What users point the tools at, and how each kind becomes an MVSNet-layout scene.
 
-An input is an MVSNet-layout scene (``cams/`` and ``images/``), a COLMAP project (converted with
+An input is a scene of a layout read as it is (:mod:`m3vsnet.runtime.layouts.scenes`: the MVSNet layout,
+IDR / NeuS ``cameras.npz``), a COLMAP project (converted with
 :func:`m3vsnet.runtime.sources.convert.convert_colmap`) or a plain folder of photos (structure from motion
 first, :func:`m3vsnet.runtime.sources.sfm.images_to_scene`).  ``m3vsnet reconstruct`` and ``m3vsnet adapt``
 both take any of them.
@@ -13,19 +14,25 @@ from pathlib import Path
 from m3vsnet.runtime.errors import InputError
 
 #: The kinds :func:`classify` tells apart.
-INPUT_KINDS = ("mvsnet", "colmap", "images")
+INPUT_KINDS = ("mvsnet", "idr", "colmap", "images")
+#: The kinds read as they are, with no conversion.
+DIRECT_KINDS = ("mvsnet", "idr", "demo")
+#: How each kind is named to users.
+KIND_NAMES = {"mvsnet": "an MVSNet-layout scene", "idr": "an IDR / NeuS scene", "colmap": "a COLMAP project",
+              "images": "a folder of images", "demo": "the demo scene"}
 
 
 def classify(path: Path) -> str | None:
-    """What kind of scene ``path`` is: "mvsnet", "colmap", "images" or ``None``."""
+    """What kind of scene ``path`` is: one of :data:`INPUT_KINDS` or ``None``."""
     from m3vsnet.runtime.formats.images import is_image_file
     from m3vsnet.runtime.layouts.colmap import is_colmap_project
-    from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
+    from m3vsnet.runtime.layouts.scenes import scene_layout
 
     if not path.is_dir():
         return None
-    if is_mvsnet_scene(path):
-        return "mvsnet"
+    layout = scene_layout(path)
+    if layout is not None:
+        return layout
     if is_colmap_project(path):
         return "colmap"
     if sum(1 for p in path.iterdir() if is_image_file(p)) >= 2:
@@ -34,9 +41,9 @@ def classify(path: Path) -> str | None:
 
 
 def prepare_scene(path: Path, kind: str, scene_dir: Path, resume: bool = False, progress: bool = True) -> Path:
-    """The MVSNet-layout scene of an input: ``path`` itself for "mvsnet" (and "demo"), else the
-    conversion (COLMAP) or structure from motion (images) written to ``scene_dir``."""
-    if kind in ("mvsnet", "demo"):
+    """The scene of an input: ``path`` itself for the layouts read as they are (:data:`DIRECT_KINDS`), else
+    the conversion (COLMAP) or structure from motion (images), an MVSNet-layout scene written to ``scene_dir``."""
+    if kind in DIRECT_KINDS:
         return path
     if kind == "colmap":
         from m3vsnet.runtime.sources.convert import convert_colmap
@@ -56,12 +63,11 @@ def prepare_scene(path: Path, kind: str, scene_dir: Path, resume: bool = False, 
 
 
 def input_scene(path: Path, scene_dir: Path, resume: bool = False, progress: bool = True) -> Path:
-    """The MVSNet-layout scene of any one input ``path`` (an :class:`InputError` naming it when it is
-    none of the kinds)."""
+    """The scene of any one input ``path`` (an :class:`InputError` naming it when it is none of the kinds)."""
     if not path.exists():
         raise InputError("input does not exist", path)
     kind = classify(path)
     if kind is None:
-        raise InputError("not a scene: neither an MVSNet-layout scene (cams/, images/), a COLMAP project "
-                         "nor a folder of at least two images", path)
+        raise InputError("not a scene: neither an MVSNet-layout scene (cams/, images/), an IDR / NeuS scene "
+                         "(image/, cameras.npz), a COLMAP project nor a folder of at least two images", path)
     return prepare_scene(path, kind, scene_dir, resume, progress)

@@ -14,13 +14,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# The score and the percentile rule live in geometry (every layout shares them); re-exported here.
+from m3vsnet.runtime.geometry.selection import (SIGMA1_DEG, SIGMA2_DEG, THETA0_DEG,  # noqa: F401
+                                                triangulation_score)
+from m3vsnet.runtime.geometry.selection import percentile_depth_range as depth_range
 from m3vsnet.runtime.layouts.colmap import INVALID_POINT3D, ColmapCamera, ColmapImage, ColmapModel
 from m3vsnet.runtime.sources.undistort import UNDISTORTABLE_MODELS
-
-#: The view-selection recipe of MVSNet's colmap2mvsnet.
-THETA0_DEG = 5.0
-SIGMA1_DEG = 1.0
-SIGMA2_DEG = 10.0
 
 
 def observed_points(model: ColmapModel, image: ColmapImage, index: dict[int, int] | None = None) -> np.ndarray:
@@ -28,21 +27,6 @@ def observed_points(model: ColmapModel, image: ColmapImage, index: dict[int, int
     index = model.point_index() if index is None else index
     rows = {index[pid] for pid in image.point3d_ids.tolist() if pid != INVALID_POINT3D and pid in index}
     return np.array(sorted(rows), dtype=np.int64)
-
-
-def depth_range(depths: np.ndarray, margin: float = 0.25, low: float = 1.0, high: float = 99.0
-                ) -> tuple[float, float] | None:
-    """``(depth_min, depth_max)`` from the ``low``/``high`` percentiles of positive depths,
-    widened to ``p_low * (1 - margin)`` and ``p_high * (1 + margin)``; ``None`` without depths."""
-    depths = np.asarray(depths, dtype=np.float64)
-    depths = depths[np.isfinite(depths) & (depths > 0)]
-    if depths.size == 0:
-        return None
-    near, far = np.percentile(depths, [low, high])
-    near, far = near * (1 - margin), far * (1 + margin)
-    if far <= near:
-        far = near * (1 + 2 * max(margin, 0.01))
-    return float(near), float(far)
 
 
 def view_selection_scores(model: ColmapModel, image_ids: list[int], theta0: float = THETA0_DEG,
@@ -64,19 +48,6 @@ def view_selection_scores(model: ColmapModel, image_ids: list[int], theta0: floa
             scores[a, b] = scores[b, a] = triangulation_score(centers[a] - xyz[shared], centers[b] - xyz[shared],
                                                               theta0, sigma1, sigma2)
     return scores
-
-
-def triangulation_score(ray_a: np.ndarray, ray_b: np.ndarray, theta0: float = THETA0_DEG,
-                        sigma1: float = SIGMA1_DEG, sigma2: float = SIGMA2_DEG) -> float:
-    """MVSNet's view-selection score of shared points seen along rays ``(P, 3)`` from two cameras:
-    the sum of ``exp(-(theta - theta0)^2 / (2 sigma^2))`` over the points' triangulation angles
-    (degrees), ``sigma1`` below ``theta0`` and ``sigma2`` above; zero-length rays are left out."""
-    norms = np.linalg.norm(ray_a, axis=1) * np.linalg.norm(ray_b, axis=1)
-    ok = norms > 0
-    cos = np.clip(np.sum(ray_a * ray_b, axis=1)[ok] / norms[ok], -1.0, 1.0)
-    theta = np.degrees(np.arccos(cos))
-    sigma = np.where(theta <= theta0, sigma1, sigma2)
-    return float(np.sum(np.exp(-((theta - theta0) ** 2) / (2 * sigma ** 2))))
 
 
 @dataclass
