@@ -89,8 +89,8 @@ def find_scenes(inputs: list[Path]) -> list[SceneInput]:
         if not path.exists():
             raise InputError("input does not exist", path)
         if not path.is_dir():
-            raise InputError("is a file; an input is a scene folder (MVSNet layout, IDR / NeuS, COLMAP project, "
-                             "folder of images) or a folder of scenes", path)
+            raise InputError("is a file; an input is a scene folder (MVSNet layout, IDR / NeuS, NeRF, COLMAP "
+                             "project, folder of images) or a folder of scenes", path)
         kind = classify(path)
         if kind is not None:
             inner = [SceneInput(path.name, kind, path)]
@@ -98,8 +98,8 @@ def find_scenes(inputs: list[Path]) -> list[SceneInput]:
             inner = [SceneInput(p.name, k, p) for p in sorted(path.iterdir())
                      if not p.name.startswith(".") and (k := classify(p)) is not None]
         if not inner:
-            raise InputError("neither a scene (MVSNet layout, IDR / NeuS, COLMAP project, folder of images) "
-                             "nor a folder of scenes", path)
+            raise InputError("neither a scene (MVSNet layout, IDR / NeuS, NeRF, COLMAP project, folder of "
+                             "images) nor a folder of scenes", path)
         for scene in inner:  # the same scene named twice (or through a link) is one scene
             real = os.path.realpath(scene.path)
             if real not in seen:
@@ -135,7 +135,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     dtu = FusionOptions(**PRESETS["dtu"])
     parser.add_argument("inputs", nargs="*", type=existing_path, metavar="INPUT",
-                        help="scenes (MVSNet layout, IDR / NeuS), COLMAP projects, folders of images, or folders "
+                        help="scenes (MVSNet layout, IDR / NeuS, NeRF transforms.json), COLMAP projects, folders of images, or folders "
                              "of these; none: the built-in demo")
     parser.add_argument("--out", type=output_dir,
                         help="output folder (default ./m3vsnet-out, or ./m3vsnet-demo for the demo)")

@@ -259,14 +259,14 @@ class DTUTrainingDataset(CroppingMixin, Dataset):
 
 
 def find_scenes(path: str | os.PathLike) -> list[Path]:
-    """``path`` itself if it is a scene (any layout :func:`read_scene` reads: MVSNet, IDR / NeuS), else its
-    sub-folders that are (sorted)."""
+    """``path`` itself if it is a scene (any layout :func:`read_scene` reads: MVSNet, IDR / NeuS, NeRF), else
+    its sub-folders that are (sorted)."""
     return find_scene_folders(path)
 
 
 class MVSNetScenesDataset(CroppingMixin, Dataset):
     """Scenes (one, or a folder of them) of any layout :func:`read_scene` reads, each as it is (the MVSNet
-    layout, IDR / NeuS): one sample per reference view with enough sources.
+    layout, IDR / NeuS, NeRF): one sample per reference view with enough sources.
 
     Views are brought to ``width x height`` (cameras adjusted); the hypotheses come from the
     reference's cam file (:func:`depth_hypotheses`).  Ground truth is read where a scene has

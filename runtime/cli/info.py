@@ -1,4 +1,4 @@
-"""``m3vsnet info SCENE``: describe a scene (MVSNet layout, IDR / NeuS) or a COLMAP project, list every problem.
+"""``m3vsnet info SCENE``: describe a scene (MVSNet layout, IDR / NeuS, NeRF) or a COLMAP project, list every problem.
 
 The description goes to stdout as aligned tables; each problem is one line on stderr
 (``m3vsnet info: problem: <file>: <fault>``) and the exit status is 2 when there is any.
@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.cli.argtypes import existing_file, positive_int
 
     parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt), IDR / NeuS scene "
-                        "(image/, cameras.npz), COLMAP project, or an exported .onnx model")
+                        "(image/, cameras.npz), NeRF scene (transforms.json), COLMAP project, or an exported .onnx model")
     parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
                         help="how to read a 2-number depth line (default auto: detect DEPTH_MIN DEPTH_MAX)")
     parser.add_argument("--pair", type=existing_file("pair file"), default=None,
@@ -54,7 +54,7 @@ def _sizes(sizes: list[tuple[int, int]]) -> str:
 
 
 def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources: int) -> tuple[str, list]:
-    """The description of a scene of any layout read as it is (MVSNet, IDR / NeuS) and its problems."""
+    """The description of a scene of any layout read as it is (MVSNet, IDR / NeuS, NeRF) and its problems."""
     from m3vsnet.runtime.layouts.scenes import LAYOUT_NAMES, read_scene, scene_layout
 
     layout = LAYOUT_NAMES.get(scene_layout(root) or "mvsnet")
@@ -198,8 +198,8 @@ def run(args: argparse.Namespace) -> int:
 
         if (root / "sparse").is_dir():
             find_model_dir(root)  # says what the sparse model lacks (e.g. cameras.txt)
-        raise InputError("neither an MVSNet-layout scene (images/, cams/), an IDR / NeuS scene (image/, cameras.npz) "
-                         "nor a COLMAP project (sparse/)", root)
+        raise InputError("neither an MVSNet-layout scene (images/, cams/), an IDR / NeuS scene (image/, cameras.npz), "
+                         "a NeRF scene (transforms.json) nor a COLMAP project (sparse/)", root)
     print(text)
     if problems:
         print(f"\n{len(problems)} problem{'s' if len(problems) != 1 else ''} found", file=sys.stdout)

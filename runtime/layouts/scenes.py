@@ -1,7 +1,8 @@
 """Every scene layout the tools read as they are: which one a folder is, and loading it as a :class:`Scene`.
 
 A scene layout gives, per view, an image and a calibrated camera with its depth range, and the scene's
-view selection: the MVSNet layout (:mod:`.mvsnet`) and IDR / NeuS (:mod:`.idr`).  Inference, training, adaptation and ``m3vsnet info``
+view selection: the MVSNet layout (:mod:`.mvsnet`), IDR / NeuS (:mod:`.idr`) and NeRF / instant-ngp /
+nerfstudio ``transforms.json`` (:mod:`.nerf`).  Inference, training, adaptation and ``m3vsnet info``
 read each of them through :func:`read_scene`, with no converted copy.  (COLMAP projects and plain photos
 are converted first: :mod:`m3vsnet.runtime.sources.inputs`.)
 """
@@ -15,20 +16,21 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.layouts.mvsnet import Scene
 
 #: The layouts :func:`scene_layout` tells apart, in the order they are tried.
-SCENE_LAYOUTS = ("mvsnet", "idr")
+SCENE_LAYOUTS = ("mvsnet", "idr", "nerf")
 #: How each layout is named to users.
-LAYOUT_NAMES = {"mvsnet": "MVSNet layout", "idr": "IDR / NeuS layout"}
+LAYOUT_NAMES = {"mvsnet": "MVSNet layout", "idr": "IDR / NeuS layout", "nerf": "NeRF transforms.json"}
 
 
 def scene_layout(path: str | os.PathLike) -> str | None:
     """The layout of the scene folder ``path`` (one of :data:`SCENE_LAYOUTS`), None when it is none of them."""
     from m3vsnet.runtime.layouts.idr import is_idr_scene
     from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
+    from m3vsnet.runtime.layouts.nerf import is_nerf_scene
 
     path = Path(path)
     if not path.is_dir():
         return None
-    for name, test in (("mvsnet", is_mvsnet_scene), ("idr", is_idr_scene)):
+    for name, test in (("mvsnet", is_mvsnet_scene), ("idr", is_idr_scene), ("nerf", is_nerf_scene)):
         if test(path):
             return name
     return None
@@ -51,6 +53,10 @@ def read_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
         from m3vsnet.runtime.layouts.idr import load_idr_scene
 
         return load_idr_scene(root, strict=strict)
+    if layout == "nerf":
+        from m3vsnet.runtime.layouts.nerf import load_nerf_scene
+
+        return load_nerf_scene(root, strict=strict)
     from m3vsnet.runtime.layouts.mvsnet import load_scene
 
     return load_scene(root, depth_line=depth_line, strict=strict, pair_path=pair_path)
@@ -66,5 +72,6 @@ def find_scene_folders(path: str | os.PathLike) -> list[Path]:
         return [path]
     scenes = sorted(p for p in path.iterdir() if p.is_dir() and not p.name.startswith(".") and is_scene(p))
     if not scenes:
-        raise InputError("neither a scene (MVSNet layout, IDR / NeuS cameras.npz) nor a folder of them", path)
+        raise InputError("neither a scene (MVSNet layout, IDR / NeuS cameras.npz, NeRF transforms.json) nor a "
+                         "folder of them", path)
     return scenes

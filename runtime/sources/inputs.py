@@ -1,7 +1,7 @@
 """What users point the tools at, and how each kind becomes an MVSNet-layout scene.
 
 An input is a scene of a layout read as it is (:mod:`m3vsnet.runtime.layouts.scenes`: the MVSNet layout,
-IDR / NeuS ``cameras.npz``), a COLMAP project (converted with
+IDR / NeuS ``cameras.npz``, NeRF ``transforms.json``), a COLMAP project (converted with
 :func:`m3vsnet.runtime.sources.convert.convert_colmap`) or a plain folder of photos (structure from motion
 first, :func:`m3vsnet.runtime.sources.sfm.images_to_scene`).  ``m3vsnet reconstruct`` and ``m3vsnet adapt``
 both take any of them.
@@ -14,11 +14,12 @@ from pathlib import Path
 from m3vsnet.runtime.errors import InputError
 
 #: The kinds :func:`classify` tells apart.
-INPUT_KINDS = ("mvsnet", "idr", "colmap", "images")
+INPUT_KINDS = ("mvsnet", "idr", "nerf", "colmap", "images")
 #: The kinds read as they are, with no conversion.
-DIRECT_KINDS = ("mvsnet", "idr", "demo")
+DIRECT_KINDS = ("mvsnet", "idr", "nerf", "demo")
 #: How each kind is named to users.
-KIND_NAMES = {"mvsnet": "an MVSNet-layout scene", "idr": "an IDR / NeuS scene", "colmap": "a COLMAP project",
+KIND_NAMES = {"mvsnet": "an MVSNet-layout scene", "idr": "an IDR / NeuS scene", "nerf": "a NeRF scene (transforms.json)",
+              "colmap": "a COLMAP project",
               "images": "a folder of images", "demo": "the demo scene"}
 
 
@@ -69,5 +70,6 @@ def input_scene(path: Path, scene_dir: Path, resume: bool = False, progress: boo
     kind = classify(path)
     if kind is None:
         raise InputError("not a scene: neither an MVSNet-layout scene (cams/, images/), an IDR / NeuS scene "
-                         "(image/, cameras.npz), a COLMAP project nor a folder of at least two images", path)
+                         "(image/, cameras.npz), a NeRF scene (transforms.json), a COLMAP project nor a folder of at "
+                         "least two images", path)
     return prepare_scene(path, kind, scene_dir, resume, progress)
