@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.formats.atomic import atomic_path
+from m3vsnet.runtime.formats.runfolder import file_sha256
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.engine.inputs import network_inputs
 from m3vsnet.runtime.engine.model import INT8_HEAD
@@ -146,6 +147,60 @@ def add_int8_head(path: str | os.PathLike, calibration_views=CALIBRATION_VIEWS, 
         with atomic_path(path) as target:
             shutil.copyfile(candidate, target)
     return errors
+
+
+#: Metadata entry that says which ``precision_errors`` entries were carried from an earlier export.
+CARRIED = "precision_errors_carried"
+
+
+def _same_head(earlier: dict[str, str], current: dict[str, str], rtol: float = 1e-6) -> bool:
+    """Whether two exports' fp32 head stages are one function: the same nodes, weights within ``rtol``."""
+    import onnx
+    from onnx import numpy_helper
+
+    graphs = [onnx.load_from_string(base64.b64decode(props["stage_head"])).graph for props in (earlier, current)]
+    if [node.op_type for node in graphs[0].node] != [node.op_type for node in graphs[1].node]:
+        return False
+    weights = [{init.name: numpy_helper.to_array(init) for init in graph.initializer} for graph in graphs]
+    if weights[0].keys() != weights[1].keys():
+        return False
+    return all(a.shape == b.shape and np.allclose(a, b, rtol=rtol, atol=rtol * float(np.abs(a).max(initial=0.0)))
+               for a, b in ((weights[0][name], weights[1][name]) for name in weights[0]))
+
+
+def carry_precision_errors(path: str | os.PathLike, earlier: str | os.PathLike) -> list[str]:
+    """Copy into the model at ``path`` the measured errors of the precisions this machine cannot run
+    (:func:`runnable_precisions`) from ``earlier``, an export of the same checkpoint with the same D, int8
+    recipe and head (:func:`_same_head`: re-exporting after a change outside the head, e.g. the
+    refinement); recorded in the metadata entry :data:`CARRIED`.  Returns the keys copied; an
+    :class:`InputError` when ``earlier`` is not such an export.  Rewritten atomically."""
+    import onnx
+
+    path, earlier = Path(path), Path(earlier)
+    proto = onnx.load(str(path))
+    current = {entry.key: entry.value for entry in proto.metadata_props}
+    before = {entry.key: entry.value for entry in onnx.load(str(earlier)).metadata_props}
+    for key in ("checkpoint", "depth_num", INT8_RECIPE):
+        if before.get(key) != current.get(key):
+            raise InputError(f"its {key} is not that of {path.name} ({before.get(key)!r} against "
+                             f"{current.get(key)!r}): its precision errors are not this model's", earlier)
+    if not _same_head(before, current):
+        raise InputError(f"its head stage is not that of {path.name}: its precision errors are not this model's",
+                         earlier)
+    measured = json.loads(current.get("precision_errors") or "{}")
+    runnable = {f"{precision}@{backend}" for precision, backend in runnable_precisions(INT8_HEAD in current)}
+    runnable |= {key.split("@")[0] for key in runnable}
+    carried = {key: value for key, value in json.loads(before.get("precision_errors") or "{}").items()
+               if key not in runnable and key not in measured}
+    if not carried:
+        return []
+    current["precision_errors"] = json.dumps({**measured, **carried})
+    current[CARRIED] = json.dumps({"from": f"{earlier.name} sha256:{file_sha256(earlier)}", "entries": sorted(carried),
+                                   "why": "measured there on a CPU that runs them; the same checkpoint, D and head"})
+    replace_metadata(proto, current)
+    with atomic_path(path) as target:
+        onnx.save(proto, str(target), save_as_external_data=False)
+    return sorted(carried)
 
 
 def replace_metadata(proto, entries: dict[str, str]) -> None:

@@ -31,6 +31,13 @@ DEPTH_EDGE_RATIO = 0.05
 IMAGE_RANGE = 255.0
 #: Logit of a neighbour left out of the refinement's softmax (finite: no NaN when all are out).
 _LEFT_OUT = -1e4
+#: Floor of the length a normal is divided by.  A pixel none of whose kept neighbour pairs spans a
+#: plane (a border pixel beside a depth edge: its replicated neighbours give zero vectors) sums to a
+#: zero vector and gets the zero normal, which no pixel's plane prediction uses (its ``N . r`` is 0).
+#: A floor (``max(|n|, eps)``, :func:`torch.nn.functional.normalize`) and not ``|n| + eps``: the
+#: exporter's graph optimiser takes an added constant within 1e-8 of zero for ``x + 0`` and drops
+#: it, which left ``0 / 0`` (NaN) normals in the ONNX graph.
+MIN_NORMAL_LENGTH = 1e-12
 
 
 class ConvBnReLU(nn.Sequential):
@@ -188,7 +195,8 @@ def normals_from_depth(depth: torch.Tensor, inv_intrinsics: torch.Tensor,
     image border the missing neighbours are replicates of the pixel, so their pairs add nothing.
     ``same`` (:func:`same_surface`) keeps only the pairs whose two neighbours lie on the pixel's
     surface, so that a normal next to a depth edge is not tilted by the other side; a pixel with no
-    such pair keeps the mean over all pairs.
+    such pair keeps the mean over all pairs; one with no pair spanning a plane gets the zero normal
+    (:data:`MIN_NORMAL_LENGTH`).
     """
     height, width = depth.shape[-2:]
     points = pixel_rays(inv_intrinsics, height, width) * depth.unsqueeze(1)
@@ -206,7 +214,7 @@ def normals_from_depth(depth: torch.Tensor, inv_intrinsics: torch.Tensor,
             pairs_kept = pairs_kept + pair
     if same is not None:
         total = torch.where(pairs_kept > 0, kept, total)
-    return total / (torch.linalg.vector_norm(total, dim=1, keepdim=True) + 1e-12)
+    return F.normalize(total, dim=1, eps=MIN_NORMAL_LENGTH)
 
 
 def neighbour_logits(image01: torch.Tensor, alpha: float) -> torch.Tensor:

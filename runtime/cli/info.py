@@ -158,7 +158,8 @@ def describe_model(path: Path) -> str:
 
     from m3vsnet.runtime.engine.model import INT8_HEAD, DepthModel, describe_precision_error
 
-    info = DepthModel(path, threads=1).info
+    model = DepthModel(path, threads=1)
+    info = model.info
     lines = [info.describe()]
     if info.confidence_threshold is None:
         lines.append("fusion confidence threshold: none stored (fusion uses its preset's, dtu: 0.8)")
@@ -172,9 +173,46 @@ def describe_model(path: Path) -> str:
     for key, measured in sorted(errors.items()):
         if "@" in key or not any(other.startswith(key + "@") for other in errors):  # each engine once
             lines.append(describe_precision_error(key.replace("@", " on "), measured))
+    carried = json.loads(info.metadata.get("precision_errors_carried") or "{}")
+    if carried:
+        names = ", ".join(sorted({key.split("@")[0] for key in carried.get("entries", [])}))
+        lines.append(f"({names} measured at an earlier export of the same checkpoint and head: {carried.get('from', '?')})")
     if INT8_HEAD not in info.metadata:
         lines.append("no int8 head (--precision int8 needs one: m3vsnet quantize MODEL.onnx)")
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n\n" + describe_graph_io(model.session, info)
+
+
+def _meaning(text: str) -> str:
+    """A metadata description less its leading ``(shape) type:`` (the table gives those)."""
+    head, colon, rest = text.partition(": ")
+    return rest if colon and head.startswith("(") else text
+
+
+def describe_graph_io(session, info) -> str:
+    """The whole graph's inputs and outputs: name, shape (D filled in), type, units and meaning."""
+    import json
+
+    from m3vsnet.runtime.engine.model import GRAPH_IO
+
+    docs = {}
+    for key in ("inputs", "outputs"):
+        try:
+            docs.update(json.loads(info.metadata.get(key) or "{}"))
+        except json.JSONDecodeError:
+            pass
+    text = []
+    for title, values in (("inputs", session.get_inputs()), ("outputs", session.get_outputs())):
+        rows = []
+        for value in values:
+            shape, units = GRAPH_IO.get(value.name, (str(value.shape), "-"))
+            rows.append([value.name, shape.replace("D)", f"D={info.depth_num})"),
+                         value.type.replace("tensor(", "").rstrip(")").replace("float", "float32"),
+                         units, _meaning(docs.get(value.name, "-"))])
+        text.append(format_table([title, "shape", "type", "units", "meaning"], rows))
+    where = (f"N views (the reference first; N={info.num_views})" if info.num_views
+             else "N >= 2 views (the reference first)")
+    return (f"whole graph: {where}, H and W the input size (multiples of {info.size_multiple}), "
+            f"depth maps at 1/{info.depth_scale}\n" + "\n\n".join(text))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -44,6 +44,18 @@ INPUT_NAMES = ("images", "proj_matrices", "depth_values", "inv_intrinsics")
 #: ``inv_intrinsics`` feeds only the normal-depth refinement: a model without it has no such input.
 REQUIRED_INPUTS = INPUT_NAMES[:3]
 OUTPUT_NAMES = ("depth", "depth_initial", "confidence")
+#: The whole graph's inputs and outputs as the contract states them: shape (N views, the reference
+#: first; H, W the input size, multiples of ``size_multiple``; D fixed at export) and units.  What each
+#: one means is in the model's own metadata (``inputs``, ``outputs``); ``m3vsnet info MODEL.onnx`` prints both.
+GRAPH_IO: dict[str, tuple[str, str]] = {
+    "images": ("(1, N, 3, H, W)", "none: RGB in [0, 1], then (x - image_mean) / image_std"),
+    "proj_matrices": ("(1, N-1, 4, 4)", "depth-map pixels and scene units (those of the cams' translations)"),
+    "depth_values": ("(1, D)", "scene units (those of the cams' translations: mm for DTU)"),
+    "inv_intrinsics": ("(1, 3, 3)", "1 / depth-map pixel (K of the depth map, 1/4 of the input)"),
+    "depth": ("(1, H/4, W/4)", "scene units (those of depth_values)"),
+    "depth_initial": ("(1, H/4, W/4)", "scene units (those of depth_values)"),
+    "confidence": ("(1, H/4, W/4)", "probability, 0 to 1"),
+}
 #: The runtime's stages: name -> (inputs, outputs).  ``features``: views ``(V, 3, H, W)``
 #: normalised -> ``features`` ``(V, 32, H/4, W/4)`` and ``guides`` (each image in [0, 1] on the depth
 #: map's grid, ``(V, 3, H/4, W/4)``).  ``head``: ``variance`` ``(D + 2, h, w, 32)``, a window of the
@@ -342,11 +354,12 @@ class DepthModel:
         refined = stage.run({name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in stage.inputs})[0]
         broken = ~np.isfinite(refined) & np.isfinite(depth_initial)
         if broken.any():
-            # The exported refinement gave NaN at a few corner pixels of a real DTU view (onnxruntime,
-            # from a finite depth; PyTorch's refine_depth gives finite values there): such a pixel keeps
-            # its initial depth, as the refinement does for a pixel with no usable neighbour.
-            log.info("%s: the refinement gave %d non-finite pixels; they keep their initial depth",
-                     self.path.name, int(broken.sum()))
+            # A guard: the refinement is finite wherever its input is (the zero normal of a border pixel
+            # beside a depth edge, tests/test_onnx_standalone.py).  Exports made before that fix divided
+            # 0 by 0 there, and some engines let the NaN through: such a pixel keeps its initial depth, as
+            # the refinement does for a pixel with no usable neighbour.
+            log.warning("%s: the refinement gave %d non-finite pixels; they keep their initial depth (an export "
+                        "of an earlier version: export it again)", self.path.name, int(broken.sum()))
             refined = np.where(broken, depth_initial, refined)
         return refined
 
