@@ -9,7 +9,8 @@
 #      resolution) with the pseudo-label term (--pseudo-label-weight W) beside the unchanged multi-metric loss,
 #      validated on the 50 held-out windows at the end of every round.
 #   bash training/configs/self_train.sh DATA_DIR RUN_DIR [ROUNDS] [STEPS] [WEIGHT]
-# DATA_DIR is the recipe's (its DATA-mixed and DATA-val, made by train_default_model.sh); RUN_DIR/stage5 holds
+# DATA_DIR is the recipe's (its DATA-mixed and DATA-val, made by train_default_model.sh; DATA-mixed links
+# ../shared/data/bk_building too, 43 real views in the IDR cameras.npz layout, read as it is); RUN_DIR/stage5 holds
 # the run (last.pt, train_log.csv, validation.csv), RUN_DIR/stage5/labels_rN the labels of round N and
 # RUN_DIR/stage5/round_N.pt the checkpoint round N ended with.  Every step resumes: run it again after a stop.
 set -euo pipefail

@@ -30,7 +30,7 @@ shared="$here/../../../shared/data"
 mkdir -p "$data-mixed" "$data-val"
 for scene in "$data"/*; do ln -sfn "$(cd "$scene" && pwd)" "$data-mixed/$(basename "$scene")"; done
 for pair in dtu/scan65_640:dtu_scan65 strecha/herzjesu_768:strecha_herzjesu strecha/castle_768:strecha_castle \
-            strecha/entry_768:strecha_entry llff/fern_1008:llff_fern; do
+            strecha/entry_768:strecha_entry llff/fern_1008:llff_fern bk_building:bk_building; do
   [ -d "$shared/${pair%%:*}" ] && ln -sfn "$(cd "$shared/${pair%%:*}" && pwd)" "$data-mixed/${pair##*:}"
 done
 for seed in 1000 1001 1002 1003 1004; do
