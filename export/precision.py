@@ -180,8 +180,12 @@ def carry_precision_errors(path: str | os.PathLike, earlier: str | os.PathLike) 
     proto = onnx.load(str(path))
     current = {entry.key: entry.value for entry in proto.metadata_props}
     before = {entry.key: entry.value for entry in onnx.load(str(earlier)).metadata_props}
+    def identity(key: str, props: dict) -> str | None:  # a checkpoint is its SHA-256, whatever its file name
+        value = props.get(key)
+        return value.rpartition(" ")[2] if key == "checkpoint" and value else value
+
     for key in ("checkpoint", "depth_num", INT8_RECIPE):
-        if before.get(key) != current.get(key):
+        if identity(key, before) != identity(key, current):
             raise InputError(f"its {key} is not that of {path.name} ({before.get(key)!r} against "
                              f"{current.get(key)!r}): its precision errors are not this model's", earlier)
     if not _same_head(before, current):

@@ -269,8 +269,15 @@ def test_training_with_labels_adds_the_weighted_term_beside_the_unchanged_loss(s
     assert {"loss_pseudo", "loss_pseudo_fraction"} <= set(header)
 
 
-def test_adapt_with_pseudo_rounds_lowers_the_scene_loss_and_writes_a_verified_model(scene, tmp_path):
-    """Two rounds (labels from the bundled checkpoint, then from round 1's) of three steps each."""
+@pytest.fixture(scope="module")
+def adapt_scene(tmp_path_factory) -> Path:
+    """The adaptation tests' small scene (4 views of 128x96): the 64x64 windows cover most of each view."""
+    return make_synthetic_scene(tmp_path_factory.mktemp("adapt") / "scene", seed=11, width=128, height=96,
+                                num_views=4)
+
+
+def test_adapt_with_pseudo_rounds_lowers_the_scene_loss_and_writes_a_verified_model(adapt_scene, tmp_path):
+    """Two rounds (labels from the bundled checkpoint, then from round 1's) of four steps each."""
     from m3vsnet.runtime.engine.model import DepthModel
     from m3vsnet.adaptation import adapt
     from m3vsnet.adaptation import BUNDLED_CHECKPOINT
@@ -280,9 +287,9 @@ def test_adapt_with_pseudo_rounds_lowers_the_scene_loss_and_writes_a_verified_mo
         pytest.skip("adaptation uses the full loss: needs the VGG16 weights (m3vsnet fetch-weights vgg16)")
     out = tmp_path / "model.onnx"
     work = out.with_suffix(".adapt")
-    result = adapt(scene, out, steps=6, pseudo_rounds=2, size=(64, 64), depth_num=16, lr=5e-4, threads=1,
+    result = adapt(adapt_scene, out, steps=8, pseudo_rounds=2, size=(64, 64), depth_num=16, lr=5e-4, threads=1,
                    progress=False)
-    assert result.steps == 6 and result.pseudo_rounds == 2 and result.loss_after < result.loss_before
+    assert result.steps == 8 and result.pseudo_rounds == 2 and result.loss_after < result.loss_before
     assert len(result.labelled) == 2 and all(0 < share < 1 for share in result.labelled)
     assert result.export_error < 1e-4
     verification = json.loads(DepthModel(out).info.metadata["verification"])
@@ -293,6 +300,6 @@ def test_adapt_with_pseudo_rounds_lowers_the_scene_loss_and_writes_a_verified_mo
     assert first["checkpoint_sha256"] == file_sha256(BUNDLED_CHECKPOINT)
     assert second["checkpoint_sha256"] == file_sha256(work / "round_1.pt")
     rows = (work / "train_log.csv").read_text().splitlines()
-    assert len(rows) == 1 + 6 and "loss_pseudo" in rows[0].split(",")
+    assert len(rows) == 1 + 8 and "loss_pseudo" in rows[0].split(",")
     summary = json.loads((work / "adapt.json").read_text())
     assert summary["complete"] and summary["pseudo_rounds"] == 2
