@@ -26,6 +26,8 @@ AMX = {"avx512f", "amx_bf16", "amx_tile", "amx_int8", "avx512_vnni"}
 ZEN = {"avx2", "avx512f"}          # no bf16 arithmetic, no int8 dot products
 ZEN4 = {"avx2", "avx512f", "avx512_vnni", "avx512_bf16"}
 CPU = ["CPUExecutionProvider"]
+#: a model whose bf16 depth was measured close to fp32 on both kinds of bf16 unit
+MEASURED_WELL = {"amx_bf16": 0.99, "avx512_bf16": 0.99}
 GPU = [CUDA_PROVIDER, "CPUExecutionProvider"]
 bf16_here = pytest.mark.skipif(not (openvino_installed() and cpu_has_bf16()),
                                reason="needs OpenVINO and a CPU with AMX-BF16 or AVX512-BF16")
@@ -51,9 +53,60 @@ int8_here = pytest.mark.skipif(not cpu_has_int8(), reason="needs a CPU with VNNI
     ("auto", "int8", {"avx_vnni"}, True, GPU, ("openvino", "cpu", "int8")),  # int8 is a CPU head
 ])
 def test_selection(backend, precision, flags, has_openvino, providers, expected):
-    chosen = select(backend, precision, flags=flags, has_openvino=has_openvino, providers=providers)
+    chosen = select(backend, precision, flags=flags, has_openvino=has_openvino, providers=providers,
+                    bf16_agreement=MEASURED_WELL)
     assert (chosen.backend, chosen.device, chosen.precision) == expected
     assert chosen.reason
+
+
+#: CPU kinds as their flags show them (lscpu): what ``auto`` picks on each
+AVX2_ONLY = {"avx", "avx2", "fma", "f16c"}                              # e.g. an AMD EPYC VM without AVX-512
+SAPPHIRE_RAPIDS = {"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_tile", "amx_int8"}
+ARM = {"fp", "asimd", "asimddp", "sve"}
+
+
+@pytest.mark.parametrize("flags, agreement, expected, why", [
+    (AVX2_ONLY, {"avx512_bf16": 0.99, "amx_bf16": 0.99}, "fp32", "no amx_bf16 or avx512_bf16"),
+    (ZEN, {"avx512_bf16": 0.99}, "fp32", "no amx_bf16 or avx512_bf16"),
+    (ARM, {"avx512_bf16": 0.99}, "fp32", "no amx_bf16 or avx512_bf16"),
+    (ZEN4, {"avx512_bf16": 0.9822, "amx_bf16": 0.9662}, "bf16", "98.2 %"),        # the bundled model's measures
+    (SAPPHIRE_RAPIDS, {"avx512_bf16": 0.9822, "amx_bf16": 0.9662}, "fp32", "only 96.6 %"),  # AMX's bf16 is used there
+    (SAPPHIRE_RAPIDS, {"amx_bf16": 0.97}, "bf16", "97.0 %"),                     # the limit itself passes
+    (AMX, {"avx512_bf16": 0.99}, "fp32", "not measured on real views"),           # AMX not measured
+    (ZEN4, None, "fp32", "not measured on real views"),                           # a model never measured
+])
+def test_auto_picks_bf16_only_where_measured_accurate_enough(flags, agreement, expected, why):
+    """auto on OpenVINO: bf16 needs the CPU's bf16 unit and the model's measured real-view agreement on
+    that kind of unit (AMX first) of at least 97 %; every other CPU gets fp32, with the reason."""
+    chosen = select("auto", "auto", flags=flags, has_openvino=True, providers=CPU, bf16_agreement=agreement)
+    assert (chosen.backend, chosen.device, chosen.precision) == ("openvino", "cpu", expected)
+    assert why in chosen.reason
+    if expected == "fp32" and backends.cpu_has_bf16(flags):          # asking still gets bf16 there
+        assert select("auto", "bf16", flags=flags, has_openvino=True, providers=CPU).precision == "bf16"
+
+
+def test_bf16_unit_prefers_amx():
+    assert backends.bf16_unit(SAPPHIRE_RAPIDS) == "amx_bf16"
+    assert backends.bf16_unit(ZEN4) == "avx512_bf16"
+    assert backends.bf16_unit(AVX2_ONLY) is None
+
+
+def test_the_bundled_models_measures_are_read_and_name_their_results_files(tmp_path):
+    """The measured agreement of the bundled model: read per unit, each entry naming a committed
+    results file; a missing or broken table measures nothing (auto then stays fp32)."""
+    from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
+    from m3vsnet.runtime.formats.runfolder import file_sha256
+
+    table = json.loads(backends.MEASURED_AGREEMENT_FILE.read_text())
+    for entry in table.values():
+        for measured in entry["bf16"].values():
+            assert (backends.MEASURED_AGREEMENT_FILE.parents[2] / measured["results"]).is_file()
+    measured = backends.measured_bf16_agreement(file_sha256(DEFAULT_MODEL_PATH))
+    assert set(measured) == {"amx_bf16", "avx512_bf16"} and all(0 < v <= 1 for v in measured.values())
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    assert backends.measured_bf16_agreement("0" * 64, broken) == {}
+    assert backends.measured_bf16_agreement("0" * 64) == {}
 
 
 def test_cpu_only_never_picks_cuda():

@@ -3,14 +3,14 @@
 The runtime's stages (:data:`m3vsnet.runtime.engine.model.STAGES`) are plain ONNX graphs; this module
 chooses who runs them and wraps each engine behind one small interface (:class:`Graph`):
 
-* **onnxruntime** (the base install): the CPU provider, or the CUDA provider when
-  ``onnxruntime-gpu`` is installed (then the whole graph runs on the GPU, see :func:`select`).
-  onnxruntime's CPU provider has no bf16 convolutions, so it runs fp32 only.
-* **OpenVINO** (``pip install 'm3vsnet[openvino]'``), called directly: each stage is compiled for
-  the static shape it is fed and the compiled model cached per shape (a dynamic-shape head ran
-  1.7x slower), inputs shared instead of copied (``share_inputs``: the head's volume is 0.5 GB at
-  640x512), bf16 through the inference-precision hint.  On a CPU with AMX or AVX512-BF16 the bf16
-  convolutions ran the head 2.3x faster than onnxruntime fp32 (issue 15's measurements).
+* **OpenVINO** (in the base install on x86-64; ``pip install 'm3vsnet[openvino]'`` elsewhere), called
+  directly: each stage is compiled for the static shape it is fed and the compiled model cached per
+  shape (a dynamic-shape head ran 1.7x slower), inputs shared instead of copied (``share_inputs``: the
+  head's volume is 0.5 GB at 640x512), bf16 through the inference-precision hint.  On a CPU with AMX
+  or AVX512-BF16 the bf16 convolutions ran the head 2.3x faster than onnxruntime fp32.
+* **onnxruntime** (the base install everywhere; the engine on ARM and macOS): the CPU provider, or the
+  CUDA provider when ``onnxruntime-gpu`` is installed (then the whole graph runs on the GPU, see
+  :func:`select`).  onnxruntime's CPU provider has no bf16 convolutions, so it runs fp32 only.
 
 Precision applies to the head stage (the 3D U-Net, most of the work) only: the variance volume is
 built in float32 NumPy (:mod:`m3vsnet.runtime.engine.costvolume`), the feature stage runs in fp32 (in bf16
@@ -20,8 +20,11 @@ graph in the model (``stage_head_int8``: static QDQ with per-channel weights, ca
 :mod:`m3vsnet.export.precision`), run by either engine on a CPU with int8 dot products (VNNI, AMX-INT8);
 it is never chosen by ``auto``: it is less exact than bf16 and was little faster.
 
-``auto`` picks, in order: the CUDA provider when present; OpenVINO when installed (bf16 when the
-CPU's flags show ``amx_bf16`` or ``avx512_bf16``, fp32 otherwise); onnxruntime on the CPU.
+``auto`` picks, in order: the CUDA provider when present; OpenVINO when installed, in bf16 when the
+CPU has bf16 units (``amx_bf16``, else ``avx512_bf16``) *and* bf16 on that kind of unit was measured
+to keep the model's depth within 0.1 % of fp32 on at least :data:`BF16_MIN_AGREEMENT` of the pixels of
+real views (:data:`MEASURED_AGREEMENT_FILE`, per model; AMX's bf16 and AVX512-BF16's differ), fp32
+otherwise; onnxruntime on the CPU.
 """
 
 from __future__ import annotations
@@ -29,9 +32,11 @@ from __future__ import annotations
 import collections
 import importlib.util
 import logging
+import json
 import subprocess
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -47,6 +52,12 @@ BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 INT8_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni", "asimddp")
 CUDA_PROVIDER = "CUDAExecutionProvider"
 OPENVINO_HINT = "pip install 'm3vsnet[openvino]'"
+#: The accuracy condition of ``auto``'s bf16: the depth within 0.1 % of fp32 on at least this share of
+#: the pixels of real views, measured for the model on the kind of bf16 unit the CPU has.
+BF16_MIN_AGREEMENT = 0.97
+#: Measured bf16 agreement on real views: ``{model SHA-256: {"bf16": {unit flag: {"within_0.1pct": share,
+#: "views": what was measured, "results": results file}}}}`` (unit flag: ``amx_bf16`` or ``avx512_bf16``).
+MEASURED_AGREEMENT_FILE = Path(__file__).resolve().parents[1] / "models" / "precision_real_views.json"
 
 
 @lru_cache(maxsize=1)
@@ -85,6 +96,26 @@ def cpu_has_bf16(flags: frozenset[str] | set[str] | None = None) -> bool:
     """Whether the CPU computes in bf16 in hardware (AMX-BF16 or AVX512-BF16)."""
     flags = cpu_flags() if flags is None else flags
     return any(flag in flags for flag in BF16_FLAGS)
+
+
+def bf16_unit(flags: frozenset[str] | set[str] | None = None) -> str | None:
+    """The CPU's kind of bf16 unit as OpenVINO uses it: ``amx_bf16`` (AMX tiles, taken first where
+    present), ``avx512_bf16`` (vector dot products), or None."""
+    flags = cpu_flags() if flags is None else flags
+    return next((flag for flag in BF16_FLAGS if flag in flags), None)
+
+
+@lru_cache(maxsize=8)
+def measured_bf16_agreement(model_sha256: str, path: Path = MEASURED_AGREEMENT_FILE) -> dict[str, float]:
+    """``{unit flag: share of real-view pixels within 0.1 % of fp32}`` measured for the model of
+    ``model_sha256`` (:data:`MEASURED_AGREEMENT_FILE`); empty when nothing was measured."""
+    try:
+        table = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    entry = table.get(model_sha256, {}).get("bf16", {}) if isinstance(table, dict) else {}
+    return {unit: float(value["within_0.1pct"]) for unit, value in entry.items()
+            if isinstance(value, dict) and isinstance(value.get("within_0.1pct"), (int, float))}
 
 
 def cpu_has_int8(flags: frozenset[str] | set[str] | None = None) -> bool:
@@ -131,13 +162,16 @@ class Selection:
 
 def select(backend: str = "auto", precision: str = "auto", *, cpu_only: bool = False,
            flags: frozenset[str] | set[str] | None = None, has_openvino: bool | None = None,
-           providers: list[str] | None = None) -> Selection:
+           providers: list[str] | None = None, bf16_agreement: dict[str, float] | None = None) -> Selection:
     """The :class:`Selection` for ``--backend`` and ``--precision``; :class:`InputError` when the
     request cannot be met (an engine not installed, bf16 on a CPU or engine without it, int8 on a CPU
     without int8 dot products).  int8 runs on the CPU (OpenVINO when installed and not told otherwise).
 
-    ``cpu_only``: never the CUDA provider (the export's CPU parity checks).  ``flags``,
-    ``has_openvino`` and ``providers`` default to this machine's (tests pass their own).
+    ``bf16_agreement``: the model's measured bf16 agreement with fp32 on real views per kind of bf16
+    unit (:func:`measured_bf16_agreement`); ``auto`` picks bf16 only where this CPU's kind reaches
+    :data:`BF16_MIN_AGREEMENT` (None or a kind not measured: fp32).  ``cpu_only``: never the CUDA
+    provider (the export's CPU parity checks).  ``flags``, ``has_openvino`` and ``providers`` default
+    to this machine's (tests pass their own).
     """
     if backend not in BACKENDS:
         raise InputError(f"--backend must be one of {', '.join(BACKENDS)}, not {backend!r}")
@@ -174,10 +208,21 @@ def select(backend: str = "auto", precision: str = "auto", *, cpu_only: bool = F
     if backend == "onnxruntime" or (backend == "auto" and not has_openvino):
         why = "asked" if backend == "onnxruntime" else f"OpenVINO not installed ({OPENVINO_HINT} for it)"
         return Selection("onnxruntime", "cpu", "fp32", why)
-    if precision == "auto" and bf16_cpu:
-        return Selection("openvino", "cpu", "bf16", "the CPU has " + _bf16_flags(flags))
-    why = "fp32 asked" if precision == "fp32" else "the CPU has no amx_bf16 or avx512_bf16"
-    return Selection("openvino", "cpu", "fp32", why)
+    if precision == "fp32":
+        return Selection("openvino", "cpu", "fp32", "fp32 asked")
+    if not bf16_cpu:
+        return Selection("openvino", "cpu", "fp32", "the CPU has no amx_bf16 or avx512_bf16")
+    unit = bf16_unit(flags)
+    share = (bf16_agreement or {}).get(unit)
+    if share is None:
+        return Selection("openvino", "cpu", "fp32", f"the CPU has {unit}, but this model's bf16 depth was not "
+                         "measured on real views there (--precision bf16 to use it)")
+    if share < BF16_MIN_AGREEMENT:
+        return Selection("openvino", "cpu", "fp32", f"the CPU has {unit}, but there this model's bf16 depth is "
+                         f"within 0.1 % of fp32 on only {100 * share:.1f} % of real-view pixels (< "
+                         f"{100 * BF16_MIN_AGREEMENT:.0f} %; --precision bf16 to use it)")
+    return Selection("openvino", "cpu", "bf16", f"the CPU has {_bf16_flags(flags)}; bf16 there keeps {100 * share:.1f} % "
+                     "of real-view depth within 0.1 % of fp32")
 
 
 def _bf16_flags(flags: frozenset[str]) -> str:
@@ -188,11 +233,12 @@ def add_backend_arguments(parser) -> None:
     """``--backend`` and ``--precision`` (``m3vsnet infer`` and ``reconstruct``)."""
     parser.add_argument("--backend", choices=BACKENDS, default="auto",
                         help="engine of the network stages (default auto: onnxruntime's CUDA provider if installed, "
-                             f"else OpenVINO if installed ({OPENVINO_HINT}), else onnxruntime on the CPU)")
+                             "else OpenVINO if installed (the base install on x86-64), else onnxruntime on the CPU)")
     parser.add_argument("--precision", choices=PRECISIONS, default="auto",
                         help="precision of the head stage (the 3D U-Net), never the cost volume or the refinement "
-                             "(default auto: bf16 where the CPU has AMX-BF16 or AVX512-BF16 and the backend supports "
-                             "it, else fp32; int8 only when asked: the model's calibrated int8 head, on a CPU with "
+                             "(default auto: bf16 on OpenVINO where the CPU has AMX-BF16 or AVX512-BF16 and the "
+                             "model's bf16 depth was measured within 0.1 %% of fp32 on 97 %% of real-view pixels "
+                             "there, else fp32; int8 only when asked: the model's calibrated int8 head, on a CPU with "
                              "VNNI or AMX-INT8)")
 
 

@@ -193,11 +193,14 @@ class DepthModel:
 
     def __init__(self, path: str | os.PathLike | None = None, threads: int | None = None,
                  backend: str = "auto", precision: str = "auto", cpu_only: bool = False):
-        from m3vsnet.runtime.engine.backends import OnnxRuntimeGraph, select
+        from m3vsnet.runtime.engine.backends import OnnxRuntimeGraph, measured_bf16_agreement, select
+        from m3vsnet.runtime.formats.runfolder import file_sha256
 
         self.path = resolve_model_path(path)
         self.threads = threads or physical_cores()
-        self.selection = select(backend, precision, cpu_only=cpu_only)
+        # auto's bf16 needs this model's bf16 depth measured on real views for this CPU's kind of bf16 unit
+        agreement = measured_bf16_agreement(file_sha256(self.path)) if precision == "auto" else None
+        self.selection = select(backend, precision, cpu_only=cpu_only, bf16_agreement=agreement)
         # The whole graph (always onnxruntime: OpenVINO's bf16 is wrong in the warp and variance) carries
         # the metadata, runs models without stages and, on the CUDA provider, every view.
         try:
