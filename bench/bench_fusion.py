@@ -3,7 +3,8 @@
 Data: the analytic sphere-on-plane scene of tests/conftest_fusion.py with 49 views, depth maps of
 400x296 ray-cast at the depth maps' cameras, images of 1600x1184 (JPEG, like the DTU test set),
 depth noise (0.3 mm), 2 % outliers and low-confidence patches (``--case noisy``), or exact depth
-(``--case exact``: about 4.9 M fused points, where the cloud preview's cost shows); 10 sources per view.
+(``--case exact``: about 2.9 M fused points, where the cloud preview's cost shows); 10 sources per view.
+``--images png`` writes the images as PNG (which cannot be decoded at reduced size) instead.
 
 Both sides do the same job end to end on the same run folder: read cameras, pair.txt, depth,
 confidence and images, filter (photometric 0.8, 1 px, 0.01, 3 views), fuse, colour, write a PLY
@@ -11,16 +12,21 @@ of x y z red green blue.  m3vsnet is timed twice: doing exactly that, and with i
 output, which adds normals (estimated from the depth maps and written as nx ny nz), and as ``m3vsnet
 fuse`` runs by default (normals and the cloud preview, ``fuse_and_write``).  The masks of both are
 compared at equal thresholds.
-Both run on one thread (OpenCV's and BLAS's pools set to 1).  Wall-clock and CPU seconds are
+``--command`` also times the whole ``m3vsnet fuse RUN`` command in a fresh process (imports, loading,
+fusion, the PLY, the preview and the report, as a user runs it: BLAS and OpenCV at their default
+thread counts, the images decoded on every core), alternating with the others.
+The in-process sides run on one thread (OpenCV's and BLAS's pools set to 1).  Wall-clock and CPU seconds are
 both reported: on a shared machine the CPU time is the steadier measure of the work done.
 
-    OMP_NUM_THREADS=1 python bench/bench_fusion.py [--case noisy|exact|both] [--data DIR] [--repeat 3] [--reference-repeat 1]
+    OMP_NUM_THREADS=1 python bench/bench_fusion.py [--case noisy|exact|both] [--images jpg|png] [--command] [--data DIR] [--repeat 3] [--reference-repeat 1]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -43,14 +49,30 @@ from m3vsnet.runtime.formats.pairfile import select_sources  # noqa: E402
 from m3vsnet.runtime.formats.ply import write_ply  # noqa: E402
 
 
-def ensure_scene(data: Path, exact: bool = False) -> Path:
-    if (data / "pair.txt").is_file() and len(list((data / "depth").glob("*.pfm"))) == 49:
+def ensure_scene(data: Path, exact: bool = False, suffix: str = ".jpg") -> Path:
+    if (data / "pair.txt").is_file() and len(list((data / "images").glob(f"*{suffix}"))) == 49:
         return data
     print(f"writing the 49-view scene to {data} (once) ...", file=sys.stderr)
     write_analytic_run(data, num_views=49, depth_size=(400, 296), image_scale=4, focal_ratio=1.8, num_sources=10,
                        noise_std=0.0 if exact else 0.3, outlier_fraction=0.0 if exact else 0.02,
-                       low_confidence=not exact, seed=7, image_suffix=".jpg", gt_points=False)
+                       low_confidence=not exact, seed=7, image_suffix=suffix, gt_points=False)
     return data
+
+
+def fuse_command(run_dir: Path, out: Path) -> tuple[float, float]:
+    """The whole ``m3vsnet fuse`` command in a fresh process, as a user runs it (the environment without
+    the benchmark's one-thread settings): its wall and CPU seconds."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    for name in ("proc.ply", "proc.png"):
+        (out / name).unlink(missing_ok=True)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    started = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "m3vsnet", "fuse", str(run_dir), "--out", str(out / "proc.ply"),
+                    "--preview", str(out / "proc.png"), "--quiet", "--photometric", "0.8"], check=True, env=env,
+                   stdout=subprocess.DEVNULL)
+    wall = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def fast_fusion(run_dir: Path, out_ply: Path, options: FusionOptions) -> int:
@@ -73,6 +95,9 @@ def fast_masks(run_dir: Path, options: FusionOptions) -> dict[int, np.ndarray]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--case", choices=("noisy", "exact", "both"), default="both")
+    parser.add_argument("--images", choices=("jpg", "png"), default="jpg", help="the scene's image format")
+    parser.add_argument("--command", action="store_true",
+                        help="also time the whole `m3vsnet fuse` command in a fresh process")
     parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "m3vsnet-bench-fusion-49",
                         help="scene folder (the exact case uses DATA-exact)")
     parser.add_argument("--repeat", type=int, default=3, help="runs of the fast fusion (best is reported)")
@@ -82,7 +107,9 @@ def main() -> int:
     cv2.setNumThreads(1)
     for case in (("noisy", "exact") if args.case == "both" else (args.case,)):
         data = args.data if case == "noisy" else args.data.with_name(args.data.name + "-exact")
-        bench_case(ensure_scene(data, exact=case == "exact"), case, args.repeat, args.reference_repeat)
+        data = data if args.images == "jpg" else data.with_name(data.name + "-png")
+        bench_case(ensure_scene(data, exact=case == "exact", suffix=f".{args.images}"), case, args.repeat,
+                   args.reference_repeat, args.command)
         print()
     return 0
 
@@ -92,7 +119,7 @@ def load_average() -> str:
     return f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "unknown"
 
 
-def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1) -> None:
+def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1, command: bool = False) -> None:
     options = FusionOptions(photometric=0.8, geo_pixel=1.0, geo_depth=0.01, geo_views=3, num_sources=10)
     load_before = load_average()
     with tempfile.TemporaryDirectory() as tmp:
@@ -100,6 +127,7 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1)
         fast_times, fast_cpu, count = [], [], 0
         plain_times, plain_cpu = [], []
         cli_times, cli_cpu = [], []
+        process_times, process_cpu = [], []
         plain_options = replace(options, normals=False)
 
         def time_fast() -> int:
@@ -119,6 +147,10 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1)
             fuse_and_write(run_dir, options, out=tmp / "cli.ply", preview=tmp / "cli.png", progress=False)
             cli_times.append(time.perf_counter() - started)
             cli_cpu.append(time.process_time() - started_cpu)
+            if command:
+                wall, cpu = fuse_command(run_dir, tmp)
+                process_times.append(wall)
+                process_cpu.append(cpu)
             return points
 
         # The reference and the fast runs alternate, so both see the machine's load of the moment; the
@@ -146,7 +178,8 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1)
     worst_view = min(float((reference[v] == ours[v]).mean()) for v in reference)
     ref_points = sum(int(m.sum()) for m in reference.values())
     threads = os.environ.get("OMP_NUM_THREADS", "unset")
-    print(f"fusion of 49 views, {case} depth 400x296, images 1600x1184, 10 sources each "
+    suffix = next(run_dir.glob("images/*")).suffix.lstrip(".").upper()
+    print(f"fusion of 49 views, {case} depth 400x296, {suffix} images 1600x1184, 10 sources each "
           f"(both sides in this process: OMP_NUM_THREADS={threads}, OpenCV threads {cv2.getNumThreads()}; "
           f"{os.cpu_count()} cores; load average {load_before} before, {load_average()} after)")
     print()
@@ -163,14 +196,22 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1)
     print(f"| `m3vsnet fuse` default: normals and the cloud preview (best of {len(cli_times)}) | {cli_seconds:.2f} | "
           f"{cli_cpu_seconds:.2f} | {count} | {reference_seconds / cli_seconds:.1f}x / "
           f"{reference_cpu / cli_cpu_seconds:.1f}x |")
+    results = [("like the reference", plain_seconds, plain_cpu_seconds),
+               ("with normals", fast_seconds, fast_cpu_seconds), ("m3vsnet fuse default", cli_seconds, cli_cpu_seconds)]
+    if process_times:
+        wall, cpu = min(process_times), min(process_cpu)
+        print(f"| the whole `m3vsnet fuse` command, a fresh process, every core (best of {len(process_times)}) | "
+              f"{wall:.2f} | {cpu:.2f} | {count} | {reference_seconds / wall:.1f}x / {reference_cpu / cpu:.1f}x |")
     print()
     print(f"masks: {100 * identical:.3f}% of pixels identical (worst view {100 * worst_view:.3f}%), "
           f"kept pixels in common / in either: {100 * common / max(union, 1):.3f}%")
-    for name, wall, cpu in (("like the reference", plain_seconds, plain_cpu_seconds),
-                            ("with normals", fast_seconds, fast_cpu_seconds),
-                            ("m3vsnet fuse default", cli_seconds, cli_cpu_seconds)):
+    for name, wall, cpu in results:
         met = min(reference_seconds / wall, reference_cpu / cpu) >= 10 and identical >= 0.99
         print(f"target (>= 10x in wall and CPU time, >= 99% identical masks), {name}: {'met' if met else 'NOT met'}")
+    if process_times:
+        met = reference_seconds / min(process_times) >= 10 and identical >= 0.99
+        print(f"target (>= 10x in wall time, >= 99% identical masks), the whole `m3vsnet fuse` command: "
+              f"{'met' if met else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ outlier removal follow.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass, field, fields, replace
@@ -368,6 +369,13 @@ def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray,
 _IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
 
+def _reduction(path: Path, ratio: float) -> int:
+    """The decode's reduction f: the largest of 8, 4, 2 not above ``ratio`` for a JPEG, else 1."""
+    if Path(path).suffix.lower() in (".jpg", ".jpeg"):
+        return next((candidate for candidate in (8, 4, 2) if ratio >= candidate), 1)
+    return 1
+
+
 def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
     """An RGB image decoded at 1/f of its size, f the largest of 1, 2, 4, 8 not above ``ratio``.
 
@@ -375,12 +383,7 @@ def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
     400x296 depth map decodes about 3x faster at f = 4 (and each colour is the 4x4 area average
     the depth pixel covers, rather than one aliased sample).  Other formats decode at full size.
     """
-    factor = 1
-    if path.suffix.lower() in (".jpg", ".jpeg"):
-        for candidate in (8, 4, 2):
-            if ratio >= candidate:
-                factor = candidate
-                break
+    factor = _reduction(path, ratio)
     if factor == 1:
         return read_image(path), 1
     flag = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[factor]
@@ -393,19 +396,84 @@ def read_image_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
     return (decoded if _IMREAD_RGB is not None else np.ascontiguousarray(decoded[..., ::-1])), factor
 
 
-def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray,
+                full_size: tuple[int, int] | None = None, decode=None) -> np.ndarray:
     """Colours ``(N, 3)`` of depth-map pixels from the view's image of any size.
 
     The image's pixel is the depth map's ``(u, v)`` times the size ratio (runtime/geometry/cameras.py); a
-    reduced decode at 1/f puts full-size ``x`` at ``(x - (f - 1) / 2) / f``.
+    reduced decode at 1/f puts full-size ``x`` at ``(x - (f - 1) / 2) / f``.  ``full_size``: the image's
+    stored ``(height, width)`` when known; ``decode``: what decodes it (:func:`read_image_reduced`, or
+    :func:`decode_reduced` in a thread).
     """
-    full_height, full_width = stored_size(image_path)
+    full_height, full_width = full_size or stored_size(image_path)
     ratio_x, ratio_y = full_width / depth_shape[1], full_height / depth_shape[0]
-    image, factor = read_image_reduced(image_path, min(ratio_x, ratio_y))
+    image, factor = (decode or read_image_reduced)(image_path, min(ratio_x, ratio_y))
     offset = (factor - 1) / 2.0
     u = (cols.astype(np.float32) * ratio_x - offset) / factor
     v = (rows.astype(np.float32) * ratio_y - offset) / factor
     return sample_colors(image, u, v, 1.0, 1.0)
+
+
+def decode_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
+    """:func:`read_image_reduced`'s pixels, safe to call from several threads at once: OpenCV decodes
+    (releasing the GIL) straight to RGB, with no capture of the decoders' messages (that swaps file
+    descriptor 2 for the whole process); ValueError when the file does not decode (the caller then
+    reads it with :func:`read_image_reduced`, which raises the :class:`InputError` naming it)."""
+    factor = _reduction(path, ratio)
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}[factor]
+    if _IMREAD_RGB is not None:
+        flag = (flag & ~cv2.IMREAD_COLOR) | _IMREAD_RGB
+    data = np.fromfile(str(path), np.uint8)
+    decoded = cv2.imdecode(data, flag | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+    if decoded is None or decoded.ndim != 3 or decoded.shape[2] != 3:
+        raise ValueError(f"{path}: not decoded")
+    return (decoded if _IMREAD_RGB is not None else np.ascontiguousarray(decoded[..., ::-1])), factor
+
+
+def color_workers() -> int:
+    """Threads that decode the images for colouring: every CPU this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class ParallelColors:
+    """Colours of each view's kept pixels, decoded and sampled on a pool of threads while the caller
+    goes on (OpenCV's decoders and ``remap`` release the GIL): :meth:`submit` a view as soon as its kept
+    pixels are known, :meth:`result` when its colours are needed.  Only the images being decoded are in
+    memory at any time.  A view whose image does not decode in a thread is read again by
+    :func:`view_colors` in the caller's thread, which raises the :class:`InputError` naming the file."""
+
+    def __init__(self, workers: int | None = None):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.pool = ThreadPoolExecutor(max_workers=workers or color_workers(), thread_name_prefix="m3vsnet-colors")
+        self.jobs: dict = {}
+
+    def submit(self, key, image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> None:
+        try:
+            full_size = stored_size(image_path)        # a header read, here: a missing file raises in this thread
+        except (OSError, InputError):
+            full_size = None
+        args = (image_path, depth_shape, rows, cols)
+        self.jobs[key] = (args, None if full_size is None else self.pool.submit(self._colors, full_size, *args))
+
+    @staticmethod
+    def _colors(full_size, image_path, depth_shape, rows, cols) -> np.ndarray | None:
+        try:
+            return view_colors(image_path, depth_shape, rows, cols, full_size, decode_reduced)
+        except (ValueError, OSError, cv2.error):
+            return None
+
+    def result(self, key) -> np.ndarray:
+        args, job = self.jobs.pop(key)
+        colors = None if job is None else job.result()
+        return colors if colors is not None else view_colors(*args)
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 # --- whole-cloud operations ---------------------------------------------------------------------
@@ -456,44 +524,17 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
     from tqdm import tqdm
 
     options.validate()
-    available = set(views)
     per_view, kept = {}, {}
     started = time.perf_counter()
     bar = tqdm(total=2 * len(views), desc="fusing", unit="step", disable=not progress, file=sys.stderr)
-    # First the filter of every view (only the kept pixels' indices and depths are kept), then the
-    # cloud's arrays at their exact size, filled view by view: no second copy of the whole cloud.
     projected = {view_id: ProjectedCamera.of(view.camera) for view_id, view in views.items()}  # once per view
     workspace = FilterWorkspace()  # the filter's buffers, allocated once for all views
-    for ref_id in sorted(views):
-        ref = views[ref_id]
-        source_ids = select_sources(pairs, ref_id, options.num_sources, available)
-        if not source_ids:
-            log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
-        result = filter_depth_map(ref.depth, projected[ref_id], [(views[s].depth, projected[s]) for s in source_ids],
-                                  ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
-                                  options.geo_views, inputs_clean=True, workspace=workspace)
-        kept[ref_id] = (result.kept_rows, result.kept_cols, result.kept_depth)
-        per_view[ref_id] = {"sources": source_ids, "valid": np.count_nonzero(valid_depth_mask(ref.depth)),
-                            "photometric": int(result.candidate_index.size), "kept": int(result.kept_index.size)}
-        bar.update()
-    total = sum(depth.size for _, _, depth in kept.values())
-    points = np.empty((total, 3), np.float32)
-    normals = np.empty((total, 3), np.float32) if options.normals else None
-    colors = np.empty((total, 3), np.uint8)
-    view_ids = np.empty(total, np.int32)
-    at = 0
-    for ref_id, (rows, cols, depth) in kept.items():
-        ref, part = views[ref_id], slice(at, at + depth.size)
-        lift_pixels(ref.camera, rows, cols, depth, out=points[part])
-        if normals is not None:
-            depth_normals(ref.depth, ref.camera, rows, cols, out=normals[part])
-        colors[part] = (view_colors(ref.image_path, ref.depth.shape, rows, cols) if ref.image_path is not None
-                        else 255)
-        view_ids[part] = ref_id
-        at += depth.size
-        bar.update()
-    bar.close()
-    cloud = FusedCloud(points, normals, colors, view_ids)
+    colorer = ParallelColors()  # each view's image decoded on the other cores while the next views filter
+    try:
+        cloud = _filter_and_gather(views, pairs, options, projected, workspace, colorer, bar, per_view, kept)
+    finally:
+        colorer.close()
+        bar.close()
     fused_count = len(cloud)
     if options.voxel_size:
         cloud = voxel_thin(cloud, options.voxel_size)
@@ -508,6 +549,45 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
         first = views[min(views)]
         cloud.first_camera, cloud.first_size = first.camera, (first.depth.shape[1], first.depth.shape[0])
     return cloud
+
+
+def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: FusionOptions, projected: dict,
+                       workspace: FilterWorkspace, colorer: ParallelColors, bar, per_view: dict,
+                       kept: dict) -> FusedCloud:
+    """:func:`fuse_views`'s work: the filter of every view (only the kept pixels' indices and depths are
+    kept; each view's colours start on ``colorer`` at once), then the cloud's arrays at their exact
+    size, filled view by view: no second copy of the whole cloud."""
+    available = set(views)
+    for ref_id in sorted(views):
+        ref = views[ref_id]
+        source_ids = select_sources(pairs, ref_id, options.num_sources, available)
+        if not source_ids:
+            log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
+        result = filter_depth_map(ref.depth, projected[ref_id], [(views[s].depth, projected[s]) for s in source_ids],
+                                  ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
+                                  options.geo_views, inputs_clean=True, workspace=workspace)
+        kept[ref_id] = (result.kept_rows, result.kept_cols, result.kept_depth)
+        if ref.image_path is not None:
+            colorer.submit(ref_id, ref.image_path, ref.depth.shape, result.kept_rows, result.kept_cols)
+        per_view[ref_id] = {"sources": source_ids, "valid": np.count_nonzero(valid_depth_mask(ref.depth)),
+                            "photometric": int(result.candidate_index.size), "kept": int(result.kept_index.size)}
+        bar.update()
+    total = sum(depth.size for _, _, depth in kept.values())
+    points = np.empty((total, 3), np.float32)
+    normals = np.empty((total, 3), np.float32) if options.normals else None
+    colors = np.empty((total, 3), np.uint8)
+    view_ids = np.empty(total, np.int32)
+    at = 0
+    for ref_id, (rows, cols, depth) in kept.items():
+        ref, part = views[ref_id], slice(at, at + depth.size)
+        lift_pixels(ref.camera, rows, cols, depth, out=points[part])
+        if normals is not None:
+            depth_normals(ref.depth, ref.camera, rows, cols, out=normals[part])
+        colors[part] = colorer.result(ref_id) if ref.image_path is not None else 255
+        view_ids[part] = ref_id
+        at += depth.size
+        bar.update()
+    return FusedCloud(points, normals, colors, view_ids)
 
 
 def fusion_sources(pairs: dict, available: set[int], num_sources: int) -> dict[int, list[int]]:

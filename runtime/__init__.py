@@ -10,11 +10,27 @@ Deployment API::
     result.depth, result.confidence, result.camera
 """
 
-from m3vsnet.runtime.engine.driver import InferOptions, InferSummary, infer_scene
-from m3vsnet.runtime.engine.estimator import DepthEstimator, DepthResult
-from m3vsnet.runtime.engine.model import DepthModel, ModelInfo, load_model
-from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.geometry.cameras import Camera
+from __future__ import annotations
 
-__all__ = ["Camera", "DepthEstimator", "DepthModel", "DepthResult", "InferOptions", "InferSummary", "InputError",
-           "ModelInfo", "infer_scene", "load_model"]
+import importlib
+
+#: the deployment API: name -> the module that defines it, imported on first use (PEP 562) so that a
+#: command that needs none of it (``m3vsnet fuse``) does not pay for the engine's imports
+_API = {"InferOptions": "engine.driver", "InferSummary": "engine.driver", "infer_scene": "engine.driver",
+        "DepthEstimator": "engine.estimator", "DepthResult": "engine.estimator",
+        "DepthModel": "engine.model", "ModelInfo": "engine.model", "load_model": "engine.model",
+        "InputError": "errors", "Camera": "geometry.cameras"}
+
+__all__ = sorted(_API, key=str.lower)
+
+
+def __getattr__(name: str):
+    if name not in _API:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_API[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_API))

@@ -1,0 +1,82 @@
+"""Fusion's images decoded on a pool of threads (fusion/fuse.py ParallelColors): the cloud's points, normals
+and colours are the ones the one-thread path gives, bit for bit, for PNG and JPEG images; a bad image
+is still the one-line error naming it; and ``m3vsnet fuse`` does not import the network's engine."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest_fusion import write_analytic_run
+from m3vsnet.fusion import fuse
+from m3vsnet.fusion.fuse import FusionOptions, fuse_run, read_image_reduced, view_colors
+from m3vsnet.runtime.errors import InputError
+
+
+class SerialColors:
+    """The one-thread colouring (each view's image read by read_image_reduced where it is needed)."""
+
+    def __init__(self, workers=None):
+        self.jobs = {}
+
+    def submit(self, key, image_path, depth_shape, rows, cols):
+        self.jobs[key] = (image_path, depth_shape, rows, cols)
+
+    def result(self, key):
+        return view_colors(*self.jobs.pop(key))
+
+    def close(self):
+        pass
+
+
+@pytest.fixture(scope="module", params=[".png", ".jpg"])
+def run_dir(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp("parallel") / "run"
+    write_analytic_run(out, num_views=6, depth_size=(64, 48), image_scale=4, num_sources=4, noise_std=0.2,
+                       outlier_fraction=0.02, seed=3, image_suffix=request.param, gt_points=False)
+    return out
+
+
+def test_parallel_colours_equal_the_one_thread_path(run_dir, monkeypatch):
+    options = FusionOptions(geo_views=2, num_sources=4)
+    parallel = fuse_run(run_dir, options, progress=False)
+    monkeypatch.setattr(fuse, "ParallelColors", SerialColors)
+    serial = fuse_run(run_dir, options, progress=False)
+    assert len(parallel) > 1000
+    for name in ("points", "normals", "colors", "view_ids"):
+        np.testing.assert_array_equal(getattr(parallel, name), getattr(serial, name), err_msg=name)
+
+
+def test_the_threads_decode_exactly_what_read_image_reduced_does(run_dir):
+    path = sorted((run_dir / "images").iterdir())[0]
+    for ratio in (1.0, 2.0, 4.0, 5.0):
+        threaded, factor = fuse.decode_reduced(path, ratio)
+        plain, plain_factor = read_image_reduced(path, ratio)
+        assert factor == plain_factor and (factor == 1 or path.suffix == ".jpg")
+        np.testing.assert_array_equal(threaded, plain)
+
+
+def test_a_corrupt_image_is_still_the_error_naming_it(run_dir, tmp_path):
+    import shutil
+
+    broken = tmp_path / "run"
+    shutil.copytree(run_dir, broken)
+    image = sorted((broken / "images").iterdir())[2]
+    image.write_bytes(image.read_bytes()[:200])           # the header survives, the pixels do not
+    with pytest.raises(InputError, match="unreadable or corrupt") as caught:
+        fuse_run(broken, FusionOptions(geo_views=2, num_sources=4), progress=False)
+    assert image.name in str(caught.value)
+
+
+def test_fuse_does_not_import_the_engine():
+    """The command line and fusion load neither the engines nor the network's runtime (the light list of
+    backends for --help is all): imports a fuse does not need cost it a third of a second."""
+    code = ("import sys; from m3vsnet.cli import build_parser; build_parser(); import m3vsnet.fusion.fuse; "
+            "print(sorted(m for m in sys.modules if m.startswith(('m3vsnet.runtime.engine.driver', "
+            "'m3vsnet.runtime.engine.estimator', 'm3vsnet.runtime.engine.costvolume', 'scipy.sparse', "
+            "'onnxruntime', 'openvino', 'torch'))))")
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert loaded == "[]", loaded
