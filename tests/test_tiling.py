@@ -123,6 +123,23 @@ def test_windows_and_threads_give_the_same_volume():
         variance_volume(features[0], sources, proj[:1], depth_values)
 
 
+def test_the_direct_csr_kernel_gives_the_public_products_volume_bit_for_bit(monkeypatch):
+    """The volume built by SciPy's CSR kernel called directly into a reused buffer equals the one built
+    by ``csr_array @ rows`` (the path before, and the fallback), bit for bit: the same depth."""
+    from m3vsnet.runtime.engine import costvolume
+
+    assert costvolume._CSR_MATVECS is not None                     # this SciPy has the kernel
+    features, proj, depth_values = rig_inputs()
+    sources = [SourceFeatures(f) for f in features[1:]]
+    direct = variance_volume(features[0], sources, proj, depth_values, threads=2)
+    x = np.linspace(-2, 41, 500, dtype=np.float32)
+    y = np.linspace(-3, 33, 500, dtype=np.float32)
+    public = (sources[0].bilinear(x, y, 0.5) @ sources[0].rows)
+    np.testing.assert_array_equal(sources[0].sample(x, y, 0.5, out=np.full_like(public, 7.0)), public)
+    monkeypatch.setattr(costvolume, "_CSR_MATVECS", None)
+    np.testing.assert_array_equal(variance_volume(features[0], sources, proj, depth_values, threads=2), direct)
+
+
 @pytest.mark.parametrize("size", [(40, 32), (100, 74), (8, 8)])
 @pytest.mark.parametrize("tile", [8, 16, 50, (24, 16)])
 def test_tiles_partition_the_map_and_windows_keep_the_grid(size, tile):

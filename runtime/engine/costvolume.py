@@ -67,9 +67,10 @@ class SourceFeatures:
         self.height, self.width, self.channels = height, width, channels
         self._taps = np.array([0, 1, self.row_stride, self.row_stride + 1], np.int32)
 
-    def bilinear(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0) -> scipy.sparse.csr_array:
-        """The ``(P, rows)`` matrix of bilinear weights (times ``scale``) at finite pixel coordinates
-        ``x``, ``y`` ``(P,)``."""
+    def weights(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """The four bilinear weights (times ``scale``) ``(P, 4)`` float32 of each sample at finite pixel
+        coordinates ``x``, ``y`` ``(P,)`` and the rows they weigh ``(P, 4)`` int32: one CSR matrix's
+        ``data`` and ``indices``, four entries per row."""
         x = np.clip(x, -1.0, self.width, dtype=np.float32)
         y = np.clip(y, -1.0, self.height, dtype=np.float32)
         x0 = np.floor(x)
@@ -92,13 +93,43 @@ class SourceFeatures:
         base *= self.row_stride
         base += x0.astype(np.int32)
         base += 1
-        indices = base[:, None] + self._taps
+        return weights, base[:, None] + self._taps
+
+    def bilinear(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0) -> scipy.sparse.csr_array:
+        """The ``(P, rows)`` matrix of bilinear weights (times ``scale``) at finite pixel coordinates
+        ``x``, ``y`` ``(P,)``."""
+        weights, indices = self.weights(x, y, scale)
+        count = len(weights)
         return scipy.sparse.csr_array((weights.ravel(), indices.ravel(), _row_starts(count)),
                                       shape=(count, len(self.rows)))
 
-    def sample(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0) -> np.ndarray:
-        """Bilinear samples ``(P, C)`` (float32, times ``scale``) at finite pixel coordinates ``x``, ``y`` ``(P,)``."""
-        return self.bilinear(x, y, scale) @ self.rows
+    def sample(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0, out: np.ndarray | None = None) -> np.ndarray:
+        """Bilinear samples ``(P, C)`` (float32, times ``scale``) at finite pixel coordinates ``x``, ``y``
+        ``(P,)``; written into ``out`` (a C-contiguous float32 ``(P, C)`` buffer) when given.
+
+        SciPy's CSR kernel itself (``csr_matvecs``) runs the product, as ``bilinear(x, y) @ rows`` does,
+        without building the matrix object (its checks of the indices cost 12 % of the volume) and into
+        a reused buffer instead of fresh zeros: the same arithmetic, bit for bit."""
+        if _CSR_MATVECS is None:
+            samples = self.bilinear(x, y, scale) @ self.rows
+            if out is None:
+                return samples
+            out[...] = samples
+            return out
+        weights, indices = self.weights(x, y, scale)
+        count = len(weights)
+        if out is None:
+            out = np.zeros((count, self.channels), np.float32)
+        else:
+            out.fill(0.0)
+        _CSR_MATVECS(count, len(self.rows), self.channels, _row_starts(count), indices.ravel(), weights.ravel(),
+                     self.rows.ravel(), out.ravel())
+        return out
+
+
+#: SciPy's CSR x dense kernel (``Y += A X``), the one ``csr_array @ ndarray`` calls; None where a SciPy
+#: version does not have it under this name (then the public product runs).
+_CSR_MATVECS = getattr(getattr(scipy.sparse, "_sparsetools", None), "csr_matvecs", None)
 
 
 @functools.lru_cache(maxsize=8)
@@ -173,6 +204,7 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     def planes(indices: range) -> None:
         block_size = min(block_rows, window.height) * window.width
         squares = np.empty((SOURCE_RUN, block_size, channels), np.float32)
+        samples = np.empty((block_size, channels), np.float32)     # one block's warped features, reused
         for run in range(indices.start, indices.stop, SOURCE_RUN):
             run_planes = range(run, min(run + SOURCE_RUN, indices.stop))
             for block in blocks:
@@ -187,7 +219,7 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
                         total = volume[d, block]            # the sum, then the variance, in place
                         total_sq = squares[k, :n].reshape(block_shape)
                         x, y = _plane_coordinates(proj, ray[:, pixels_of], float(depth_values[d]))
-                        warped = source.sample(x, y, scale).reshape(block_shape)
+                        warped = source.sample(x, y, scale, out=samples[:n]).reshape(block_shape)
                         if index == 0:
                             np.add(ref_block, warped, out=total)
                             warped *= warped
