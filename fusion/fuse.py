@@ -518,6 +518,20 @@ def statistical_outliers(points: np.ndarray, neighbors: int, std_ratio: float) -
 
 
 # --- the whole run ------------------------------------------------------------------------------
+def one_blas_thread():
+    """A context in which BLAS runs on one thread (threadpoolctl).  Fusion's products are ``(3, 4) @ (4, P)``
+    projections: BLAS's threads cannot share so little work, and on a loaded machine they spin waiting for
+    each other (the whole fuse of 49 views took 3.5 times the CPU with OpenBLAS's default threads).
+    The results are the same: threads split the output, not the sums."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a base dependency
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
                progress: bool = True) -> FusedCloud:
     """Filter and fuse already loaded views (see :func:`fuse_run`)."""
@@ -531,7 +545,8 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
     workspace = FilterWorkspace()  # the filter's buffers, allocated once for all views
     colorer = ParallelColors()  # each view's image decoded on the other cores while the next views filter
     try:
-        cloud = _filter_and_gather(views, pairs, options, projected, workspace, colorer, bar, per_view, kept)
+        with one_blas_thread():
+            cloud = _filter_and_gather(views, pairs, options, projected, workspace, colorer, bar, per_view, kept)
     finally:
         colorer.close()
         bar.close()

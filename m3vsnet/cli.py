@@ -43,7 +43,9 @@ TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU bu
               "pip install 'm3vsnet[train]'")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command line's parser; ``only`` (a command's name): just that command's options are set up
+    (the others' modules are not imported: ``m3vsnet fuse`` need not load the network's engine)."""
     from m3vsnet.runtime.cli.argtypes import OneLineParser
 
     parser = OneLineParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
@@ -53,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         command = sub.add_parser(name, help=help_text, description=help_text)
+        if only in COMMANDS and name != only:
+            continue
         module = importlib.import_module(module_name)
         module.add_arguments(command)
         command.set_defaults(func=module.run, parser=command)
@@ -80,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``m3vsnet`` console script; returns the exit status."""
     from m3vsnet.runtime.errors import InputError
 
-    parser = build_parser()
+    words = sys.argv[1:] if argv is None else argv
+    parser = build_parser(next((w for w in words if not w.startswith("-")), None))
     try:
         args = parse(parser, argv)
     except SystemExit as stop:  # a bad option (one line printed, status 2), or --help / --version (0)

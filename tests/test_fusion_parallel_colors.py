@@ -74,9 +74,19 @@ def test_a_corrupt_image_is_still_the_error_naming_it(run_dir, tmp_path):
 def test_fuse_does_not_import_the_engine():
     """The command line and fusion load neither the engines nor the network's runtime (the light list of
     backends for --help is all): imports a fuse does not need cost it a third of a second."""
-    code = ("import sys; from m3vsnet.cli import build_parser; build_parser(); import m3vsnet.fusion.fuse; "
-            "print(sorted(m for m in sys.modules if m.startswith(('m3vsnet.runtime.engine.driver', "
+    code = ("import sys; from m3vsnet.cli import build_parser; build_parser('fuse'); import m3vsnet.fusion.fuse; "
+            "print(sorted(m for m in sys.modules if m.startswith(('m3vsnet.runtime.engine.driver', 'm3vsnet.reconstruct', "
             "'m3vsnet.runtime.engine.estimator', 'm3vsnet.runtime.engine.costvolume', 'scipy.sparse', "
             "'onnxruntime', 'openvino', 'torch'))))")
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert loaded == "[]", loaded
+
+
+def test_fusion_runs_blas_on_one_thread_and_restores_it():
+    """BLAS on one thread during fusion only (its tiny projections), the caller's setting restored."""
+    from threadpoolctl import threadpool_info
+
+    before = [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+    with fuse.one_blas_thread():
+        assert all(pool["num_threads"] == 1 for pool in threadpool_info() if pool["user_api"] == "blas")
+    assert [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"] == before
