@@ -99,8 +99,9 @@ def worker(args: argparse.Namespace) -> None:
     summary = infer_scene(args.scene, out, InferOptions(model=args.model, threads=args.threads, views=ids,
                                                         progress=False), estimator=estimator)
     started = time.perf_counter()
-    options = preset_options("dtu", photometric=default_photometric(out, None, None), geo_views=min(3, len(ids) - 1))
-    fuse_and_write(out, options, progress=False)  # what `m3vsnet fuse RUN` does (the model's threshold)
+    options = preset_options("dtu", photometric=default_photometric(out, None, None))
+    # what `m3vsnet fuse RUN` does: the model's threshold, --geo-views lowered to what the few views can meet
+    fuse_and_write(out, options, progress=False, explicit_geo_views=False)
     fusion = time.perf_counter() - started
     views = len(summary.views_done)
     steady = timer.views[1:] or timer.views
