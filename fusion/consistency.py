@@ -52,6 +52,9 @@ class ConsistencyResult:
     candidate_views: np.ndarray  #: int16, the number of sources each candidate agrees with
     kept_rows: np.ndarray       #: int64, rows of the kept pixels (``kept_index // W``)
     kept_cols: np.ndarray       #: int64, their columns (``kept_index % W``)
+    #: bool (S, K) or None: source ``s`` (in the order given) agreed with kept pixel ``k``; recorded only
+    #: when asked for (``record_agreement``)
+    kept_agreement: np.ndarray | None = None
 
     def _image(self, index: np.ndarray, values, dtype) -> np.ndarray:
         image = np.zeros(self.shape[0] * self.shape[1], dtype)
@@ -225,13 +228,15 @@ def _count_dtype(sources: int) -> type:
 def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
                      sources: list[tuple[np.ndarray, Camera | ProjectedCamera]], confidence: np.ndarray | None = None,
                      photometric: float = 0.8, geo_pixel: float = 1.0, geo_depth: float = 0.01, geo_views: int = 3,
-                     inputs_clean: bool = False, workspace: FilterWorkspace | None = None) -> ConsistencyResult:
+                     inputs_clean: bool = False, workspace: FilterWorkspace | None = None,
+                     record_agreement: bool = False) -> ConsistencyResult:
     """Photometric and geometric filter of one reference depth map against its source depth maps.
 
     ``sources`` is a list of ``(depth (H_s, W_s), camera of that depth map)``; the cameras may be
     :class:`ProjectedCamera` (projections inverted once by the caller).  ``inputs_clean=True``
     promises that every depth map already went through :func:`clean_depth` (saves a pass per pair).
     ``workspace`` lends the buffers (one for many calls saves allocating them each time).
+    ``record_agreement=True`` also returns which sources agreed with each kept pixel (``kept_agreement``).
     """
     if not inputs_clean:
         ref_depth = clean_depth(ref_depth)
@@ -243,7 +248,8 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
     if not count:
         empty = np.zeros(0, dtype=np.int64)
         return ConsistencyResult((height, width), photo, empty, np.zeros(0, np.float32), flat_index,
-                                 np.zeros(0, np.int16), empty, empty)
+                                 np.zeros(0, np.int16), empty, empty,
+                                 np.zeros((len(sources), 0), bool) if record_agreement else None)
     depths = ref_depth.ravel()[flat_index]
     rows, cols = np.divmod(flat_index, width)
     workspace = workspace or FilterWorkspace()
@@ -262,7 +268,8 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
     agree_bytes = agree.view(np.uint8)  # 0/1, what OpenCV's masks and the uint8 counter take
     close = workspace.take("close", grid, bool)
     distance = workspace.take("distance", grid, np.float32)
-    for src_depth, src_cam in sources:
+    agreement = np.empty((len(sources), count), bool) if record_agreement else None
+    for source_number, (src_depth, src_cam) in enumerate(sources):
         src = ProjectedCamera.of(src_cam)
         back_u, back_v, back_d, in_front = pairs.round_trip(
             _round_trip_rows(src.projection, ref.inverse), src_depth, _round_trip_rows(ref.projection, src.inverse))
@@ -280,9 +287,12 @@ def filter_depth_map(ref_depth: np.ndarray, ref_cam: Camera | ProjectedCamera,
             consistent += agree
         # The reprojected depths of the agreeing sources (one masked pass; back_d is NaN elsewhere).
         cv2.add(depth_sum, back_d.reshape(grid), dst=depth_sum, mask=agree_bytes)
+        if agreement is not None:
+            agreement[source_number] = agree.reshape(-1)[:count]
     consistent = consistent.reshape(-1)[:count].astype(np.int16)
     depth_sum = depth_sum.reshape(-1)[:count]  # (a view of the workspace: used up below)
     keep = consistent >= geo_views
     kept = flat_index[keep]
     kept_depth = ((depth_sum[keep] + depths[keep]) / (consistent[keep] + 1.0)).astype(np.float32)
-    return ConsistencyResult((height, width), photo, kept, kept_depth, flat_index, consistent, rows[keep], cols[keep])
+    return ConsistencyResult((height, width), photo, kept, kept_depth, flat_index, consistent, rows[keep], cols[keep],
+                             None if agreement is None else agreement[:, keep])

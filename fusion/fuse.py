@@ -116,6 +116,63 @@ def preset_options(name: str, **overrides) -> FusionOptions:
 
 
 @dataclass
+class PointViews:
+    """The views that fused each point of a cloud, as flat lists: point ``i``'s are
+    ``views[offsets[i]:offsets[i + 1]]``, its own (reference) view first, then the sources that passed
+    its geometric check, in pair.txt order (after voxel thinning: every view of the voxel's points, ascending)."""
+
+    offsets: np.ndarray  #: int64 (N + 1,), rising from 0
+    views: np.ndarray    #: int32, view ids
+
+    def __len__(self) -> int:
+        return self.offsets.size - 1
+
+    def __getitem__(self, point: int) -> np.ndarray:
+        return self.views[self.offsets[point]:self.offsets[point + 1]]
+
+    @property
+    def counts(self) -> np.ndarray:
+        """The number of views of each point."""
+        return np.diff(self.offsets)
+
+    @classmethod
+    def from_mask(cls, view_ids: np.ndarray, agreed: np.ndarray) -> "PointViews":
+        """Points' views from a bool ``(N, V)`` mask over the views ``view_ids (V,)``: row ``i`` marks point ``i``'s."""
+        counts = agreed.sum(axis=1)
+        offsets = np.zeros(len(agreed) + 1, np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        return cls(offsets, np.broadcast_to(np.asarray(view_ids, np.int32), agreed.shape)[agreed])
+
+    @classmethod
+    def concatenate(cls, parts: list["PointViews"]) -> "PointViews":
+        """The views of the points of several clouds, one after the other."""
+        if not parts:
+            return cls(np.zeros(1, np.int64), np.zeros(0, np.int32))
+        counts = np.concatenate([part.counts for part in parts])
+        offsets = np.zeros(counts.size + 1, np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        return cls(offsets, np.concatenate([part.views for part in parts]).astype(np.int32))
+
+    def subset(self, keep: np.ndarray) -> "PointViews":
+        """The views of the points selected by a bool mask or an index array."""
+        index = np.flatnonzero(keep) if np.asarray(keep).dtype == bool else np.asarray(keep, np.int64)
+        counts = self.counts[index]
+        offsets = np.zeros(index.size + 1, np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        gather = np.repeat(self.offsets[:-1][index] - offsets[:-1], counts) + np.arange(offsets[-1])
+        return PointViews(offsets, self.views[gather])
+
+    def merged(self, groups: np.ndarray, count: int) -> "PointViews":
+        """The union of the views of the points of each group (``groups (N,)`` in ``0..count-1``), ascending."""
+        entry_group = np.repeat(np.asarray(groups, np.int64), self.counts)
+        span = int(self.views.max()) + 1 if self.views.size else 1
+        keys = np.unique(entry_group * span + self.views)
+        offsets = np.zeros(count + 1, np.int64)
+        np.cumsum(np.bincount(keys // span, minlength=count), out=offsets[1:])
+        return PointViews(offsets, (keys % span).astype(np.int32))
+
+
+@dataclass
 class FusedCloud(PointCloud):
     """A fused cloud: points, normals, colours, the view each point came from, and statistics."""
 
@@ -124,6 +181,8 @@ class FusedCloud(PointCloud):
     #: the first view's depth-map camera and size ``(width, height)`` (what the preview is rendered from)
     first_camera: Camera | None = None
     first_size: tuple[int, int] | None = None
+    #: the views that fused each point (``fuse_run(..., record_views=True)``), else None
+    point_views: PointViews | None = None
 
 
 @dataclass
@@ -431,7 +490,9 @@ def voxel_thin(cloud: PointCloud, voxel_size: float) -> PointCloud:
     if isinstance(cloud, FusedCloud) and cloud.view_ids is not None:
         first = np.zeros(len(counts), dtype=np.int64)
         first[inverse[::-1]] = np.arange(len(inverse))[::-1]
-        return FusedCloud(thinned.points, thinned.normals, thinned.colors, cloud.view_ids[first], dict(cloud.stats))
+        views = None if cloud.point_views is None else cloud.point_views.merged(inverse.reshape(-1), len(counts))
+        return FusedCloud(thinned.points, thinned.normals, thinned.colors, cloud.view_ids[first], dict(cloud.stats),
+                          point_views=views)
     return thinned
 
 
@@ -451,13 +512,13 @@ def statistical_outliers(points: np.ndarray, neighbors: int, std_ratio: float) -
 
 # --- the whole run ------------------------------------------------------------------------------
 def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
-               progress: bool = True) -> FusedCloud:
+               progress: bool = True, record_views: bool = False) -> FusedCloud:
     """Filter and fuse already loaded views (see :func:`fuse_run`)."""
     from tqdm import tqdm
 
     options.validate()
     available = set(views)
-    per_view, kept = {}, {}
+    per_view, kept, agreeing = {}, {}, {}
     started = time.perf_counter()
     bar = tqdm(total=2 * len(views), desc="fusing", unit="step", disable=not progress, file=sys.stderr)
     # First the filter of every view (only the kept pixels' indices and depths are kept), then the
@@ -471,8 +532,12 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
             log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
         result = filter_depth_map(ref.depth, projected[ref_id], [(views[s].depth, projected[s]) for s in source_ids],
                                   ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
-                                  options.geo_views, inputs_clean=True, workspace=workspace)
+                                  options.geo_views, inputs_clean=True, workspace=workspace,
+                                  record_agreement=record_views)
         kept[ref_id] = (result.kept_rows, result.kept_cols, result.kept_depth)
+        if record_views:  # the reference itself, then the sources that agreed
+            agreed = np.vstack([np.ones((1, result.kept_index.size), bool), result.kept_agreement]).T
+            agreeing[ref_id] = PointViews.from_mask(np.array([ref_id, *source_ids]), agreed)
         per_view[ref_id] = {"sources": source_ids, "valid": np.count_nonzero(valid_depth_mask(ref.depth)),
                             "photometric": int(result.candidate_index.size), "kept": int(result.kept_index.size)}
         bar.update()
@@ -493,7 +558,8 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
         at += depth.size
         bar.update()
     bar.close()
-    cloud = FusedCloud(points, normals, colors, view_ids)
+    cloud = FusedCloud(points, normals, colors, view_ids,
+                       point_views=PointViews.concatenate([agreeing[i] for i in kept]) if record_views else None)
     fused_count = len(cloud)
     if options.voxel_size:
         cloud = voxel_thin(cloud, options.voxel_size)
@@ -501,7 +567,8 @@ def fuse_views(views: dict[int, DepthView], pairs: dict, options: FusionOptions,
     if options.outlier_neighbors:
         keep = statistical_outliers(cloud.points, options.outlier_neighbors, options.outlier_std)
         cloud = FusedCloud(cloud.points[keep], None if cloud.normals is None else cloud.normals[keep],
-                           cloud.colors[keep], cloud.view_ids[keep])
+                           cloud.colors[keep], cloud.view_ids[keep],
+                           point_views=None if cloud.point_views is None else cloud.point_views.subset(keep))
     cloud.stats = {"views": len(views), "geo_views": options.geo_views, "points_fused": fused_count, "points_after_voxel": after_voxel,
                    "points": len(cloud), "seconds": round(time.perf_counter() - started, 3), "per_view": per_view}
     if views:
@@ -541,17 +608,18 @@ def fit_geo_views(sources: dict[int, list[int]], options: FusionOptions, explici
 
 
 def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress: bool = True,
-             explicit_geo_views: bool = True) -> FusedCloud:
+             explicit_geo_views: bool = True, record_views: bool = False) -> FusedCloud:
     """Fuse the depth maps of a reconstruction's output folder into one cloud.
 
     ``options.geo_views`` more than the views' sources can meet is an :class:`InputError` before any work,
     or, with ``explicit_geo_views=False`` (the option was a default), lowered to what they can meet
-    (:func:`fit_geo_views`); ``cloud.stats["geo_views"]`` is the number used."""
+    (:func:`fit_geo_views`); ``cloud.stats["geo_views"]`` is the number used.  ``record_views=True`` records
+    the views that fused each point (``cloud.point_views``: its own view and the sources that agreed)."""
     options = (options or FusionOptions()).validate()
     views, pairs = load_run(run_dir, options)
     options = fit_geo_views(fusion_sources(pairs, set(views), options.num_sources), options, explicit_geo_views,
                             run_dir)
-    return fuse_views(views, pairs, options, progress)
+    return fuse_views(views, pairs, options, progress, record_views)
 
 
 def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:

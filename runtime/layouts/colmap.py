@@ -1,4 +1,4 @@
-"""COLMAP sparse models: reading them (text and binary) and finding them in a project.
+"""COLMAP sparse models: reading them (text and binary), writing them (binary) and finding them in a project.
 
 A COLMAP project is a folder with ``images/`` and a sparse model in ``sparse/0/`` or ``sparse/``
 (``cameras``, ``images``, ``points3D`` as ``.bin`` or ``.txt``; binary is preferred when both
@@ -393,6 +393,72 @@ def parse_points3d_binary(data: bytes, path=None) -> ColmapPoints:
         tracks.append(track)
     reader.finish()
     return _points(ids, xyz, rgb, error, tracks, path)
+
+
+# --- binary writers ----------------------------------------------------------------------------
+def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
+    """The unit quaternion ``(w, x, y, z)`` of a rotation matrix, with ``w >= 0`` (COLMAP's convention)."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_quat()
+    quaternion = np.array([w, x, y, z])
+    return -quaternion if w < 0 else quaternion
+
+
+def encode_cameras_binary(cameras: dict[int, ColmapCamera]) -> bytes:
+    """``cameras.bin`` bytes (the layout :func:`parse_cameras_binary` reads)."""
+    parts = [struct.pack("<Q", len(cameras))]
+    for camera_id in sorted(cameras):
+        camera = cameras[camera_id]
+        params = np.asarray(camera.params, dtype="<f8")
+        if params.size != MODEL_PARAM_COUNTS[camera.model]:
+            raise ValueError(f"a {camera.model} camera has {MODEL_PARAM_COUNTS[camera.model]} parameters")
+        parts.append(struct.pack("<iiQQ", camera_id, MODEL_IDS[camera.model], camera.width, camera.height))
+        parts.append(params.tobytes())
+    return b"".join(parts)
+
+
+def encode_images_binary(images: dict[int, ColmapImage]) -> bytes:
+    """``images.bin`` bytes, images in id order (the layout :func:`parse_images_binary` reads)."""
+    observation = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
+    parts = [struct.pack("<Q", len(images))]
+    for image_id in sorted(images):
+        image = images[image_id]
+        parts.append(struct.pack("<I7dI", image_id, *np.asarray(image.qvec, float), *np.asarray(image.tvec, float),
+                                 image.camera_id))
+        parts.append(image.name.encode("utf-8", errors="surrogateescape") + b"\x00")
+        records = np.empty(len(image.xys), observation)
+        records["x"], records["y"] = image.xys[:, 0], image.xys[:, 1]
+        records["id"] = image.point3d_ids
+        parts.append(struct.pack("<Q", len(records)) + records.tobytes())
+    return b"".join(parts)
+
+
+def encode_points3d_binary(points: ColmapPoints) -> bytes:
+    """``points3D.bin`` bytes (the layout :func:`parse_points3d_binary` reads)."""
+    parts = [struct.pack("<Q", len(points))]
+    for row in range(len(points)):
+        track = np.asarray(points.tracks[row], dtype="<u4").reshape(-1, 2)
+        parts.append(struct.pack("<Q3d3BdQ", int(points.ids[row]), *points.xyz[row], *(int(c) for c in points.rgb[row]),
+                                 float(points.error[row]), len(track)))
+        parts.append(track.tobytes())
+    return b"".join(parts)
+
+
+def write_model(folder: str | os.PathLike, cameras: dict[int, ColmapCamera], images: dict[int, ColmapImage],
+                points: ColmapPoints) -> Path:
+    """Write a sparse model as ``cameras.bin``, ``images.bin`` and ``points3D.bin`` into ``folder``, atomically
+    file by file; returns the folder.  :func:`read_model` (and COLMAP) read it back."""
+    from m3vsnet.runtime.formats.atomic import atomic_write_bytes
+
+    folder = Path(folder)
+    for image in images.values():
+        if image.camera_id not in cameras:
+            raise ValueError(f"image {image.image_id} uses camera {image.camera_id}, which is not in the model")
+    atomic_write_bytes(folder / "cameras.bin", encode_cameras_binary(cameras))
+    atomic_write_bytes(folder / "images.bin", encode_images_binary(images))
+    atomic_write_bytes(folder / "points3D.bin", encode_points3d_binary(points))
+    return folder
 
 
 # --- finding and reading a model ----------------------------------------------------------------
