@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mesh": ("m3vsnet.fusion.cli_mesh", "a surface mesh from a fused cloud: screened Poisson, trimmed (needs the "
                                         "[mesh] extra)"),
     "evaluate": ("m3vsnet.fusion.cli_evaluate", "depth-map and point-cloud metrics against ground truth"),
+    "export-colmap": ("m3vsnet.fusion.cli_export_colmap", "a reconstruction as a COLMAP dense workspace (images, "
+                                                          "sparse model, depth and normal maps, fused cloud)"),
     "info": ("m3vsnet.runtime.cli.info", "describe a scene and list every problem found in it"),
     "convert": ("m3vsnet.runtime.cli.convert", "convert a COLMAP project into an MVSNet-layout scene"),
     "synth": ("m3vsnet.runtime.cli.synth", "render a synthetic scene with exact ground truth"),

@@ -167,6 +167,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mesh", action="store_true",
                         help="also mesh each fused cloud (OUT/SCENE/mesh.ply, screened Poisson; needs the [mesh] extra)")
     parser.add_argument("--mesh-depth", type=int_range(4, 14), default=9, help="Poisson octree depth of --mesh (default 9)")
+    parser.add_argument("--colmap", action="store_true",
+                        help="also write each scene as a COLMAP dense workspace in OUT/SCENE/colmap (m3vsnet export-colmap)")
     parser.add_argument("--shard", type=parse_shard, metavar="I/N", help="run only scenes I, I+N, I+2N, ... of the batch")
     parser.add_argument("--adapt", type=nonnegative_int, metavar="STEPS", default=0,
                         help="first fine-tune the model on each scene's own views for this many steps, without "
@@ -290,6 +292,8 @@ class SceneJob:
             return self.outcome
         cloud, fusion = self.timed("fuse", self.fuse, fusion_options)
         mesh = self.timed("mesh", self.mesh) if self.args.mesh else None
+        if self.args.colmap:
+            self.timed("colmap", self.export_colmap, replace(fusion_options, geo_views=fusion["geo_views"]))
         self.outcome.points = len(cloud)
         if has_ground_truth(scene_dir):
             self.outcome.metrics = self.timed("evaluate", evaluate_ground_truth, cloud, scene_dir, self.run_dir, mesh)
@@ -363,6 +367,7 @@ class SceneJob:
                                 + previous.get("inference", {}).get("views_skipped", []))
         views = sorted(summary.views_done + summary.views_skipped)
         meshed = not self.args.mesh or (self.run_dir / "mesh.ply").is_file()  # --mesh on a scene not meshed yet
+        meshed = meshed and (not self.args.colmap or (self.run_dir / "colmap" / "fused.ply.vis").is_file())
         if not summary.views_done and previous_views == views and before == fusion_settings and meshed:
             return True
         if not summary.views_done and before is not None and before != fusion_settings:
@@ -380,6 +385,12 @@ class SceneJob:
                                       explicit_geo_views=self.args.geo_views is not None)
         used = replace(options, geo_views=stats["geo_views"])
         return cloud, {"preset": preset, **asdict(used), **stats}
+
+    def export_colmap(self, options) -> None:
+        """``RUN/colmap``: the scene as a COLMAP dense workspace, fused with the run's own options."""
+        from m3vsnet.fusion.colmap_workspace import export_workspace
+
+        export_workspace(self.run_dir, self.run_dir / "colmap", options, progress=not self.args.quiet)
 
     def mesh(self):
         from m3vsnet.fusion.mesh import MeshOptions, mesh_run
