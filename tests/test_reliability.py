@@ -291,6 +291,13 @@ CASES: list[tuple[str, list[str], list[str]]] = [
      ["{run}", "--geo-views 10 asks for 10 agreeing sources", "no view has more than 5"]),
     ("fuse-keeps-no-point", ["fuse", "{run}", "--out", "{out}.ply", "--geo-views", "5", "--geo-depth", "1e-9"],
      ["{run}", "fusion kept no point", "no pixel agreed with --geo-views 5 sources"]),
+    # export-colmap
+    ("export-colmap-run-missing", ["export-colmap", "{root}/norun", "{out}"], ["norun", "run folder does not exist"]),
+    ("export-colmap-into-the-run", ["export-colmap", "{run}", "{run}"], ["{run}", "the run folder itself"]),
+    ("export-colmap-over-a-scene", ["export-colmap", "{run}", "{scene}"],
+     ["{scene}", "not a COLMAP workspace written by m3vsnet"]),
+    ("export-colmap-geo-views-above-sources", ["export-colmap", "{run}", "{out}", "--geo-views", "11"],
+     ["--geo-views 11", "cannot exceed"]),
     # evaluate
     ("evaluate-max-dist", ["evaluate", "--cloud", "{file}", "--gt-cloud", "{file}", "--max-dist", "0"],
      ["--max-dist", "positive"]),
