@@ -19,9 +19,10 @@ written at ``(col, row)`` is the run's depth sampled at the project's image coor
 ``(col - 0.5, row - 0.5)``.
 
 **Depth maps at the image's size.** The network's depth maps are at 1/4 of its input.  They are
-upsampled here rather than the cameras scaled down: COLMAP's fusion scales K by the depth map's size
-ratio about the image corner, which puts a 1/4 map 3/8 of its pixel off the MVSNet convention of the
-run's cameras, and the images stay those the network saw.  The upsampling interpolates inverse depth
+upsampled here rather than the cameras scaled down, so that the images stay those the network saw at
+the size the cameras say (what texturing wants).  Either way the depth must be resampled: a map smaller
+than its image is read by COLMAP's fusion with K scaled about the image's corner, 1/8 of a map pixel
+(half an image pixel) off the MVSNet convention of the run's maps.  The upsampling interpolates inverse depth
 (exact for planes) where the four neighbours are one surface (relative step under
 :data:`~m3vsnet.fusion.fuse.NORMAL_DEPTH_STEP`) and takes the nearest pixel elsewhere.  The depth is that
 of the points this project's fusion kept (photometric and geometric filters, fused depth): the
