@@ -176,6 +176,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adapt-from", type=existing_file("checkpoint file"), metavar="CKPT",
                         help="checkpoint the adaptation starts from (default: the bundled model's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    from m3vsnet.cluster import add_arguments as add_cluster_arguments
+
+    add_cluster_arguments(parser)
 
 
 def has_ground_truth(scene_dir: Path) -> bool:
@@ -259,6 +262,8 @@ class SceneJob:
         self.times: dict[str, float] = {}
         self.outcome = SceneOutcome(scene.name, scene.kind)
         self.adaptation = None
+        #: seconds the scene spent before this job (its views computed by other processes), counted in its time
+        self.offset = 0.0
 
     def claim(self) -> None:
         """The batch folder and this scene's run folder, made, marked and locked (once)."""
@@ -293,7 +298,7 @@ class SceneJob:
         self.outcome.points = len(cloud)
         if has_ground_truth(scene_dir):
             self.outcome.metrics = self.timed("evaluate", evaluate_ground_truth, cloud, scene_dir, self.run_dir, mesh)
-        self.outcome.seconds = time.perf_counter() - started
+        self.outcome.seconds = time.perf_counter() - started + self.offset
         self.outcome.status = "done"
         self.write_report(summary, settings, fusion, cloud, mesh)
         return self.outcome
@@ -326,17 +331,26 @@ class SceneJob:
             return DEMO_MODEL_PATH
         return args.model
 
+    def infer_options(self, model):
+        """The inference's options (:class:`InferOptions`) from the command's."""
+        from m3vsnet.runtime.engine.driver import InferOptions
+
+        args = self.args
+        return InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
+                            inverse_depth=args.inverse_depth, resume=args.resume, views=args.only,
+                            threads=args.threads, max_memory=args.max_memory, tile=args.tile,
+                            progress=not args.quiet, backend=args.backend, precision=args.precision)
+
+    def estimator_for(self, model):
+        """The estimator that runs ``model`` (None: the inference makes one from its options)."""
+        return None
+
     def infer(self, scene_dir: Path, model):
         """Plan the inference and check that fusion can use what it will make (both before anything is
         written), then claim the folders and run it."""
-        from m3vsnet.runtime.engine.driver import InferOptions, plan_inference, run_inference
+        from m3vsnet.runtime.engine.driver import plan_inference, run_inference
 
-        args = self.args
-        options = InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
-                               inverse_depth=args.inverse_depth, resume=args.resume, views=args.only,
-                               threads=args.threads, max_memory=args.max_memory, tile=args.tile,
-                               progress=not args.quiet, backend=args.backend, precision=args.precision)
-        plan = plan_inference(scene_dir, self.run_dir, options)
+        plan = plan_inference(scene_dir, self.run_dir, self.infer_options(model), self.estimator_for(model))
         self.check_fusion(plan)
         self.claim()
         return run_inference(plan, self.claims)
@@ -555,29 +569,40 @@ def run_batch(scenes: list[SceneInput], out_root: Path, args: argparse.Namespace
         except Exception as err:  # noqa: BLE001 - one scene's fault must not stop the batch
             if demo or (isinstance(err, FolderLocked) and err.folder == out_root):  # another run has the batch
                 raise
-            log.debug("%s: failed", scene.name, exc_info=True)
-            outcome = SceneOutcome(scene.name, scene.kind, status="failed", error=failure_reason(err))
-            log.error("%s: failed: %s", scene.name, outcome.error)
-            try:
-                write_failure_report(outcome, scene, out_root)
-            except OSError as report_err:  # e.g. the disk that failed the scene is still full
-                log.warning("%s: the failure report could not be written: %s", scene.name, failure_reason(report_err))
+            outcome = failed_outcome(scene, out_root, err)
         outcomes.append(outcome)
     return outcomes
 
 
-def write_batch_record(outcomes: list[SceneOutcome], out_root: Path) -> None:
-    """``OUT/batch.json``: the batch folder's marker and its scenes' outcomes (one row each)."""
+def failed_outcome(scene: SceneInput, out_root: Path, err: Exception) -> SceneOutcome:
+    """A failed scene's outcome with its reason (:func:`failure_reason`), logged, and its failure report."""
+    log.debug("%s: failed", scene.name, exc_info=err)
+    outcome = SceneOutcome(scene.name, scene.kind, status="failed", error=failure_reason(err))
+    log.error("%s: failed: %s", scene.name, outcome.error)
+    try:
+        write_failure_report(outcome, scene, out_root)
+    except OSError as report_err:  # e.g. the disk that failed the scene is still full
+        log.warning("%s: the failure report could not be written: %s", scene.name, failure_reason(report_err))
+    return outcome
+
+
+def write_batch_record(outcomes: list[SceneOutcome], out_root: Path, shard: tuple[int, int] | None = None) -> None:
+    """``OUT/batch.json``: the batch folder's marker, the shard it is (``[I, N]``, or null) and its scenes'
+    outcomes (one row each)."""
     from m3vsnet.runtime.formats.atomic import atomic_write_text
     from m3vsnet.runtime.formats.ownership import BATCH_KIND
 
-    record = {"kind": BATCH_KIND, "scenes": [asdict(o) for o in outcomes]}
+    record = {"kind": BATCH_KIND, "shard": list(shard) if shard else None, "scenes": [asdict(o) for o in outcomes]}
     atomic_write_text(out_root / "batch.json", json.dumps(record, indent=1, default=str) + "\n")
 
 
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.formats.ownership import BATCH_KIND, FolderClaims
 
+    if args.ray is not None or args.merge is not None:  # a batch on a Ray cluster, or merging shards' batches
+        from m3vsnet import cluster
+
+        return cluster.run(args)
     demo = not args.inputs
     out_root, scenes = plan_batch(args)
     with FolderClaims() as claims:
@@ -585,8 +610,13 @@ def run(args: argparse.Namespace) -> int:
             claims.take(out_root, BATCH_KIND, "batch folder")
         outcomes = run_batch(scenes, out_root, args, demo, claims)
         if out_root.is_dir():  # a batch whose every scene failed its checks leaves nothing behind
-            write_batch_record(outcomes, out_root)
+            write_batch_record(outcomes, out_root, args.shard)
             write_batch_index(outcomes, out_root)
+    return finish_batch(outcomes, out_root, demo)
+
+
+def finish_batch(outcomes: list[SceneOutcome], out_root: Path, demo: bool = False) -> int:
+    """The summary table (and the demo's or the scenes' scores) printed; the exit status (2: a scene failed)."""
     print_summary(outcomes, out_root)
     if demo:
         print_demo(outcomes[0], out_root)

@@ -154,31 +154,46 @@ def plan_inference(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, opt
     started = time.perf_counter()
     scene = load_scene(scene_dir, depth_line=options.depth_line)
     if estimator is None:
-        estimator = DepthEstimator(options.model, options.threads, options.inverse_depth, options.max_side,
-                                   options.max_memory, options.resize_mode, options.tile, options.backend,
-                                   options.precision)
+        estimator = make_estimator(options)
     summary, sources = plan_scene(scene, estimator, options, Path(out_dir))
     return InferencePlan(scene, estimator, options, sources, summary, started)
+
+
+def make_estimator(options: InferOptions, model=None) -> DepthEstimator:
+    """The :class:`DepthEstimator` the options ask for (``model``: a loaded ``DepthModel`` to use instead of
+    loading ``options.model``)."""
+    return DepthEstimator(options.model if model is None else model, options.threads, options.inverse_depth,
+                          options.max_side, options.max_memory, options.resize_mode, options.tile, options.backend,
+                          options.precision)
 
 
 def run_inference(plan: InferencePlan, claims: FolderClaims | None = None) -> InferSummary:
     """Run a plan into its run folder, claimed first (made, marked, locked: ``claims``, or a lock of its own
     for the run): reconciled with what the folder holds, then every view to do, each recorded as written."""
-    out_dir, summary, options = plan.summary.out_dir, plan.summary, plan.options
+    summary, options = plan.summary, plan.options
     with contextlib.ExitStack() as stack:
         if claims is None:
             claims = stack.enter_context(FolderClaims())
-        claims.take(out_dir, RUN_KIND, "run folder")
-        records = RunRecords(out_dir, summary.settings, view_inputs(plan))
-        stale = reconcile_run_folder(records, plan.sources, summary, options.resume)
-        prepare_run_folder(out_dir, plan, stale, records)
-        todo = [ref for ref in plan.sources
-                if not (options.resume and all(p.is_file() for p in view_outputs(out_dir, ref).values()))]
-        summary.views_skipped = [ref for ref in plan.sources if ref not in todo]
+        records, todo = open_run_folder(plan, claims)
         run_views(plan.scene, plan.estimator, plan.sources, todo, summary, options.progress, records)
     summary.seconds_total = time.perf_counter() - plan.started
     summary.peak_memory = peak_rss()
     return summary
+
+
+def open_run_folder(plan: InferencePlan, claims: FolderClaims) -> tuple["RunRecords", list[int]]:
+    """The run folder claimed, reconciled with what it holds and made ready (:func:`prepare_run_folder`);
+    returns its records and the views to compute (``plan.summary.views_skipped`` are the others).  The views
+    may then run here (:func:`run_views`) or elsewhere, each recorded with :meth:`RunRecords.written`."""
+    out_dir, summary, options = plan.summary.out_dir, plan.summary, plan.options
+    claims.take(out_dir, RUN_KIND, "run folder")
+    records = RunRecords(out_dir, summary.settings, view_inputs(plan))
+    stale = reconcile_run_folder(records, plan.sources, summary, options.resume)
+    prepare_run_folder(out_dir, plan, stale, records)
+    todo = [ref for ref in plan.sources
+            if not (options.resume and all(p.is_file() for p in view_outputs(out_dir, ref).values()))]
+    summary.views_skipped = [ref for ref in plan.sources if ref not in todo]
+    return records, todo
 
 
 # --- plan ---------------------------------------------------------------------------------------
@@ -268,9 +283,12 @@ class RunRecords:
         """Carry these views' records over from the folder's earlier run."""
         self.views.update({v: self.recorded_views[v] for v in view_ids if v in self.recorded_views})
 
-    def written(self, view_id: int) -> None:
-        """Record a view just written: its inputs and the fingerprints of its outputs."""
-        self.views[view_id] = {**self.current[view_id], "outputs": outputs_record(view_outputs(self.out_dir, view_id))}
+    def written(self, view_id: int, outputs: dict | None = None) -> None:
+        """Record a view just written: its inputs and the fingerprints of its outputs (``outputs``: as the
+        process that wrote them fingerprinted them, :func:`outputs_record`; default: read here)."""
+        if outputs is None:
+            outputs = outputs_record(view_outputs(self.out_dir, view_id))
+        self.views[view_id] = {**self.current[view_id], "outputs": outputs}
         self.save()
 
     def save(self) -> None:
