@@ -358,13 +358,18 @@ class ClusterBatch:
                 "retry_exceptions": list(TRANSIENT_ERRORS), "name": name}
 
     def run(self) -> list:
-        for index, scene in enumerate(self.scenes):
-            self.submit(index, scene)
-        while self.pending:
-            ready, _ = self.ray.wait(list(self.pending), num_returns=1)
-            what, index = self.pending.pop(ready[0])
-            self.collect(what, index, ready[0])
-        self.bars.close()
+        import contextlib
+
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        with logging_redirect_tqdm([log]) if self.bars.enabled else contextlib.nullcontext():
+            for index, scene in enumerate(self.scenes):
+                self.submit(index, scene)
+            while self.pending:
+                ready, _ = self.ray.wait(list(self.pending), num_returns=1)
+                what, index = self.pending.pop(ready[0])
+                self.collect(what, index, ready[0])
+            self.bars.close()
         return self.outcomes
 
     # -- submitting
