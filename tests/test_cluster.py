@@ -363,3 +363,11 @@ def test_the_multinode_training_script_starts_torchrun_on_every_node(tmp_path):
     joined = " ".join(command)
     assert "--nnodes 2 --nproc_per_node 4" in joined and "--rdzv_endpoint gpu-node-7:29500" in joined
     assert "--rdzv_id 4242" in joined and joined.strip().endswith("-m m3vsnet train --data DATA --out RUN")
+
+
+def test_the_ray_extra_exists_and_ci_installs_it():
+    import tomllib
+
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert any(d.startswith("ray") for d in extras["ray"])
+    assert "ray" in extras["test"][0].split("[", 1)[1].rstrip("]").split(",")
