@@ -347,11 +347,32 @@ class ClusterBatch:
         self.model_path = None if adapting else resolve_model_path(args.model)
         self.shipped = None if adapting else ship_model(self.model_path)
         self.estimator = None  # the driver's, for planning
+        self.nodes: list[dict] | None = None  # the resources of the cluster's nodes
         self.outcomes: list = [None] * len(scenes)
         self.pending: dict[Any, tuple[str, int]] = {}  # task -> (what, scene index)
         self.split: dict[int, SplitScene] = {}
         self.bars = _Bars(len(scenes), enabled=not args.quiet)
         self.scene_task, self.views_task = ray.remote(reconstruct_scene_task), ray.remote(infer_views_task)
+
+    def check_fits(self, memory: int) -> None:
+        """:class:`InputError` when no node of the cluster offers a task's CPUs and memory (Ray would wait for
+        such a node forever)."""
+        from m3vsnet.runtime.engine.memory import GIB
+        from m3vsnet.runtime.errors import InputError
+
+        cpus = self.task_args.threads
+
+        def fits(nodes: list[dict]) -> bool:
+            return any(r.get("CPU", 0) >= cpus and r.get("memory", 0) >= memory for r in nodes)
+
+        if self.nodes is None or not fits(self.nodes):  # asked once, and again before a scene is refused
+            self.nodes = [n.get("Resources", {}) for n in self.ray.nodes() if n.get("Alive")]
+        nodes = self.nodes
+        if not fits(nodes):
+            largest = max((r.get("memory", 0) for r in nodes if r.get("CPU", 0) >= cpus), default=0)
+            raise InputError(f"a task of this scene needs {cpus} CPUs and {memory / GIB:.1f} GiB, but no node of the "
+                             f"cluster offers that (the most memory beside {cpus} CPUs: {largest / GIB:.1f} GiB); use "
+                             f"fewer --threads, a smaller --max-memory or --max-side")
 
     def options(self, name: str, memory: int) -> dict:
         return {"num_cpus": self.task_args.threads, "memory": int(memory), "max_retries": self.args.task_retries,
@@ -378,6 +399,11 @@ class ClusterBatch:
 
         plan = self.plan(scene)
         memory = self.view_memory(plan)
+        try:
+            self.check_fits(memory)
+        except Exception as err:  # noqa: BLE001 - one scene's fault must not stop the batch
+            self.finish(index, failed_outcome(scene, self.out_root, err))
+            return
         if plan is None or self.args.views_per_task == 0 or len(plan.sources) <= self.args.views_per_task:
             self.bars.add_views(len(plan.sources) if plan is not None else 0)
             task = self.scene_task.options(**self.options(f"scene {scene.name}", memory))

@@ -238,6 +238,18 @@ def test_a_batch_on_a_two_node_cluster_is_byte_identical_to_one_machine(batch, s
 @needs_model
 @needs_ray
 @pytest.mark.slow
+def test_a_task_no_node_can_take_fails_its_scene_at_once(batch, cluster, tmp_path, capsys):
+    """Two CPUs per task on nodes of one: each scene fails with the reason, instead of waiting for ever."""
+    assert reconstruct(str(batch / "s0"), str(batch / "big"), "--out", str(tmp_path / "out"), "--ray",
+                       cluster.address, "--threads", "2") == 2
+    captured = capsys.readouterr()
+    assert "needs 2 CPUs" in captured.out and "no node of the cluster offers that" in captured.out
+    assert "2 of 2 scenes failed" in captured.err
+
+
+@needs_model
+@needs_ray
+@pytest.mark.slow
 def test_a_node_killed_mid_run_loses_nothing(batch, serial, cluster, tmp_path, caplog):
     killed: list[str] = []
 
