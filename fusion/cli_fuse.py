@@ -53,15 +53,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.fusion.fuse import default_photometric, fuse_and_write, preset_options
+    from m3vsnet.fusion.fuse import fuse_and_write, run_options
     from m3vsnet.runtime.cli.argtypes import check_output_dir
 
-    photometric = default_photometric(args.run_dir, args.preset, args.photometric)
-    options = preset_options(args.preset or "dtu", photometric=photometric, geo_pixel=args.geo_pixel,
-                             geo_depth=args.geo_depth, geo_views=args.geo_views, num_sources=args.num_sources,
-                             voxel_size=args.voxel_size, outlier_neighbors=args.outlier_neighbors,
-                             outlier_std=args.outlier_std, normals=not args.no_normals,
-                             skip_bad_views=args.skip_bad_views).validate()
+    options = run_options(args.run_dir, args.preset, photometric=args.photometric, geo_pixel=args.geo_pixel,
+                          geo_depth=args.geo_depth, geo_views=args.geo_views, num_sources=args.num_sources,
+                          voxel_size=args.voxel_size, outlier_neighbors=args.outlier_neighbors,
+                          outlier_std=args.outlier_std, normals=not args.no_normals,
+                          skip_bad_views=args.skip_bad_views)
     if args.out is None:
         check_output_dir(args.run_dir, "RUN_DIR")  # the default PLY goes into it
     preview = False if args.no_preview else (args.preview or True)

@@ -115,6 +115,14 @@ def preset_options(name: str, **overrides) -> FusionOptions:
     return replace(FusionOptions(**PRESETS[name]), **chosen)
 
 
+def run_options(run_dir: str | Path, preset: str | None = None, **overrides) -> FusionOptions:
+    """The options ``m3vsnet fuse RUN`` fuses with: the ``preset``'s (default dtu's geometric checks) with
+    the run model's own confidence threshold (:func:`default_photometric`: unless ``preset`` or
+    ``photometric`` is given), the given fields replaced (``None`` values are ignored); validated."""
+    photometric = default_photometric(run_dir, preset, overrides.pop("photometric", None))
+    return preset_options(preset or "dtu", photometric=photometric, **overrides).validate()
+
+
 @dataclass
 class FusedCloud(PointCloud):
     """A fused cloud: points, normals, colours, the view each point came from, and statistics."""
@@ -541,17 +549,26 @@ def fit_geo_views(sources: dict[int, list[int]], options: FusionOptions, explici
 
 
 def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress: bool = True,
-             explicit_geo_views: bool = True) -> FusedCloud:
+             explicit_geo_views: bool | None = None, allow_empty: bool = False) -> FusedCloud:
     """Fuse the depth maps of a reconstruction's output folder into one cloud.
 
-    ``options.geo_views`` more than the views' sources can meet is an :class:`InputError` before any work,
-    or, with ``explicit_geo_views=False`` (the option was a default), lowered to what they can meet
-    (:func:`fit_geo_views`); ``cloud.stats["geo_views"]`` is the number used."""
-    options = (options or FusionOptions()).validate()
+    ``options=None`` fuses as ``m3vsnet fuse RUN`` does (:func:`run_options`: DTU's geometric checks with
+    the run model's own confidence threshold).  ``options.geo_views`` more than the views' sources can meet
+    is an :class:`InputError` before any work, or, with ``explicit_geo_views=False`` (the default when
+    ``options`` is None: the option was a default), lowered to what they can meet (:func:`fit_geo_views`);
+    ``cloud.stats["geo_views"]`` is the number used.  A cloud left empty is the :class:`InputError` the
+    command prints (``fusion kept no point: ...``, naming the filter), unless ``allow_empty``."""
+    if explicit_geo_views is None:
+        explicit_geo_views = options is not None
+    options = (options or run_options(run_dir)).validate()
     views, pairs = load_run(run_dir, options)
     options = fit_geo_views(fusion_sources(pairs, set(views), options.num_sources), options, explicit_geo_views,
                             run_dir)
-    return fuse_views(views, pairs, options, progress)
+    cloud = fuse_views(views, pairs, options, progress)
+    if len(cloud) == 0 and not allow_empty:
+        used = replace(options, geo_views=cloud.stats.get("geo_views", options.geo_views))
+        raise InputError(f"fusion kept no point: {empty_cloud_reason(cloud.stats, used)}", run_dir)
+    return cloud
 
 
 def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:
@@ -570,22 +587,23 @@ def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:
 
 def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, out: str | Path | None = None,
                    preview: str | Path | None | bool = True, progress: bool = True,
-                   comment: str | None = None, explicit_geo_views: bool = True) -> tuple[FusedCloud, dict]:
+                   comment: str | None = None, explicit_geo_views: bool | None = None) -> tuple[FusedCloud, dict]:
     """Fuse a run folder, write the PLY (default ``RUN/points.ply``) and a rendering of the cloud seen
     from the first view (default ``RUN/preview/points.png``; ``preview=False`` for none).
 
-    Returns the cloud and its statistics with the paths written.  This is ``m3vsnet fuse``'s work
-    and the fusion stage of ``m3vsnet reconstruct``.
+    ``options=None`` fuses as ``m3vsnet fuse RUN`` does (:func:`run_options`); an empty cloud is the
+    command's :class:`InputError` (:func:`fuse_run`).  Returns the cloud and its statistics with the paths
+    written.  This is ``m3vsnet fuse``'s work and the fusion stage of ``m3vsnet reconstruct``.
     """
     from m3vsnet.fusion.render import write_render
     from m3vsnet.runtime.formats.ply import write_ply
 
     run_dir = Path(run_dir)
-    options = (options or FusionOptions()).validate()
+    if explicit_geo_views is None:
+        explicit_geo_views = options is not None
+    options = (options or run_options(run_dir)).validate()
     cloud = fuse_run(run_dir, options, progress, explicit_geo_views)
     options = replace(options, geo_views=cloud.stats["geo_views"])
-    if len(cloud) == 0:
-        raise InputError(f"fusion kept no point: {empty_cloud_reason(cloud.stats, options)}", run_dir)
     out = Path(out) if out is not None else run_dir / "points.ply"
     thresholds = (f"photometric={options.photometric:g} geo_pixel={options.geo_pixel:g} "
                   f"geo_depth={options.geo_depth:g} geo_views={options.geo_views}")
