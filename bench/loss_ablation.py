@@ -44,7 +44,7 @@ def run_variant(name: str, args: argparse.Namespace) -> dict:
                    "--val-data", args.val_data, "--out", str(out), "--init-from", args.init,
                    "--max-steps", str(args.steps), "--steps-per-epoch", str(args.steps), "--epochs", "1",
                    "--lr", str(args.lr), "--val-max-samples", "0", "--threads", str(args.threads),
-                   "--checkpoint-every", str(args.steps), "--no-epoch-checkpoints", "--no-progress",
+                   "--checkpoint-every", str(args.steps), "--no-epoch-checkpoints", "--quiet",
                    *VARIANTS[name]]
         if (out / "last.pt").is_file():
             command.append("--resume")

@@ -98,8 +98,8 @@ def main() -> int:
     for seed in args.seeds:
         scene = args.out / "scenes" / f"seed{seed}"
         if not (scene / "gt" / "scene.json").is_file():
-            run("synth", str(scene), "--seed", str(seed), "--width", str(width), "--height", str(height),
-                "--views", str(args.views))
+            run("synth", str(scene), "--seed", str(seed), "--size", f"{width}x{height}",
+                "--rendered-views", str(args.views))
         started = time.perf_counter()
         run("reconstruct", str(scene), "--out", str(args.out / "runs"), "--photometric", "0", "--mesh",
             "--mesh-depth", str(args.depth), "--quiet", "--resume")

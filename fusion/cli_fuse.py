@@ -20,8 +20,8 @@ def add_threshold_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.fuse import FusionOptions
-    from m3vsnet.runtime.cli.argtypes import (existing_dir, nonnegative_int, output_file, positive_float,
-                                              positive_int)
+    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, nonnegative_int, output_file,
+                                              positive_float, positive_int)
 
     defaults = FusionOptions()
     parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",
@@ -32,9 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--geo-depth", type=positive_float,
                         help=f"relative depth error limit (dtu: {defaults.geo_depth})")
     parser.add_argument("--geo-views", type=nonnegative_int,
-                        help=f"sources that must agree (dtu: {defaults.geo_views}; at most --num-sources)")
-    parser.add_argument("--num-sources", type=positive_int,
+                        help=f"sources that must agree (dtu: {defaults.geo_views}; at most --sources)")
+    parser.add_argument("--sources", type=positive_int, dest="num_sources", metavar="N",
                         help=f"sources per view from pair.txt (default {defaults.num_sources})")
+    add_alias(parser, "--sources", "--num-sources")
     parser.add_argument("--voxel", type=positive_float, metavar="S", dest="voxel_size",
                         help="thin the cloud to one point per voxel of size S (scene units; default: off)")
     parser.add_argument("--outlier", type=nonnegative_int, metavar="K", dest="outlier_neighbors",
@@ -49,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="PNG rendering of the cloud from the first view (default RUN_DIR/preview/points.png)")
     parser.add_argument("--no-preview", action="store_true", help="write no preview rendering")
     parser.add_argument("--no-report", action="store_true", help="do not write RUN_DIR/report.html")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:

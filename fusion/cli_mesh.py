@@ -8,15 +8,16 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.mesh import MeshOptions
-    from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, float_range, int_range, nonnegative_float,
+    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, float_range, int_range, nonnegative_float,
                                               nonnegative_int, output_file, positive_int)
 
     defaults = MeshOptions()
     parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",
                         help="a reconstruction's output folder with its fused cloud (points.ply) and depth maps")
     parser.add_argument("--cloud", type=existing_file("point cloud file"), help="the cloud to mesh (default RUN_DIR/points.ply)")
-    parser.add_argument("--depth", type=int_range(4, 14), default=defaults.depth,
+    parser.add_argument("--mesh-depth", type=int_range(4, 14), default=defaults.depth, dest="depth",
                         help=f"Poisson octree depth: 2^depth cells across the scene (default {defaults.depth})")
+    add_alias(parser, "--mesh-depth", "--depth")
     parser.add_argument("--trim", type=float_range(0.0, 1.0, high_open=True), default=defaults.trim, metavar="Q",
                         help=f"remove the surface in the lowest Q quantile of point density (default {defaults.trim:g}; 0 = off)")
     parser.add_argument("--max-gap", type=nonnegative_float, default=defaults.max_gap, metavar="K",

@@ -67,9 +67,9 @@ class FusionOptions:
         if not (self.geo_depth > 0 and np.isfinite(self.geo_depth)):
             raise InputError(f"--geo-depth must be positive, not {self.geo_depth:g}")
         if self.geo_views < 0 or self.num_sources < 0:
-            raise InputError("--geo-views and --num-sources must not be negative")
+            raise InputError("--geo-views and --sources must not be negative")
         if self.geo_views > self.num_sources:
-            raise InputError(f"--geo-views {self.geo_views} cannot exceed --num-sources {self.num_sources}")
+            raise InputError(f"--geo-views {self.geo_views} cannot exceed --sources {self.num_sources}")
         if self.voxel_size is not None and not (self.voxel_size > 0 and np.isfinite(self.voxel_size)):
             raise InputError(f"--voxel must be positive, not {self.voxel_size:g}")
         if self.outlier_neighbors < 0 or not (self.outlier_std > 0 and np.isfinite(self.outlier_std)):

@@ -71,7 +71,7 @@ class MeshOptions:
     def validate(self) -> "MeshOptions":
         """Raise :class:`InputError` for settings that make no sense; return self."""
         if not 4 <= self.depth <= 14:
-            raise InputError(f"--depth must be 4..14 (the octree depth), not {self.depth}")
+            raise InputError(f"--mesh-depth must be 4..14 (the octree depth), not {self.depth}")
         if not 0 <= self.trim < 1:
             raise InputError(f"--trim must be a quantile in [0, 1), not {self.trim:g}")
         if self.max_gap < 0:

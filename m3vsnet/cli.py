@@ -44,7 +44,7 @@ TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU bu
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from m3vsnet.runtime.cli.argtypes import OneLineParser
+    from m3vsnet.runtime.cli.argtypes import OneLineParser, add_common_options
 
     parser = OneLineParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
                                      "(M3VSNet): training, ONNX export, torch-free inference and fusion.")
@@ -55,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
         command = sub.add_parser(name, help=help_text, description=help_text)
         module = importlib.import_module(module_name)
         module.add_arguments(command)
+        add_common_options(command)  # -v and -q after the subcommand too
         command.set_defaults(func=module.run, parser=command)
     return parser
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
+    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_file, existing_path, int_range, multiple_of, nonnegative_float,
                                               nonnegative_int, output_file, positive_float, positive_int, size_wxh)
     from m3vsnet.adaptation import DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS
 
@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pseudo-label-weight", type=nonnegative_float, default=DEFAULT_PSEUDO_WEIGHT, metavar="W",
                         help=f"weight of the pseudo-label term in those rounds (default {DEFAULT_PSEUDO_WEIGHT:g})")
     parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("-q", "--quiet", action="store_true", dest="no_progress", help="no progress bar")
+    add_alias(parser, "--quiet", "--no-progress")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -8,7 +8,7 @@ classical plane sweep (``--method planesweep``), or by both (``--method both``: 
 two agree).  Each depth map is then filtered against its sources from ``pair.txt`` by fusion's
 geometric check (:func:`m3vsnet.fusion.consistency.filter_depth_map`): a pixel becomes a label when
 it is consistent (reprojection under ``--geo-pixel`` pixels, relative depth under ``--geo-depth``)
-with at least ``--geo-views`` of its ``--num-sources`` sources and its confidence is above
+with at least ``--geo-views`` of its ``--sources`` sources and its confidence is above
 ``--photometric``.  The label is the view's own depth there (exact depth in, exact labels out; the
 fused mean of the reprojected depths would add the bilinear sampling's error); its weight is the share
 of the checked sources that agree.
@@ -79,9 +79,9 @@ class LabelOptions:
         if not (self.agree_depth > 0 and np.isfinite(self.agree_depth)):
             raise InputError(f"--agree-depth must be positive, not {self.agree_depth:g}")
         if self.geo_views < 1 or self.num_sources < 1:
-            raise InputError("--geo-views and --num-sources must be at least 1")
+            raise InputError("--geo-views and --sources must be at least 1")
         if self.geo_views > self.num_sources:
-            raise InputError(f"--geo-views {self.geo_views} cannot exceed --num-sources {self.num_sources}")
+            raise InputError(f"--geo-views {self.geo_views} cannot exceed --sources {self.num_sources}")
         if self.num_views < 2:
             raise InputError(f"--views must be at least 2, not {self.num_views}")
         return self
@@ -279,8 +279,8 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
 # --- command line ------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.engine.backends import add_backend_arguments
-    from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, float_range, int_range, multiple_of,
-                                           output_dir, positive_float, positive_int)
+    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, float_range, int_range,
+                                              multiple_of, output_dir, positive_float, positive_int)
 
     defaults = LabelOptions()
     parser.add_argument("data", type=existing_dir("data folder"),
@@ -302,8 +302,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"relative depth error limit (default {defaults.geo_depth:g})")
     parser.add_argument("--geo-views", type=int_range(1), default=defaults.geo_views, metavar="K",
                         help=f"sources that must agree (default {defaults.geo_views})")
-    parser.add_argument("--num-sources", type=int_range(1), default=defaults.num_sources,
+    parser.add_argument("--sources", type=int_range(1), default=defaults.num_sources, dest="num_sources", metavar="N",
                         help=f"sources checked per view, best first (default {defaults.num_sources})")
+    add_alias(parser, "--sources", "--num-sources")
     parser.add_argument("--agree-depth", type=positive_float, default=defaults.agree_depth,
                         help="--method both: relative depth within which the two labels agree "
                              f"(default {defaults.agree_depth:g})")
@@ -312,7 +313,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=positive_int, default=None, help="inference threads")
     add_backend_arguments(parser)
     parser.add_argument("--resume", action="store_true", help="continue labels made with the same settings")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("-q", "--quiet", action="store_true", dest="no_progress", help="no progress bars")
+    add_alias(parser, "--quiet", "--no-progress")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -157,8 +157,8 @@ def test_idr_faults_name_the_file(idr_scene, tmp_path):
     assert "world_mat_1" in str(caught.value)
     scene = load_idr_scene(broken, strict=False)
     assert sorted(scene.views) == [0, 3, 4]
-    assert [p.message.split(" (")[0] for p in scene.problems] == ["world_mat_1: the projection matrix is singular "
-                                                                  "or has a non-finite number", "view 2 has no scale_mat_2"]
+    assert [p.message.split(" (")[0] for p in scene.problems] == [
+        "world_mat_1: the projection matrix is singular or has a non-finite number", "view 2 has no scale_mat_2"]
     (broken / "cameras.npz").write_bytes(b"not a zip")
     with pytest.raises(InputError, match="not a readable NumPy"):
         load_idr_scene(broken)

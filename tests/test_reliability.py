@@ -280,7 +280,7 @@ CASES: list[tuple[str, list[str], list[str]]] = [
     ("fuse-out-is-a-folder", ["fuse", "{run}", "--out", "{root}"], ["--out", "is a folder, not a file name"]),
     ("fuse-geo-depth-nan", ["fuse", "{run}", "--out", "{out}.ply", "--geo-depth", "nan"], ["--geo-depth", "finite"]),
     ("fuse-geo-views-above-sources", ["fuse", "{run}", "--out", "{out}.ply", "--geo-views", "11"],
-     ["--geo-views 11", "cannot exceed --num-sources 10"]),
+     ["--geo-views 11", "cannot exceed --sources 10"]),
     ("fuse-photometric-one", ["fuse", "{run}", "--out", "{out}.ply", "--photometric", "1"],
      ["--photometric", "[0, 1)"]),
     ("fuse-missing-depth-map", ["fuse", "{run_missing}", "--out", "{out}.ply"],

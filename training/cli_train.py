@@ -11,7 +11,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import existing_file, output_dir
+    from m3vsnet.runtime.cli.argtypes import add_alias, existing_file, output_dir
     from m3vsnet.training.config import DATA_KINDS, add_config_arguments
 
     parser.add_argument("--data", required=False, metavar="PATH",
@@ -26,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a TrainConfig JSON file (the command line overrides it)")
     parser.add_argument("--resume", action="store_true",
                         help="continue RUN_DIR/last.pt at its exact step (its config.json, then --config, then flags)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("-q", "--quiet", action="store_true", dest="no_progress", help="no progress bar")
+    add_alias(parser, "--quiet", "--no-progress")
     add_config_arguments(parser)
 
 

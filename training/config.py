@@ -218,29 +218,44 @@ def _coerce(hint, value):
 
 
 # --- command line ---------------------------------------------------------------------------
+#: Fields whose flag is not their name: the names every command uses for the concept (the field's own
+#: spelling stays, hidden, as an older one).
+FLAG_NAMES = {"num_views": "--views", "synth_views": "--rendered-views"}
+#: Fields set only through ``--size WxH`` (their own flags stay, hidden).
+SIZE_FIELDS = ("width", "height")
+
+
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """One ``--option`` per TrainConfig field (default None = keep the config's value).
 
-    Booleans get ``--name/--no-name``, lists take ``1,2,3``, dicts a JSON object; ``--resolution
-    WxH`` sets width and height at once.
+    Booleans get ``--name/--no-name``, lists take ``1,2,3``, dicts a JSON object; ``--size WxH`` sets
+    width and height at once (``--width``, ``--height`` and ``--resolution`` still work, hidden);
+    :data:`FLAG_NAMES` spell a few fields as the other commands do.
     """
+    from m3vsnet.runtime.cli.argtypes import add_alias
+
     group = parser.add_argument_group("training options (override the config file and the paper's defaults)")
     hints = typing.get_type_hints(TrainConfig)
     defaults = TrainConfig()
     for f in fields(TrainConfig):
         if f.name in ("data", "data_kind", "val_data"):
             continue
-        flag = "--" + f.name.replace("_", "-")
+        own = "--" + f.name.replace("_", "-")
+        flag = FLAG_NAMES.get(f.name, own)
         hint = typing.get_origin(hints[f.name]) or hints[f.name]
         default = getattr(defaults, f.name)
+        shown = argparse.SUPPRESS if f.name in SIZE_FIELDS else None
         if hint is bool:
             group.add_argument(flag, dest=f"cfg_{f.name}", action=argparse.BooleanOptionalAction, default=None,
-                               help=f"(default {default})")
+                               help=shown or f"(default {default})")
         else:
             group.add_argument(flag, dest=f"cfg_{f.name}", default=None, metavar=f.name.upper(),
-                               help=f"(default {json.dumps(default)})")
-    group.add_argument("--resolution", dest="cfg_resolution", default=None, metavar="WxH",
-                       help="input size, e.g. 640x512 (sets --width and --height)")
+                               help=shown or f"(default {json.dumps(default)})")
+        if flag != own:
+            add_alias(parser, flag, own)
+    group.add_argument("--size", dest="cfg_resolution", default=None, metavar="WxH",
+                       help=f"input size, e.g. 640x512 (default {defaults.width}x{defaults.height})")
+    add_alias(parser, "--size", "--resolution")
 
 
 def config_overrides(args: argparse.Namespace) -> dict:
@@ -254,7 +269,7 @@ def config_overrides(args: argparse.Namespace) -> dict:
             try:
                 width, height = (int(v) for v in value.lower().split("x"))
             except ValueError:
-                raise InputError(f"--resolution must look like 640x512, not {value!r}") from None
+                raise InputError(f"--size must look like 640x512, not {value!r}") from None
             values["width"], values["height"] = width, height
         else:
             values[name] = value

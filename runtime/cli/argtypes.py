@@ -228,3 +228,30 @@ def check_output_dir(path: Path, option: str) -> None:
         output_dir(str(path))
     except argparse.ArgumentTypeError as exc:
         raise InputError(f"{option}: {exc}") from None
+
+
+# --- one name per concept ---------------------------------------------------------------------------
+def add_alias(parser: argparse.ArgumentParser, option: str, *old: str) -> None:
+    """Old spellings of ``option`` that still work: the same action (dest, type, default) under ``old``
+    option strings, hidden from ``--help`` (its errors name the spelling used)."""
+    import copy
+
+    action = parser._option_string_actions[option]  # argparse keeps no public index of its options
+    hidden = copy.copy(action)
+    hidden.option_strings = list(old)
+    hidden.help = argparse.SUPPRESS
+    parser._add_action(hidden)
+
+
+def add_common_options(parser: argparse.ArgumentParser) -> None:
+    """``-v/--verbose`` and ``-q/--quiet`` after any subcommand: ``-v`` as before it (debug messages),
+    ``-q`` the command's own ``--quiet`` (no progress bars), hidden where the command shows none."""
+    parser.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                        help="log debug messages")
+    if "--quiet" in parser._option_string_actions:
+        if "-q" not in parser._option_string_actions:
+            action = parser._option_string_actions["--quiet"]
+            action.option_strings.insert(0, "-q")
+            parser._option_string_actions["-q"] = action
+    else:
+        parser.add_argument("-q", "--quiet", action="store_true", help=argparse.SUPPRESS)

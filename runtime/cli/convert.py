@@ -7,7 +7,8 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import existing_dir, float_range, fraction, int_range, new_output_dir, positive_int
+    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, float_range, fraction, int_range,
+                                              new_output_dir, positive_int)
     from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 
     parser.add_argument("colmap_dir", type=existing_dir("COLMAP project folder"),
@@ -16,8 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output scene folder, new or empty (images/, cams/, pair.txt are written into it)")
     parser.add_argument("--images", type=existing_dir("images folder"), default=None,
                         help="folder of the images named in the model (default: the project's images/)")
-    parser.add_argument("--max-sources", type=positive_int, default=10,
+    parser.add_argument("--sources", type=positive_int, default=10, dest="max_sources", metavar="N",
                         help="source views kept per view in pair.txt (default 10)")
+    add_alias(parser, "--sources", "--max-sources")
     parser.add_argument("--depth-num", type=int_range(2), default=DEFAULT_DEPTH_NUM,
                         help=f"DEPTH_NUM written to the cam files (default {DEFAULT_DEPTH_NUM})")
     parser.add_argument("--margin", type=float_range(0.0, 1.0, high_open=True), default=0.25,

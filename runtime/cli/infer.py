@@ -29,12 +29,13 @@ def view_list(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, int_range, odd_positive_int, output_dir,
-                                              positive_float, positive_int)
+    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, int_range, odd_positive_int,
+                                              output_dir, positive_float, positive_int)
     from m3vsnet.runtime.engine.backends import add_backend_arguments
 
     parser.add_argument("scene", type=existing_dir("scene folder"),
-                        help="MVSNet-layout scene folder (images/, cams/, pair.txt)")
+                        help="scene folder: MVSNet layout (images/, cams/, pair.txt), IDR / NeuS (image/, "
+                             "cameras.npz) or NeRF (transforms.json)")
     parser.add_argument("--model", default=None, type=existing_file("ONNX model file"),
                         help="exported ONNX model (default: the bundled model)")
     parser.add_argument("--method", choices=("model", "planesweep"), default="model",
@@ -73,7 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--method planesweep: side of the NCC window in depth-map pixels (odd, default 5)")
     parser.add_argument("--best-k", type=positive_int, default=None, metavar="K",
                         help="--method planesweep: average the best K sources' NCC (default: all sources)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("-q", "--quiet", action="store_true", dest="no_progress", help="no progress bar")
+    add_alias(parser, "--quiet", "--no-progress")
     add_backend_arguments(parser)
 
 

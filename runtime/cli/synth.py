@@ -14,10 +14,11 @@ import time
 from pathlib import Path
 
 KINDS = ("object", "heightfield", "relief")  # kept equal to synthetic.KINDS by a test (no import here)
+DEFAULT_SIZE = (640, 512)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import nonnegative_int, output_dir
+    from m3vsnet.runtime.cli.argtypes import add_alias, nonnegative_int, output_dir
 
     parser.add_argument("out", type=output_dir, help="output folder (new, empty, or a synthetic scene to replace)")
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed: the same seed gives the same scene "
@@ -25,16 +26,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kind", choices=KINDS, default=None,
                         help="geometry: an object on a ground plane, a height field or a wall with relief "
                              "(default: chosen by the seed)")
-    parser.add_argument("--width", type=int, default=640, help="image width in pixels (default: 640)")
-    parser.add_argument("--height", type=int, default=512, help="image height in pixels (default: 512)")
-    parser.add_argument("--views", type=int, default=10, help="number of calibrated views (default: 10)")
+    parser.add_argument("--size", type=image_size, default=None, metavar="WxH",
+                        help=f"image size in pixels (default: {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
+    parser.add_argument("--width", type=int, default=None, help=argparse.SUPPRESS)   # older spellings of --size
+    parser.add_argument("--height", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--rendered-views", type=int, default=10, dest="views", metavar="N",
+                        help="number of calibrated views rendered (default: 10)")
+    add_alias(parser, "--rendered-views", "--views")
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """``WxH`` to ``(W, H)`` (the renderer checks the numbers and says what is wrong)."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the size must look like 640x512, not {text!r}") from None
+    return width, height
+
+
+def chosen_size(args: argparse.Namespace) -> tuple[int, int]:
+    """``--size``, else the older ``--width`` / ``--height`` (each defaulting to :data:`DEFAULT_SIZE`'s)."""
+    if args.size is not None:
+        return args.size
+    return (args.width if args.width is not None else DEFAULT_SIZE[0],
+            args.height if args.height is not None else DEFAULT_SIZE[1])
 
 
 def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.synthetic import make_synthetic_scene
 
     start = time.perf_counter()
-    out = make_synthetic_scene(args.out, args.seed, args.kind, args.width, args.height, args.views,
+    out = make_synthetic_scene(args.out, args.seed, args.kind, *chosen_size(args), args.views,
                                progress=sys.stderr.isatty())
     info = json.loads((out / "gt" / "scene.json").read_text(encoding="utf-8"))
     near, far = info["depth_seen"] or (0.0, 0.0)

@@ -27,7 +27,8 @@ class PinholeUndistortion:
         else:
             new_k, _ = cv2.getOptimalNewCameraMatrix(self.intrinsic, self.coefficients, self.size, alpha, self.size)
             self.new_intrinsic = np.asarray(new_k, dtype=np.float64)
-        if not np.all(np.isfinite(self.new_intrinsic)) or self.new_intrinsic[0, 0] <= 0 or self.new_intrinsic[1, 1] <= 0:
+        new_k = self.new_intrinsic
+        if not np.all(np.isfinite(new_k)) or new_k[0, 0] <= 0 or new_k[1, 1] <= 0:
             raise InputError(f"the distortion {self.coefficients.tolist()} cannot be undone into a pinhole camera")
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
 

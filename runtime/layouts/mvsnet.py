@@ -94,7 +94,8 @@ def find_image(images_dir: Path, view_id: int) -> Path | None:
     return candidates[0] if candidates else None
 
 
-def check_camera(cam: Camera, size: tuple[int, int], cam_path: Path, image_path: Path, label: str | None = None) -> None:
+def check_camera(cam: Camera, size: tuple[int, int], cam_path: Path, image_path: Path,
+                 label: str | None = None) -> None:
     """:class:`InputError` when the camera is invalid (naming ``cam_path``) or not of its ``(width, height)``
     image (naming the image); ``label`` says which camera of a file holding several (``view 3``)."""
     prefix = f"{label}: " if label else ""

@@ -16,7 +16,7 @@
 #   bash training/configs/train_default_model.sh DATA_DIR RUN_DIR [STAGE2_STEPS] [STAGE1_STEPS] [STAGE3_STEPS] \
 #        [STAGE4_STEPS]
 # Every stage resumes from its run folder's last.pt, so the script can be stopped and run again.
-# On GPUs, raise --resolution/--depth-num/--batch-size towards the paper's 640x512, D=192, batch 4.
+# On GPUs, raise --size/--depth-num/--batch-size towards the paper's 640x512, D=192, batch 4.
 set -euo pipefail
 data=${1:?DATA_DIR}; run=${2:?RUN_DIR}; total=${3:-7000}; stage1=${4:-3000}; stage3=${5:-3300}; stage4=${6:-2400}
 here=$(cd "$(dirname "$0")" && pwd)
