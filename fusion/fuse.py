@@ -68,9 +68,9 @@ class FusionOptions:
         if not (self.geo_depth > 0 and np.isfinite(self.geo_depth)):
             raise InputError(f"--geo-depth must be positive, not {self.geo_depth:g}")
         if self.geo_views < 0 or self.num_sources < 0:
-            raise InputError("--geo-views and --num-sources must not be negative")
+            raise InputError("--geo-views and --sources must not be negative")
         if self.geo_views > self.num_sources:
-            raise InputError(f"--geo-views {self.geo_views} cannot exceed --num-sources {self.num_sources}")
+            raise InputError(f"--geo-views {self.geo_views} cannot exceed --sources {self.num_sources}")
         if self.voxel_size is not None and not (self.voxel_size > 0 and np.isfinite(self.voxel_size)):
             raise InputError(f"--voxel must be positive, not {self.voxel_size:g}")
         if self.outlier_neighbors < 0 or not (self.outlier_std > 0 and np.isfinite(self.outlier_std)):
@@ -114,6 +114,14 @@ def preset_options(name: str, **overrides) -> FusionOptions:
     known = {f.name for f in fields(FusionOptions)}
     chosen = {k: v for k, v in overrides.items() if v is not None and k in known}
     return replace(FusionOptions(**PRESETS[name]), **chosen)
+
+
+def run_options(run_dir: str | Path, preset: str | None = None, **overrides) -> FusionOptions:
+    """The options ``m3vsnet fuse RUN`` fuses with: the ``preset``'s (default dtu's geometric checks) with
+    the run model's own confidence threshold (:func:`default_photometric`: unless ``preset`` or
+    ``photometric`` is given), the given fields replaced (``None`` values are ignored); validated."""
+    photometric = default_photometric(run_dir, preset, overrides.pop("photometric", None))
+    return preset_options(preset or "dtu", photometric=photometric, **overrides).validate()
 
 
 @dataclass
@@ -706,18 +714,29 @@ def fit_geo_views(sources: dict[int, list[int]], options: FusionOptions, explici
 
 
 def fuse_run(run_dir: str | Path, options: FusionOptions | None = None, progress: bool = True,
-             explicit_geo_views: bool = True, record_views: bool = False) -> FusedCloud:
+             explicit_geo_views: bool | None = None, allow_empty: bool = False,
+             record_views: bool = False) -> FusedCloud:
     """Fuse the depth maps of a reconstruction's output folder into one cloud.
 
-    ``options.geo_views`` more than the views' sources can meet is an :class:`InputError` before any work,
-    or, with ``explicit_geo_views=False`` (the option was a default), lowered to what they can meet
-    (:func:`fit_geo_views`); ``cloud.stats["geo_views"]`` is the number used.  ``record_views=True`` records
-    the views that fused each point (``cloud.point_views``: its own view and the sources that agreed)."""
-    options = (options or FusionOptions()).validate()
+    ``options=None`` fuses as ``m3vsnet fuse RUN`` does (:func:`run_options`: DTU's geometric checks with
+    the run model's own confidence threshold).  ``options.geo_views`` more than the views' sources can meet
+    is an :class:`InputError` before any work, or, with ``explicit_geo_views=False`` (the default when
+    ``options`` is None: the option was a default), lowered to what they can meet (:func:`fit_geo_views`);
+    ``cloud.stats["geo_views"]`` is the number used.  A cloud left empty is the :class:`InputError` the
+    command prints (``fusion kept no point: ...``, naming the filter), unless ``allow_empty``.
+    ``record_views=True`` records the views that fused each point (``cloud.point_views``: its own view and
+    the sources that agreed)."""
+    if explicit_geo_views is None:
+        explicit_geo_views = options is not None
+    options = (options or run_options(run_dir)).validate()
     views, pairs = load_run(run_dir, options)
     options = fit_geo_views(fusion_sources(pairs, set(views), options.num_sources), options, explicit_geo_views,
                             run_dir)
-    return fuse_views(views, pairs, options, progress, record_views)
+    cloud = fuse_views(views, pairs, options, progress, record_views)
+    if len(cloud) == 0 and not allow_empty:
+        used = replace(options, geo_views=cloud.stats.get("geo_views", options.geo_views))
+        raise InputError(f"fusion kept no point: {empty_cloud_reason(cloud.stats, used)}", run_dir)
+    return cloud
 
 
 def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:
@@ -736,22 +755,23 @@ def empty_cloud_reason(stats: dict, options: FusionOptions) -> str:
 
 def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, out: str | Path | None = None,
                    preview: str | Path | None | bool = True, progress: bool = True,
-                   comment: str | None = None, explicit_geo_views: bool = True) -> tuple[FusedCloud, dict]:
+                   comment: str | None = None, explicit_geo_views: bool | None = None) -> tuple[FusedCloud, dict]:
     """Fuse a run folder, write the PLY (default ``RUN/points.ply``) and a rendering of the cloud seen
     from the first view (default ``RUN/preview/points.png``; ``preview=False`` for none).
 
-    Returns the cloud and its statistics with the paths written.  This is ``m3vsnet fuse``'s work
-    and the fusion stage of ``m3vsnet reconstruct``.
+    ``options=None`` fuses as ``m3vsnet fuse RUN`` does (:func:`run_options`); an empty cloud is the
+    command's :class:`InputError` (:func:`fuse_run`).  Returns the cloud and its statistics with the paths
+    written.  This is ``m3vsnet fuse``'s work and the fusion stage of ``m3vsnet reconstruct``.
     """
     from m3vsnet.fusion.render import write_render
     from m3vsnet.runtime.formats.ply import write_ply
 
     run_dir = Path(run_dir)
-    options = (options or FusionOptions()).validate()
+    if explicit_geo_views is None:
+        explicit_geo_views = options is not None
+    options = (options or run_options(run_dir)).validate()
     cloud = fuse_run(run_dir, options, progress, explicit_geo_views)
     options = replace(options, geo_views=cloud.stats["geo_views"])
-    if len(cloud) == 0:
-        raise InputError(f"fusion kept no point: {empty_cloud_reason(cloud.stats, options)}", run_dir)
     out = Path(out) if out is not None else run_dir / "points.ply"
     thresholds = (f"photometric={options.photometric:g} geo_pixel={options.geo_pixel:g} "
                   f"geo_depth={options.geo_depth:g} geo_views={options.geo_views}")

@@ -48,7 +48,7 @@ TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU bu
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The command line's parser; ``only`` (a command's name): just that command's options are set up
     (the others' modules are not imported: ``m3vsnet fuse`` need not load the network's engine)."""
-    from m3vsnet.runtime.cli.argtypes import OneLineParser
+    from m3vsnet.runtime.cli.argtypes import OneLineParser, add_common_options
 
     parser = OneLineParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
                                      "(M3VSNet): training, ONNX export, torch-free inference and fusion.")
@@ -61,6 +61,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             continue
         module = importlib.import_module(module_name)
         module.add_arguments(command)
+        add_common_options(command)  # -v and -q after the subcommand too
         command.set_defaults(func=module.run, parser=command)
     return parser
 
