@@ -117,7 +117,8 @@ def test_verbose_and_quiet_after_the_subcommand(paths, command):
                   "info": ["SCENE"], "convert": ["COLMAP", "OUT"], "synth": ["OUT"],
                   "train": ["--data", "D", "--out", "O"],
                   "adapt": ["SCENE", "--out", "A.onnx"], "pseudo-label": ["DATA", "--out", "L"],
-                  "fetch-weights": ["vgg16"], "export": ["C.pt", "--out", "E.onnx"], "quantize": ["M.onnx"]}
+                  "fetch-weights": ["vgg16"], "export": ["C.pt", "--out", "E.onnx"], "quantize": ["M.onnx"],
+                  "export-colmap": ["RUN", "WS"]}
     parser = build_parser()
     args = parse(parser, [command, *positional.get(command, []), "-v", "-q"])
     assert args.verbose is True
