@@ -206,9 +206,13 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
     from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
     from m3vsnet.runtime.engine.estimator import DepthEstimator
 
+    from m3vsnet.runtime.formats.ownership import LABELS_KIND
+    from m3vsnet.runtime.sources.guard import check_output_folder
+
     options = (options or LabelOptions()).validate()
     data, out = Path(data), Path(out)
     scenes = find_label_scenes(data)
+    check_output_folder(out, LABELS_KIND, [data, *scenes])  # never into (or over) a scene it reads
     record_path = out / RECORD_NAME
     if record_path.is_file() and not resume:
         raise InputError("holds pseudo-labels already: pass --resume to continue them, or give another --out", out)
@@ -224,7 +228,7 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
     from m3vsnet import __version__
 
     atomic_write_text(record_path, json.dumps({
-        "settings": settings, **model_record, "data": str(data), "scenes": [s.name for s in scenes],
+        "kind": LABELS_KIND, "settings": settings, **model_record, "data": str(data), "scenes": [s.name for s in scenes],
         "created": time.strftime("%Y-%m-%d %H:%M:%S"), "m3vsnet": __version__}, indent=1) + "\n")
 
     estimators = {}

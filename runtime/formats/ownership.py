@@ -3,7 +3,8 @@
 An output folder this project made carries a marker: a run folder (one scene's depth maps, what
 ``infer`` and each scene of ``reconstruct`` write) a ``settings.json`` with ``"kind": "m3vsnet run"``,
 a batch folder (``reconstruct``'s folder above its scenes) a ``batch.json`` with ``"kind": "m3vsnet
-batch"``.  The output guard (:func:`m3vsnet.runtime.sources.guard.check_output_folder`) reads them.
+batch"``, a pseudo-label folder (``m3vsnet pseudo-label``) a ``pseudo_labels.json`` with ``"kind":
+"m3vsnet pseudo-labels"``.  The output guard (:func:`m3vsnet.runtime.sources.guard.check_output_folder`) reads them.
 
 :class:`RunLock` holds an exclusive lock on a folder while a run writes it (``fcntl.flock`` on a lock file
 with the holder's pid): a second run into a locked folder stops with one line naming the holder; the lock
@@ -23,8 +24,15 @@ from m3vsnet.runtime.errors import InputError
 RUN_KIND = "m3vsnet run"
 #: ``batch.json``'s marker of a batch folder (the run folders of several scenes).
 BATCH_KIND = "m3vsnet batch"
+#: ``pseudo_labels.json``'s marker of a pseudo-label folder (sparse depth labels of several scenes).
+LABELS_KIND = "m3vsnet pseudo-labels"
 #: The marker file of each kind.
-MARKER_FILES = {RUN_KIND: "settings.json", BATCH_KIND: "batch.json"}
+MARKER_FILES = {RUN_KIND: "settings.json", BATCH_KIND: "batch.json", LABELS_KIND: "pseudo_labels.json"}
+#: What each kind is, for messages.
+KIND_DESCRIPTIONS = {RUN_KIND: "a run folder (one scene's depth maps)", BATCH_KIND: "a batch folder (several scenes)",
+                     LABELS_KIND: "a pseudo-label folder"}
+#: The key a marker written before the ``kind`` field existed is recognised by.
+_LEGACY_KEYS = {RUN_KIND: "inference", LABELS_KIND: "settings"}
 #: The lock file a running command keeps in the folder it writes (removed when it ends).
 LOCK_FILE = ".m3vsnet.lock"
 
@@ -33,7 +41,8 @@ def folder_kind(path: Path) -> str | None:
     """The kind of m3vsnet output folder ``path`` is (:data:`RUN_KIND`, :data:`BATCH_KIND`) or None.
 
     Folders written before the markers existed are recognised by what they hold: a run folder by a
-    ``settings.json`` with an ``inference`` record, a batch folder by holding nothing but run folders
+    ``settings.json`` with an ``inference`` record, a pseudo-label folder by a ``pseudo_labels.json`` with
+    its ``settings``, a batch folder by holding nothing but run folders
     (and its ``index.html``).
     """
     for kind, name in MARKER_FILES.items():
@@ -42,7 +51,7 @@ def folder_kind(path: Path) -> str | None:
         except (OSError, ValueError):
             continue
         if isinstance(record, dict) and (record.get("kind") == kind
-                                         or (kind == RUN_KIND and "kind" not in record and "inference" in record)):
+                                         or ("kind" not in record and _LEGACY_KEYS.get(kind, "kind") in record)):
             return kind
     entries = [p for p in path.iterdir() if p.name != LOCK_FILE]
     folders = [p for p in entries if p.is_dir()]

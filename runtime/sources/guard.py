@@ -7,7 +7,7 @@ Every command that writes a folder asks :func:`check_output_folder` first.  An o
   ``OUT/<name>`` the scene itself);
 * may not be another scene (MVSNet layout, COLMAP project, folder of photos) that is not one of ours;
 * is written only when it is absent, empty, or a folder this project made for the same purpose
-  (:mod:`m3vsnet.runtime.formats.ownership`: a run folder or a batch folder).
+  (:mod:`m3vsnet.runtime.formats.ownership`: a run, batch or pseudo-label folder).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.formats.ownership import MARKER_FILES, RUN_KIND, folder_kind, is_empty
+from m3vsnet.runtime.formats.ownership import KIND_DESCRIPTIONS, MARKER_FILES, folder_kind, is_empty
 from m3vsnet.runtime.sources.inputs import KIND_NAMES, classify
 
 
@@ -56,8 +56,8 @@ def check_output_folder(path: Path, kind: str, inputs: list[Path] = (), option: 
     if found == kind:
         return
     if found is not None:
-        other = "a run folder (one scene's depth maps)" if found == RUN_KIND else "a batch folder (several scenes)"
-        raise InputError(f"{option} is {other} of m3vsnet, not {_article(kind)}; give another folder{hint}", path)
+        raise InputError(f"{option} is {KIND_DESCRIPTIONS[found]} of m3vsnet, not {_article(kind)}; give another "
+                         f"folder{hint}", path)
     scene = classify(path)
     if scene is not None:
         raise InputError(f"{option} is {KIND_NAMES.get(scene, 'a scene')}, not an m3vsnet output folder: its files would be "
@@ -67,4 +67,4 @@ def check_output_folder(path: Path, kind: str, inputs: list[Path] = (), option: 
 
 
 def _article(kind: str) -> str:
-    return "a run folder" if kind == RUN_KIND else "a batch folder"
+    return KIND_DESCRIPTIONS[kind].split(" (")[0]
