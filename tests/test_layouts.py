@@ -236,6 +236,38 @@ def test_bk_building_cameras_decompose_as_its_readme_says():
     assert np.linalg.norm(scene.views[0].cam.center - scene.views[1].cam.center) < 1e-2
 
 
+@pytest.mark.shared
+def test_reconstruct_runs_on_the_real_bk_building(tmp_path):
+    """Four views of the real facade reconstructed as the folder is (no converted copy): the fused points lie
+    inside the scene's bounding sphere and nearly all on the building (inside each view's mask)."""
+    import cv2
+
+    from m3vsnet.cli import main
+    from m3vsnet.runtime.layouts.idr import read_cameras_npz, sphere_of
+
+    root = shared_path("bk_building")
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(root), "--out", str(out), "--only", "10,11,12,13", "--max-side", "320",
+                 "--quiet"]) == 0
+    assert not (out / "bk_building" / "scene").exists()
+    points = read_ply(out / "bk_building" / "points.ply").points.astype(np.float64)
+    assert len(points) > 1000
+    centre, radius = sphere_of(read_cameras_npz(root / "cameras.npz")["scale_mat_0"])
+    assert np.mean(np.linalg.norm(points - centre, axis=1) <= radius) >= 0.99
+    scene = read_scene(root)
+    for view_id in (10, 13):
+        view = scene.views[view_id]
+        mask = cv2.imread(str(root / "mask" / f"{view_id:03d}.png"), cv2.IMREAD_GRAYSCALE) > 127
+        footprint = 2 * round(4 * view.size[0] / 320) + 1  # one depth-map pixel at --max-side 320, each side
+        mask = cv2.dilate(mask.astype(np.uint8), np.ones((footprint, footprint), np.uint8)) > 0
+        pixels, depth = view.cam.project(points)
+        seen = (depth > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] < view.size[0] - 0.5) & (pixels[:, 1] >= 0) & \
+            (pixels[:, 1] < view.size[1] - 0.5)
+        cols, rows = np.rint(pixels[seen]).astype(int).T
+        # the mask (dilated) covers 55-60 % of the image; a few depth-edge and sky points fall outside it
+        assert seen.mean() > 0.5 and mask[rows, cols].mean() >= 0.85
+
+
 def test_bk_building_depth_ranges_hold_its_visual_hull():
     """The points of the bounding sphere that at least ten views see and that lie inside the mask of every view
     that sees them (the object's visual hull) lie inside every view's depth range; the hull is a real part of
