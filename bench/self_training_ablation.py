@@ -7,7 +7,10 @@ the pseudo-label weight, the consistency threshold, the number of rounds.  Each 
 infers the two views (N=2, D=192, 640x512) and is scored against the sample's ground-truth depth
 (share within 2 / 4 / 8 mm); nothing of the ground truth reaches the adaptation.
 
-    python bench/self_training_ablation.py --steps 120 --out DIR [--variants NAME ...]
+    python bench/self_training_ablation.py --steps 120 --out DIR [--variants NAME ...] [--synthetic SEED]
+
+``--synthetic SEED``: the held-out synthetic scene of that seed (640x512, 5 views, N=3, exact depth)
+instead of the DTU sample.
 
 Writes DIR/self_training_ablation.json (per variant: the scores, the labelled share per round, the loss
 before and after, minutes) and prints a markdown table.
@@ -42,6 +45,17 @@ def within(summary: dict) -> str:
     return " / ".join(f"{summary['within_percent'][k]:.1f}" for k in ("2", "4", "8"))
 
 
+def evaluation_scene(args: argparse.Namespace) -> tuple[Path, dict[int, Path], int, str, str]:
+    """The scene every variant adapts to and is scored on: (scene, ground-truth depth per view, N, the cam
+    files' depth-line reading, a description)."""
+    if args.synthetic is None:
+        scene, truths = qr.dtu_two_view_scene(qr.DEFAULT_DTU_SAMPLE, args.out / "scenes" / "dtu_train_sample_2view")
+        return scene, truths, 2, "interval", "DTU two-view sample (N=2, 640x512)"
+    scene = qr.synthetic_scene(args.out / "scenes", args.synthetic, (640, 512), 5)
+    truths = {int(p.stem): p for p in sorted((scene / "gt" / "depth_4").glob("[0-9]*.pfm"))}
+    return scene, truths, 3, "auto", f"synthetic seed {args.synthetic} (5 views, N=3, 640x512)"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=120, help="adaptation steps of every variant")
@@ -49,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS),
                         metavar="NAME", help="variants to run (default: all)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    parser.add_argument("--synthetic", type=int, default=None, metavar="SEED",
+                        help="adapt to the held-out synthetic scene of SEED instead of the DTU sample")
     parser.add_argument("--out", type=Path, default=Path("self_training_ablation"))
     args = parser.parse_args(argv)
 
@@ -58,10 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
 
     args.out.mkdir(parents=True, exist_ok=True)
-    scene, truths = qr.dtu_two_view_scene(qr.DEFAULT_DTU_SAMPLE, args.out / "scenes" / "dtu_train_sample_2view")
+    scene, truths, num_views, depth_line, description = evaluation_scene(args)
     path = args.out / "self_training_ablation.json"
     report = json.loads(path.read_text()) if path.is_file() else {}
-    report.update({"scene": "DTU two-view sample (N=2, 640x512)", "steps": args.steps, "window": list(args.window),
+    report.update({"scene": description, "steps": args.steps, "window": list(args.window),
                    "seed": 0, "start": "bundled checkpoint (training/configs/default_model.pt)"})
     rows = report.setdefault("rows", {})
 
@@ -73,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
                              ("bundled model, not adapted", bundled)):
         if label not in rows:
             run = args.out / "runs" / label.replace(" ", "_").replace(",", "")
-            qr.run_method(estimator, scene, run, 2, "interval")
+            qr.run_method(estimator, scene, run, num_views, depth_line)
             rows[label] = {"depth": qr.summarise_depth(qr.depth_scores(run, truths))}
             save()
         qr.log(f"{label}: {within(rows[label]['depth'])}")
@@ -84,9 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         slug = name.replace(" ", "_").replace(",", "")
         started = time.perf_counter()
         result = adapt(scene, args.out / "adapt" / slug / "adapted.onnx", steps=args.steps, size=args.window,
-                       num_views=2, threads=args.threads, resume=True, progress=False, **VARIANTS[name])
+                       num_views=num_views, threads=args.threads, resume=True, progress=False, **VARIANTS[name])
         run = args.out / "runs" / slug
-        qr.run_method(DepthEstimator(result.model), scene, run, 2, "interval")
+        qr.run_method(DepthEstimator(result.model), scene, run, num_views, depth_line)
         rows[name] = {"depth": qr.summarise_depth(qr.depth_scores(run, truths)), "settings": VARIANTS[name],
                       "adaptation": result.as_dict(), "wall_minutes": round((time.perf_counter() - started) / 60, 2)}
         qr.log(f"{name}: {within(rows[name]['depth'])}; labelled {result.labelled}")

@@ -26,7 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decimate", type=positive_int, metavar="N", help="at most N triangles (quadric decimation)")
     parser.add_argument("--max-points", type=positive_int, default=defaults.max_points,
                         help=f"voxel-thin larger clouds to below this many points first (default {defaults.max_points})")
-    parser.add_argument("--threads", type=nonnegative_int, default=0, help="Poisson threads (default: all cores)")
+    parser.add_argument("--threads", type=nonnegative_int, default=defaults.threads,
+                        help="Poisson threads (default 1: open3d's multi-threaded Poisson now and then crashes; "
+                             "0 = all cores)")
     parser.add_argument("--out", type=output_file, help="output mesh: .ply, .obj or .glb (default RUN_DIR/mesh.ply)")
     parser.add_argument("--no-preview", action="store_true", help="write no rendering (RUN_DIR/preview/mesh.png)")
     parser.add_argument("--no-report", action="store_true", help="do not rewrite RUN_DIR/report.html with the mesh")

@@ -66,7 +66,10 @@ class MeshOptions:
     max_gap: float = 4.0              #: drop vertices farther than this many sampling radii (point_spacing) from any point (0 = off)
     decimate: int | None = None       #: at most this many triangles (quadric decimation)
     max_points: int = 3_000_000       #: voxel-thin the cloud to below this many points first
-    threads: int = 0                  #: Poisson threads (0 = all cores)
+    #: Poisson threads (0 = all cores).  One by default: open3d's multi-threaded Poisson (its PoissonRecon)
+    #: crashes the process now and then with a segmentation fault, a known race (seen here once in a test
+    #: run of 700 tests); one thread has not.
+    threads: int = 1
 
     def validate(self) -> "MeshOptions":
         """Raise :class:`InputError` for settings that make no sense; return self."""

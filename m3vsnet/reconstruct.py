@@ -409,7 +409,7 @@ class SceneJob:
     def mesh(self):
         from m3vsnet.fusion.mesh import MeshOptions, mesh_run
 
-        mesh, _ = mesh_run(self.run_dir, MeshOptions(depth=self.args.mesh_depth, threads=self.args.threads or 0))
+        mesh, _ = mesh_run(self.run_dir, MeshOptions(depth=self.args.mesh_depth))
         return mesh
 
     def write_report(self, summary, fusion_settings: dict, fusion: dict, cloud, mesh) -> None:

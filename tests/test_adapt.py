@@ -73,7 +73,7 @@ def test_reconstruct_with_adapt_records_the_adaptation(scene, tmp_path):
 
 
 @pytest.mark.parametrize("args,message", [
-    (["--steps", "-2"], "argument --steps: must be at least 0"),
+    (["--steps", "-2"], "argument --steps: must be positive"),
     (["--size", "100x64"], "multiples of 32"),
     (["--steps", "3", "--minutes", "2"], "not allowed with argument"),
 ])
