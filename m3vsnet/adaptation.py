@@ -48,6 +48,9 @@ LOSS_WINDOWS = 8
 SUMMARY_NAME = "adapt.json"
 #: Weight of the pseudo-label term in the rounds of ``pseudo_rounds`` (training.loss.pseudo_label_term).
 DEFAULT_PSEUDO_WEIGHT = 0.5
+#: The torch.onnx exporter of the adapted model and of the rounds' label models (``exporter=None``):
+#: ``auto`` is dynamo, falling back to TorchScript (:func:`m3vsnet.export.onnx_export.export_model`).
+DEFAULT_EXPORTER = "auto"
 
 
 @dataclass
@@ -151,7 +154,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
           num_views: int = 3, lr: float = DEFAULT_LR, resume: bool = False, work_dir: str | os.PathLike | None = None,
           threads: int = 0, bf16: bool = False, int8: bool = False, progress: bool = True,
           pseudo_rounds: int = 0, pseudo_label_weight: float = DEFAULT_PSEUDO_WEIGHT,
-          pseudo_method: str = "model", pseudo_geo_depth: float | None = None) -> AdaptResult:
+          pseudo_method: str = "model", pseudo_geo_depth: float | None = None,
+          exporter: str | None = None) -> AdaptResult:
     """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export it to ``out``.
 
     ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first). ``steps`` and/or
@@ -161,7 +165,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     carries an int8 head; ``pseudo_rounds``: rounds of self-training on the scene's own pseudo-labels
     (module docstring), the term weighted ``pseudo_label_weight``, labels made by ``pseudo_method``
     (``model``, ``planesweep`` or ``both``) within the relative depth ``pseudo_geo_depth`` (None: the label
-    maker's default).  Bad input raises :class:`InputError` before any training starts.
+    maker's default); ``exporter``: the torch.onnx exporter (None: :data:`DEFAULT_EXPORTER`; every export
+    is verified against PyTorch either way).  Bad input raises :class:`InputError` before any training starts.
     """
     import torch
 
@@ -173,6 +178,7 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     from m3vsnet.training.train import load_feature_vgg, train
 
     out = Path(out)
+    exporter = exporter or DEFAULT_EXPORTER
     steps = int(steps)
     minutes = float(minutes)
     if not steps and not minutes:
@@ -209,7 +215,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     if pseudo_rounds:
         label_choice = {"method": pseudo_method, **({"geo_depth": pseudo_geo_depth} if pseudo_geo_depth else {})}
         result, labelled = _pseudo_rounds(config, work, scene_dir, source, checkpoint is None, pseudo_rounds,
-                                          pseudo_label_weight, steps, continuing, threads, progress, label_choice)
+                                          pseudo_label_weight, steps, continuing, threads, progress, label_choice,
+                                          exporter)
     else:
         result = train(config, work, resume=continuing, progress=progress)
     if result.checkpoint is None:
@@ -217,7 +224,8 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     losses = _log_column(work / "validation.csv", "loss")
     # starting from the bundled model: its measured fusion threshold is the adapted model's default too
     threshold = bundled_confidence_threshold() if checkpoint is None else None
-    report = export_checkpoint(result.checkpoint, out, depth_num, confidence_threshold=threshold, int8=int8)
+    report = export_checkpoint(result.checkpoint, out, depth_num, exporter=exporter, confidence_threshold=threshold,
+                               int8=int8)
     adapted = AdaptResult(out, result.checkpoint, scene_dir, str(source), result.step, round(_training_minutes(work), 3),
                           losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"),
                           depth_num, size, report.max_depth_error, pseudo_rounds, labelled)
@@ -263,7 +271,8 @@ def _adaptation_config(state: dict, source: Path, size: tuple[int, int], depth_n
 
 
 def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: bool, rounds: int, weight: float,
-                   steps: int, continuing: bool, threads: int, progress: bool, label_choice: dict):
+                   steps: int, continuing: bool, threads: int, progress: bool, label_choice: dict,
+                   exporter: str = DEFAULT_EXPORTER):
     """The rounds of :func:`adapt` with ``pseudo_rounds``: labels of the scene from the current model, then
     that round's steps with the pseudo-label term; returns the last training result and the labelled shares."""
     import shutil
@@ -291,7 +300,7 @@ def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: b
         else:
             model = source
         summary = make_pseudo_labels(scene_dir, labels, model, options, resume=labels.is_dir(), progress=progress,
-                                     threads=threads or None)
+                                     threads=threads or None, exporter=exporter)
         labelled.append(summary["fraction"])
         if done.is_file():
             continue

@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pseudo-method", choices=("model", "planesweep", "both"), default="model",
                         help="what makes the labels of those rounds: the current model, the plane sweep, or both "
                              "where they agree (default model)")
+    parser.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default=None,
+                        help="torch.onnx exporter of the adapted model (default auto: dynamo, falling back to "
+                             "TorchScript; TorchScript exports in about a tenth of the time; both are verified)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
     parser.add_argument("-q", "--quiet", action="store_true", dest="no_progress", help="no progress bar")
     add_alias(parser, "--quiet", "--no-progress")
@@ -52,5 +55,5 @@ def run(args: argparse.Namespace) -> int:
           size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
           resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16, int8=args.int8,
           progress=not args.no_progress, pseudo_rounds=args.pseudo_rounds, pseudo_label_weight=args.pseudo_label_weight,
-          pseudo_method=args.pseudo_method)
+          pseudo_method=args.pseudo_method, exporter=args.exporter)
     return 0

@@ -171,8 +171,8 @@ def find_label_scenes(data: Path) -> list[Path]:
     return find_scene_folders(data)
 
 
-def resolve_model(model: Path | None, out: Path, depth_num: int) -> tuple[Path, dict]:
-    """The ONNX model to label with (a checkpoint is exported first) and what to record of it."""
+def resolve_model(model: Path | None, out: Path, depth_num: int, exporter: str = "auto") -> tuple[Path, dict]:
+    """The ONNX model to label with (a checkpoint is exported first, by ``exporter``) and what to record of it."""
     from m3vsnet.runtime.formats.runfolder import file_sha256
     from m3vsnet.runtime.engine.model import resolve_model_path
 
@@ -189,7 +189,7 @@ def resolve_model(model: Path | None, out: Path, depth_num: int) -> tuple[Path, 
 
             log.info("exporting %s at D=%d to %s", model, depth_num, onnx_path)
             out.mkdir(parents=True, exist_ok=True)
-            export_checkpoint(model, onnx_path, depth_num, int8=False)
+            export_checkpoint(model, onnx_path, depth_num, exporter=exporter, int8=False)
             atomic_write_text(stamp, json.dumps({"checkpoint": str(model), "checkpoint_sha256": checkpoint_sha}) + "\n")
         record.update(checkpoint=str(model), checkpoint_sha256=checkpoint_sha)
         model = onnx_path
@@ -200,9 +200,10 @@ def resolve_model(model: Path | None, out: Path, depth_num: int) -> tuple[Path, 
 
 def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: str | os.PathLike | None = None,
                        options: LabelOptions | None = None, resume: bool = False, progress: bool = True,
-                       threads: int | None = None, backend: str = "auto", precision: str = "auto") -> dict:
+                       threads: int | None = None, backend: str = "auto", precision: str = "auto",
+                       exporter: str = "auto") -> dict:
     """Labels for every view of every scene of ``data`` into ``out`` (see the module docstring); returns
-    the summary (also written to ``out/summary.json``)."""
+    the summary (also written to ``out/summary.json``).  A checkpoint ``model`` is exported by ``exporter``."""
     from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
     from m3vsnet.runtime.engine.estimator import DepthEstimator
 
@@ -218,7 +219,8 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
         raise InputError("holds pseudo-labels already: pass --resume to continue them, or give another --out", out)
     model_path, model_record = (None, {})
     if options.method in ("model", "both"):
-        model_path, model_record = resolve_model(Path(model) if model is not None else None, out, options.depth_num)
+        model_path, model_record = resolve_model(Path(model) if model is not None else None, out, options.depth_num,
+                                                 exporter)
     settings = {"options": asdict(options), **{k: v for k, v in model_record.items() if k.endswith("sha256")}}
     if record_path.is_file():
         recorded = json.loads(record_path.read_text())

@@ -22,7 +22,8 @@ from torchless import run_cli_without_torch  # noqa: E402
 pytestmark = pytest.mark.skipif(not default_vgg16_path().is_file(),
                                 reason="adaptation uses the full loss: needs the VGG16 weights (m3vsnet fetch-weights vgg16)")
 
-SMALL = dict(size=(64, 64), depth_num=16, lr=5e-4, threads=1, progress=False)
+# TorchScript exports in about a tenth of dynamo's time; the default exporter is tested in tests/test_export.py.
+SMALL = dict(size=(64, 64), depth_num=16, lr=5e-4, threads=1, progress=False, exporter="torchscript")
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +63,8 @@ def test_adapting_lowers_the_scene_loss_writes_a_verified_model_and_resumes(scen
         adapt(scene, out, steps=8, **SMALL)
 
 
-def test_reconstruct_with_adapt_records_the_adaptation(scene, tmp_path):
+def test_reconstruct_with_adapt_records_the_adaptation(scene, tmp_path, monkeypatch):
+    monkeypatch.setattr("m3vsnet.adaptation.DEFAULT_EXPORTER", "torchscript")  # see SMALL
     assert main(["reconstruct", str(scene), "--out", str(tmp_path / "out"), "--adapt", "2", "--quiet",
                  "--max-side", "128", "--photometric", "0.05"]) == 0
     report = json.loads((tmp_path / "out" / scene.name / "report.json").read_text())

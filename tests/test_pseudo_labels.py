@@ -288,7 +288,7 @@ def test_adapt_with_pseudo_rounds_lowers_the_scene_loss_and_writes_a_verified_mo
     out = tmp_path / "model.onnx"
     work = out.with_suffix(".adapt")
     result = adapt(adapt_scene, out, steps=8, pseudo_rounds=2, size=(64, 64), depth_num=16, lr=5e-4, threads=1,
-                   progress=False)
+                   progress=False, exporter="torchscript")  # a tenth of dynamo's export time
     assert result.steps == 8 and result.pseudo_rounds == 2 and result.loss_after < result.loss_before
     assert len(result.labelled) == 2 and all(0 < share < 1 for share in result.labelled)
     assert result.export_error < 1e-4
