@@ -65,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     parser.add_argument("--synthetic", type=int, default=None, metavar="SEED",
                         help="adapt to the held-out synthetic scene of SEED instead of the DTU sample")
+    parser.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default="auto",
+                        help="torch.onnx exporter of the adapted models (the same depth within the export check)")
     parser.add_argument("--out", type=Path, default=Path("self_training_ablation"))
     args = parser.parse_args(argv)
 
@@ -100,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         slug = name.replace(" ", "_").replace(",", "")
         started = time.perf_counter()
         result = adapt(scene, args.out / "adapt" / slug / "adapted.onnx", steps=args.steps, size=args.window,
-                       num_views=num_views, threads=args.threads, resume=True, progress=False, **VARIANTS[name])
+                       num_views=num_views, threads=args.threads, resume=True, progress=False,
+                       exporter=args.exporter, **VARIANTS[name])
         run = args.out / "runs" / slug
         qr.run_method(DepthEstimator(result.model), scene, run, num_views, depth_line)
         rows[name] = {"depth": qr.summarise_depth(qr.depth_scores(run, truths)), "settings": VARIANTS[name],
