@@ -38,6 +38,8 @@ VARIANTS: dict[str, dict] = {
     "model labels, w 0.5, 2 rounds, depth 0.01": {"pseudo_rounds": 2, "pseudo_label_weight": 0.5,
                                                   "pseudo_geo_depth": 0.01},
     "model labels, w 0.5, 4 rounds": {"pseudo_rounds": 4, "pseudo_label_weight": 0.5},
+    "both agreeing, w 0.5, 2 rounds, depth 0.002": {"pseudo_rounds": 2, "pseudo_label_weight": 0.5,
+                                                    "pseudo_method": "both", "pseudo_geo_depth": 0.002},
 }
 
 
