@@ -206,7 +206,6 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
     the summary (also written to ``out/summary.json``).  A checkpoint ``model`` is exported by ``exporter``."""
     from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
     from m3vsnet.runtime.engine.estimator import DepthEstimator
-
     from m3vsnet.runtime.formats.ownership import LABELS_KIND
     from m3vsnet.runtime.sources.guard import check_output_folder
 

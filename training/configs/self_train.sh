@@ -25,12 +25,12 @@ for round in $(seq 1 "$rounds"); do
   if [ ! -f "$labels/summary.json" ]; then
     resume=(); [ -f "$labels/pseudo_labels.json" ] && resume=(--resume)
     m3vsnet pseudo-label "$data-mixed" --model "$model" --out "$labels" --geo-depth 0.005 --geo-views 3 \
-      --no-progress "${resume[@]}"
+      --quiet "${resume[@]}"
   fi
   start=(--init-from "$here/default_model.pt"); [ -f "$out/last.pt" ] && start=(--resume)
   m3vsnet train --config "$here/default_model_mixed.json" --data "$data-mixed" --val-data "$data-val" \
     --out "$out" --pixel-loss-resolution input --lr 1e-4 --lr-decay 1 --epochs 100 --steps-per-epoch "$steps" \
     --val-max-samples 0 --max-steps $((round * steps)) --pseudo-labels "$labels" --pseudo-label-weight "$weight" \
-    --no-progress "${start[@]}"
+    --quiet "${start[@]}"
   cp "$out/last.pt" "$out/round_$round.pt"
 done
