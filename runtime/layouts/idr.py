@@ -33,7 +33,7 @@ from m3vsnet.runtime.formats.images import is_image_file, stored_size
 from m3vsnet.runtime.geometry.cameras import Camera, decompose_projection, principal_point_outliers
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 from m3vsnet.runtime.layouts.bounded import point_view_selection, sphere_depth_range, sphere_samples
-from m3vsnet.runtime.layouts.mvsnet import Scene, View, check_camera
+from m3vsnet.runtime.layouts.mvsnet import ProblemLog, Scene, View, check_camera
 
 #: The camera files of the layout, the first present is read (IDR's, then NeuS's).
 CAMERA_FILES = ("cameras.npz", "cameras_sphere.npz")
@@ -103,12 +103,8 @@ def load_idr_scene(root: str | os.PathLike, strict: bool = True) -> Scene:
     """Load and validate an IDR / NeuS scene (module docstring); ``strict`` as in
     :func:`m3vsnet.runtime.layouts.mvsnet.load_scene`."""
     root = Path(root)
-    problems: list[InputError] = []
-
-    def fault(err: InputError) -> None:
-        if strict:
-            raise err
-        problems.append(err)
+    fault = ProblemLog(strict)
+    problems = fault.problems
 
     cameras_path = camera_file(root)
     if cameras_path is None or not (root / IMAGE_FOLDER).is_dir():

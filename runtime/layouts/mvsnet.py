@@ -94,6 +94,20 @@ def find_image(images_dir: Path, view_id: int) -> Path | None:
     return candidates[0] if candidates else None
 
 
+class ProblemLog:
+    """The problems a scene loader finds: ``fault(err)`` raises at once when ``strict``, else keeps ``err``
+    in ``problems`` and the loader goes on with the valid views."""
+
+    def __init__(self, strict: bool):
+        self.strict = strict
+        self.problems: list[InputError] = []
+
+    def __call__(self, err: InputError) -> None:
+        if self.strict:
+            raise err
+        self.problems.append(err)
+
+
 def check_camera(cam: Camera, size: tuple[int, int], cam_path: Path, image_path: Path,
                  label: str | None = None) -> None:
     """:class:`InputError` when the camera is invalid (naming ``cam_path``) or not of its ``(width, height)``
@@ -115,12 +129,8 @@ def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
     scene of the valid views with every problem in ``scene.problems``.
     """
     root = Path(root)
-    problems: list[InputError] = []
-
-    def fault(err: InputError) -> None:
-        if strict:
-            raise err
-        problems.append(err)
+    fault = ProblemLog(strict)
+    problems = fault.problems
 
     if not root.is_dir():
         raise InputError("scene folder does not exist", root)

@@ -40,7 +40,7 @@ from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 from m3vsnet.runtime.geometry.distortion import PinholeUndistortion
 from m3vsnet.runtime.geometry.selection import percentile_depth_range
 from m3vsnet.runtime.layouts.bounded import box_depth_range, box_samples, point_view_selection, visible
-from m3vsnet.runtime.layouts.mvsnet import Scene, View, check_camera
+from m3vsnet.runtime.layouts.mvsnet import ProblemLog, Scene, View, check_camera
 
 #: The file of the layout, the first present is read (the original NeRF's synthetic scenes have no
 #: transforms.json, only per-split files).
@@ -175,12 +175,8 @@ def load_nerf_scene(root: str | os.PathLike, strict: bool = True, depth_num: int
     """Load and validate a NeRF-layout scene (module docstring); ``strict`` as in
     :func:`m3vsnet.runtime.layouts.mvsnet.load_scene`."""
     root = Path(root)
-    problems: list[InputError] = []
-
-    def fault(err: InputError) -> None:
-        if strict:
-            raise err
-        problems.append(err)
+    fault = ProblemLog(strict)
+    problems = fault.problems
 
     path = transforms_file(root)
     if path is None:
