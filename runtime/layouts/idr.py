@@ -30,10 +30,10 @@ import numpy as np
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import is_image_file, stored_size
-from m3vsnet.runtime.geometry.cameras import Camera, decompose_projection, principal_point_outliers
+from m3vsnet.runtime.geometry.cameras import Camera, decompose_projection
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 from m3vsnet.runtime.layouts.bounded import point_view_selection, sphere_depth_range, sphere_samples
-from m3vsnet.runtime.layouts.mvsnet import ProblemLog, Scene, View, check_camera
+from m3vsnet.runtime.layouts.mvsnet import ProblemLog, Scene, View, check_camera, drop_principal_point_outliers
 
 #: The camera files of the layout, the first present is read (IDR's, then NeuS's).
 CAMERA_FILES = ("cameras.npz", "cameras_sphere.npz")
@@ -129,8 +129,7 @@ def load_idr_scene(root: str | os.PathLike, strict: bool = True) -> Scene:
             continue
         views[index] = View(index, image_path, cam, (width, height), cameras_path)
         spheres.append((centre, radius))
-    for view_id, message in principal_point_outliers({i: (v.cam, v.size) for i, v in views.items()}).items():
-        fault(InputError(message, views.pop(view_id).image_path))
+    drop_principal_point_outliers(views, fault)
     if not views:
         if strict:
             raise InputError("scene has no valid views", root)

@@ -108,6 +108,13 @@ class ProblemLog:
         self.problems.append(err)
 
 
+def drop_principal_point_outliers(views: dict[int, "View"], fault: ProblemLog) -> None:
+    """Remove from ``views`` those whose principal point lies far from where the other views have theirs
+    (an image resized after calibration), each one a problem for ``fault``."""
+    for view_id, message in principal_point_outliers({i: (v.cam, v.size) for i, v in views.items()}).items():
+        fault(InputError(message, views.pop(view_id).image_path))
+
+
 def check_camera(cam: Camera, size: tuple[int, int], cam_path: Path, image_path: Path,
                  label: str | None = None) -> None:
     """:class:`InputError` when the camera is invalid (naming ``cam_path``) or not of its ``(width, height)``
@@ -162,8 +169,7 @@ def load_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
                 continue
             views[view_id] = View(view_id, image_path, cam, (width, height), cam_path)
 
-    for view_id, message in principal_point_outliers({i: (v.cam, v.size) for i, v in views.items()}).items():
-        fault(InputError(message, views.pop(view_id).image_path))
+    drop_principal_point_outliers(views, fault)
 
     pair_file = Path(pair_path) if pair_path is not None else root / "pair.txt"
     pairs: Pairs = {}

@@ -35,12 +35,12 @@ import numpy as np
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, stored_size
-from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers
+from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 from m3vsnet.runtime.geometry.distortion import PinholeUndistortion
 from m3vsnet.runtime.geometry.selection import percentile_depth_range
 from m3vsnet.runtime.layouts.bounded import box_depth_range, box_samples, point_view_selection, visible
-from m3vsnet.runtime.layouts.mvsnet import ProblemLog, Scene, View, check_camera
+from m3vsnet.runtime.layouts.mvsnet import ProblemLog, Scene, View, check_camera, drop_principal_point_outliers
 
 #: The file of the layout, the first present is read (the original NeRF's synthetic scenes have no
 #: transforms.json, only per-split files).
@@ -195,8 +195,7 @@ def load_nerf_scene(root: str | os.PathLike, strict: bool = True, depth_num: int
             fault(err)
             continue
         views[index] = view
-    for view_id, message in principal_point_outliers({i: (v.cam, v.size) for i, v in views.items()}).items():
-        fault(InputError(message, views.pop(view_id).image_path))
+    drop_principal_point_outliers(views, fault)
     if not views:
         if strict:
             raise InputError("scene has no valid views", root)
