@@ -1,7 +1,8 @@
-"""The runtime's staged path: the NumPy cost volume against grid_sample, tiles against the whole map.
+"""The runtime's staged path: the cost volume against grid_sample, tiles against the whole map.
 
-* :func:`variance_volume` (sparse bilinear products, per-plane accumulation) equals a plain float64 reference and the
-  network's own ``grid_sample`` warp, including taps off the map and planes behind a source camera;
+* :func:`variance_volume` equals a plain float64 reference and the network's own ``grid_sample`` warp, including
+  taps off the map and planes behind a source camera; its fused Numba kernel and its NumPy path (sparse bilinear
+  products, per-plane accumulation) give the same volume bit for bit;
 * tiles partition the depth map and their windows keep the U-Net's grid; in their snake order each window's
   volume, the shared strip moved from the last one and only the rest computed, equals a fresh one bit for bit;
 * the bundled model in tiles equals the bundled model untiled (synthetic scene and a crop of the real
@@ -124,20 +125,73 @@ def test_windows_and_threads_give_the_same_volume():
 
 
 def test_the_direct_csr_kernel_gives_the_public_products_volume_bit_for_bit(monkeypatch):
-    """The volume built by SciPy's CSR kernel called directly into a reused buffer equals the one built
-    by ``csr_array @ rows`` (the path before, and the fallback), bit for bit: the same depth."""
+    """The NumPy path's volume built by SciPy's CSR kernel called directly into a reused buffer equals the
+    one built by ``csr_array @ rows`` (the path before, and the fallback), bit for bit: the same depth."""
     from m3vsnet.runtime.engine import costvolume
 
-    assert costvolume._CSR_MATVECS is not None                     # this SciPy has the kernel
+    assert costvolume._csr_matvecs() is not None                   # this SciPy has the kernel
     features, proj, depth_values = rig_inputs()
     sources = [SourceFeatures(f) for f in features[1:]]
-    direct = variance_volume(features[0], sources, proj, depth_values, threads=2)
+    direct = variance_volume(features[0], sources, proj, depth_values, threads=2, method="numpy")
     x = np.linspace(-2, 41, 500, dtype=np.float32)
     y = np.linspace(-3, 33, 500, dtype=np.float32)
     public = (sources[0].bilinear(x, y, 0.5) @ sources[0].rows)
     np.testing.assert_array_equal(sources[0].sample(x, y, 0.5, out=np.full_like(public, 7.0)), public)
-    monkeypatch.setattr(costvolume, "_CSR_MATVECS", None)
-    np.testing.assert_array_equal(variance_volume(features[0], sources, proj, depth_values, threads=2), direct)
+    monkeypatch.setattr(costvolume, "_csr_matvecs", lambda: None)
+    np.testing.assert_array_equal(variance_volume(features[0], sources, proj, depth_values, threads=2,
+                                                  method="numpy"), direct)
+
+
+def test_the_fused_kernel_gives_the_numpy_volume_bit_for_bit():
+    """The fused Numba kernel (what ``auto`` runs where Numba is installed) does the NumPy path's float32
+    arithmetic in the same order: the same volume bit for bit, on the whole map, on a window written
+    into a strided strip of a larger volume, with planes behind a source camera and taps off the map,
+    on one thread and on several."""
+    from m3vsnet.runtime.engine import warpkernel
+
+    if not warpkernel.available():
+        pytest.skip("Numba is not installed (the NumPy path runs)")
+    features, proj, depth_values = rig_inputs(depth_num=40)
+    behind = proj[0].copy()
+    behind[2, 3] -= float(depth_values[len(depth_values) // 2]) * behind[2, 2]
+    proj3 = np.concatenate([proj, behind[None]])
+    sources = [SourceFeatures(f) for f in np.concatenate([features[1:], features[1:2] * 0.5])]
+    numpy_volume = variance_volume(features[0], sources, proj3, depth_values, method="numpy")
+    for threads in (1, 3):
+        np.testing.assert_array_equal(
+            variance_volume(features[0], sources, proj3, depth_values, threads=threads, method="kernel"), numpy_volume)
+    window = Window(5, 3, 27, 22)
+    larger = np.full((len(depth_values), 30, 35, 32), np.nan, np.float32)
+    strip = larger[:, 4:26, 6:33]                                   # not contiguous: rows of 35 pixels
+    variance_volume(features[0], sources, proj3, depth_values, window, threads=2, out=strip, method="kernel")
+    rows, cols = window.slices
+    np.testing.assert_array_equal(strip, numpy_volume[:, rows, cols])
+    assert np.isnan(larger[:, :4]).all() and np.isnan(larger[:, :, 33:]).all()   # nothing written outside
+
+
+def test_the_cost_volume_implementation_can_be_chosen(monkeypatch):
+    """``M3VSNET_COST_VOLUME=numpy`` makes ``auto`` take the NumPy path (and the run's network line say so);
+    asking for the kernel where it cannot run is one clear error; an unknown method is refused."""
+    from m3vsnet.runtime.engine import warpkernel
+
+    features, proj, depth_values = rig_inputs(depth_num=8)
+    calls = []
+    monkeypatch.setattr(warpkernel, "variance_planes", lambda *args: calls.append(args))
+    monkeypatch.setenv(warpkernel.IMPLEMENTATION_VARIABLE, "numpy")
+    assert not warpkernel.available()
+    variance_volume(features[0], list(features[1:]), proj, depth_values)
+    assert calls == []
+    with pytest.raises(RuntimeError, match="M3VSNET_COST_VOLUME"):
+        variance_volume(features[0], list(features[1:]), proj, depth_values, method="kernel")
+    with pytest.raises(ValueError, match="auto, kernel or numpy"):
+        variance_volume(features[0], list(features[1:]), proj, depth_values, method="fast")
+    model = DepthModel(DEMO_MODEL_PATH, threads=1, **EXACT)
+    assert "cost volume float32 NumPy" in model.describe_run()
+    monkeypatch.delenv(warpkernel.IMPLEMENTATION_VARIABLE)
+    if warpkernel.available():
+        variance_volume(features[0], list(features[1:]), proj, depth_values)
+        assert len(calls) == 1
+        assert "cost volume float32 fused kernel (Numba)" in model.describe_run()
 
 
 @pytest.mark.parametrize("size", [(40, 32), (100, 74), (8, 8)])

@@ -1,4 +1,4 @@
-"""The variance cost volume in NumPy, one window of the depth map at a time (no GridSample).
+"""The variance cost volume on the CPU, one window of the depth map at a time (no GridSample).
 
 The network's cost volume (paper eq. 1, MVSNet's variance) over ``D`` fronto-parallel planes is
 built here from the feature maps the feature stage returns, so that the rest of the network can
@@ -8,17 +8,20 @@ run on spatial windows (tiles) of it and so that no graph has to sample bilinear
   ``M_s (u d, v d, d, 1)`` (``M_s = P_s inv(P_ref)``, :func:`~m3vsnet.runtime.geometry.cameras.relative_projections`
   at the depth map's scale), and the source features are sampled there bilinearly with the
   semantics of ``torch.nn.functional.grid_sample(align_corners=True, padding_mode="zeros")``
-  (pixel centres at integers; taps outside the map read 0; points at or behind the source camera read 0),
-  as one sparse product per plane and block of pixels: the four bilinear weights of every sample
-  times the source's feature rows (SciPy's CSR kernel gathers and sums in one pass, 2.4x faster
-  than a NumPy gather followed by the weighted sum);
-* one source is sampled for a run of :data:`SOURCE_RUN` planes before the next, so its feature rows
-  stay in the cache (alternating sources plane by plane made the sampling 2-3x slower);
-* the variance is accumulated straight into each plane's place in the volume, with every view's
-  features scaled by ``1/sqrt(N)``: ``sum (f/sqrt N)^2 - (sum f/sqrt N)^2 / N = mean(f^2) - mean(f)^2``
-  over the reference and the ``N - 1`` warped sources;
+  (pixel centres at integers; taps outside the map read 0; points at or behind the source camera read 0);
+* the variance is accumulated with every view's features scaled by ``1/sqrt(N)``:
+  ``sum (f/sqrt N)^2 - (sum f/sqrt N)^2 / N = mean(f^2) - mean(f)^2`` over the reference and the
+  ``N - 1`` warped sources;
 * the volume is depth-major and channels-last, ``(D, h, w, C)``: each plane is one channels-last
   image for the head stage's per-plane convolutions (:mod:`m3vsnet.export.fast_head`).
+
+Two implementations give the same volume bit for bit.  The fused kernel
+(:mod:`m3vsnet.runtime.engine.warpkernel`, Numba; the default where Numba is installed) samples and
+accumulates each voxel in one pass, 2-2.5x faster.  The NumPy path works in blocks of pixels: the four
+bilinear weights of every sample times the source's feature rows as one sparse product per plane and
+block (SciPy's CSR kernel gathers and sums in one pass, 2.4x faster than a NumPy gather followed by the
+weighted sum), one source sampled for a run of :data:`SOURCE_RUN` planes before the next so that its
+feature rows stay in the cache, the sums and squares accumulated straight into each plane's place.
 
 :func:`variance_volume` is the whole computation for one window (the tests hold a plain float64
 reference and compare it with the network's own ``grid_sample`` warp).
@@ -31,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
+from m3vsnet.runtime.engine import warpkernel
 
 #: Points closer to the source camera than this (in depth units) are treated as behind it (as in the network).
 MIN_CAMERA_DEPTH = 1e-6
@@ -95,9 +98,11 @@ class SourceFeatures:
         base += 1
         return weights, base[:, None] + self._taps
 
-    def bilinear(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0) -> scipy.sparse.csr_array:
+    def bilinear(self, x: np.ndarray, y: np.ndarray, scale: float = 1.0) -> "scipy.sparse.csr_array":
         """The ``(P, rows)`` matrix of bilinear weights (times ``scale``) at finite pixel coordinates
         ``x``, ``y`` ``(P,)``."""
+        import scipy.sparse
+
         weights, indices = self.weights(x, y, scale)
         count = len(weights)
         return scipy.sparse.csr_array((weights.ravel(), indices.ravel(), _row_starts(count)),
@@ -110,7 +115,8 @@ class SourceFeatures:
         SciPy's CSR kernel itself (``csr_matvecs``) runs the product, as ``bilinear(x, y) @ rows`` does,
         without building the matrix object (its checks of the indices cost 12 % of the volume) and into
         a reused buffer instead of fresh zeros: the same arithmetic, bit for bit."""
-        if _CSR_MATVECS is None:
+        csr_matvecs = _csr_matvecs()
+        if csr_matvecs is None:
             samples = self.bilinear(x, y, scale) @ self.rows
             if out is None:
                 return samples
@@ -122,14 +128,19 @@ class SourceFeatures:
             out = np.zeros((count, self.channels), np.float32)
         else:
             out.fill(0.0)
-        _CSR_MATVECS(count, len(self.rows), self.channels, _row_starts(count), indices.ravel(), weights.ravel(),
+        csr_matvecs(count, len(self.rows), self.channels, _row_starts(count), indices.ravel(), weights.ravel(),
                      self.rows.ravel(), out.ravel())
         return out
 
 
-#: SciPy's CSR x dense kernel (``Y += A X``), the one ``csr_array @ ndarray`` calls; None where a SciPy
-#: version does not have it under this name (then the public product runs).
-_CSR_MATVECS = getattr(getattr(scipy.sparse, "_sparsetools", None), "csr_matvecs", None)
+@functools.lru_cache(maxsize=1)
+def _csr_matvecs():
+    """SciPy's CSR x dense kernel (``Y += A X``), the one ``csr_array @ ndarray`` calls; None where a SciPy
+    version does not have it under this name (then the public product runs).  SciPy is imported on the
+    NumPy path's first use only (0.2 s that the fused kernel's runs do not pay)."""
+    import scipy.sparse
+
+    return getattr(getattr(scipy.sparse, "_sparsetools", None), "csr_matvecs", None)
 
 
 @functools.lru_cache(maxsize=8)
@@ -164,7 +175,8 @@ SOURCE_RUN = 8
 
 def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | list[SourceFeatures],
                     proj_matrices: np.ndarray, depth_values: np.ndarray, window: Window | None = None,
-                    threads: int = 1, buffer: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
+                    threads: int = 1, buffer: np.ndarray | None = None, out: np.ndarray | None = None,
+                    method: str = "auto") -> np.ndarray:
     """The variance volume ``(D, height, width, C)`` (float32; depth-major, channels last) of ``window``
     of the depth map.
 
@@ -177,7 +189,9 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     ``out``, a float32 array of the volume's shape whose channels are contiguous (any view: a strip of
     rows or columns of a larger window's volume, :func:`m3vsnet.runtime.engine.tiling.run_tiled`), is written
     into instead.  Every voxel's value depends only on its own pixel and plane, so a window's volume
-    equals the same voxels of any window around it, bit for bit.
+    equals the same voxels of any window around it, bit for bit.  ``method``: ``"kernel"`` the fused
+    Numba kernel (:mod:`m3vsnet.runtime.engine.warpkernel`), ``"numpy"`` the blocks of NumPy and SciPy
+    below, ``"auto"`` the kernel where it is available; both give the same volume bit for bit.
     """
     channels, height, width = ref_features.shape
     window = window or Window(0, 0, width, height)
@@ -197,6 +211,25 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     rays = [np.ascontiguousarray(m[:3, :3] @ pixels) for m in proj_matrices]
     inv_views = np.float32(1.0 / views)
     volume = _output_volume((len(depth_values), window.height, window.width, channels), out, buffer)
+    if method == "kernel" and not warpkernel.available():
+        raise RuntimeError(f"the fused cost volume kernel needs Numba (pip install numba) and "
+                           f"{warpkernel.IMPLEMENTATION_VARIABLE} not set to numpy")
+    if method not in ("auto", "kernel", "numpy"):
+        raise ValueError(f"method must be auto, kernel or numpy, not {method!r}")
+    if method == "kernel" or (method == "auto" and warpkernel.available()):
+        rows_of = np.stack([source.rows for source in sources]) if len({s.rows.shape for s in sources}) == 1 else None
+        if rows_of is not None:  # (sources of different sizes, never made by the engine, take the NumPy path)
+            strides = np.array([source.row_stride for source in sources], np.int64)
+            sizes = np.array([[source.width, source.height] for source in sources], np.int64)
+            ray_stack = np.ascontiguousarray(np.stack(rays))
+            translations = np.ascontiguousarray(proj_matrices[:, :3, 3])
+
+            def kernel_planes(indices: range) -> None:
+                warpkernel.variance_planes(ref, ref_sq, rows_of, strides, sizes, ray_stack, translations, depth_values,
+                                           indices, scale, float(inv_views), MIN_CAMERA_DEPTH, volume)
+
+            _over_planes(kernel_planes, len(depth_values), threads)
+            return volume
     # blocks of whole rows: a block of each plane is a (rows, width, C) view of the volume, strided or not
     block_rows = max(1, BLOCK_PIXELS // window.width)
     blocks = [slice(r, min(r + block_rows, window.height)) for r in range(0, window.height, block_rows)]

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.engine import warpkernel
 
 log = logging.getLogger("m3vsnet")
 
@@ -248,6 +249,7 @@ class DepthModel:
                                  f"before int8 support); add one with `m3vsnet quantize {self.path}`, or use "
                                  "--precision fp32 or bf16", self.path)
             keys["head"] = INT8_HEAD
+        warpkernel.warm_up()  # the cost volume's kernel loads while the stages compile
         blobs = {}
         for name, key in keys.items():
             if key in props:
@@ -310,7 +312,8 @@ class DepthModel:
                 parts.append("refinement fp32")
             elif "depth" in self.stages["head"].outputs:
                 parts[-1] += " (refinement inside)"
-            text = f"network: {engine} on the CPU, {self.threads} threads: {', '.join(parts)}; cost volume float32 NumPy"
+            volume = "fused kernel (Numba)" if warpkernel.available() else "NumPy"
+            text = f"network: {engine} on the CPU, {self.threads} threads: {', '.join(parts)}; cost volume float32 {volume}"
         text += f" ({sel.reason})" if sel.reason else ""
         error = self.precision_error()
         if error:
