@@ -3,6 +3,7 @@
 Works on any folder laid out as DESIGN.md "Outputs of a reconstruction"::
 
     RUN/images/{id:08d}.png|jpg   images (any size; colours are sampled there)
+    RUN/colors/{id:08d}.png       optional: the image's colours at each depth-map pixel (read instead)
     RUN/cams/{id:08d}_cam.txt     cameras of the depth maps
     RUN/pair.txt                  view selection (sources of each reference)
     RUN/depth/{id:08d}.pfm        depth maps
@@ -31,9 +32,10 @@ from m3vsnet.fusion.consistency import (FilterWorkspace, ProjectedCamera, clean_
                                         valid_depth_mask)
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.camfile import read_cam
-from m3vsnet.runtime.formats.images import read_image, stored_size
+from m3vsnet.runtime.formats.images import depth_pixel_colors, read_image, sample_colors, stored_size
 from m3vsnet.runtime.formats.pairfile import read_pairs, select_sources
 from m3vsnet.runtime.formats.pfm import read_pfm
+from m3vsnet.runtime.formats.runfolder import colors_path as run_colors_path
 from m3vsnet.runtime.formats.ply import PointCloud
 from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers, scale_camera
 from m3vsnet.runtime.layouts.mvsnet import find_image
@@ -203,6 +205,7 @@ class DepthView:
     camera: Camera
     confidence: np.ndarray | None
     image_path: Path | None
+    colors_path: Path | None = None  #: the run's colours at each depth-map pixel (``colors/``), when current
 
 
 # --- loading ------------------------------------------------------------------------------------
@@ -293,7 +296,8 @@ def load_run(run_dir: str | Path, options: FusionOptions) -> tuple[dict[int, Dep
                 raise
             log.warning("skipping view %d: %s", view_id, err)
             continue
-        views[view_id] = DepthView(view_id, depth, cam, confidence, image_path)
+        views[view_id] = DepthView(view_id, depth, cam, confidence, image_path,
+                                   current_colors_path(run_dir, view_id, image_path))
     sizes = {i: (v.camera, (v.depth.shape[1], v.depth.shape[0])) for i, v in views.items()}
     for view_id, message in principal_point_outliers(sizes, "depth map").items():
         err = InputError(message, depth_dir / f"{view_id:08d}.pfm")
@@ -414,24 +418,6 @@ def depth_normals(depth: np.ndarray, cam: Camera, rows: np.ndarray | None = None
     return normals
 
 
-def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray, scale_x: float,
-                  scale_y: float) -> np.ndarray:
-    """Bilinear colours ``(N, 3)`` uint8 at image pixels ``(u * scale_x, v * scale_y)`` (clamped to the image)."""
-    count = pixels_u.size
-    if count == 0:
-        return np.zeros((0, 3), np.uint8)
-    cols = 1024
-    rows = -(-count // cols)
-    maps = np.empty((2, rows * cols), np.float32)  # x and y maps, each laid out in rows of 1024 pixels
-    maps[:, count:] = 0
-    for map_, pixels, scale, size in ((maps[0], pixels_u, scale_x, image.shape[1]),
-                                      (maps[1], pixels_v, scale_y, image.shape[0])):
-        np.clip(pixels if scale == 1 else pixels * np.float32(scale), 0, size - 1, out=map_[:count])
-    sampled = cv2.remap(image, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols),
-                        interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return sampled.reshape(-1, 3)[:count]
-
-
 #: OpenCV 4.11+ decodes straight to RGB; older versions decode BGR (reversed here).
 _IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
@@ -472,13 +458,48 @@ def view_colors(image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray
     stored ``(height, width)`` when known; ``decode``: what decodes it (:func:`read_image_reduced`, or
     :func:`decode_reduced` in a thread).
     """
-    full_height, full_width = full_size or stored_size(image_path)
-    ratio_x, ratio_y = full_width / depth_shape[1], full_height / depth_shape[0]
-    image, factor = (decode or read_image_reduced)(image_path, min(ratio_x, ratio_y))
-    offset = (factor - 1) / 2.0
-    u = (cols.astype(np.float32) * ratio_x - offset) / factor
-    v = (rows.astype(np.float32) * ratio_y - offset) / factor
-    return sample_colors(image, u, v, 1.0, 1.0)
+    full_size = full_size or stored_size(image_path)
+    ratio = min(full_size[1] / depth_shape[1], full_size[0] / depth_shape[0])
+    image, factor = (decode or read_image_reduced)(image_path, ratio)
+    return depth_pixel_colors(image, full_size, depth_shape, rows, cols, factor)
+
+
+def saved_colors(colors_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray
+                 ) -> np.ndarray | None:
+    """Colours ``(N, 3)`` of depth-map pixels from a run's ``colors/`` picture (the image's colours at
+    every depth-map pixel, written with the depth map); None when it does not decode or is not of the
+    depth map's size (the caller then samples the image)."""
+    data = np.fromfile(str(colors_path), np.uint8)
+    flag = cv2.IMREAD_COLOR if _IMREAD_RGB is None else _IMREAD_RGB
+    try:
+        picture = cv2.imdecode(data, flag | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+    except cv2.error:
+        picture = None
+    if picture is None or picture.shape != (*depth_shape, 3):
+        return None
+    if _IMREAD_RGB is None:
+        picture = picture[..., ::-1]
+    return picture[rows, cols]
+
+
+#: A ``colors/`` picture is taken as the image's while the image is not newer than it by more than this
+#: (seconds): an image edited after the run is sampled again; copying a run (new times, in any order) is not
+#: mistaken for an edit.
+COLORS_STALE_AFTER = 60.0
+
+
+def current_colors_path(run_dir: Path, view_id: int, image_path: Path | None) -> Path | None:
+    """The view's ``colors/`` picture when there is one and its image is not newer (see
+    :data:`COLORS_STALE_AFTER`); else None."""
+    path = run_colors_path(run_dir, view_id)
+    try:
+        made = path.stat().st_mtime
+        if image_path is not None and image_path.stat().st_mtime > made + COLORS_STALE_AFTER:
+            log.info("%s: older than %s; its colours are sampled from the image", path, image_path)
+            return None
+    except OSError:
+        return None
+    return path
 
 
 def decode_reduced(path: Path, ratio: float) -> tuple[np.ndarray, int]:
@@ -519,25 +540,44 @@ class ParallelColors:
         self.pool = ThreadPoolExecutor(max_workers=workers or color_workers(), thread_name_prefix="m3vsnet-colors")
         self.jobs: dict = {}
 
-    def submit(self, key, image_path: Path, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> None:
-        try:
-            full_size = stored_size(image_path)        # a header read, here: a missing file raises in this thread
-        except (OSError, InputError):
-            full_size = None
+    def submit(self, key, image_path: Path | None, depth_shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray,
+               colors_path: Path | None = None) -> None:
+        """Start the colours of one view: from its ``colors/`` picture when given (and of the depth map's
+        size), else from its image."""
+        full_size = None
+        if image_path is not None:
+            try:
+                full_size = stored_size(image_path)    # a header read, here: a missing file raises in this thread
+            except (OSError, InputError):
+                full_size = None
         args = (image_path, depth_shape, rows, cols)
-        self.jobs[key] = (args, None if full_size is None else self.pool.submit(self._colors, full_size, *args))
+        job = None
+        if colors_path is not None or full_size is not None:
+            job = self.pool.submit(self._colors, full_size, colors_path, *args)
+        self.jobs[key] = (args, job)
 
     @staticmethod
-    def _colors(full_size, image_path, depth_shape, rows, cols) -> np.ndarray | None:
+    def _colors(full_size, colors_path, image_path, depth_shape, rows, cols) -> np.ndarray | None:
         try:
+            if colors_path is not None:
+                colors = saved_colors(colors_path, depth_shape, rows, cols)
+                if colors is not None:
+                    return colors
+            if full_size is None:
+                return None
             return view_colors(image_path, depth_shape, rows, cols, full_size, decode_reduced)
         except (ValueError, OSError, cv2.error):
             return None
 
     def result(self, key) -> np.ndarray:
+        """The colours of a submitted view (white where it has neither a usable picture nor an image)."""
         args, job = self.jobs.pop(key)
         colors = None if job is None else job.result()
-        return colors if colors is not None else view_colors(*args)
+        if colors is not None:
+            return colors
+        if args[0] is None:
+            return np.full((len(args[2]), 3), 255, np.uint8)
+        return view_colors(*args)
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
@@ -659,8 +699,9 @@ def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: Fusion
         if record_views:  # the reference itself, then the sources that agreed
             agreed = np.vstack([np.ones((1, result.kept_index.size), bool), result.kept_agreement]).T
             agreeing[ref_id] = PointViews.from_mask(np.array([ref_id, *source_ids]), agreed)
-        if ref.image_path is not None:
-            colorer.submit(ref_id, ref.image_path, ref.depth.shape, result.kept_rows, result.kept_cols)
+        if ref.image_path is not None or ref.colors_path is not None:
+            colorer.submit(ref_id, ref.image_path, ref.depth.shape, result.kept_rows, result.kept_cols,
+                           ref.colors_path)
         per_view[ref_id] = {"sources": source_ids, "valid": np.count_nonzero(valid_depth_mask(ref.depth)),
                             "photometric": int(result.candidate_index.size), "kept": int(result.kept_index.size)}
         bar.update()
@@ -675,7 +716,7 @@ def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: Fusion
         lift_pixels(ref.camera, rows, cols, depth, out=points[part])
         if normals is not None:
             depth_normals(ref.depth, ref.camera, rows, cols, out=normals[part])
-        colors[part] = colorer.result(ref_id) if ref.image_path is not None else 255
+        colors[part] = colorer.result(ref_id) if ref.image_path is not None or ref.colors_path is not None else 255
         view_ids[part] = ref_id
         at += depth.size
         bar.update()

@@ -22,8 +22,8 @@ class SerialColors:
     def __init__(self, workers=None):
         self.jobs = {}
 
-    def submit(self, key, image_path, depth_shape, rows, cols):
-        self.jobs[key] = (image_path, depth_shape, rows, cols)
+    def submit(self, key, image_path, depth_shape, rows, cols, colors_path=None):
+        self.jobs[key] = (image_path, depth_shape, rows, cols)   # always from the image
 
     def result(self, key):
         return view_colors(*self.jobs.pop(key))

@@ -107,6 +107,49 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
             raise InputError("could not write image", path)
 
 
+def sample_colors(image: np.ndarray, pixels_u: np.ndarray, pixels_v: np.ndarray, scale_x: float,
+                  scale_y: float) -> np.ndarray:
+    """Bilinear colours ``(N, 3)`` uint8 at image pixels ``(u * scale_x, v * scale_y)`` (clamped to the image)."""
+    count = pixels_u.size
+    if count == 0:
+        return np.zeros((0, 3), np.uint8)
+    cols = 1024
+    rows = -(-count // cols)
+    maps = np.empty((2, rows * cols), np.float32)  # x and y maps, each laid out in rows of 1024 pixels
+    maps[:, count:] = 0
+    for map_, pixels, scale, size in ((maps[0], pixels_u, scale_x, image.shape[1]),
+                                      (maps[1], pixels_v, scale_y, image.shape[0])):
+        np.clip(pixels if scale == 1 else pixels * np.float32(scale), 0, size - 1, out=map_[:count])
+    sampled = cv2.remap(image, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols),
+                        interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return sampled.reshape(-1, 3)[:count]
+
+
+def depth_pixel_colors(image: np.ndarray, full_size: tuple[int, int], depth_shape: tuple[int, int],
+                       rows: np.ndarray, cols: np.ndarray, factor: int = 1) -> np.ndarray:
+    """Colours ``(N, 3)`` of depth-map pixels ``(rows, cols)`` from a view's image.
+
+    The image's pixel is the depth map's ``(u, v)`` times the ratio of the sizes (``full_size``, the
+    stored image's ``(height, width)``, over ``depth_shape``; 4 for the network's outputs,
+    runtime/geometry/cameras.py); ``image`` may be that image decoded at ``1/factor`` of its size, which
+    puts full-size ``x`` at ``(x - (factor - 1) / 2) / factor``."""
+    full_height, full_width = full_size
+    ratio_x, ratio_y = full_width / depth_shape[1], full_height / depth_shape[0]
+    offset = (factor - 1) / 2.0
+    u = (cols.astype(np.float32) * ratio_x - offset) / factor
+    v = (rows.astype(np.float32) * ratio_y - offset) / factor
+    return sample_colors(image, u, v, 1.0, 1.0)
+
+
+def depth_colors_map(image: np.ndarray, depth_shape: tuple[int, int]) -> np.ndarray:
+    """The image's colour at every pixel of a depth map of ``depth_shape`` ``(h, w, 3)`` uint8: what
+    :func:`depth_pixel_colors` gives each pixel (a run's ``colors/`` picture, which fusion reads instead
+    of decoding the full image)."""
+    height, width = depth_shape
+    rows, cols = np.divmod(np.arange(height * width, dtype=np.int64), width)
+    return depth_pixel_colors(image, image.shape[:2], depth_shape, rows, cols).reshape(height, width, 3)
+
+
 def is_image_file(path: Path) -> bool:
     return path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES and not path.name.startswith(".")
 

@@ -4,6 +4,7 @@ the records beside them, and what a resumed run compares.
 Layout, every file written atomically::
 
     RUN/images/{id:08d}.png        the reference image as the network saw it
+    RUN/colors/{id:08d}.png        its colour at each depth-map pixel (what fusion colours points with)
     RUN/cams/{id:08d}_cam.txt      the camera of the depth map (1/4 of the network input)
     RUN/depth/{id:08d}.pfm         refined depth (1/4 of the network input); written last
     RUN/confidence/{id:08d}.pfm    probability mass around the depth
@@ -25,7 +26,7 @@ import numpy as np
 
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.formats.camfile import write_cam
-from m3vsnet.runtime.formats.images import write_image
+from m3vsnet.runtime.formats.images import depth_colors_map, write_image
 from m3vsnet.runtime.formats.pfm import write_pfm
 from m3vsnet.runtime.geometry.cameras import Camera
 
@@ -72,10 +73,17 @@ def view_outputs(out_dir: Path, view_id: int) -> dict[str, Path]:
             "depth": out_dir / "depth" / f"{name}.pfm"}
 
 
+def colors_path(out_dir: Path, view_id: int) -> Path:
+    """A view's ``colors/`` picture: the image's colour at each depth-map pixel, exactly what fusion samples
+    from the image, so that fusion reads a picture of the depth map's size instead of decoding the whole
+    image.  Optional (runs made before it, depth maps from elsewhere): not one of :func:`view_outputs`."""
+    return out_dir / "colors" / f"{view_id:08d}.png"
+
+
 #: The file beside a run's outputs recording what its depth maps were made with.
 SETTINGS_FILE = "settings.json"
 #: The run's output subfolders (where interrupted writes may have left hidden temporary files).
-OUTPUT_FOLDERS = ("images", "cams", "depth", "confidence", "preview")
+OUTPUT_FOLDERS = ("images", "colors", "cams", "depth", "confidence", "preview")
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -157,6 +165,7 @@ def write_view(out_dir: Path, view_id: int, result: ViewResult) -> None:
     """Write one view's outputs atomically, the depth map last (its presence marks a complete view)."""
     paths = view_outputs(out_dir, view_id)
     write_image(paths["image"], result.image)
+    write_image(colors_path(out_dir, view_id), depth_colors_map(result.image, result.depth.shape))
     write_cam(paths["cam"], result.camera)
     write_pfm(paths["confidence"], result.confidence.astype(np.float32))
     write_image(paths["preview_depth"], colour_depth(result.depth, result.camera.depth_min,
