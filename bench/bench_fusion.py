@@ -14,7 +14,9 @@ fuse`` runs by default (normals and the cloud preview, ``fuse_and_write``).  The
 compared at equal thresholds.
 ``--command`` also times the whole ``m3vsnet fuse RUN`` command in a fresh process (imports, loading,
 fusion, the PLY, the preview and the report, as a user runs it: BLAS and OpenCV at their default
-thread counts, the images decoded on every core), alternating with the others.
+thread counts, the images decoded on every core), alternating with the others, on the run as it is
+(images only, like depth maps from another tool) and on the run as ``m3vsnet infer`` writes it (with
+``colors/``, each view's colours at the depth map's pixels, which fusion reads instead of the images).
 The in-process sides run on one thread (OpenCV's and BLAS's pools set to 1).  Wall-clock and CPU seconds are
 both reported: on a shared machine the CPU time is the steadier measure of the work done.
 
@@ -45,7 +47,10 @@ from reference_fusion import reference_fusion  # noqa: E402
 
 from m3vsnet.fusion.consistency import filter_depth_map  # noqa: E402
 from m3vsnet.fusion.fuse import FusionOptions, fuse_and_write, fuse_run, load_run  # noqa: E402
+from m3vsnet.runtime.formats.images import depth_colors_map, read_image, write_image  # noqa: E402
 from m3vsnet.runtime.formats.pairfile import select_sources  # noqa: E402
+from m3vsnet.runtime.formats.pfm import read_pfm  # noqa: E402
+from m3vsnet.runtime.formats.runfolder import colors_path  # noqa: E402
 from m3vsnet.runtime.formats.ply import write_ply  # noqa: E402
 
 
@@ -73,6 +78,23 @@ def fuse_command(run_dir: Path, out: Path) -> tuple[float, float]:
     wall = time.perf_counter() - started
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def with_color_pictures(run_dir: Path) -> Path:
+    """The same run as ``m3vsnet infer`` writes it: RUN-colors/ links to the run's folders and files and adds
+    ``colors/``, each view's picture made by the function the run writer uses
+    (:func:`~m3vsnet.runtime.formats.images.depth_colors_map`); made once."""
+    out = run_dir.with_name(run_dir.name + "-colors")
+    if (out / "colors").is_dir() and len(list((out / "colors").glob("*.png"))) == 49:
+        return out
+    out.mkdir(exist_ok=True)
+    for entry in run_dir.iterdir():
+        if not (out / entry.name).exists():
+            (out / entry.name).symlink_to(entry.resolve())
+    for image in sorted((run_dir / "images").iterdir()):
+        depth_shape = read_pfm(run_dir / "depth" / f"{image.stem}.pfm").shape
+        write_image(colors_path(out, int(image.stem)), depth_colors_map(read_image(image), depth_shape))
+    return out
 
 
 def fast_fusion(run_dir: Path, out_ply: Path, options: FusionOptions) -> int:
@@ -128,6 +150,8 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1,
         plain_times, plain_cpu = [], []
         cli_times, cli_cpu = [], []
         process_times, process_cpu = [], []
+        pictures_times, pictures_cpu = [], []
+        pictures_run = with_color_pictures(run_dir) if command else None
         plain_options = replace(options, normals=False)
 
         def time_fast() -> int:
@@ -151,6 +175,9 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1,
                 wall, cpu = fuse_command(run_dir, tmp)
                 process_times.append(wall)
                 process_cpu.append(cpu)
+                wall, cpu = fuse_command(pictures_run, tmp)
+                pictures_times.append(wall)
+                pictures_cpu.append(cpu)
             return points
 
         # The reference and the fast runs alternate, so both see the machine's load of the moment; the
@@ -202,16 +229,25 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1,
         wall, cpu = min(process_times), min(process_cpu)
         print(f"| the whole `m3vsnet fuse` command, a fresh process, every core (best of {len(process_times)}) | "
               f"{wall:.2f} | {cpu:.2f} | {count} | {reference_seconds / wall:.1f}x / {reference_cpu / cpu:.1f}x |")
+        wall, cpu = min(pictures_times), min(pictures_cpu)
+        print(f"| the whole command on the run as `m3vsnet infer` writes it (with colors/; best of "
+              f"{len(pictures_times)}) | {wall:.2f} | {cpu:.2f} | {count} | {reference_seconds / wall:.1f}x / "
+              f"{reference_cpu / cpu:.1f}x |")
     print()
     print(f"masks: {100 * identical:.3f}% of pixels identical (worst view {100 * worst_view:.3f}%), "
           f"kept pixels in common / in either: {100 * common / max(union, 1):.3f}%")
     for name, wall, cpu in results:
         met = min(reference_seconds / wall, reference_cpu / cpu) >= 10 and identical >= 0.99
         print(f"target (>= 10x in wall and CPU time, >= 99% identical masks), {name}: {'met' if met else 'NOT met'}")
-    if process_times:
-        met = reference_seconds / min(process_times) >= 10 and identical >= 0.99
-        print(f"target (>= 10x in wall time, >= 99% identical masks), the whole `m3vsnet fuse` command: "
-              f"{'met' if met else 'NOT met'}")
+    if command:
+        same = np.array_equal(fuse_run(run_dir, options, progress=False).colors,
+                              fuse_run(with_color_pictures(run_dir), options, progress=False).colors)
+        print(f"colours read from colors/ equal those sampled from the images: {'yes' if same else 'NO'}")
+    for name, times in (("the whole `m3vsnet fuse` command", process_times),
+                        ("the whole command with colors/", pictures_times)):
+        if times:
+            met = reference_seconds / min(times) >= 10 and identical >= 0.99
+            print(f"target (>= 10x in wall time, >= 99% identical masks), {name}: {'met' if met else 'NOT met'}")
 
 
 if __name__ == "__main__":

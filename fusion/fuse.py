@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -682,19 +683,31 @@ def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: Fusion
                        kept: dict, record_views: bool = False) -> FusedCloud:
     """:func:`fuse_views`'s work: the filter of every view (only the kept pixels' indices and depths are
     kept; each view's colours start on ``colorer`` at once), then the cloud's arrays at their exact
-    size, filled view by view: no second copy of the whole cloud.  ``record_views``: each point's
+    size, each view filling its part: no second copy of the whole cloud.  Both passes run on every CPU
+    (threads: NumPy and OpenCV release the GIL); the cloud is the one-thread cloud, bit for bit.  ``record_views``: each point's
     views (the reference and the sources that agreed) in ``cloud.point_views``."""
     available = set(views)
     agreeing = {}
-    for ref_id in sorted(views):
-        ref = views[ref_id]
-        source_ids = select_sources(pairs, ref_id, options.num_sources, available)
+    sources_of = {ref_id: select_sources(pairs, ref_id, options.num_sources, available) for ref_id in sorted(views)}
+    for ref_id, source_ids in sources_of.items():
         if not source_ids:
             log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
-        result = filter_depth_map(ref.depth, projected[ref_id], [(views[s].depth, projected[s]) for s in source_ids],
-                                  ref.confidence, options.photometric, options.geo_pixel, options.geo_depth,
-                                  options.geo_views, inputs_clean=True, workspace=workspace,
-                                  record_agreement=record_views)
+    workspaces = threading.local()  # one filter workspace per thread, reused for all its views
+
+    def filter_view(ref_id: int):
+        workspace_of = getattr(workspaces, "workspace", None)
+        if workspace_of is None:
+            workspace_of = workspaces.workspace = workspace if threading.current_thread() is threading.main_thread() \
+                else FilterWorkspace()
+        ref = views[ref_id]
+        return filter_depth_map(ref.depth, projected[ref_id],
+                                [(views[s].depth, projected[s]) for s in sources_of[ref_id]], ref.confidence,
+                                options.photometric, options.geo_pixel, options.geo_depth, options.geo_views,
+                                inputs_clean=True, workspace=workspace_of, record_agreement=record_views)
+
+    # the views are filtered on every CPU (NumPy and OpenCV release the GIL); results in view order
+    for ref_id, result in zip(sources_of, _map_in_threads(filter_view, list(sources_of), filter_workers(len(views)))):
+        ref, source_ids = views[ref_id], sources_of[ref_id]
         kept[ref_id] = (result.kept_rows, result.kept_cols, result.kept_depth)
         if record_views:  # the reference itself, then the sources that agreed
             agreed = np.vstack([np.ones((1, result.kept_index.size), bool), result.kept_agreement]).T
@@ -710,18 +723,44 @@ def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: Fusion
     normals = np.empty((total, 3), np.float32) if options.normals else None
     colors = np.empty((total, 3), np.uint8)
     view_ids = np.empty(total, np.int32)
-    at = 0
-    for ref_id, (rows, cols, depth) in kept.items():
-        ref, part = views[ref_id], slice(at, at + depth.size)
+    offsets = dict(zip(kept, np.cumsum([0] + [depth.size for _, _, depth in kept.values()])[:-1].tolist()))
+
+    def gather_view(ref_id: int) -> None:  # each view fills its own part of the arrays
+        (rows, cols, depth), ref = kept[ref_id], views[ref_id]
+        part = slice(offsets[ref_id], offsets[ref_id] + depth.size)
         lift_pixels(ref.camera, rows, cols, depth, out=points[part])
         if normals is not None:
             depth_normals(ref.depth, ref.camera, rows, cols, out=normals[part])
         colors[part] = colorer.result(ref_id) if ref.image_path is not None or ref.colors_path is not None else 255
         view_ids[part] = ref_id
-        at += depth.size
+
+    for _ in _map_in_threads(gather_view, list(kept), filter_workers(len(kept))):
         bar.update()
     return FusedCloud(points, normals, colors, view_ids,
                       point_views=PointViews.concatenate([agreeing[i] for i in kept]) if record_views else None)
+
+
+def filter_workers(views: int) -> int:
+    """Threads that filter the views: every CPU this process may use (one for a single view)."""
+    return max(1, min(views, color_workers()))
+
+
+def _map_in_threads(function, items: list, workers: int):
+    """``function`` over ``items`` on ``workers`` threads, yielding the results in order as they come (on
+    the calling thread alone for one worker); the first exception is raised when its item's turn comes."""
+    if workers <= 1:
+        yield from map(function, items)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="m3vsnet-filter") as pool:
+        futures = [pool.submit(function, item) for item in items]
+        try:
+            for future in futures:
+                yield future.result()
+        finally:
+            for future in futures:
+                future.cancel()
 
 
 def fusion_sources(pairs: dict, available: set[int], num_sources: int) -> dict[int, list[int]]:

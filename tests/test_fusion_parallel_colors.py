@@ -1,6 +1,7 @@
-"""Fusion's images decoded on a pool of threads (fusion/fuse.py ParallelColors): the cloud's points, normals
-and colours are the ones the one-thread path gives, bit for bit, for PNG and JPEG images; a bad image
-is still the one-line error naming it; and ``m3vsnet fuse`` does not import the network's engine."""
+"""Fusion on every CPU (fusion/fuse.py): images decoded on a pool of threads (ParallelColors) and the views
+filtered and gathered in threads; the cloud's points, normals and colours are the ones the one-thread path
+gives, bit for bit, for PNG and JPEG images; a bad image is still the one-line error naming it; and
+``m3vsnet fuse`` does not import the network's engine."""
 
 from __future__ import annotations
 
@@ -90,3 +91,18 @@ def test_fusion_runs_blas_on_one_thread_and_restores_it():
     with fuse.one_blas_thread():
         assert all(pool["num_threads"] == 1 for pool in threadpool_info() if pool["user_api"] == "blas")
     assert [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"] == before
+
+
+def test_views_filtered_and_gathered_in_threads_give_the_one_thread_cloud(run_dir, monkeypatch):
+    """The filter and the gathering of points, normals and colours run over the views on every CPU; the
+    cloud (and each point's views) is the one a single thread makes, bit for bit."""
+    options = FusionOptions(geo_views=2, num_sources=4)
+    monkeypatch.setattr(fuse, "filter_workers", lambda views: 3)
+    threaded = fuse_run(run_dir, options, progress=False, record_views=True)
+    monkeypatch.setattr(fuse, "filter_workers", lambda views: 1)
+    single = fuse_run(run_dir, options, progress=False, record_views=True)
+    assert len(threaded) > 1000
+    for name in ("points", "normals", "colors", "view_ids"):
+        np.testing.assert_array_equal(getattr(threaded, name), getattr(single, name), err_msg=name)
+    for point in (0, len(single) // 2, len(single) - 1):
+        np.testing.assert_array_equal(threaded.point_views[point], single.point_views[point])
