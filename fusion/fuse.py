@@ -855,11 +855,22 @@ def fuse_and_write(run_dir: str | Path, options: FusionOptions | None = None, ou
     out = Path(out) if out is not None else run_dir / "points.ply"
     thresholds = (f"photometric={options.photometric:g} geo_pixel={options.geo_pixel:g} "
                   f"geo_depth={options.geo_depth:g} geo_views={options.geo_views}")
-    write_ply(out, cloud, comments=[f"m3vsnet fuse {comment + ' ' if comment else ''}{thresholds}"])
     stats = dict(cloud.stats, ply=str(out))
+    rendering = None
     if preview is not False and len(cloud):
+        from concurrent.futures import ThreadPoolExecutor
+
         preview_path = Path(preview) if preview not in (True, None) else run_dir / "preview" / "points.png"
-        # Twice the depth map's size: enough to see the cloud's structure.
-        write_render(preview_path, cloud.points, cloud.colors, cloud.first_camera, cloud.first_size, scale=2.0)
+        # Twice the depth map's size: enough to see the cloud's structure.  Rendered on another thread
+        # while the PLY is written (file writes and NumPy release the GIL).
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="m3vsnet-preview")
+        rendering = pool.submit(write_render, preview_path, cloud.points, cloud.colors, cloud.first_camera,
+                                cloud.first_size, scale=2.0)
+        pool.shutdown(wait=False)
         stats["preview"] = str(preview_path)
+    try:
+        write_ply(out, cloud, comments=[f"m3vsnet fuse {comment + ' ' if comment else ''}{thresholds}"])
+    finally:
+        if rendering is not None:
+            rendering.result()  # its error, if any, is raised here
     return cloud, stats
