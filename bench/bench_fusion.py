@@ -15,8 +15,9 @@ compared at equal thresholds.
 ``--command`` also times the whole ``m3vsnet fuse RUN`` command in a fresh process (imports, loading,
 fusion, the PLY, the preview and the report, as a user runs it: BLAS and OpenCV at their default
 thread counts, the images decoded on every core), alternating with the others, on the run as it is
-(images only, like depth maps from another tool) and on the run as ``m3vsnet infer`` writes it (with
-``colors/``, each view's colours at the depth map's pixels, which fusion reads instead of the images).
+(images only, like depth maps from another tool) and, for PNG images, on the run as ``m3vsnet infer``
+writes it (PNG images and ``colors/``, each view's colours at the depth map's pixels, which fusion reads
+instead of the images).
 The in-process sides run on one thread (OpenCV's and BLAS's pools set to 1).  Wall-clock and CPU seconds are
 both reported: on a shared machine the CPU time is the steadier measure of the work done.
 
@@ -97,6 +98,11 @@ def with_color_pictures(run_dir: Path) -> Path:
     return out
 
 
+def image_suffix(run_dir: Path) -> str:
+    """The suffix of the run's images (lower case)."""
+    return next((run_dir / "images").iterdir()).suffix.lower()
+
+
 def fast_fusion(run_dir: Path, out_ply: Path, options: FusionOptions) -> int:
     cloud = fuse_run(run_dir, options, progress=False)
     write_ply(out_ply, cloud)
@@ -151,7 +157,8 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1,
         cli_times, cli_cpu = [], []
         process_times, process_cpu = [], []
         pictures_times, pictures_cpu = [], []
-        pictures_run = with_color_pictures(run_dir) if command else None
+        # `m3vsnet infer` writes PNG images and their colors/; a JPEG run is not one it writes
+        pictures_run = with_color_pictures(run_dir) if command and image_suffix(run_dir) == ".png" else None
         plain_options = replace(options, normals=False)
 
         def time_fast() -> int:
@@ -175,9 +182,10 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1,
                 wall, cpu = fuse_command(run_dir, tmp)
                 process_times.append(wall)
                 process_cpu.append(cpu)
-                wall, cpu = fuse_command(pictures_run, tmp)
-                pictures_times.append(wall)
-                pictures_cpu.append(cpu)
+                if pictures_run is not None:
+                    wall, cpu = fuse_command(pictures_run, tmp)
+                    pictures_times.append(wall)
+                    pictures_cpu.append(cpu)
             return points
 
         # The reference and the fast runs alternate, so both see the machine's load of the moment; the
@@ -229,6 +237,7 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1,
         wall, cpu = min(process_times), min(process_cpu)
         print(f"| the whole `m3vsnet fuse` command, a fresh process, every core (best of {len(process_times)}) | "
               f"{wall:.2f} | {cpu:.2f} | {count} | {reference_seconds / wall:.1f}x / {reference_cpu / cpu:.1f}x |")
+    if pictures_times:
         wall, cpu = min(pictures_times), min(pictures_cpu)
         print(f"| the whole command on the run as `m3vsnet infer` writes it (with colors/; best of "
               f"{len(pictures_times)}) | {wall:.2f} | {cpu:.2f} | {count} | {reference_seconds / wall:.1f}x / "
@@ -239,7 +248,7 @@ def bench_case(run_dir: Path, case: str, repeat: int, reference_repeat: int = 1,
     for name, wall, cpu in results:
         met = min(reference_seconds / wall, reference_cpu / cpu) >= 10 and identical >= 0.99
         print(f"target (>= 10x in wall and CPU time, >= 99% identical masks), {name}: {'met' if met else 'NOT met'}")
-    if command:
+    if pictures_times:
         same = np.array_equal(fuse_run(run_dir, options, progress=False).colors,
                               fuse_run(with_color_pictures(run_dir), options, progress=False).colors)
         print(f"colours read from colors/ equal those sampled from the images: {'yes' if same else 'NO'}")

@@ -51,13 +51,15 @@ def load_average() -> str:
 
 
 def run_reconstruct(scene: Path, out: Path, ids: list[int], backend: str, precision: str, threads: int,
-                    model: Path) -> dict:
+                    model: Path, volume: str | None = None) -> dict:
     """One ``m3vsnet reconstruct`` process; its wall seconds and the stage times of its report."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "m3vsnet", "reconstruct", str(scene), "--out", str(out), "--model", str(model),
            "--only", ",".join(map(str, ids)), "--backend", backend, "--precision", precision,
            "--threads", str(threads), "--quiet"]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    if volume is not None:  # the cost volume's implementation (runtime/engine/warpkernel.py)
+        env["M3VSNET_COST_VOLUME"] = volume
     started = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - started
@@ -97,6 +99,11 @@ def depth_agreement(run: Path, base: Path, ids: list[int]) -> tuple[float, float
     return float(np.mean(np.concatenate(within))), float(np.mean(np.concatenate(diffs)))
 
 
+def variant_name(backend: str, precision: str, volume: str | None = None) -> str:
+    """How a variant is named in the tables: ``BACKEND PRECISION`` (and the cost volume's path when asked)."""
+    return f"{backend} {precision}" + (f", {volume} cost volume" if volume else "")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", type=Path, default=DEFAULT_SCENE, help="MVSNet-layout scene at 640x512")
@@ -107,7 +114,8 @@ def main() -> int:
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--eager-repeats", type=int, default=2, help="timed eager views after a warm-up")
     parser.add_argument("--variants", default="onnxruntime:fp32,openvino:bf16",
-                        help="comma-separated BACKEND:PRECISION pairs (the first is the depth baseline)")
+                        help="comma-separated BACKEND:PRECISION[:VOLUME] (the first is the depth baseline); VOLUME "
+                             "numpy runs the cost volume's NumPy path instead of the fused kernel")
     parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT, help="the model's checkpoint (eager)")
     parser.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="the exported model (reconstruct)")
     args = parser.parse_args()
@@ -122,7 +130,7 @@ def main() -> int:
     depth_num = load_model(args.model, threads=1, backend="onnxruntime").info.depth_num
     num_views = 3
     ids = sorted(read_pairs(args.scene / "pair.txt"))[:args.views]
-    variants = [tuple(v.split(":")) for v in args.variants.split(",") if v]
+    variants = [(v.split(":") + [None])[:3] for v in args.variants.split(",") if v]
     work = Path(tempfile.mkdtemp(prefix="m3vsnet-bench-reconstruct-"))
     loads = [load_average()]
     results: dict[str, list[dict]] = {}
@@ -131,13 +139,14 @@ def main() -> int:
                           args.eager_repeats, work)
         results.setdefault("eager", []).append(eager)
         print(f"round {round_index + 1} eager: {eager.get('seconds', eager.get('error'))}", file=sys.stderr)
-        for backend, precision in variants:
-            name = f"{backend} {precision}"
-            outcome = run_reconstruct(args.scene, work / f"{backend}-{precision}", ids, backend, precision,
-                                      args.threads, args.model)
+        for backend, precision, volume in variants:
+            name = variant_name(backend, precision, volume)
+            folder = name.replace(" ", "-").replace(",", "")
+            outcome = run_reconstruct(args.scene, work / folder, ids, backend, precision,
+                                      args.threads, args.model, volume)
             if 0 < args.short_views < len(ids) and "seconds" in outcome:
-                short = run_reconstruct(args.scene, work / f"{backend}-{precision}-short", ids[:args.short_views],
-                                        backend, precision, args.threads, args.model)
+                short = run_reconstruct(args.scene, work / f"{folder}-short", ids[:args.short_views],
+                                        backend, precision, args.threads, args.model, volume)
                 if "seconds" in short:
                     outcome["marginal"] = (outcome["seconds"] - short["seconds"]) / (len(ids) - args.short_views)
             results.setdefault(name, []).append(outcome)
@@ -162,10 +171,10 @@ def main() -> int:
     if eager_seconds is not None:
         print(f"| published network, PyTorch eager forward (network only, after a warm-up) | {eager_seconds:.2f} | "
               f"- | - | 1.00 | - | - | - | - |")
-    base_name = f"{variants[0][0]} {variants[0][1]}"
+    base_name = variant_name(*variants[0])
     base_run = next((Path(r["run"]) for r in results.get(base_name, []) if "run" in r), None)
-    for backend, precision in variants:
-        name = f"{backend} {precision}"
+    for variant in variants:
+        name = variant_name(*variant)
         rounds = [r for r in results[name] if "seconds" in r]
         if not rounds:
             print(f"| reconstruct, {name} | {results[name][0].get('error')} | - | - | - | - | - | - | - |")
@@ -185,11 +194,17 @@ def main() -> int:
         marginal_ratio = f"{marginal / eager_seconds:.2f}" if marginal is not None and eager_seconds else "-"
         print(f"| reconstruct, {name} | {per_view:.2f} | {infer:.2f} | {fuse:.2f} | {ratio} | {marginal_text} | "
               f"{marginal_ratio} | {agree} | {mean} |")
+    eager_rounds = results.get("eager", [])
     for name, rounds in results.items():
         per_round = [f"{r['seconds'] / (1 if name == 'eager' else len(ids)):.2f}" for r in rounds if "seconds" in r]
         marginals = [f"{r['marginal']:.2f}" for r in rounds if "marginal" in r]
+        # each round's ratios to that round's eager forward (the machine's speed of the moment on both sides)
+        ratios = [f"{r['seconds'] / len(ids) / e['seconds']:.2f}" + (f" (marginal {r['marginal'] / e['seconds']:.2f})"
+                                                                     if "marginal" in r else "")
+                  for r, e in zip(rounds, eager_rounds) if "seconds" in r and "seconds" in e] if name != "eager" else []
         print(f"\n{name}: s/view per round {', '.join(per_round)}" +
               (f"; marginal s/view per round {', '.join(marginals)}" if marginals else "") +
+              (f"; / eager per round {', '.join(ratios)}" if ratios else "") +
               (f"; network line: {rounds[0].get('network')}" if rounds and rounds[0].get("network") else ""))
     shutil.rmtree(work, ignore_errors=True)
     return 0

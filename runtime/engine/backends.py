@@ -13,7 +13,7 @@ chooses who runs them and wraps each engine behind one small interface (:class:`
   :func:`select`).  onnxruntime's CPU provider has no bf16 convolutions, so it runs fp32 only.
 
 Precision applies to the head stage (the 3D U-Net, most of the work) only: the variance volume is
-built in float32 NumPy (:mod:`m3vsnet.runtime.engine.costvolume`), the feature stage runs in fp32 (in bf16
+built in float32 on the CPU (:mod:`m3vsnet.runtime.engine.costvolume`), the feature stage runs in fp32 (in bf16
 it tripled the depth error for 0.08 s per view), and the normal-depth refinement, its own stage in
 current exports, runs in fp32 (in bf16 it carried most of the head's error).  int8 is a second head
 graph in the model (``stage_head_int8``: static QDQ with per-channel weights, calibrated at export,
