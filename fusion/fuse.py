@@ -684,21 +684,21 @@ def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: Fusion
     """:func:`fuse_views`'s work: the filter of every view (only the kept pixels' indices and depths are
     kept; each view's colours start on ``colorer`` at once), then the cloud's arrays at their exact
     size, each view filling its part: no second copy of the whole cloud.  Both passes run on every CPU
-    (threads: NumPy and OpenCV release the GIL); the cloud is the one-thread cloud, bit for bit.  ``record_views``: each point's
-    views (the reference and the sources that agreed) in ``cloud.point_views``."""
+    (threads: NumPy and OpenCV release the GIL); the cloud is the one-thread cloud, bit for bit.
+    ``record_views``: each point's views (the reference and the sources that agreed) in ``cloud.point_views``."""
     available = set(views)
     agreeing = {}
     sources_of = {ref_id: select_sources(pairs, ref_id, options.num_sources, available) for ref_id in sorted(views)}
     for ref_id, source_ids in sources_of.items():
         if not source_ids:
             log.warning("view %d has no sources in pair.txt among the loaded views; it adds no points", ref_id)
-    workspaces = threading.local()  # one filter workspace per thread, reused for all its views
+    workers = filter_workers(len(views))
+    workspaces = threading.local()  # one filter workspace per thread (the caller's on one), reused for its views
 
     def filter_view(ref_id: int):
         workspace_of = getattr(workspaces, "workspace", None)
         if workspace_of is None:
-            workspace_of = workspaces.workspace = workspace if threading.current_thread() is threading.main_thread() \
-                else FilterWorkspace()
+            workspace_of = workspaces.workspace = workspace if workers == 1 else FilterWorkspace()
         ref = views[ref_id]
         return filter_depth_map(ref.depth, projected[ref_id],
                                 [(views[s].depth, projected[s]) for s in sources_of[ref_id]], ref.confidence,
@@ -706,7 +706,7 @@ def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: Fusion
                                 inputs_clean=True, workspace=workspace_of, record_agreement=record_views)
 
     # the views are filtered on every CPU (NumPy and OpenCV release the GIL); results in view order
-    for ref_id, result in zip(sources_of, _map_in_threads(filter_view, list(sources_of), filter_workers(len(views)))):
+    for ref_id, result in zip(sources_of, _map_in_threads(filter_view, list(sources_of), workers)):
         ref, source_ids = views[ref_id], sources_of[ref_id]
         kept[ref_id] = (result.kept_rows, result.kept_cols, result.kept_depth)
         if record_views:  # the reference itself, then the sources that agreed

@@ -438,3 +438,23 @@ def test_a_head_of_an_earlier_layout_runs_the_whole_graph(tmp_path, caplog):
     feeds = network_inputs(images, cams, cams[0].depth_hypotheses(48), model.info.image_mean, model.info.image_std)
     staged = DepthModel(DEMO_MODEL_PATH, threads=1, **EXACT).run(**feeds)["depth"]
     np.testing.assert_allclose(model.run(**feeds)["depth"], staged, rtol=1e-4)
+
+
+def test_a_kernel_that_cannot_be_built_leaves_the_numpy_path(monkeypatch, caplog):
+    """Numba installed but the kernel not buildable (a broken install): ``auto`` warns once and builds the
+    NumPy path's volume; asking for the kernel is an error; the run's network line says NumPy."""
+    from m3vsnet.runtime.engine import warpkernel
+
+    features, proj, depth_values = rig_inputs(depth_num=8)
+    expected = variance_volume(features[0], list(features[1:]), proj, depth_values, method="numpy")
+    monkeypatch.setattr(warpkernel, "_numba_installed", lambda: True)
+    monkeypatch.setattr(warpkernel, "_KERNEL", [])
+    monkeypatch.setattr(warpkernel, "_variance_planes", "not a function")   # numba.njit refuses it
+    with caplog.at_level("WARNING", logger="m3vsnet"):
+        volume = variance_volume(features[0], list(features[1:]), proj, depth_values)
+    np.testing.assert_array_equal(volume, expected)
+    assert sum("fused kernel is not available" in r.getMessage() for r in caplog.records) == 1
+    assert not warpkernel.available()
+    with pytest.raises(RuntimeError, match="Numba"):
+        variance_volume(features[0], list(features[1:]), proj, depth_values, method="kernel")
+    assert "cost volume float32 NumPy" in DepthModel(DEMO_MODEL_PATH, threads=1, **EXACT).describe_run()

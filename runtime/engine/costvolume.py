@@ -216,7 +216,12 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
                            f"{warpkernel.IMPLEMENTATION_VARIABLE} not set to numpy")
     if method not in ("auto", "kernel", "numpy"):
         raise ValueError(f"method must be auto, kernel or numpy, not {method!r}")
-    if method == "kernel" or (method == "auto" and warpkernel.available()):
+    use_kernel = method == "kernel" or (method == "auto" and warpkernel.available())
+    if use_kernel and warpkernel.kernel() is None:  # Numba installed but the kernel cannot be built
+        if method == "kernel":
+            raise RuntimeError("the fused cost volume kernel could not be built (see the warning)")
+        use_kernel = False
+    if use_kernel:
         rows_of = np.stack([source.rows for source in sources]) if len({s.rows.shape for s in sources}) == 1 else None
         if rows_of is not None:  # (sources of different sizes, never made by the engine, take the NumPy path)
             strides = np.array([source.row_stride for source in sources], np.int64)

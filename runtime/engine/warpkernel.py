@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import logging
 import os
 import threading
 
@@ -27,13 +28,15 @@ import numpy as np
 #: Environment variable that selects the cost volume's implementation: ``numpy`` forces the NumPy path.
 IMPLEMENTATION_VARIABLE = "M3VSNET_COST_VOLUME"
 
+log = logging.getLogger("m3vsnet")
+
 
 def available() -> bool:
     """Whether the fused kernel can run: Numba is installed and the NumPy path is not forced (a look at
     the installed packages: Numba itself is imported by :func:`warm_up` or the first volume)."""
     if os.environ.get(IMPLEMENTATION_VARIABLE, "").strip().lower() == "numpy":
         return False
-    return _numba_installed()
+    return _numba_installed() and (not _KERNEL or _KERNEL[0] is not None)
 
 
 @functools.lru_cache(maxsize=1)
@@ -41,13 +44,70 @@ def _numba_installed() -> bool:
     return importlib.util.find_spec("numba") is not None
 
 
-_KERNEL: list = []
+def _variance_planes(ref, ref_sq, rows, strides, sizes, rays, translations, depths, first, last, scale,
+                     inv_views, min_depth, out):  # pragma: no cover - compiled by Numba
+    """The kernel, for Numba to compile (:func:`variance_planes` is its interface)."""
+    sources = rows.shape[0]
+    height, width, channels = out.shape[1], out.shape[2], out.shape[3]
+    total = np.empty(channels, np.float32)
+    squares = np.empty(channels, np.float32)
+    minus_one = np.float32(-1.0)
+    one = np.float32(1.0)
+    for d in range(first, last):
+        depth = depths[d]
+        for row in range(height):
+            for col in range(width):
+                p = row * width + col
+                for c in range(channels):
+                    total[c] = ref[p, c]
+                    squares[c] = ref_sq[p, c]
+                for s in range(sources):
+                    px = rays[s, 0, p] * depth + translations[s, 0]
+                    py = rays[s, 1, p] * depth + translations[s, 1]
+                    pz = rays[s, 2, p] * depth + translations[s, 2]
+                    if pz > min_depth:
+                        x = px / pz
+                        y = py / pz
+                    else:                      # behind the source camera: a zero tap
+                        x = minus_one
+                        y = minus_one
+                    x = min(max(x, minus_one), np.float32(sizes[s, 0]))
+                    y = min(max(y, minus_one), np.float32(sizes[s, 1]))
+                    x0 = np.floor(x)
+                    y0 = np.floor(y)
+                    fx = x - x0
+                    fy = y - y0
+                    gx = one - fx
+                    gy = one - fy
+                    fy = fy * scale
+                    gy = gy * scale
+                    w00 = gx * gy
+                    w01 = fx * gy
+                    w10 = gx * fy
+                    w11 = fx * fy
+                    stride = strides[s]
+                    base = (np.int64(y0) + 1) * stride + np.int64(x0) + 1
+                    for c in range(channels):
+                        sample = w00 * rows[s, base, c]
+                        sample += w01 * rows[s, base + 1, c]
+                        sample += w10 * rows[s, base + stride, c]
+                        sample += w11 * rows[s, base + stride + 1, c]
+                        total[c] += sample
+                        squares[c] += sample * sample
+                for c in range(channels):
+                    mean_sq = total[c] * total[c]
+                    mean_sq *= inv_views
+                    out[d, row, col, c] = squares[c] - mean_sq
+
+
+_KERNEL: list = []          # the compiled kernel, or None when it could not be built
 _KERNEL_LOCK = threading.Lock()
 
 
-def _compiled():
-    """The jitted kernel: compiled, or loaded from Numba's cache, on the first call (a second thread
-    waits for the first one's)."""
+def kernel():
+    """The compiled kernel, built (compiled, or loaded from Numba's cache) on the first call, or None
+    when it cannot be (a warning says why once; the NumPy path runs then).  A second thread waits for the
+    first one's build."""
     with _KERNEL_LOCK:
         if not _KERNEL:
             _KERNEL.append(_build())
@@ -55,71 +115,23 @@ def _compiled():
 
 
 def _build():
-    """Define (and so compile or load) the kernel."""
-    import numba
+    """Compile :func:`_variance_planes` for its one signature (any strides for the output: a strip of a
+    larger volume included), cached on disk where a cache folder is writable."""
+    try:
+        import numba
 
-    f32, i64 = numba.float32, numba.int64
-    signature = numba.void(f32[:, ::1], f32[:, ::1], f32[:, :, ::1], i64[::1], i64[:, ::1], f32[:, :, ::1],
-                           f32[:, ::1], f32[::1], i64, i64, f32, f32, f32, f32[:, :, :, :])
-
-    # one signature (any strides for the output, a strip of a larger volume included): compiled or loaded
-    # from the cache when this runs, not at the first call
-    @numba.njit(signature, cache=True, nogil=True, boundscheck=False, error_model="numpy")
-    def variance_planes(ref, ref_sq, rows, strides, sizes, rays, translations, depths, first, last, scale,
-                        inv_views, min_depth, out):
-        sources = rows.shape[0]
-        height, width, channels = out.shape[1], out.shape[2], out.shape[3]
-        total = np.empty(channels, np.float32)
-        squares = np.empty(channels, np.float32)
-        minus_one = np.float32(-1.0)
-        one = np.float32(1.0)
-        for d in range(first, last):
-            depth = depths[d]
-            for row in range(height):
-                for col in range(width):
-                    p = row * width + col
-                    for c in range(channels):
-                        total[c] = ref[p, c]
-                        squares[c] = ref_sq[p, c]
-                    for s in range(sources):
-                        px = rays[s, 0, p] * depth + translations[s, 0]
-                        py = rays[s, 1, p] * depth + translations[s, 1]
-                        pz = rays[s, 2, p] * depth + translations[s, 2]
-                        if pz > min_depth:
-                            x = px / pz
-                            y = py / pz
-                        else:                      # behind the source camera: a zero tap
-                            x = minus_one
-                            y = minus_one
-                        x = min(max(x, minus_one), np.float32(sizes[s, 0]))
-                        y = min(max(y, minus_one), np.float32(sizes[s, 1]))
-                        x0 = np.floor(x)
-                        y0 = np.floor(y)
-                        fx = x - x0
-                        fy = y - y0
-                        gx = one - fx
-                        gy = one - fy
-                        fy = fy * scale
-                        gy = gy * scale
-                        w00 = gx * gy
-                        w01 = fx * gy
-                        w10 = gx * fy
-                        w11 = fx * fy
-                        stride = strides[s]
-                        base = (np.int64(y0) + 1) * stride + np.int64(x0) + 1
-                        for c in range(channels):
-                            sample = w00 * rows[s, base, c]
-                            sample += w01 * rows[s, base + 1, c]
-                            sample += w10 * rows[s, base + stride, c]
-                            sample += w11 * rows[s, base + stride + 1, c]
-                            total[c] += sample
-                            squares[c] += sample * sample
-                    for c in range(channels):
-                        mean_sq = total[c] * total[c]
-                        mean_sq *= inv_views
-                        out[d, row, col, c] = squares[c] - mean_sq
-
-    return variance_planes
+        f32, i64 = numba.float32, numba.int64
+        signature = numba.void(f32[:, ::1], f32[:, ::1], f32[:, :, ::1], i64[::1], i64[:, ::1], f32[:, :, ::1],
+                               f32[:, ::1], f32[::1], i64, i64, f32, f32, f32, f32[:, :, :, :])
+        options = {"nogil": True, "boundscheck": False, "error_model": "numpy"}
+        try:
+            return numba.njit(signature, cache=True, **options)(_variance_planes)
+        except RuntimeError:  # no writable cache folder: compile for this process only
+            return numba.njit(signature, **options)(_variance_planes)
+    except Exception as exc:  # noqa: BLE001 - a broken Numba install must not stop inference
+        log.warning("the cost volume's fused kernel is not available (%s: %s); the NumPy path runs",
+                    type(exc).__name__, str(exc).splitlines()[0][:200] if str(exc) else "")
+        return None
 
 
 def warm_up() -> None:
@@ -127,7 +139,7 @@ def warm_up() -> None:
     volume does not wait for it (0.6 s from the cache here, mostly Numba's import): the engine calls it
     while the network's graphs compile."""
     if available():
-        threading.Thread(target=_compiled, name="m3vsnet-warm-kernel", daemon=True).start()
+        threading.Thread(target=kernel, name="m3vsnet-warm-kernel", daemon=True).start()
 
 
 def variance_planes(ref: np.ndarray, ref_sq: np.ndarray, rows: np.ndarray, strides: np.ndarray, sizes: np.ndarray,
@@ -142,5 +154,9 @@ def variance_planes(ref: np.ndarray, ref_sq: np.ndarray, rows: np.ndarray, strid
     strides, ``sizes`` ``(S, 2)`` their maps' width and height; ``rays`` ``(S, 3, P)`` and
     ``translations`` ``(S, 3)``: each source's ``M_s[:3, :3] (u, v, 1)`` and ``M_s[:3, 3]``; ``depths``
     ``(D,)``.  Releases the GIL, so threads may fill disjoint planes at once."""
-    _compiled()(ref, ref_sq, rows, strides, sizes, rays, translations, depths, planes.start, planes.stop,
-                np.float32(scale), np.float32(inv_views), np.float32(min_depth), out)
+    compiled = kernel()
+    if compiled is None:
+        raise RuntimeError("the cost volume's fused kernel could not be built (see the warning); the NumPy path "
+                           f"runs with {IMPLEMENTATION_VARIABLE}=numpy")
+    compiled(ref, ref_sq, rows, strides, sizes, rays, translations, depths, planes.start, planes.stop,
+             np.float32(scale), np.float32(inv_views), np.float32(min_depth), out)
