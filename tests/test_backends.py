@@ -328,3 +328,45 @@ def test_non_finite_refined_pixels_keep_their_initial_depth(feeds, fp32):
     assert np.isfinite(out["depth"]).all()
     np.testing.assert_array_equal(out["depth"].reshape(-1)[:3], out["depth_initial"].reshape(-1)[:3])
     np.testing.assert_array_equal(out["depth"].reshape(-1)[3:], fp32["depth"].reshape(-1)[3:])
+
+
+def test_openvino_compiles_the_head_and_refinement_while_the_first_volume_is_built(monkeypatch):
+    """On OpenVINO (which compiles per shape) the first view starts compiling the head for its window and
+    the refinement for its map on threads before its cost volume; the view's run then reuses exactly
+    those compilations (no second compile) and its depth is that of onnxruntime's dynamic graphs."""
+    pytest.importorskip("openvino")
+    from m3vsnet.export.onnx_export import synthetic_views
+    from m3vsnet.runtime.engine.backends import OpenVinoGraph
+    from m3vsnet.runtime.engine.inputs import network_inputs
+    from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH, DepthModel
+
+    prepared, compiled = [], []
+    prepare = OpenVinoGraph.prepare
+
+    def recording_prepare(self, shapes):
+        prepared.append((self.inputs[0], dict(shapes)))
+        prepare(self, shapes)
+
+    class CountingCore:  # the graph's OpenVINO core, counting its compilations
+        def __init__(self, core, name):
+            self.core, self.name = core, name
+
+        def compile_model(self, *args, **kwargs):
+            compiled.append(self.name)
+            return self.core.compile_model(*args, **kwargs)
+
+    monkeypatch.setattr(OpenVinoGraph, "prepare", recording_prepare)
+    model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="openvino", precision="fp32")
+    for graph in model.stages.values():
+        graph.core = CountingCore(graph.core, graph.inputs[0])
+    images, cams = synthetic_views(160, 128, 3, seed=4)
+    feeds = network_inputs(images, cams, cams[0].depth_hypotheses(model.info.depth_num), model.info.image_mean,
+                           model.info.image_std)
+    depth = model.run(**feeds)["depth"]
+    assert [name for name, _ in prepared] == ["variance", "depth_initial"]            # the head, the refinement
+    assert prepared[0][1]["variance"] == (model.info.depth_num + 2, 32, 40, 32)
+    assert sorted(compiled) == ["depth_initial", "images", "variance"]                # each stage once
+    reference = DepthModel(DEMO_MODEL_PATH, threads=1, backend="onnxruntime", precision="fp32").run(**feeds)["depth"]
+    assert np.max(np.abs(depth - reference) / reference) < 1e-3
+    model.run(**feeds)
+    assert len(compiled) == 3                                                           # the next view: none

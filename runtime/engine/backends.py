@@ -34,6 +34,7 @@ import importlib.util
 import logging
 import json
 import subprocess
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -256,6 +257,10 @@ class Graph:
         """The rank of input ``name`` (None when the graph has no such input)."""
         raise NotImplementedError
 
+    def prepare(self, shapes: dict[str, tuple[int, ...]]) -> None:
+        """Get ready, on another thread, for feeds of these shapes (an engine that compiles per shape starts
+        compiling); the next :meth:`run` of them waits for it.  Nothing to do for engines with dynamic shapes."""
+
 
 class OnnxRuntimeGraph(Graph):
     """An onnxruntime session of a graph (file name or serialized bytes) on the CPU or CUDA provider.
@@ -327,20 +332,38 @@ class OpenVinoGraph(Graph):
                        "INFERENCE_NUM_THREADS": int(threads), "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1}
         self.cache = max(1, cache)
         self._compiled: collections.OrderedDict[tuple, object] = collections.OrderedDict()
+        self._lock = threading.Lock()      # one compilation at a time; run() waits for prepare()'s
 
     def _request(self, shapes: tuple):
-        request = self._compiled.get(shapes)
-        if request is not None:
-            self._compiled.move_to_end(shapes)
+        with self._lock:
+            request = self._compiled.get(shapes)
+            if request is not None:
+                self._compiled.move_to_end(shapes)
+                return request
+            while len(self._compiled) >= self.cache:
+                self._compiled.popitem(last=False)  # free the least recent shape's buffers first
+            model = self.model.clone()
+            model.reshape(dict(zip(self.inputs, (list(shape) for shape in shapes))))
+            request = self.core.compile_model(model, "CPU", self.config).create_infer_request()
+            self._compiled[shapes] = request
+            log.debug("OpenVINO compiled %s for %s", self.inputs, shapes)
             return request
-        while len(self._compiled) >= self.cache:
-            self._compiled.popitem(last=False)  # free the least recent shape's buffers first
-        model = self.model.clone()
-        model.reshape(dict(zip(self.inputs, (list(shape) for shape in shapes))))
-        request = self.core.compile_model(model, "CPU", self.config).create_infer_request()
-        self._compiled[shapes] = request
-        log.debug("OpenVINO compiled %s for %s", self.inputs, shapes)
-        return request
+
+    def prepare(self, shapes: dict[str, tuple[int, ...]]) -> None:
+        """Compile for feeds of ``shapes`` on a thread (OpenVINO compiles with the GIL released), so that the
+        compilation overlaps what the caller does next: for the head, the cost volume of the first view."""
+        key = tuple(tuple(shapes[name]) for name in self.inputs)
+        with self._lock:
+            if key in self._compiled:
+                return
+
+        def compile_quietly() -> None:
+            try:
+                self._request(key)
+            except Exception as exc:  # noqa: BLE001 - run() compiles again and raises the error where it belongs
+                log.debug("OpenVINO could not prepare %s: %s", key, exc)
+
+        threading.Thread(target=compile_quietly, name="m3vsnet-compile", daemon=True).start()
 
     def run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         arrays = [np.ascontiguousarray(feeds[name], dtype=np.float32) for name in self.inputs]

@@ -350,6 +350,19 @@ class DepthModel:
         values = head.run({name: np.ascontiguousarray(feeds[name], dtype=np.float32) for name in head.inputs})
         return dict(zip(head.outputs, values))
 
+    def prepare(self, variance_shape: tuple[int, ...], window: tuple[int, int], depth_map: tuple[int, int]) -> None:
+        """Start compiling, on threads, the head for windows of ``window`` ``(h, w)`` with a volume of
+        ``variance_shape`` and the refinement for a depth map of ``depth_map`` ``(h, w)``, where the engine
+        compiles per shape (OpenVINO): the compilation then overlaps the first view's cost volume."""
+        window_shapes = {"variance": tuple(variance_shape), "depth_values": (1, int(variance_shape[0]) - 2),
+                         "inv_intrinsics": (1, 3, 3), "guide": (1, 3, *window)}
+        head = self.stages["head"]
+        head.prepare({name: window_shapes[name] for name in head.inputs})
+        refine = self.stages.get("refine")
+        if refine is not None:
+            map_shapes = {"depth_initial": (1, *depth_map), "inv_intrinsics": (1, 3, 3), "guide": (1, 3, *depth_map)}
+            refine.prepare({name: map_shapes[name] for name in refine.inputs})
+
     def run_refine(self, depth_initial: np.ndarray, inv_intrinsics: np.ndarray, guide: np.ndarray) -> np.ndarray:
         """The refined depth ``(1, h, w)`` of the whole map (``depth_initial`` for a model without the
         refinement)."""

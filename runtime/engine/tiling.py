@@ -228,6 +228,8 @@ def run_tiled(model, images: np.ndarray, proj_matrices: np.ndarray, depth_values
     padded[:plane] = 0.0                       # planes -1 and D: the first convolution's padding
     padded[-plane:] = 0.0
     variance = padded.reshape(depth_num + 2, tiles[0].window.height, tiles[0].window.width, channels)
+    if hasattr(model, "prepare"):  # the head and refinement compile while the first volume is built
+        model.prepare(variance.shape, (tiles[0].window.height, tiles[0].window.width), (height, width))
     for piece in tile_volumes(features[0], sources, proj_matrices[0], values[0], order_tiles(tiles), variance[1:-1],
                               threads):
         window = piece.window
