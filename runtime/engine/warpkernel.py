@@ -5,7 +5,7 @@ each plane and block of pixels takes the bilinear weights, a sparse product per 
 over the block's sums and squares, memory-bound at a few percent of the CPU's peak.  This kernel does
 the same arithmetic, in the same order, in one pass per voxel: for every reference pixel and plane, the
 source pixel ``M_s (u d, v d, d, 1)``, its four bilinear taps over the source's channels-last rows, the
-running sum and sum of squares in registers, and the variance written once.  The result equals the
+running sum and sum of squares of the row in the cache, and the variance written once.  The result equals the
 NumPy path bit for bit (``tests/test_tiling.py``): the same float32 operations in the same order, no
 fused multiply-adds (Numba's default keeps IEEE semantics).
 
@@ -46,33 +46,40 @@ def _numba_installed() -> bool:
 
 def _variance_planes(ref, ref_sq, rows, strides, sizes, rays, translations, depths, first, last, scale,
                      inv_views, min_depth, out):  # pragma: no cover - compiled by Numba
-    """The kernel, for Numba to compile (:func:`variance_planes` is its interface)."""
+    """The kernel, for Numba to compile (:func:`variance_planes` is its interface).  Row by row of the
+    window: the reference's sums and squares, then per source the row's coordinates and bilinear weights
+    (a loop the compiler vectorises), then its taps; then the row's variance."""
     sources = rows.shape[0]
     height, width, channels = out.shape[1], out.shape[2], out.shape[3]
-    total = np.empty(channels, np.float32)
-    squares = np.empty(channels, np.float32)
+    total = np.empty((width, channels), np.float32)
+    squares = np.empty((width, channels), np.float32)
+    weights = np.empty((4, width), np.float32)
+    bases = np.empty(width, np.int64)
     minus_one = np.float32(-1.0)
     one = np.float32(1.0)
     for d in range(first, last):
         depth = depths[d]
         for row in range(height):
+            start = row * width
             for col in range(width):
-                p = row * width + col
                 for c in range(channels):
-                    total[c] = ref[p, c]
-                    squares[c] = ref_sq[p, c]
-                for s in range(sources):
+                    total[col, c] = ref[start + col, c]
+                    squares[col, c] = ref_sq[start + col, c]
+            for s in range(sources):
+                stride = strides[s]
+                x_max = np.float32(sizes[s, 0])
+                y_max = np.float32(sizes[s, 1])
+                for col in range(width):
+                    p = start + col
                     px = rays[s, 0, p] * depth + translations[s, 0]
                     py = rays[s, 1, p] * depth + translations[s, 1]
                     pz = rays[s, 2, p] * depth + translations[s, 2]
-                    if pz > min_depth:
-                        x = px / pz
-                        y = py / pz
-                    else:                      # behind the source camera: a zero tap
-                        x = minus_one
-                        y = minus_one
-                    x = min(max(x, minus_one), np.float32(sizes[s, 0]))
-                    y = min(max(y, minus_one), np.float32(sizes[s, 1]))
+                    in_front = pz > min_depth
+                    safe = pz if in_front else one
+                    x = px / safe if in_front else minus_one      # behind the source camera: a zero tap
+                    y = py / safe if in_front else minus_one
+                    x = min(max(x, minus_one), x_max)
+                    y = min(max(y, minus_one), y_max)
                     x0 = np.floor(x)
                     y0 = np.floor(y)
                     fx = x - x0
@@ -81,23 +88,26 @@ def _variance_planes(ref, ref_sq, rows, strides, sizes, rays, translations, dept
                     gy = one - fy
                     fy = fy * scale
                     gy = gy * scale
-                    w00 = gx * gy
-                    w01 = fx * gy
-                    w10 = gx * fy
-                    w11 = fx * fy
-                    stride = strides[s]
-                    base = (np.int64(y0) + 1) * stride + np.int64(x0) + 1
+                    weights[0, col] = gx * gy
+                    weights[1, col] = fx * gy
+                    weights[2, col] = gx * fy
+                    weights[3, col] = fx * fy
+                    bases[col] = (np.int64(y0) + 1) * stride + np.int64(x0) + 1
+                for col in range(width):
+                    base = bases[col]
+                    w00, w01, w10, w11 = weights[0, col], weights[1, col], weights[2, col], weights[3, col]
                     for c in range(channels):
                         sample = w00 * rows[s, base, c]
                         sample += w01 * rows[s, base + 1, c]
                         sample += w10 * rows[s, base + stride, c]
                         sample += w11 * rows[s, base + stride + 1, c]
-                        total[c] += sample
-                        squares[c] += sample * sample
+                        total[col, c] += sample
+                        squares[col, c] += sample * sample
+            for col in range(width):
                 for c in range(channels):
-                    mean_sq = total[c] * total[c]
+                    mean_sq = total[col, c] * total[col, c]
                     mean_sq *= inv_views
-                    out[d, row, col, c] = squares[c] - mean_sq
+                    out[d, row, col, c] = squares[col, c] - mean_sq
 
 
 _KERNEL: list = []          # the compiled kernel, or None when it could not be built
