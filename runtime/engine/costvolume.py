@@ -17,7 +17,7 @@ run on spatial windows (tiles) of it and so that no graph has to sample bilinear
 
 Two implementations give the same volume bit for bit.  The fused kernel
 (:mod:`m3vsnet.runtime.engine.warpkernel`, Numba; the default where Numba is installed) samples and
-accumulates each voxel in one pass, 2-2.5x faster.  The NumPy path works in blocks of pixels: the four
+accumulates each voxel in one pass, 2.5-3x faster.  The NumPy path works in blocks of pixels: the four
 bilinear weights of every sample times the source's feature rows as one sparse product per plane and
 block (SciPy's CSR kernel gathers and sums in one pass, 2.4x faster than a NumPy gather followed by the
 weighted sum), one source sampled for a run of :data:`SOURCE_RUN` planes before the next so that its
