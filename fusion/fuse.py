@@ -470,17 +470,11 @@ def saved_colors(colors_path: Path, depth_shape: tuple[int, int], rows: np.ndarr
     """Colours ``(N, 3)`` of depth-map pixels from a run's ``colors/`` picture (the image's colours at
     every depth-map pixel, written with the depth map); None when it does not decode or is not of the
     depth map's size (the caller then samples the image)."""
-    data = np.fromfile(str(colors_path), np.uint8)
-    flag = cv2.IMREAD_COLOR if _IMREAD_RGB is None else _IMREAD_RGB
     try:
-        picture = cv2.imdecode(data, flag | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
-    except cv2.error:
-        picture = None
-    if picture is None or picture.shape != (*depth_shape, 3):
+        picture, _ = decode_reduced(colors_path, 1.0)
+    except (ValueError, OSError, cv2.error):
         return None
-    if _IMREAD_RGB is None:
-        picture = picture[..., ::-1]
-    return picture[rows, cols]
+    return picture[rows, cols] if picture.shape == (*depth_shape, 3) else None
 
 
 #: A ``colors/`` picture is taken as the image's while the image is not newer than it by more than this
@@ -712,9 +706,7 @@ def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: Fusion
         if record_views:  # the reference itself, then the sources that agreed
             agreed = np.vstack([np.ones((1, result.kept_index.size), bool), result.kept_agreement]).T
             agreeing[ref_id] = PointViews.from_mask(np.array([ref_id, *source_ids]), agreed)
-        if ref.image_path is not None or ref.colors_path is not None:
-            colorer.submit(ref_id, ref.image_path, ref.depth.shape, result.kept_rows, result.kept_cols,
-                           ref.colors_path)
+        colorer.submit(ref_id, ref.image_path, ref.depth.shape, result.kept_rows, result.kept_cols, ref.colors_path)
         per_view[ref_id] = {"sources": source_ids, "valid": np.count_nonzero(valid_depth_mask(ref.depth)),
                             "photometric": int(result.candidate_index.size), "kept": int(result.kept_index.size)}
         bar.update()
@@ -731,7 +723,7 @@ def _filter_and_gather(views: dict[int, DepthView], pairs: dict, options: Fusion
         lift_pixels(ref.camera, rows, cols, depth, out=points[part])
         if normals is not None:
             depth_normals(ref.depth, ref.camera, rows, cols, out=normals[part])
-        colors[part] = colorer.result(ref_id) if ref.image_path is not None or ref.colors_path is not None else 255
+        colors[part] = colorer.result(ref_id)
         view_ids[part] = ref_id
 
     for _ in _map_in_threads(gather_view, list(kept), filter_workers(len(kept))):

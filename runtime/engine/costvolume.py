@@ -211,30 +211,10 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
     rays = [np.ascontiguousarray(m[:3, :3] @ pixels) for m in proj_matrices]
     inv_views = np.float32(1.0 / views)
     volume = _output_volume((len(depth_values), window.height, window.width, channels), out, buffer)
-    if method == "kernel" and not warpkernel.available():
-        raise RuntimeError(f"the fused cost volume kernel needs Numba (pip install numba) and "
-                           f"{warpkernel.IMPLEMENTATION_VARIABLE} not set to numpy")
-    if method not in ("auto", "kernel", "numpy"):
-        raise ValueError(f"method must be auto, kernel or numpy, not {method!r}")
-    use_kernel = method == "kernel" or (method == "auto" and warpkernel.available())
-    if use_kernel and warpkernel.kernel() is None:  # Numba installed but the kernel cannot be built
-        if method == "kernel":
-            raise RuntimeError("the fused cost volume kernel could not be built (see the warning)")
-        use_kernel = False
-    if use_kernel:
-        rows_of = np.stack([source.rows for source in sources]) if len({s.rows.shape for s in sources}) == 1 else None
-        if rows_of is not None:  # (sources of different sizes, never made by the engine, take the NumPy path)
-            strides = np.array([source.row_stride for source in sources], np.int64)
-            sizes = np.array([[source.width, source.height] for source in sources], np.int64)
-            ray_stack = np.ascontiguousarray(np.stack(rays))
-            translations = np.ascontiguousarray(proj_matrices[:, :3, 3])
-
-            def kernel_planes(indices: range) -> None:
-                warpkernel.variance_planes(ref, ref_sq, rows_of, strides, sizes, ray_stack, translations, depth_values,
-                                           indices, scale, float(inv_views), MIN_CAMERA_DEPTH, volume)
-
-            _over_planes(kernel_planes, len(depth_values), threads)
-            return volume
+    if _takes_kernel(method, sources):
+        _kernel_volume(ref, ref_sq, sources, rays, proj_matrices, depth_values, scale, float(inv_views), volume,
+                       threads)
+        return volume
     # blocks of whole rows: a block of each plane is a (rows, width, C) view of the volume, strided or not
     block_rows = max(1, BLOCK_PIXELS // window.width)
     blocks = [slice(r, min(r + block_rows, window.height)) for r in range(0, window.height, block_rows)]
@@ -274,6 +254,44 @@ def variance_volume(ref_features: np.ndarray, src_features: list[np.ndarray] | l
 
     _over_planes(planes, len(depth_values), threads)
     return volume
+
+
+def _takes_kernel(method: str, sources: list[SourceFeatures]) -> bool:
+    """Whether :func:`variance_volume` runs the fused kernel for ``method``: ``"kernel"`` (an error where it
+    cannot run), ``"auto"`` where it is available and builds; sources of different sizes (never made by
+    the engine) take the NumPy path."""
+    if method not in ("auto", "kernel", "numpy"):
+        raise ValueError(f"method must be auto, kernel or numpy, not {method!r}")
+    if method == "numpy":
+        return False
+    if not warpkernel.available():
+        if method == "kernel":
+            raise RuntimeError(f"the fused cost volume kernel needs Numba (pip install numba) and "
+                               f"{warpkernel.IMPLEMENTATION_VARIABLE} not set to numpy")
+        return False
+    if warpkernel.kernel() is None:  # Numba installed but the kernel cannot be built (one warning said why)
+        if method == "kernel":
+            raise RuntimeError("the fused cost volume kernel could not be built (see the warning)")
+        return False
+    return len({source.rows.shape for source in sources}) == 1
+
+
+def _kernel_volume(ref: np.ndarray, ref_sq: np.ndarray, sources: list[SourceFeatures], rays: list[np.ndarray],
+                   proj_matrices: np.ndarray, depth_values: np.ndarray, scale: float, inv_views: float,
+                   volume: np.ndarray, threads: int) -> None:
+    """Fill ``volume`` with the fused kernel (:func:`m3vsnet.runtime.engine.warpkernel.variance_planes`),
+    its planes split over ``threads``."""
+    rows = np.stack([source.rows for source in sources])
+    strides = np.array([source.row_stride for source in sources], np.int64)
+    sizes = np.array([[source.width, source.height] for source in sources], np.int64)
+    ray_stack = np.ascontiguousarray(np.stack(rays))
+    translations = np.ascontiguousarray(proj_matrices[:, :3, 3])
+
+    def planes(indices: range) -> None:
+        warpkernel.variance_planes(ref, ref_sq, rows, strides, sizes, ray_stack, translations, depth_values, indices,
+                                   scale, inv_views, MIN_CAMERA_DEPTH, volume)
+
+    _over_planes(planes, len(depth_values), threads)
 
 
 def _output_volume(shape: tuple[int, int, int, int], out: np.ndarray | None, buffer: np.ndarray | None
