@@ -11,16 +11,18 @@
 #   2. a fresh student from stage 4's weights (stage4_model.pt: no round inherits the errors of the last one's
 #      weights) trained STEPS steps on the same data and loss as stage 4 (lr 1e-4, pixel-wise terms at the input
 #      resolution) with the pseudo-label term (weight W, each sample's term capped at 8 hypothesis spacings),
-#      a checkpoint every EVERY steps (RUN/round_N/epoch_*.pt), each a candidate;
+#      a checkpoint every EVERY steps (RUN/round_N/epoch_*.pt), each a candidate; the learning rate is
+#      multiplied by DECAY after each of them (default 0.5: stage 6's constant rate passed its teacher within
+#      250 steps and then drifted);
 #   3. the candidates and the teacher scored on the real scenes (bench/select_model.py: DTU two-view sample,
 #      BK building masks, held-out synthetic seeds); the rule of docs/model-card.md picks RUN/best.pt.
-#   bash training/configs/self_train.sh DATA_DIR RUN_DIR TEACHER.pt [ROUNDS] [STEPS] [WEIGHT] [EVERY]
+#   bash training/configs/self_train.sh DATA_DIR RUN_DIR TEACHER.pt [ROUNDS] [STEPS] [WEIGHT] [EVERY] [DECAY]
 # DATA_DIR is the recipe's (its DATA-mixed and DATA-val, made by train_default_model.sh: 40 synthetic scenes and
 # the real DTU scan37/65, Strecha castle/entry/herzjesu, LLFF fern and BK building).  Every step resumes: run it
 # again after a stop and it goes on where it stopped.
 set -euo pipefail
 data=${1:?DATA_DIR}; run=${2:?RUN_DIR}; teacher=${3:?TEACHER.pt}; rounds=${4:-2}; steps=${5:-1000}
-weight=${6:-0.5}; every=${7:-250}
+weight=${6:-0.5}; every=${7:-250}; decay=${8:-0.5}
 here=$(cd "$(dirname "$0")" && pwd)
 repo=$(cd "$here/../.." && pwd)
 mkdir -p "$run" "$data-real"
@@ -43,7 +45,7 @@ for round in $(seq 1 "$rounds"); do
   fi
   start=(--init-from "$here/stage4_model.pt"); [ -f "$out/last.pt" ] && start=(--resume)
   m3vsnet train --config "$here/default_model_mixed.json" --data "$data-mixed" --val-data "$data-val" \
-    --out "$out" --pixel-loss-resolution input --lr 1e-4 --lr-decay 1 --epochs 100 --steps-per-epoch "$every" \
+    --out "$out" --pixel-loss-resolution input --lr 1e-4 --lr-decay "$decay" --lr-decay-epochs 1 --epochs 100 --steps-per-epoch "$every" \
     --val-max-samples 0 --max-steps "$steps" --pseudo-labels "$labels" --pseudo-label-weight "$weight" \
     --pseudo-label-cap 8 --quiet "${start[@]}"
   python3 "$repo/bench/select_model.py" "$out/teacher.pt" "$out"/epoch_*.pt --out "$out/select" --no-bundled
