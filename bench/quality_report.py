@@ -106,10 +106,12 @@ def make_estimators(model_path: Path, depth_num: int | None, threads: int | None
     return {"baseline": PlaneSweepEstimator(depth_num=depth_num, window=window), "model": model}, depth_num
 
 
-def run_method(estimator, scene: Path, run_dir: Path, num_views: int, depth_line: str = "auto") -> dict:
+def run_method(estimator, scene: Path, run_dir: Path, num_views: int, depth_line: str = "auto",
+               resume: bool = False) -> dict:
     from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
 
-    summary = infer_scene(scene, run_dir, InferOptions(num_views=num_views, depth_line=depth_line), estimator=estimator)
+    options = InferOptions(num_views=num_views, depth_line=depth_line, resume=resume)
+    summary = infer_scene(scene, run_dir, options, estimator=estimator)
     return summary.as_dict()
 
 

@@ -5,7 +5,9 @@ the bundled default model go through the same inference driver and fusion as ``m
 on three kinds of scene, beside the classical plane sweep (NCC, winner takes all):
 
 * **the real DTU two-view sample** (N=2, 640x512, depth 425..902.5 mm) against its ground-truth depth:
-  share of pixels within 2 / 4 / 8 mm (:mod:`quality_report`'s block);
+  share of pixels within 2 / 4 / 8 mm (:mod:`quality_report`'s block), and the same counts per block of
+  16x16 depth pixels, from which :func:`paired_standard_error` tells a real difference between two models
+  from the noise of one scene (neighbouring pixels' errors are not independent);
 * **the real BK building** (43 photos of a facade, IDR layout, no ground truth, the background blanked
   out): its depth maps (N=3, images shrunk to ``--bk-max-side``) fused with DTU's geometric checks; the
   share of the cloud's points that project inside the building's masks (dilated by ``--mask-dilation``
@@ -18,10 +20,14 @@ report's commands): candidates carry no calibrated threshold yet, and one rule m
 
 The rule that picks the checkpoint to ship is :func:`choose` (written out in docs/model-card.md).
 
+``--resume`` reuses the depth maps an earlier run wrote into the same OUT (each run's fingerprints decide
+which views are computed again), so an interrupted selection, or a rule applied again, costs the fusion
+alone.
+
 Writes ``OUT/select_model.json`` (every number, per candidate, the choice and why) and
 ``OUT/select_model.md`` (the table), and prints the table::
 
-    python bench/select_model.py CANDIDATE [CANDIDATE ...] --out DIR [--seeds 1000 1001] [--bk-max-side 800]
+    python bench/select_model.py CANDIDATE [CANDIDATE ...] --out DIR [--seeds 1000 1001] [--bk-max-side 800] [--resume]
 """
 
 from __future__ import annotations
@@ -49,6 +55,12 @@ BASELINE = "plane sweep"
 #: How much worse than the bundled model a candidate may be on the BK building's mask share (points) and still
 #: ship: the facade has no ground truth, so the masks guard against a cloud that spills, not rank models.
 BK_TOLERANCE = 2.0
+#: Side of the DTU sample's blocks (depth pixels) for the standard error of a difference between two models.
+BLOCK = 16
+#: Resamples of the block bootstrap (a fixed seed: the rule gives one answer for one results file).
+BOOTSTRAP_SAMPLES = 2000
+#: The tie tolerance (points within 4 mm) where a result carries no block counts (results written before them).
+FIXED_TIE = 0.2
 
 
 def log(message: str) -> None:
@@ -106,7 +118,8 @@ def mask_scores(points: np.ndarray, cams: dict, masks: dict[int, np.ndarray], di
             "mask_coverage_percent": 100.0 * float(np.mean(coverage)), "projections": seen}
 
 
-def bk_block(estimator, scene: Path, masks: Path, run_dir: Path, max_side: int, dilation: int) -> dict:
+def bk_block(estimator, scene: Path, masks: Path, run_dir: Path, max_side: int, dilation: int,
+             resume: bool = False) -> dict:
     """Depth maps of the BK building (N=3, longer side ``max_side``), fused with DTU's geometric checks,
     and the cloud's scores against the masks in the folder ``masks`` (:func:`mask_scores`)."""
     from m3vsnet.fusion.fuse import fuse_and_write
@@ -114,7 +127,8 @@ def bk_block(estimator, scene: Path, masks: Path, run_dir: Path, max_side: int, 
     from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
     from m3vsnet.runtime.layouts.scenes import read_scene
 
-    summary = infer_scene(scene, run_dir, InferOptions(num_views=3, max_side=max_side, progress=False),
+    summary = infer_scene(scene, run_dir, InferOptions(num_views=3, max_side=max_side, progress=False,
+                                                               resume=resume),
                           estimator=estimator)
     try:    # DTU's geometric checks with no confidence threshold, as for every scene here
         cloud, _ = fuse_and_write(run_dir, preset_options("dtu", photometric=0.0), preview=False, progress=False)
@@ -126,6 +140,43 @@ def bk_block(estimator, scene: Path, masks: Path, run_dir: Path, max_side: int, 
     return {"points": len(cloud), **scores, "infer_seconds": summary.as_dict().get("seconds")}
 
 
+# --- the DTU sample: which differences are real -----------------------------------------------------
+def dtu_block_counts(run_dir: Path, truths: dict[int, Path], thresholds=(2.0, 4.0, 8.0)) -> dict:
+    """Per block of ``BLOCK`` x ``BLOCK`` depth pixels of every view (in one fixed order): the ground-truth
+    pixels and those within each threshold (a missing depth is a miss, as in the pooled share)."""
+    from m3vsnet.runtime.formats.pfm import read_pfm
+
+    valid, within = [], {f"{t:g}": [] for t in thresholds}
+    for view, truth_path in sorted(truths.items()):
+        truth = read_pfm(truth_path).astype(np.float64)
+        depth_path = run_dir / "depth" / f"{view:08d}.pfm"
+        depth = read_pfm(depth_path).astype(np.float64) if depth_path.is_file() else np.zeros_like(truth)
+        height, width = (truth.shape[0] // BLOCK) * BLOCK, (truth.shape[1] // BLOCK) * BLOCK
+        gt_valid = np.isfinite(truth) & (truth > 0)
+        error = np.where(gt_valid & np.isfinite(depth) & (depth > 0), np.abs(depth - truth), np.inf)
+
+        def per_block(image: np.ndarray) -> list[int]:
+            cut = image[:height, :width].reshape(height // BLOCK, BLOCK, width // BLOCK, BLOCK)
+            return cut.sum(axis=(1, 3)).ravel().astype(int).tolist()
+        valid += per_block(gt_valid)
+        for t in thresholds:
+            within[f"{t:g}"] += per_block(error < t)
+    return {"block": BLOCK, "valid": valid, "within": within}
+
+
+def paired_standard_error(a: dict, b: dict, threshold: str = "4") -> float:
+    """The standard error (points) of the difference in share within ``threshold`` mm between two models'
+    DTU results, by a bootstrap over the blocks of :func:`dtu_block_counts` (both models on the same blocks);
+    NaN when either result carries no block counts."""
+    if "blocks" not in a or "blocks" not in b:
+        return float("nan")
+    valid = np.asarray(a["blocks"]["valid"], np.float64)
+    difference = np.asarray(b["blocks"]["within"][threshold], np.float64) - np.asarray(a["blocks"]["within"][threshold])
+    picks = np.random.default_rng(0).integers(0, len(valid), (BOOTSTRAP_SAMPLES, len(valid)))
+    shares = 100.0 * difference[picks].sum(axis=1) / np.maximum(valid[picks].sum(axis=1), 1.0)
+    return float(shares.std())
+
+
 # --- one method on every scene ---------------------------------------------------------------------------
 def evaluate(name: str, estimator, args, out: Path) -> dict:
     """The scores of one method (a model or the plane sweep) on the DTU sample, the BK building and the
@@ -135,19 +186,20 @@ def evaluate(name: str, estimator, args, out: Path) -> dict:
     if args.dtu.is_dir():
         log(f"{name}: DTU two-view sample")
         scene, truths = qr.dtu_two_view_scene(args.dtu, out / "scenes" / "dtu_train_sample_2view")
-        qr.run_method(estimator, scene, runs / scene.name, 2, depth_line="interval")
+        qr.run_method(estimator, scene, runs / scene.name, 2, depth_line="interval", resume=args.resume)
         result["dtu"] = qr.summarise_depth(qr.depth_scores(runs / scene.name, truths))
+        result["dtu"]["blocks"] = dtu_block_counts(runs / scene.name, truths)
     if args.bk.is_dir():
         log(f"{name}: BK building")
         result["bk"] = bk_block(estimator, args.bk, args.bk_masks or args.bk / "mask", runs / "bk_building",
-                                args.bk_max_side, args.mask_dilation)
+                                args.bk_max_side, args.mask_dilation, args.resume)
     counts, overall = [], []
     for seed in args.seeds:
         log(f"{name}: synthetic seed {seed}")
         scene = qr.synthetic_scene(out / "scenes", seed, args.size, 10)
         truths = {int(p.stem): p for p in sorted((scene / "gt" / "depth_4").glob("[0-9]*.pfm"))}
         run_dir = runs / scene.name
-        qr.run_method(estimator, scene, run_dir, 3)
+        qr.run_method(estimator, scene, run_dir, 3, resume=args.resume)
         counts.extend(qr.depth_scores(run_dir, truths))
 
         # DTU's geometric checks, no confidence threshold (candidates carry none calibrated yet), as the
@@ -169,8 +221,9 @@ def choose(results: dict[str, dict], reference: str) -> tuple[str, list[str]]:
     1. on the real DTU two-view sample, at least level with the plane sweep within 2 and within 8 mm;
     2. on the real BK building, at most :data:`BK_TOLERANCE` points below the reference's share of points
        inside the masks (a cloud that spills over the background does not ship);
-    3. of those, the highest share within 4 mm on the DTU sample; a tie (within 0.2 points) goes to the
-       lower synthetic cloud overall.
+    3. of those, the highest share within 4 mm on the DTU sample; candidates less than one standard error
+       of the difference below it (:func:`paired_standard_error`; :data:`FIXED_TIE` points for results
+       without block counts) are tied with it, and a tie goes to the lower synthetic cloud overall.
     No candidate passing 1-2: the reference stays.
     """
     base = results[BASELINE]
@@ -190,10 +243,24 @@ def choose(results: dict[str, dict], reference: str) -> tuple[str, list[str]]:
         eligible.append(name)
     if not eligible:
         return reference, reasons + [f"no candidate passes: {reference} stays"]
-    best = max(result["dtu"]["within_percent"]["4"] for name, result in results.items() if name in eligible)
-    tied = [name for name in eligible if results[name]["dtu"]["within_percent"]["4"] >= best - 0.2]
+    def within_4(name: str) -> float:
+        return results[name]["dtu"]["within_percent"]["4"]
+
+    leader = max(eligible, key=within_4)
+    tied = []
+    for name in eligible:
+        error = paired_standard_error(results[leader]["dtu"], results[name]["dtu"])
+        tolerance = error if np.isfinite(error) else FIXED_TIE
+        if within_4(name) >= within_4(leader) - tolerance:
+            tied.append(name)
+            if name != leader:
+                reasons.append(f"{name}: {within_4(leader) - within_4(name):.1f} points within 4 mm on DTU below "
+                               f"{leader}, less than the difference's standard error ({tolerance:.1f}): tied")
     chosen = min(tied, key=lambda name: results[name].get("synthetic", {}).get("cloud_overall", np.inf))
-    return chosen, reasons + [f"{chosen}: highest within 4 mm on DTU of those passing ({', '.join(eligible)})"]
+    why = (f"{chosen}: highest within 4 mm on DTU of those passing ({', '.join(eligible)})" if tied == [leader] else
+           f"{chosen}: the lowest synthetic cloud overall of those tied for the highest within 4 mm on DTU "
+           f"({', '.join(tied)})")
+    return chosen, reasons + [why]
 
 
 def table(results: dict[str, dict]) -> str:
@@ -229,6 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-bundled", action="store_true",
                         help="leave the bundled model out (the first candidate is then the reference of the rule)")
     parser.add_argument("--threads", type=int, default=None, help="inference threads")
+    parser.add_argument("--resume", action="store_true",
+                        help="reuse the depth maps an earlier run wrote into OUT (their fingerprints decide)")
     args = parser.parse_args(argv)
 
     from m3vsnet.runtime.engine.estimator import DepthEstimator

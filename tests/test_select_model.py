@@ -66,19 +66,63 @@ def test_the_rule_ships_the_best_candidate_level_with_the_plane_sweep_and_inside
                "good": result((23.0, 39.0, 55.0), bk=89.0),
                "good, cleaner cloud": result((23.0, 39.1, 55.0), bk=91.0, overall=1.5)}
     chosen, reasons = select_model.choose(results, "bundled")
-    assert chosen == "good, cleaner cloud"                      # a tie within 0.2 points: the lower overall
+    assert chosen == "good, cleaner cloud"          # no block counts: a tie within 0.2 points, the lower overall
     assert any("sharp" in r and "plane sweep" in r for r in reasons)
     assert any("spilling" in r and "masks" in r for r in reasons)
     del results["good"], results["good, cleaner cloud"]
     assert select_model.choose(results, "bundled")[0] == "bundled"
 
 
+def blocks(within_4: list[int], valid: int = 1000) -> dict:
+    return {"block": 16, "valid": [valid] * len(within_4), "within": {"2": within_4, "4": within_4, "8": within_4}}
+
+
+def test_a_gap_within_the_standard_error_of_the_dtu_blocks_is_a_tie_and_a_consistent_one_is_not():
+    results = {select_model.BASELINE: result((21.2, 33.6, 45.0)),
+               "leader": result((30.0, 50.0, 60.0), overall=2.0),
+               "close, cleaner cloud": result((30.0, 49.6, 60.0), overall=1.5)}
+    results["leader"]["dtu"]["blocks"] = blocks([500] * 10)
+    # 0.4 points below, the gap spread unevenly over the blocks (one scene's noise): a tie, the cleaner cloud ships
+    results["close, cleaner cloud"]["dtu"]["blocks"] = blocks([296, 696] * 5)
+    error = select_model.paired_standard_error(results["leader"]["dtu"], results["close, cleaner cloud"]["dtu"])
+    assert error > 1.0
+    chosen, reasons = select_model.choose(results, "leader")
+    assert chosen == "close, cleaner cloud"
+    assert any("tied" in reason for reason in reasons)
+    # the same 0.4 points, lost in every block alike: a real difference (no spread), the leader ships
+    results["close, cleaner cloud"]["dtu"]["blocks"] = blocks([496] * 10)
+    assert select_model.paired_standard_error(results["leader"]["dtu"],
+                                              results["close, cleaner cloud"]["dtu"]) == pytest.approx(0.0)
+    assert select_model.choose(results, "leader")[0] == "leader"
+
+
+def test_dtu_block_counts_count_each_block_of_each_view(tmp_path):
+    from m3vsnet.runtime.formats.pfm import write_pfm
+
+    truth = np.full((32, 48), 500.0, np.float32)              # 2 x 3 blocks of 16 x 16 depth pixels
+    truth[:16, :16] = 0.0                                     # block 0 has no ground truth
+    depth = truth + 1.0
+    depth[:16, 16:32] += 5.0                                  # block 1: 6 mm off (within 8 only)
+    depth[16:, 32:] = 0.0                                     # block 5: no depth (a miss)
+    write_pfm(tmp_path / "truth.pfm", truth)
+    (tmp_path / "run" / "depth").mkdir(parents=True)
+    write_pfm(tmp_path / "run" / "depth" / "00000000.pfm", depth)
+    counts = select_model.dtu_block_counts(tmp_path / "run", {0: tmp_path / "truth.pfm"})
+    assert counts["valid"] == [0, 256, 256, 256, 256, 256]
+    assert counts["within"]["2"] == [0, 0, 256, 256, 256, 0]
+    assert counts["within"]["8"] == [0, 256, 256, 256, 256, 0]
+    # a view whose depth map is missing counts as misses, its ground truth still counted
+    both = select_model.dtu_block_counts(tmp_path / "run", {0: tmp_path / "truth.pfm", 1: tmp_path / "truth.pfm"})
+    assert both["valid"] == counts["valid"] * 2 and both["within"]["8"][6:] == [0] * 6
+    assert np.isnan(select_model.paired_standard_error({"within_percent": {}}, {"blocks": counts}))
+
+
 def test_the_command_scores_every_method_and_writes_its_table(tmp_path):
     scene = make_synthetic_scene(tmp_path / "object", seed=2, width=160, height=128, num_views=5)
     out = tmp_path / "select"
-    code = select_model.main([str(DEMO_MODEL), "--out", str(out), "--depth-num", "48", "--seeds",
-                              "--dtu", str(tmp_path / "no-dtu"), "--bk", str(scene), "--bk-masks",
-                              str(scene / "gt" / "masks"), "--bk-max-side", "160", "--threads", "1"])
+    argv = [str(DEMO_MODEL), "--out", str(out), "--depth-num", "48", "--seeds", "--dtu", str(tmp_path / "no-dtu"),
+            "--bk", str(scene), "--bk-masks", str(scene / "gt" / "masks"), "--bk-max-side", "160", "--threads", "1"]
+    code = select_model.main(argv)
     assert code == 0
     report = json.loads((out / "select_model.json").read_text())
     assert set(report["results"]) == {select_model.BASELINE, "bundled", "m3vsnet_d48"}
@@ -91,3 +135,12 @@ def test_the_command_scores_every_method_and_writes_its_table(tmp_path):
     assert report["chosen"] == "bundled"                         # no DTU scores: nothing passes, the reference stays
     table = (out / "select_model.md").read_text()
     assert table.count("\n| ") == 3 and "m3vsnet_d48" in table      # a row per method below the header
+
+    # --resume: the depth maps are reused (not written again), the scores the same
+    depth_maps = sorted((out / "runs").glob("*/bk_building/depth/*.pfm"))
+    assert depth_maps
+    written = {path: path.stat().st_mtime_ns for path in depth_maps}
+    assert select_model.main(argv + ["--resume"]) == 0
+    assert {path: path.stat().st_mtime_ns for path in depth_maps} == written
+    again = json.loads((out / "select_model.json").read_text())
+    assert again["results"]["m3vsnet_d48"]["bk"] == report["results"]["m3vsnet_d48"]["bk"]
