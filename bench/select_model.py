@@ -120,16 +120,16 @@ def mask_scores(points: np.ndarray, cams: dict, masks: dict[int, np.ndarray], di
 
 def bk_block(estimator, scene: Path, masks: Path, run_dir: Path, max_side: int, dilation: int,
              resume: bool = False) -> dict:
-    """Depth maps of the BK building (N=3, longer side ``max_side``), fused with DTU's geometric checks,
-    and the cloud's scores against the masks in the folder ``masks`` (:func:`mask_scores`)."""
+    """Depth maps of the BK building (N=3, longer side ``max_side``, its masks ignored), fused with DTU's
+    geometric checks, and the cloud's scores against the masks in the folder ``masks`` (:func:`mask_scores`)."""
     from m3vsnet.fusion.fuse import fuse_and_write
     from m3vsnet.fusion.options import preset_options
     from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
     from m3vsnet.runtime.layouts.scenes import read_scene
 
-    summary = infer_scene(scene, run_dir, InferOptions(num_views=3, max_side=max_side, progress=False,
-                                                               resume=resume),
-                          estimator=estimator)
+    # the masks judge the cloud, so the depth is not cut to them (masks=False): a model's spill must show
+    options = InferOptions(num_views=3, max_side=max_side, progress=False, resume=resume, masks=False)
+    summary = infer_scene(scene, run_dir, options, estimator=estimator)
     try:    # DTU's geometric checks with no confidence threshold, as for every scene here
         cloud, _ = fuse_and_write(run_dir, preset_options("dtu", photometric=0.0), preview=False, progress=False)
     except InputError:    # fusion kept no point

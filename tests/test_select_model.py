@@ -7,6 +7,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -144,3 +145,20 @@ def test_the_command_scores_every_method_and_writes_its_table(tmp_path):
     assert {path: path.stat().st_mtime_ns for path in depth_maps} == written
     again = json.loads((out / "select_model.json").read_text())
     assert again["results"]["m3vsnet_d48"]["bk"] == report["results"]["m3vsnet_d48"]["bk"]
+
+
+def test_the_bk_check_sees_a_cloud_spill_past_masks_the_scene_itself_carries(tmp_path):
+    # the scene's own masks/ (left halves) are also the judge: were depth cut to them, every point would lie
+    # inside and the check could not fail; the selection ignores them, so the right halves' points count
+    scene = make_synthetic_scene(tmp_path / "object", seed=2, width=160, height=128, num_views=5)
+    (scene / "masks").mkdir()
+    for image in sorted((scene / "images").glob("*.png")):
+        mask = np.zeros((128, 160), np.uint8)
+        mask[:, :80] = 255
+        cv2.imwrite(str(scene / "masks" / image.name), mask)
+    out = tmp_path / "select"
+    assert select_model.main([str(DEMO_MODEL), "--out", str(out), "--depth-num", "48", "--seeds", "--no-bundled",
+                              "--dtu", str(tmp_path / "no-dtu"), "--bk", str(scene), "--bk-masks", str(scene / "masks"),
+                              "--bk-max-side", "160", "--mask-dilation", "0", "--threads", "1"]) == 0
+    for name, scores in json.loads((out / "select_model.json").read_text())["results"].items():
+        assert 20 < scores["bk"]["points_inside_mask_percent"] < 90, name
