@@ -8,12 +8,13 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from m3vsnet.export.precision import carry_precision_errors
+from m3vsnet.runtime.cli.argtypes import existing_file, float_range, multiple_of, output_file
+
 log = logging.getLogger("m3vsnet")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import existing_file, float_range, multiple_of, output_file
-
     parser.add_argument("checkpoint", type=existing_file("checkpoint file"), help="training checkpoint (m3vsnet train's .pt)")
     parser.add_argument("--depth-num", type=multiple_of(8, 8), default=192, metavar="D",
                         help="number of depth hypotheses fixed in the model (a multiple of 8; default 192)")
@@ -36,7 +37,6 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from m3vsnet.export.onnx_export import export_checkpoint
-    from m3vsnet.export.precision import carry_precision_errors
 
     with tempfile.TemporaryDirectory(prefix="m3vsnet-export-") as tmp:
         earlier = None

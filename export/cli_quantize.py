@@ -4,22 +4,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+
+from m3vsnet.export.precision import add_int8_head
+from m3vsnet.runtime.cli.argtypes import existing_file, int_range
+from m3vsnet.runtime.engine.model import describe_precision_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import existing_file, int_range
-
     parser.add_argument("model", type=existing_file("model file"),
                         help="an ONNX model exported by m3vsnet (rewritten atomically with the int8 head added)")
     parser.add_argument("--threads", type=int_range(1), default=None, help="threads (default: the physical cores)")
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
-
-    from m3vsnet.export.precision import add_int8_head
-    from m3vsnet.runtime.engine.model import describe_precision_error
-
     errors = add_int8_head(args.model, threads=args.threads)
     for key, measured in sorted(errors.items()):
         if "@" in key:

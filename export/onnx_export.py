@@ -46,14 +46,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.export import Dim
 
+from m3vsnet import __version__
 from m3vsnet.export.fast_head import FastHead, RefineStage
 from m3vsnet.export.precision import VERIFY_CASES, add_int8_head, measure_precisions, replace_metadata
-from m3vsnet.runtime.engine.model import INPUT_NAMES, OUTPUT_NAMES, STAGES
+from m3vsnet.runtime.engine.inputs import network_inputs
+from m3vsnet.runtime.engine.model import INPUT_NAMES, OUTPUT_NAMES, STAGES, DepthModel
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_path
 from m3vsnet.runtime.runs.fingerprint import file_sha256
 from m3vsnet.runtime.synthetic import synthetic_views  # the verification views (also imported from here)
+from m3vsnet.training.checkpoint import build_model_from_checkpoint
+from m3vsnet.training.geometry import DEPTH_SCALE, IMAGE_MEAN, IMAGE_STD
 
 log = logging.getLogger("m3vsnet")
 
@@ -133,16 +138,12 @@ class _InferenceGraph(torch.nn.Module):
 def load_network(checkpoint: str | os.PathLike) -> torch.nn.Module:
     """The M3VSNet of a checkpoint in eval mode (:class:`InputError` naming the file when it is not
     ours, truncated or of another architecture)."""
-    from m3vsnet.training.checkpoint import build_model_from_checkpoint
-
     return build_model_from_checkpoint(checkpoint).eval()
 
 
 # --- verification inputs ---------------------------------------------------------------------
 def network_feeds(images, cams, depth_num: int, mean, std) -> dict[str, np.ndarray]:
     """NumPy inputs of the network for views (the runtime's own preprocessing, so it is checked too)."""
-    from m3vsnet.runtime.engine.inputs import network_inputs
-
     return network_inputs(images, cams, cams[0].depth_hypotheses(depth_num), mean, std)
 
 
@@ -159,9 +160,6 @@ def verify_onnx(onnx_path: str | os.PathLike, model: torch.nn.Module, depth_num:
     """Run the ONNX file and PyTorch on synthetic views for each ``(width, height, N)``; per case the
     relative depth error (and confidence difference) of the whole graph, and, when the file carries
     the runtime's stages, of the staged path untiled and in tiles of :data:`VERIFY_TILE` pixels."""
-    from m3vsnet.runtime.engine.model import DepthModel
-    from m3vsnet.training.geometry import IMAGE_MEAN, IMAGE_STD
-
     runtime = DepthModel(onnx_path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
     results = []
     for width, height, views in cases:
@@ -248,8 +246,6 @@ def graph_specs(model: torch.nn.Module, depth_num: int) -> dict[str, GraphSpec]:
 
 
 def _export_dynamo(spec: GraphSpec, path: Path) -> None:
-    from torch.export import Dim
-
     dynamic = {name: ({axis: Dim.DYNAMIC for axis in spec.dynamic[name]} if name in spec.dynamic else None)
                for name in spec.inputs}
     quiet = [logging.getLogger(name) for name in ("onnx_ir", "onnxscript", "torch.onnx", "torch.export")]
@@ -343,9 +339,6 @@ def export_model(model: torch.nn.Module, out: str | os.PathLike, depth_num: int,
     threshold measured for this model (``bench/calibrate_confidence.py``), stored in the metadata.
     ``int8``: add the quantised int8 head (:func:`~m3vsnet.export.precision.add_int8_head`; about 20 s).
     """
-    from m3vsnet import __version__
-    from m3vsnet.training.geometry import DEPTH_SCALE, IMAGE_MEAN, IMAGE_STD
-
     if confidence_threshold is not None and not 0.0 <= confidence_threshold <= 1.0:
         raise InputError(f"--confidence-threshold must be in [0, 1], not {confidence_threshold}")
     if depth_num < 2:

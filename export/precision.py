@@ -37,8 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
+from m3vsnet.runtime.engine.backends import cpu_has_bf16, cpu_has_int8, openvino_installed, select
+from m3vsnet.runtime.engine.costvolume import SourceFeatures, variance_volume
 from m3vsnet.runtime.engine.inputs import network_inputs
-from m3vsnet.runtime.engine.model import INT8_HEAD
+from m3vsnet.runtime.engine.model import HEAD_VARIANCE_RANK, INT8_HEAD, DepthModel
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_path
 from m3vsnet.runtime.runs.fingerprint import file_sha256
@@ -62,8 +64,6 @@ def head_inputs(model, images: list[np.ndarray], cams) -> dict[str, np.ndarray]:
     """The head stage's feeds for a whole view, as the runtime builds them: ``variance`` ``(D + 2, h, w, C)``
     (zero end planes) and ``depth_values`` ``(1, D)``.  ``model``: a staged fp32
     :class:`~m3vsnet.runtime.engine.model.DepthModel`."""
-    from m3vsnet.runtime.engine.costvolume import SourceFeatures, variance_volume
-
     info = model.info
     feeds = network_inputs(images, cams, cams[0].depth_hypotheses(info.depth_num), info.image_mean, info.image_std)
     features, _ = model.run_features(feeds["images"][0])
@@ -114,8 +114,6 @@ def add_int8_head(path: str | os.PathLike, calibration_views=CALIBRATION_VIEWS, 
     ``precision_errors``.  The file is rewritten atomically; everything else in it stays.  Returns the
     measured errors (:func:`measure_precisions`)."""
     import onnx
-
-    from m3vsnet.runtime.engine.model import DepthModel, HEAD_VARIANCE_RANK
 
     path = Path(path)
     model = DepthModel(path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
@@ -224,8 +222,6 @@ def _write_metadata(proto, entries: dict[str, str], out: Path) -> None:
 
 def runnable_precisions(has_int8_head: bool) -> list[tuple[str, str]]:
     """``(precision, backend)`` pairs below fp32 that this machine can run (for :func:`measure_precisions`)."""
-    from m3vsnet.runtime.engine.backends import cpu_has_bf16, cpu_has_int8, openvino_installed
-
     pairs = []
     if openvino_installed() and cpu_has_bf16():
         pairs.append(("bf16", "openvino"))
@@ -241,9 +237,6 @@ def measure_precisions(onnx_path: str | os.PathLike, depth_num: int, cases, thre
     absolute difference (``mean_abs``, ``max_abs``, depth units) and the largest relative one
     (``max_rel``); the entry of the backend ``auto`` picks for that precision also under the precision's
     own name.  Empty where none runs."""
-    from m3vsnet.runtime.engine.backends import select
-    from m3vsnet.runtime.engine.model import DepthModel
-
     reference = DepthModel(onnx_path, threads=threads, backend="onnxruntime", precision="fp32", cpu_only=True)
     props = reference.info.metadata
     pairs = runnable_precisions(INT8_HEAD in props)

@@ -10,13 +10,22 @@ import logging
 import math
 from pathlib import Path
 
+import numpy as np
+
+from m3vsnet.fusion.mesh import is_mesh_file, point_spacing, read_mesh, sample_surface
+from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs, point_errors, tanks_metrics
+from m3vsnet.fusion.render import error_colors, write_render
+from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, finite_float, nonnegative_float, output_file,
+                                          positive_float)
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
+from m3vsnet.runtime.formats.camfile import read_cam
+from m3vsnet.runtime.formats.ply import PointCloud, read_ply
+
 log = logging.getLogger("m3vsnet")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import (existing_dir, existing_file, finite_float, nonnegative_float, output_file,
-                                              positive_float)
-
     depth = parser.add_argument_group("depth maps")
     depth.add_argument("--depth-dir", type=existing_dir("depth folder"), help="folder of predicted depth maps {id:08d}.pfm")
     depth.add_argument("--gt-dir", type=existing_dir("ground-truth depth folder"), help="folder of ground-truth depth maps (same names; 0 = no ground truth)")
@@ -55,15 +64,9 @@ def _fmt(value: float) -> str:
 def read_reconstruction(path: Path, gt, spacing: float, sample_spacing: float | None, seed: int):
     """The reconstruction to evaluate and, for a mesh, what was sampled: a PLY cloud as it is
     (``(cloud, None)``), or a mesh sampled uniformly on its surface (``(samples, info)``)."""
-    from m3vsnet.fusion.mesh import is_mesh_file, read_mesh, sample_surface
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.formats.ply import PointCloud, read_ply
-
     if not is_mesh_file(path):
         return read_ply(path), None
     if sample_spacing is None:
-        from m3vsnet.fusion.mesh import point_spacing
-
         sample_spacing = spacing if spacing > 0 else point_spacing(gt.points, neighbors=1)
     if sample_spacing <= 0:
         raise InputError(f"--sample-spacing must be positive, not {sample_spacing:g}")
@@ -75,13 +78,6 @@ def read_reconstruction(path: Path, gt, spacing: float, sample_spacing: float | 
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from m3vsnet.fusion.metrics import dtu_metrics, evaluate_depth_dirs, point_errors, tanks_metrics
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-    from m3vsnet.runtime.formats.ply import read_ply
-
     depth_mode = args.depth_dir is not None or args.gt_dir is not None
     cloud_mode = args.cloud is not None or args.gt_cloud is not None
     if not depth_mode and not cloud_mode:
@@ -129,9 +125,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"  at {args.threshold:g}: precision {100 * tanks.precision:.2f}%  recall {100 * tanks.recall:.2f}%"
                   f"  F-score {100 * tanks.fscore:.2f}%")
         if args.render is not None:
-            from m3vsnet.fusion.render import error_colors, write_render
-            from m3vsnet.runtime.formats.camfile import read_cam
-
             errors = point_errors(recon.points, gt.points)
             max_error = args.max_error or args.threshold or args.max_dist / 10.0
             if args.render_scale <= 0:

@@ -7,13 +7,13 @@ import json
 from pathlib import Path
 
 from m3vsnet.fusion.cli_options import add_fusion_options
+from m3vsnet.fusion.colmap_workspace import DEFAULT_SPARSE_POINTS, export_workspace
+from m3vsnet.fusion.options import default_photometric, preset_options
 from m3vsnet.runtime.cli.argtypes import existing_dir, output_dir, positive_int
 from m3vsnet.runtime.cli.options import add_output_options
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.fusion.colmap_workspace import DEFAULT_SPARSE_POINTS
-
     parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN",
                         help="a reconstruction's output folder (images/, cams/, pair.txt, depth/, [confidence/])")
     parser.add_argument("out", type=output_dir, metavar="OUT",
@@ -37,9 +37,6 @@ def run_fusion_settings(run_dir: Path) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.fusion.colmap_workspace import export_workspace
-    from m3vsnet.fusion.options import default_photometric, preset_options
-
     before = run_fusion_settings(args.run_dir)
     preset = args.preset or before.get("preset") or "dtu"
     chosen = {k: v for k, v in before.items() if k in ("photometric", "geo_pixel", "geo_depth", "geo_views",

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import asdict
 
 from m3vsnet.fusion.cli_options import add_fusion_options
-from m3vsnet.runtime.cli.argtypes import existing_dir, output_file
+from m3vsnet.fusion.fuse import fuse_and_write
+from m3vsnet.fusion.options import run_options
+from m3vsnet.fusion.report import write_run_report
+from m3vsnet.runtime.cli.argtypes import check_output_dir, existing_dir, output_file
 from m3vsnet.runtime.cli.options import add_output_options
 
 
@@ -24,10 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.fusion.fuse import fuse_and_write
-    from m3vsnet.fusion.options import run_options
-    from m3vsnet.runtime.cli.argtypes import check_output_dir
-
     options = run_options(args.run_dir, args.preset, photometric=args.photometric, geo_pixel=args.geo_pixel,
                           geo_depth=args.geo_depth, geo_views=args.geo_views, num_sources=args.num_sources,
                           voxel_size=args.voxel_size, outlier_neighbors=args.outlier_neighbors,
@@ -44,10 +44,6 @@ def run(args: argparse.Namespace) -> int:
     if "preview" in stats:
         print(f"preview -> {stats['preview']}")
     if not args.no_report:
-        from dataclasses import asdict
-
-        from m3vsnet.fusion.report import write_run_report
-
         fusion = {"preset": args.preset, **asdict(options), **stats}  # stats: the geo_views used
         report = write_run_report(args.run_dir, cloud=cloud, extra={"points": len(cloud), "fusion": fusion},
                                   fused_anew=True)

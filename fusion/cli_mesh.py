@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from m3vsnet.fusion.mesh import MeshOptions, mesh_run
+from m3vsnet.fusion.report import write_run_report
+from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, float_range, int_range,
+                                          nonnegative_float, nonnegative_int, output_file, positive_int)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.fusion.mesh import MeshOptions
-    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, float_range, int_range, nonnegative_float,
-                                              nonnegative_int, output_file, positive_int)
-
     defaults = MeshOptions()
     parser.add_argument("run_dir", type=existing_dir("run folder"), metavar="RUN_DIR",
                         help="a reconstruction's output folder with its fused cloud (points.ply) and depth maps")
@@ -35,8 +36,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.fusion.mesh import MeshOptions, mesh_run
-
     options = MeshOptions(depth=args.depth, trim=args.trim, max_gap=args.max_gap, decimate=args.decimate,
                           max_points=args.max_points, threads=args.threads).validate()
     mesh, out = mesh_run(args.run_dir, options, cloud_path=args.cloud, out=args.out, preview=not args.no_preview)
@@ -47,7 +46,5 @@ def run(args: argparse.Namespace) -> int:
     if "preview" in stats:
         print(f"preview -> {stats['preview']}")
     if not args.no_report:
-        from m3vsnet.fusion.report import write_run_report
-
         print(f"report -> {write_run_report(args.run_dir, mesh=mesh, extra={'mesh': stats})}")
     return 0

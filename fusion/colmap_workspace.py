@@ -43,6 +43,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from m3vsnet.fusion.cloud import FusedCloud
 from m3vsnet.fusion.fuse import empty_cloud_reason, fit_geo_views, fuse_views, fusion_sources
@@ -282,8 +283,6 @@ def _made(folder: Path) -> Path:
 def write_workspace(out: Path, cloud: FusedCloud, views: dict[int, DepthView], pairs: dict, options: FusionOptions,
                     sparse_limit: int, progress: bool) -> int:
     """Every file of the workspace but its marker into ``out``; returns the number of sparse points."""
-    from tqdm import tqdm
-
     names = {v: view.image_path.name for v, view in views.items()}
     sizes = {v: tuple(reversed(stored_size(view.image_path))) for v, view in views.items()}
     for view_id in tqdm(sorted(views), desc="workspace", unit="view", disable=not progress, file=sys.stderr):

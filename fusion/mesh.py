@@ -35,9 +35,11 @@ import numpy as np
 from m3vsnet.fusion.cloud import voxel_thin
 from m3vsnet.fusion.loading import load_run
 from m3vsnet.fusion.options import FusionOptions
+from m3vsnet.fusion.render import write_mesh_render
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.formats.ply import PointCloud
-from m3vsnet.runtime.geometry.cameras import Camera
+from m3vsnet.runtime.formats.atomic import atomic_path
+from m3vsnet.runtime.formats.ply import PointCloud, read_ply
+from m3vsnet.runtime.geometry.cameras import Camera, scale_camera
 
 log = logging.getLogger("m3vsnet")
 
@@ -287,8 +289,6 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None,
 # --- files --------------------------------------------------------------------------------------
 def write_mesh(path: str | os.PathLike, mesh: Mesh) -> None:
     """Write a mesh as PLY (binary), OBJ or GLB, by extension, with vertex colours; atomically."""
-    from m3vsnet.runtime.formats.atomic import atomic_path
-
     path = Path(path)
     file_type = MESH_FORMATS.get(path.suffix.lower())
     if file_type is None:
@@ -362,8 +362,6 @@ def mesh_run(run_dir: str | Path, options: MeshOptions | None = None, cloud_path
              out: str | Path | None = None, preview: bool = True) -> tuple[Mesh, Path]:
     """Mesh a reconstruction folder's fused cloud (default ``RUN/points.ply``) into ``out`` (default
     ``RUN/mesh.ply``), with a shaded rendering ``RUN/preview/mesh.png`` seen from the first view."""
-    from m3vsnet.runtime.formats.ply import read_ply
-
     require_mesh_libs()
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -380,9 +378,6 @@ def mesh_run(run_dir: str | Path, options: MeshOptions | None = None, cloud_path
     write_mesh(out, mesh)
     mesh.stats["path"] = str(out)
     if preview and views:
-        from m3vsnet.fusion.render import write_mesh_render
-        from m3vsnet.runtime.geometry.cameras import scale_camera
-
         cam, depth = views[0]
         height, width = depth.shape
         preview_path = run_dir / "preview" / "mesh.png"

@@ -12,7 +12,8 @@ import sys
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.geometry.cameras import Camera
+from m3vsnet.runtime.formats.images import write_image
+from m3vsnet.runtime.geometry.cameras import Camera, scale_camera
 
 BACKGROUND = (255, 255, 255)
 
@@ -119,9 +120,6 @@ def write_render(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray
     renders at that multiple of it, with the camera scaled to match (a 1/4 depth-map camera at 2: a
     picture twice the depth map's size).
     """
-    from m3vsnet.runtime.formats.images import write_image
-    from m3vsnet.runtime.geometry.cameras import scale_camera
-
     if not scale > 0:
         raise ValueError(f"the render scale must be positive, not {scale}")
     width, height = size or camera_image_size(camera)
@@ -171,8 +169,6 @@ def render_mesh(mesh, camera: Camera, size: tuple[int, int], colors: bool = Fals
 def write_mesh_render(path: str | os.PathLike, mesh, camera: Camera, size: tuple[int, int],
                       colors: bool = False) -> np.ndarray:
     """Render a mesh from ``camera`` (:func:`render_mesh`) and write it as a PNG (atomically); returns the image."""
-    from m3vsnet.runtime.formats.images import write_image
-
     image = render_mesh(mesh, camera, size, colors)
     write_image(path, image)
     return image

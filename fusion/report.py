@@ -24,9 +24,15 @@ import time
 from importlib import resources
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from m3vsnet.runtime.formats.ply import PointCloud
+from m3vsnet import __version__
+from m3vsnet.fusion.mesh import Mesh, require_mesh_libs
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
+from m3vsnet.runtime.formats.camfile import read_cam
+from m3vsnet.runtime.formats.ply import PointCloud, read_ply, read_ply_mesh
 from m3vsnet.runtime.geometry.cameras import Camera
 
 log = logging.getLogger("m3vsnet")
@@ -95,8 +101,6 @@ def viewer_data(cloud: PointCloud, mesh=None, cameras: list[Camera] | None = Non
         vertices, faces, mesh_colors = mesh.vertices, mesh.faces, mesh.colors
         if len(faces) > max_faces:
             try:
-                from m3vsnet.fusion.mesh import Mesh, require_mesh_libs
-
                 o3d, _ = require_mesh_libs()
                 surface = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices.astype(np.float64)),
                                                     o3d.utility.Vector3iVector(faces.astype(np.int32)))
@@ -168,8 +172,6 @@ def _table(rows: list[tuple[str, object]], head: tuple[str, str] | None = None) 
 
 def _thumbnail(path: Path, width: int = THUMBNAIL_WIDTH) -> str | None:
     """A PNG as a data URI, shrunk to ``width`` pixels (None when unreadable)."""
-    import cv2
-
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         return None
@@ -255,8 +257,6 @@ def _metrics(metrics: dict) -> str:
 
 def render_report(summary: dict, data: dict, previews: str = "", title: str | None = None) -> str:
     """The page's HTML from a run's summary (the report.json fields), the viewer data and preview HTML."""
-    from m3vsnet import __version__
-
     scene = summary.get("scene") or "reconstruction"
     title = title or f"m3vsnet report: {scene}"
     facts = [(k, summary[k]) for k in ("input", "kind", "views", "points") if k in summary]
@@ -288,9 +288,6 @@ def render_report(summary: dict, data: dict, previews: str = "", title: str | No
 
 def run_cameras(run_dir: Path) -> list[Camera]:
     """The cameras of a run folder's cams/, in id order (unreadable ones skipped)."""
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.formats.camfile import read_cam
-
     cams = []
     for path in sorted((run_dir / "cams").glob("*_cam.txt")) if (run_dir / "cams").is_dir() else []:
         if path.name.startswith("."):
@@ -309,9 +306,6 @@ def write_run_report(run_dir: str | Path, mesh=None, extra: dict | None = None, 
     (or ``RUN/mesh.ply`` when that exists and no mesh is given), the previews.  ``fused_anew``: the
     cloud was fused anew, so the mesh file and the cloud metrics of report.json are stale and left
     out.  Returns the path."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-    from m3vsnet.runtime.formats.ply import read_ply
-
     run_dir = Path(run_dir)
     summary: dict = {"scene": run_dir.resolve().name}
     report_json = run_dir / "report.json"
@@ -337,9 +331,6 @@ def write_run_report(run_dir: str | Path, mesh=None, extra: dict | None = None, 
 
 def _read_ply_mesh(path: Path):
     """A PLY mesh (:func:`~m3vsnet.runtime.formats.ply.read_ply_mesh`), or None when it cannot be read."""
-    from m3vsnet.fusion.mesh import Mesh
-    from m3vsnet.runtime.formats.ply import read_ply_mesh
-
     try:
         return Mesh(*read_ply_mesh(path))
     except Exception as exc:  # a stale or foreign file must not stop the report
@@ -355,9 +346,6 @@ def _index_cell(value) -> str:
 def write_index(out_root: str | Path, rows: list[dict]) -> Path:
     """``OUT/index.html``: one row per scene (name, status, views, points, seconds, overall, note)
     with a link to its report."""
-    from m3vsnet import __version__
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-
     out_root = Path(out_root)
     lines = []
     for row in rows:

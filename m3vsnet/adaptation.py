@@ -25,14 +25,20 @@ import csv
 import json
 import logging
 import os
-from dataclasses import asdict, dataclass
+import shutil
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from m3vsnet import training
+from m3vsnet.pseudo_labels import LabelOptions, make_pseudo_labels
 from m3vsnet.runtime.engine.backends import cpu_has_bf16
+from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH, DepthModel
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.layouts.scenes import read_scene
+from m3vsnet.runtime.runs.guard import check_output_file, check_placement
 from m3vsnet.runtime.sources.inputs import input_scene
+from m3vsnet.training.config import TrainConfig
 
 log = logging.getLogger("m3vsnet")
 
@@ -110,8 +116,6 @@ def _check_outputs(out: Path, scene: Path, work: Path, overwrite: bool) -> None:
     """The model and the work folder go neither into the scene nor into the installed package; an existing
     model file is replaced only with ``overwrite``, or by the adaptation whose work folder is ``work`` (which
     asks for ``resume`` itself)."""
-    from m3vsnet.runtime.runs.guard import check_output_file, check_placement
-
     ours = (work / SUMMARY_NAME).is_file()
     check_output_file(out, [scene], "--out", replace=overwrite or ours, replace_option="--overwrite")
     check_placement(work, [scene], "--work" if work != out.with_suffix(".adapt") else "--out's work folder",
@@ -156,8 +160,6 @@ def _training_minutes(work: Path) -> float:
 def bundled_confidence_threshold() -> float | None:
     """The fusion threshold stored in the bundled default model (None when it has none)."""
     import onnx
-
-    from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
 
     if not DEFAULT_MODEL_PATH.is_file():
         return None
@@ -276,8 +278,6 @@ def _completed_run(summary_path: Path, out: Path, steps: int, minutes: float, so
 def _adaptation_config(state: dict, source: Path, size: tuple[int, int], depth_num: int, num_views: int, lr: float,
                        steps: int, minutes: float, threads: int, bf16: bool):
     """The recipe's loss and network settings with the adaptation's data, size and schedule."""
-    from m3vsnet.training.config import TrainConfig
-
     config = TrainConfig.load(RECIPE_CONFIG)
     return TrainConfig.from_dict({
         **config.to_dict(), **state["model_config"],
@@ -296,12 +296,6 @@ def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: b
                    exporter: str = DEFAULT_EXPORTER):
     """The rounds of :func:`adapt` with ``pseudo_rounds``: labels of the scene from the current model, then
     that round's steps with the pseudo-label term; returns the last training result and the labelled shares."""
-    import shutil
-    from dataclasses import replace
-
-    from m3vsnet.pseudo_labels import LabelOptions, make_pseudo_labels
-    from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH, DepthModel
-    from m3vsnet.runtime.layouts.scenes import read_scene
     from m3vsnet.training.train import train
 
     views = len(read_scene(scene_dir).views)

@@ -13,6 +13,7 @@ reported and skipped; the others finish.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import os
@@ -22,6 +23,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from m3vsnet.adaptation import adapt
 from m3vsnet.fusion.cloud import FusedCloud
 from m3vsnet.fusion.colmap_workspace import export_workspace
 from m3vsnet.fusion.fuse import fit_geo_views, fuse_and_write, fusion_sources
@@ -42,6 +44,7 @@ from m3vsnet.runtime.runs.guard import check_output_folder
 from m3vsnet.runtime.runs.ownership import BATCH_KIND, LOCK_FILE, RUN_KIND, FolderClaims, mark_folder
 from m3vsnet.runtime.sources.inputs import classify, not_a_scene_reason, prepare_scene, scene_name
 from m3vsnet.runtime.synthetic import POINT_SPACING, SCENE_VERSION, make_synthetic_scene
+from m3vsnet.video_input import video_scene
 
 log = logging.getLogger("m3vsnet")
 
@@ -356,8 +359,6 @@ class SceneJob:
             return self.scene.path
         self.claim()
         if self.scene.kind == "video":  # keyframes, SfM, the report's strip, the source in settings.json
-            from m3vsnet.video_input import video_scene
-
             return video_scene(self.scene.path, self.run_dir, self.options, self.times)
         stage = "sfm" if self.scene.kind == "images" else "convert"
         return self.timed(stage, prepare_scene, self.scene.path, self.scene.kind, self.run_dir / "scene",
@@ -367,8 +368,6 @@ class SceneJob:
         """The model to infer with: ``--model``, the scene's adaptation (``--adapt``), the demo's, or the default."""
         options = self.options
         if options.adapting:
-            from m3vsnet.adaptation import adapt  # needs torch: the [train] extra
-
             self.claim()
             self.adaptation = self.timed("adapt", adapt, scene_dir, self.run_dir / "adapted" / "model.onnx",
                                          checkpoint=options.adapt_from, steps=options.adapt,
@@ -491,8 +490,6 @@ def failed_outcome(scene: SceneInput, out_root: Path, err: Exception) -> SceneOu
 # --- the batch ----------------------------------------------------------------------------------------
 def check_adapt_options(options: ReconstructOptions) -> None:
     """``--adapt`` needs torch and a checkpoint to start from (not an ONNX ``--model``): said before any work."""
-    import importlib.util
-
     if not options.adapting:
         if options.adapt_from is not None:
             raise InputError("--adapt-from is the starting point of --adapt STEPS or --adapt-minutes M; give one")

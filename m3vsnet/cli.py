@@ -5,8 +5,10 @@ shared between commands come from the option groups, :mod:`m3vsnet.runtime.cli.o
 :mod:`m3vsnet.fusion.cli_options`) and ``run(args) -> int`` (the arguments made into the stage's options
 object, then one call); this file only lists and dispatches them.
 
-Command modules import nothing heavy at module level (torch is imported inside ``run``), so
-``m3vsnet --help`` and every torch-free command work on the base install.
+Command modules import torch (and the other optional packages) only inside ``run``, so ``m3vsnet --help``
+and every torch-free command work on the base install.  A command's module imports what the command needs
+at its top; this file imports a command's module only when that command is given, so that one command
+(or ``--help`` alone) does not load every other command's work.
 """
 
 from __future__ import annotations
@@ -14,11 +16,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import signal
 import sys
 import threading
 
 from m3vsnet import __version__
+from m3vsnet.runtime.cli.argtypes import OneLineParser, add_common_options
+from m3vsnet.runtime.errors import InputError
 
 #: name -> (module, one-line help).  Order is the order shown by ``--help``.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -50,10 +55,9 @@ TORCH_HINT = ("this command needs PyTorch: pip install torch==2.13.0 (the CPU bu
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The command line's parser; ``only`` (a command's name): just that command's options are set up
-    (the others' modules are not imported: ``m3vsnet fuse`` need not load the network's engine)."""
-    from m3vsnet.runtime.cli.argtypes import OneLineParser, add_common_options
-
+    """The command line's parser with every command's options, or with ``only`` that command's (the
+    others' modules are not imported: ``m3vsnet fuse`` need not load the network's engine); ``only`` that
+    is no command's name (``""``: none given) sets up none."""
     parser = OneLineParser(prog="m3vsnet", description="Unsupervised multi-metric multi-view stereo "
                                      "(M3VSNet): training, ONNX export, torch-free inference and fusion.")
     parser.add_argument("--version", action="version", version=f"m3vsnet {__version__}")
@@ -61,7 +65,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         command = sub.add_parser(name, help=help_text, description=help_text)
-        if only in COMMANDS and name != only:
+        if only is not None and name != only:
             continue
         module = importlib.import_module(module_name)
         module.add_arguments(command)
@@ -91,10 +95,8 @@ def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``m3vsnet`` console script; returns the exit status."""
-    from m3vsnet.runtime.errors import InputError
-
     words = sys.argv[1:] if argv is None else argv
-    parser = build_parser(next((w for w in words if not w.startswith("-")), None))
+    parser = build_parser(next((w for w in words if not w.startswith("-")), ""))
     try:
         args = parse(parser, argv)
     except SystemExit as stop:  # a bad option (one line printed, status 2), or --help / --version (0)
@@ -118,8 +120,6 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         raise
     except BrokenPipeError:  # output piped into e.g. `head`: not an error of ours
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as err:

@@ -5,14 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from m3vsnet.adaptation import DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS, adapt
+from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
+                                          nonnegative_int, output_file, positive_float, positive_int, size_wxh)
 from m3vsnet.runtime.cli.options import add_output_options
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
-                                              nonnegative_int, output_file, positive_float, positive_int, size_wxh)
-    from m3vsnet.adaptation import DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS
-
     parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")
     parser.add_argument("--out", type=output_file, required=True, metavar="MODEL.onnx", help="the adapted, exported model")
     parser.add_argument("--from", dest="checkpoint", type=existing_file("checkpoint file"), metavar="CKPT",
@@ -51,8 +50,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.adaptation import adapt
-
     adapt(args.scene, args.out, checkpoint=args.checkpoint, steps=args.steps, minutes=args.minutes,
           size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
           resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16, int8=args.int8,

@@ -10,10 +10,14 @@ from __future__ import annotations
 import argparse
 from dataclasses import fields
 
+from m3vsnet.batch import ReconstructOptions
+from m3vsnet.cluster import ClusterOptions, merge_shards, run_on_cluster
 from m3vsnet.fusion.cli_options import add_fusion_options
+from m3vsnet.reconstruct import reconstruct
 from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, nonnegative_float, nonnegative_int,
                                           output_dir, positive_int)
 from m3vsnet.runtime.cli.infer import view_list
+from m3vsnet.runtime.cli.keyframe_options import add_keyframe_arguments
 from m3vsnet.runtime.cli.options import add_inference_options, add_output_options
 from m3vsnet.runtime.errors import InputError
 
@@ -64,7 +68,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fine-tune on each scene for this many minutes instead")
     parser.add_argument("--adapt-from", type=existing_file("checkpoint file"), metavar="CKPT",
                         help="checkpoint the adaptation starts from (default: the bundled model's)")
-    from m3vsnet.runtime.cli.keyframe_options import add_keyframe_arguments
 
     add_keyframe_arguments(parser)
     add_cluster_arguments(parser)
@@ -91,8 +94,6 @@ def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
 
 def reconstruct_options(args: argparse.Namespace):
     """The command's :class:`~m3vsnet.batch.ReconstructOptions`, from the parsed arguments."""
-    from m3vsnet.batch import ReconstructOptions
-
     values = {f.name: getattr(args, f.name) for f in fields(ReconstructOptions)}
     return ReconstructOptions(**dict(values, inputs=tuple(args.inputs)))
 
@@ -101,18 +102,13 @@ def run(args: argparse.Namespace) -> int:
     """``reconstruct``: here (:func:`m3vsnet.reconstruct.reconstruct`), on a cluster
     (:func:`m3vsnet.cluster.run_on_cluster`), or ``--merge``."""
     if args.merge is not None:
-        from m3vsnet.cluster import merge_shards
-
         if args.inputs or args.ray is not None:
             raise InputError("--merge OUT only merges the shards' batches in OUT; give it alone")
         return merge_shards(args.merge)
     options = reconstruct_options(args)
     if args.ray is not None:
-        from m3vsnet.cluster import ClusterOptions, run_on_cluster
-
         cluster = ClusterOptions(address=args.ray, cpus=args.ray_cpus, views_per_task=args.views_per_task,
                                  task_retries=args.task_retries, verbose=getattr(args, "verbose", False))
         return run_on_cluster(options, cluster)
-    from m3vsnet.reconstruct import reconstruct
 
     return reconstruct(options)

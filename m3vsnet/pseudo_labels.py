@@ -44,9 +44,22 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet import __version__
-from m3vsnet.fusion.options import check_consistency_thresholds
+from m3vsnet.fusion.consistency import FilterWorkspace, ProjectedCamera, filter_depth_map
+from m3vsnet.fusion.loading import load_run
+from m3vsnet.fusion.options import FusionOptions, check_consistency_thresholds
+from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
+from m3vsnet.runtime.engine.estimator import DepthEstimator
+from m3vsnet.runtime.engine.model import resolve_model_path
+from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
+from m3vsnet.runtime.formats.camfile import write_cam
+from m3vsnet.runtime.formats.pairfile import select_sources
+from m3vsnet.runtime.formats.pfm import write_pfm
+from m3vsnet.runtime.layouts.scenes import find_scene_folders
+from m3vsnet.runtime.runs.fingerprint import file_sha256
+from m3vsnet.runtime.runs.guard import check_output_folder
+from m3vsnet.runtime.runs.ownership import LABELS_KIND
 
 log = logging.getLogger("m3vsnet")
 
@@ -107,8 +120,6 @@ def view_labels(ref_depth: np.ndarray, ref_cam, sources: list, confidence: np.nd
     ``geo_views`` agreeing sources); its depth is the fused depth of the agreeing views (``label`` fused)
     or the view's own, its weight the agreeing share times the confidence (``confidence_weight``).
     """
-    from m3vsnet.fusion.consistency import filter_depth_map
-
     shape = ref_depth.shape
     if len(sources) < options.geo_views:
         return np.zeros(shape, np.float32), np.zeros(shape, np.float32)
@@ -133,11 +144,6 @@ def labels_from_run(run_dir: str | os.PathLike, scene_out: str | os.PathLike, op
                     progress=None) -> dict[int, tuple[np.ndarray, np.ndarray, object]]:
     """Labels of every view of an inference run folder (``depth/``, ``cams/``, ``pair.txt``,
     ``confidence/``): ``{view id: (label depth, weight, camera of the depth map)}``."""
-    from m3vsnet.fusion.consistency import FilterWorkspace, ProjectedCamera
-    from m3vsnet.fusion.loading import load_run
-    from m3vsnet.fusion.options import FusionOptions
-    from m3vsnet.runtime.formats.pairfile import select_sources
-
     views, pairs = load_run(run_dir, FusionOptions(photometric=options.photometric, geo_views=0))
     projected = {view_id: ProjectedCamera.of(view.camera) for view_id, view in views.items()}
     workspace = FilterWorkspace()
@@ -165,9 +171,6 @@ def combine_labels(model: tuple[np.ndarray, np.ndarray], sweep: tuple[np.ndarray
 
 def write_view_labels(scene_out: Path, view_id: int, depth: np.ndarray, weight: np.ndarray, camera) -> dict:
     """Write one view's labels (atomically; the depth last) and return its summary row."""
-    from m3vsnet.runtime.formats.camfile import write_cam
-    from m3vsnet.runtime.formats.pfm import write_pfm
-
     name = f"{view_id:08d}"
     for folder in ("depth", "weight", "cams"):
         (scene_out / folder).mkdir(parents=True, exist_ok=True)
@@ -183,16 +186,11 @@ def write_view_labels(scene_out: Path, view_id: int, depth: np.ndarray, weight: 
 def find_label_scenes(data: Path) -> list[Path]:
     """``data`` itself if it is a scene (any layout training reads), else its sub-folders that are (the
     training rule)."""
-    from m3vsnet.runtime.layouts.scenes import find_scene_folders
-
     return find_scene_folders(data)
 
 
 def resolve_model(model: Path | None, out: Path, depth_num: int, exporter: str = "auto") -> tuple[Path, dict]:
     """The ONNX model to label with (a checkpoint is exported first, by ``exporter``) and what to record of it."""
-    from m3vsnet.runtime.engine.model import resolve_model_path
-    from m3vsnet.runtime.runs.fingerprint import file_sha256
-
     record: dict = {}
     if model is not None and model.suffix.lower() in (".pt", ".pth", ".ckpt"):
         if not model.is_file():
@@ -221,11 +219,6 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
                        exporter: str = "auto") -> dict:
     """Labels for every view of every scene of ``data`` into ``out`` (see the module docstring); returns
     the summary (also written to ``out/summary.json``).  A checkpoint ``model`` is exported by ``exporter``."""
-    from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
-    from m3vsnet.runtime.engine.estimator import DepthEstimator
-    from m3vsnet.runtime.runs.guard import check_output_folder
-    from m3vsnet.runtime.runs.ownership import LABELS_KIND
-
     options = (options or LabelOptions()).validate()
     data, out = Path(data), Path(out)
     scenes = find_label_scenes(data)
@@ -253,8 +246,6 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
                                              precision=precision)
         log.info("labelling with %s", estimators["model"].describe_run())
     if options.method in ("planesweep", "both"):
-        from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
-
         estimators["planesweep"] = PlaneSweepEstimator(depth_num=options.depth_num, max_side=options.max_side)
     summary: dict = {"scenes": {}}
     started = time.perf_counter()

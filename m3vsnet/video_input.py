@@ -11,6 +11,11 @@ import argparse
 import json
 from pathlib import Path
 
+from m3vsnet.runtime.cli.keyframe_options import keyframe_rule
+from m3vsnet.runtime.formats.atomic import atomic_write_text
+from m3vsnet.runtime.runs.records import SETTINGS_FILE, read_run_record
+from m3vsnet.runtime.sources.video_scene import video_to_scene, write_strip
+
 #: The keys of the scene's record that the run's settings.json carries.
 SOURCE_KEYS = ("video", "fingerprint", "info", "frames_decoded", "selection", "frames", "registered")
 
@@ -18,9 +23,6 @@ SOURCE_KEYS = ("video", "fingerprint", "info", "frames_decoded", "selection", "f
 def video_scene(path: Path, run_dir: Path, args: argparse.Namespace, times: dict[str, float]) -> Path:
     """The scene of the video ``path`` for the run folder ``run_dir`` (claimed by the caller); each stage's
     seconds are added to ``times`` (``decode``, ``keyframes``, ``sfm``)."""
-    from m3vsnet.runtime.cli.keyframe_options import keyframe_rule
-    from m3vsnet.runtime.sources.video_scene import video_to_scene, write_strip
-
     result = video_to_scene(path, run_dir / "scene", keyframe_rule(args), resume=args.resume,
                             progress=not args.quiet)
     for stage, seconds in result.seconds.items():
@@ -34,9 +36,6 @@ def video_scene(path: Path, run_dir: Path, args: argparse.Namespace, times: dict
 
 def record_source(run_dir: Path, source: dict) -> None:
     """Put ``source`` into the run folder's ``settings.json`` (kept by the inference, which rewrites it)."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-    from m3vsnet.runtime.runs.records import SETTINGS_FILE, read_run_record
-
     record = read_run_record(run_dir) or {}
     if record.get("source") == source:
         return

@@ -22,6 +22,8 @@ other, directly or through others (an import circle).  A failure names every off
 from __future__ import annotations
 
 import ast
+import re
+import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,13 +70,26 @@ def _package_of(module: str) -> str | None:
     return None
 
 
-def _imports(path: Path, package: str, folder: Path) -> list[tuple[int, str]]:
+def _import_statements(tree: ast.AST, inside: bool = False):
+    """Every import statement of a tree, with whether it sits inside a function (runs when the function
+    is called, not when the module is imported)."""
+    for node in ast.iter_child_nodes(tree):
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node, inside
+        yield from _import_statements(node, inside or isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef,
+                                                                         ast.Lambda)))
+
+
+def _imports(path: Path, package: str, folder: Path, where: str = "anywhere") -> list[tuple[int, str]]:
     """``(line, dotted module)`` of every import in a file; ``from a import b`` gives ``a.b`` (``b``
-    may be a module), relative imports resolved."""
+    may be a module), relative imports resolved.  ``where``: ``"anywhere"``, ``"top"`` (the imports that
+    run when the module is imported) or ``"functions"`` (those inside a function)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     here = [package, *path.relative_to(folder).parts[:-1]]  # the package the file is in
     found = []
-    for node in ast.walk(tree):
+    for node, inside in _import_statements(tree):
+        if where != "anywhere" and inside != (where == "functions"):
+            continue
         if isinstance(node, ast.Import):
             found += [(node.lineno, alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -183,9 +198,9 @@ def _module_name(path: Path, package: str, folder: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _import_graph() -> tuple[dict[str, set[str]], dict[str, Path]]:
+def _import_graph(where: str = "anywhere") -> tuple[dict[str, set[str]], dict[str, Path]]:
     """Module -> the project modules it imports (``from a import b`` counts as ``a.b`` where ``a.b`` is a
-    module, else as ``a``), and each module's file."""
+    module, else as ``a``), and each module's file; ``where`` as for :func:`_imports`."""
     files = {}
     for package, folder in PACKAGES.items():
         for path in _sources(package):
@@ -194,7 +209,7 @@ def _import_graph() -> tuple[dict[str, set[str]], dict[str, Path]]:
     for package, folder in PACKAGES.items():
         for path in _sources(package):
             name = _module_name(path, package, folder)
-            for _, module in _imports(path, package, folder):
+            for _, module in _imports(path, package, folder, where):
                 while module and module not in files:
                     module = module.rpartition(".")[0]
                 if module and module != name and not name.startswith(module + "."):  # a package's own modules
@@ -264,3 +279,148 @@ def test_the_checker_catches_an_import_circle(tmp_path, monkeypatch):
         monkeypatch.setitem(PACKAGES, package, tmp_path / "absent")
     graph, _ = _import_graph()
     assert _circles(graph) == [["m3vsnet.one", "m3vsnet.two"]]
+
+
+# --- imports inside functions -------------------------------------------------------------------------
+#: Third-party modules some commands do without, by the package that provides them (a module's longest
+#: listed prefix counts).  Only these, and project modules that import them at their top, may be imported
+#: inside a function; everything else is imported at the top of its module.
+OPTIONAL_THIRD_PARTY = {
+    # the extras (pyproject's optional-dependencies): the base install lacks them; onnxruntime's
+    # quantisation tools need onnx, torch's TensorBoard writer needs tensorboard
+    "torch": "torch", "torchvision": "torchvision", "torch.utils.tensorboard": "tensorboard",
+    "onnx": "onnx", "onnxscript": "onnxscript", "onnxruntime.quantization": "onnx",
+    "open3d": "open3d", "trimesh": "trimesh", "pycolmap": "pycolmap", "ray": "ray",
+    # the engines, imported by the backend that runs a graph (OpenVINO is a requirement on x86-64 only):
+    # fusion and the command line's option groups do without them
+    "onnxruntime": "onnxruntime", "openvino": "openvino",
+}
+#: Requirements whose import takes a third of a second or more, imported by the functions that use them so
+#: that the commands which do not (``m3vsnet fuse`` without outlier removal, ``info``, ``--help``) do not
+#: pay for them: Numba (the cost volume's kernel; the NumPy path runs without it), SciPy's sparse matrices
+#: (the cost volume's NumPy path) and spatial module (k-d trees, rotations; it loads the sparse matrices).
+SLOW_REQUIREMENTS = {"numba": "numba", "scipy.sparse": "scipy.sparse", "scipy.spatial": "scipy.spatial"}
+LAZY_THIRD_PARTY = OPTIONAL_THIRD_PARTY | SLOW_REQUIREMENTS
+
+
+def _optional_package(module: str) -> str | None:
+    """The package of LAZY_THIRD_PARTY a third-party module needs, or None."""
+    while module:
+        if module in LAZY_THIRD_PARTY:
+            return LAZY_THIRD_PARTY[module]
+        module = module.rpartition(".")[0]
+    return None
+
+
+def _project_module(module: str, files: dict[str, Path]) -> str:
+    """The project module a dotted name refers to (``a.b.name`` -> ``a.b``)."""
+    while module and module not in files:
+        module = module.rpartition(".")[0]
+    return module
+
+
+def _ancestors(module: str, files: dict[str, Path]) -> set[str]:
+    """The project packages above a module (importing it runs their ``__init__`` first)."""
+    parts = module.split(".")
+    return {name for name in (".".join(parts[:i]) for i in range(1, len(parts))) if name in files}
+
+
+def _optional_dependencies() -> dict[str, set[str]]:
+    """Module -> the packages of LAZY_THIRD_PARTY that importing it imports: by its own
+    top-level imports or through the project modules (and their packages) it imports at the top."""
+    top, files = _import_graph("top")
+    needs: dict[str, set[str]] = {name: set() for name in files}
+    for package, folder in PACKAGES.items():
+        for path in _sources(package):
+            name = _module_name(path, package, folder)
+            for _, module in _imports(path, package, folder, "top"):
+                if _package_of(module) is None and _optional_package(module) is not None:
+                    needs[name].add(_optional_package(module))
+    imported = {name: top[name] | _ancestors(name, files) | set().union(*(_ancestors(m, files) for m in top[name]))
+                for name in files}
+    changed = True
+    while changed:  # the closure over the import graph (a package's __init__ may import its own modules)
+        changed = False
+        for name, others in imported.items():
+            more = set().union(*(needs[other] for other in others)) - needs[name]
+            if more:
+                needs[name] |= more
+                changed = True
+    return needs
+
+
+def _inner_import_violations() -> list[str]:
+    """Every import inside a function that could sit at the top: of a requirement or the standard library,
+    of an optional package the module imports at the top anyway, or of a project module that needs no
+    optional package the importing module does not already import."""
+    needs = _optional_dependencies()
+    _, files = _import_graph()
+    problems: list[str] = []
+    for package, folder in PACKAGES.items():
+        for path in _sources(package):
+            name, where = _module_name(path, package, folder), _shown(path)
+            for line, module in _imports(path, package, folder, "functions"):
+                if problems and problems[-1].startswith(f"{where}:{line}: "):
+                    continue  # one report per statement (``from a import b, c``)
+                if _package_of(module) is None:
+                    optional = _optional_package(module)
+                    if optional is None:
+                        problems.append(f"{where}:{line}: imports {module} inside a function (not optional: "
+                                        "import it at the top)")
+                    elif optional in needs[name]:
+                        problems.append(f"{where}:{line}: imports {module} inside a function, but the module "
+                                        f"needs {optional} at the top anyway")
+                    continue
+                target = _project_module(module, files)
+                extra = (needs[target] | set().union(*(needs[a] for a in _ancestors(target, files)))) - needs[name]
+                if not extra:
+                    problems.append(f"{where}:{line}: imports {target} inside a function, but it needs no "
+                                    f"optional package that {name} lacks (import it at the top)")
+    return problems
+
+
+def test_imports_sit_at_the_top():
+    """Imports sit at the top of their module; inside a function only what keeps an optional package
+    (torch, onnx, open3d, ...) out of a module that must work without it, decided by the import graph."""
+    problems = _inner_import_violations()
+    assert not problems, "imports inside functions that belong at the top:\n" + "\n".join(problems)
+
+
+def test_the_optional_packages_cover_the_extras():
+    """Every package of pyproject's extras is in OPTIONAL_THIRD_PARTY (by its import name), so that a new
+    extra's package is not taken for a requirement; of the requirements, only the engines are listed there."""
+    project = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+
+    def names(requirements) -> set[str]:
+        return {re.split(r"[\s<>=!~;\[]", r, maxsplit=1)[0].lower() for r in requirements}
+
+    import_names = {"open3d-cpu": "open3d", "onnxruntime-gpu": "onnxruntime"}
+    extras = set().union(*(names(r) for r in project["optional-dependencies"].values()))
+    extras = {import_names.get(n, n) for n in extras - {"m3vsnet", "pytest", "pytest-xdist", "hypothesis"}}
+    optional = set(OPTIONAL_THIRD_PARTY.values())
+    assert extras <= optional, f"extras' packages missing from OPTIONAL_THIRD_PARTY: {sorted(extras - optional)}"
+    required = names(project["dependencies"])
+    assert required & optional == {"onnxruntime", "openvino"}, "a requirement is listed as optional"
+    assert {name.split(".")[0] for name in SLOW_REQUIREMENTS} <= required
+
+
+def test_the_checker_catches_an_import_inside_a_function(tmp_path, monkeypatch):
+    """The check itself works: a light project module and a requirement imported inside functions are
+    reported; a module that imports torch, imported inside a function, is not."""
+    app = tmp_path / "m3vsnet"
+    app.mkdir()
+    (app / "__init__.py").write_text("")
+    (app / "light.py").write_text("import numpy\n")
+    (app / "heavy.py").write_text("import numpy\n\nimport torch\n")
+    (app / "through.py").write_text("from m3vsnet.heavy import numpy\n")
+    (app / "user.py").write_text("def f():\n    from m3vsnet import light\n\n\ndef g():\n    from . import through\n"
+                                 "    import json\n    import open3d\n")
+    (app / "trained.py").write_text("import torch\n\n\ndef f():\n    from m3vsnet.heavy import numpy\n"
+                                    "    import torch.nn\n")
+    monkeypatch.setitem(PACKAGES, "m3vsnet", app)
+    for package in ("m3vsnet.runtime", "m3vsnet.fusion", "m3vsnet.training", "m3vsnet.export"):
+        monkeypatch.setitem(PACKAGES, package, tmp_path / "absent")
+    problems = sorted(_inner_import_violations())
+    assert [p.split(": ")[0] for p in problems] == [
+        f"{tmp_path}/m3vsnet/trained.py:5", f"{tmp_path}/m3vsnet/trained.py:6",
+        f"{tmp_path}/m3vsnet/user.py:2", f"{tmp_path}/m3vsnet/user.py:7"], problems

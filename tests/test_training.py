@@ -408,11 +408,11 @@ def test_two_process_ddp_run_on_gloo(plane_scene, tmp_path):
 @pytest.mark.parametrize("has_units", [False, True])
 def test_bf16_is_turned_off_on_a_cpu_without_bf16_units(monkeypatch, caplog, has_units):
     """Emulated bfloat16 is several times slower than float32: a CPU without AMX/AVX512-BF16 trains in float32."""
-    from m3vsnet.runtime.engine import backends
+    from m3vsnet.training import train
     from m3vsnet.training.distributed import Distributed
     from m3vsnet.training.train import check_bf16
 
-    monkeypatch.setattr(backends, "cpu_has_bf16", lambda flags=None: has_units)
+    monkeypatch.setattr(train, "cpu_has_bf16", lambda flags=None: has_units)
     config = TrainConfig(bf16=True)
     with caplog.at_level("WARNING", logger="m3vsnet"):
         check_bf16(config, Distributed())

@@ -23,6 +23,7 @@ import torch
 
 from m3vsnet.runtime.formats.atomic import atomic_path
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.training.network import M3VSNet
 
 CHECKPOINT_FORMAT = "m3vsnet-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -113,8 +114,6 @@ def load_model_state(model: torch.nn.Module, state: dict, path: str | os.PathLik
 
 def build_model_from_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu"):
     """The :class:`M3VSNet` of a checkpoint, weights loaded, in eval mode."""
-    from m3vsnet.training.network import M3VSNet
-
     state = load_checkpoint(path, map_location)
     try:
         model = M3VSNet(**state["model_config"])

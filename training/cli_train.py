@@ -9,13 +9,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from m3vsnet.runtime.cli.argtypes import existing_file, output_dir
 from m3vsnet.runtime.cli.options import add_output_options
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.training.config import DATA_KINDS, TrainConfig, add_config_arguments, config_overrides, merge_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import existing_file, output_dir
-    from m3vsnet.training.config import DATA_KINDS, add_config_arguments
-
     parser.add_argument("--data", required=False, metavar="PATH",
                         help="DTU training layout (mvs_training/dtu), an MVSNet-layout scene, or a folder of scenes")
     parser.add_argument("--data-kind", choices=DATA_KINDS, default=None,
@@ -33,9 +33,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.training.config import TrainConfig, config_overrides, merge_config
-
     out = Path(args.out)
     config = TrainConfig()
     if args.resume and (out / "config.json").is_file():

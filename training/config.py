@@ -17,7 +17,9 @@ import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from m3vsnet.runtime.cli.argtypes import add_alias
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 
 DATA_KINDS = ("auto", "dtu", "mvsnet", "synthetic")
 FEATURES = ("pyramid", "plain")
@@ -180,8 +182,6 @@ class TrainConfig:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the config as JSON, atomically."""
-        from m3vsnet.runtime.formats.atomic import atomic_write_text
-
         atomic_write_text(path, json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 
 
@@ -237,8 +237,6 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     width and height at once (``--width``, ``--height`` and ``--resolution`` still work, hidden);
     :data:`FLAG_NAMES` spell a few fields as the other commands do.
     """
-    from m3vsnet.runtime.cli.argtypes import add_alias
-
     group = parser.add_argument_group("training options (override the config file and the paper's defaults)")
     hints = typing.get_type_hints(TrainConfig)
     defaults = TrainConfig()

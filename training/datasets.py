@@ -34,9 +34,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from m3vsnet.runtime.formats.camfile import read_cam
 from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
-from m3vsnet.runtime.layouts.dtu import DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTUTrainingLayout, is_dtu_training_layout, \
-    load_dtu_training
+from m3vsnet.runtime.layouts.dtu import (DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTU_VAL_SCANS, DTUTrainingLayout, find_scans,
+                                         is_dtu_training_layout, load_dtu_training)
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.pfm import read_pfm
 from m3vsnet.runtime.geometry.preprocess import cover_view, crop_view, prepare_view
@@ -67,8 +68,6 @@ def read_pseudo_label(labels: str | os.PathLike, scene: str, view: int) -> tuple
 
     :class:`InputError` (naming the file) when the files are there but do not fit each other.
     """
-    from m3vsnet.runtime.formats.camfile import read_cam
-
     paths = label_paths(labels, scene, view)
     if not paths["depth"].is_file():
         return None
@@ -388,8 +387,6 @@ def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool =
     random place for training, at the centre for validation.  The training set (not validation)
     carries ``config.pseudo_labels`` when it names a folder.
     """
-    from m3vsnet.runtime.layouts.dtu import DTU_VAL_SCANS, find_scans
-
     if kind == "auto":
         kind = detect_data_kind(path)
     common = dict(num_views=config.num_views, depth_num=config.depth_num, width=config.width,

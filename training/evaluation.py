@@ -12,7 +12,9 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.training.checkpoint import unwrap_model
 from m3vsnet.training.config import TrainConfig
+from m3vsnet.training.datasets import build_dataset
 from m3vsnet.training.geometry import network_inputs, normalise_images
+from m3vsnet.training.loss import pseudo_label_term
 
 #: Thresholds (in depth units, mm on DTU) of the "share of pixels within" metrics (table 3 of the paper).
 DEPTH_THRESHOLDS = (2.0, 4.0, 8.0)
@@ -37,8 +39,6 @@ def forward_and_loss(model, loss_fn, batch: dict, pseudo_label_weight: float = 0
     outputs = model(normalise_images(images01), proj, batch["depth_values"], inv_k)
     total, terms = loss_fn(images01, batch["intrinsics"], batch["extrinsics"], outputs["depth"])
     if pseudo_label_weight > 0 and "label_depth" in batch:
-        from m3vsnet.training.loss import pseudo_label_term
-
         labels, weights, values = batch["label_depth"], batch["label_weight"], batch["depth_values"]
         term = 0.5 * (pseudo_label_term(outputs["depth"], labels, weights, values, cap=pseudo_label_cap)
                       + pseudo_label_term(outputs["depth_initial"], labels, weights, values, cap=pseudo_label_cap))
@@ -95,8 +95,6 @@ def validation_dataset(config: TrainConfig, train_set: Dataset, kind: str) -> Da
 
     Evaluating on training scenes is sound here: the training never saw their ground truth.
     """
-    from m3vsnet.training.datasets import build_dataset
-
     if config.val_data:
         dataset = build_dataset(config.val_data, "auto", config, validation=True)
     else:

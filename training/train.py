@@ -30,13 +30,21 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
 
+from m3vsnet.runtime.engine.backends import cpu_has_bf16
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.synthetic import make_synthetic_scene
+from m3vsnet.training import vgg as vgg_module
 from m3vsnet.training.checkpoint import load_checkpoint, load_model_state
 from m3vsnet.training.config import TrainConfig
+from m3vsnet.training.datasets import build_dataset, detect_data_kind
 from m3vsnet.training.distributed import Distributed, all_mean, setup_distributed
 from m3vsnet.training.evaluation import depth_error_counts, forward_and_loss, to_device, validation_dataset
+from m3vsnet.training.loss import LossConfig, MultiMetricLoss
+from m3vsnet.training.network import M3VSNet
 from m3vsnet.training.records import RunRecords
 from m3vsnet.training.sampling import ResumableSampler, seed_everything, seed_worker, set_rng_state
 
@@ -51,8 +59,6 @@ PROGRESS_TERMS = ("photo", "gradient", "ssim", "smooth", "feature", "pseudo", "d
 # --- the run's parts ----------------------------------------------------------------------------
 def build_loss(config: TrainConfig, device: torch.device):
     """The MultiMetricLoss of the config (VGG16 with real ImageNet weights when the feature loss is on)."""
-    from m3vsnet.training.loss import MultiMetricLoss
-
     loss_config = loss_config_from(config)
     vgg = load_feature_vgg(config) if config.feature_loss else None
     return MultiMetricLoss(loss_config, vgg).to(device)
@@ -60,8 +66,6 @@ def build_loss(config: TrainConfig, device: torch.device):
 
 def loss_config_from(config: TrainConfig):
     """The LossConfig: the paper's weights, the config's on/off switches and ``loss_weights`` overrides."""
-    from m3vsnet.training.loss import LossConfig
-
     values = LossConfig().to_dict()
     bad = sorted(set(config.loss_weights) - set(values))
     if bad:
@@ -78,8 +82,6 @@ def loss_config_from(config: TrainConfig):
 
 def load_feature_vgg(config: TrainConfig):
     """VGG16 features with ImageNet weights, or an :class:`InputError` telling how to get them (never random)."""
-    from m3vsnet.training import vgg as vgg_module
-
     path = Path(config.vgg_weights) if config.vgg_weights else Path(vgg_module.default_vgg16_path())
     if not path.is_file():
         raise InputError("the feature-wise loss needs ImageNet VGG16 weights and there are none here: "
@@ -101,8 +103,6 @@ def _set_learning_rate(optimizer: torch.optim.Optimizer, lr: float) -> None:
 
 
 def build_model(config: TrainConfig):
-    from m3vsnet.training.network import M3VSNet
-
     return M3VSNet(feature=config.feature, normal_depth=config.normal_depth, alpha1=config.alpha1)
 
 
@@ -202,8 +202,6 @@ def build_training(config: TrainConfig, last_path: Path, resume: bool, info: Dis
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     position = restore_start(config, model, optimizer, last_path, resume, info)
     if info.active:
-        from torch.nn.parallel import DistributedDataParallel
-
         model = DistributedDataParallel(model, device_ids=[info.device.index] if info.device.type == "cuda" else None)
     model.train()
     return model, loss_fn, optimizer, position
@@ -213,8 +211,6 @@ def check_bf16(config: TrainConfig, info: Distributed) -> None:
     """Turn ``bf16`` off, with a warning, on a CPU without bf16 units (AMX or AVX512-BF16): there the
     autocast emulates bfloat16 and a step takes several times longer than in float32 (8x for a 3D
     convolution on an AVX2 CPU)."""
-    from m3vsnet.runtime.engine.backends import cpu_has_bf16
-
     if config.bf16 and info.device.type == "cpu" and not cpu_has_bf16():
         log.warning("bf16 was asked for, but this CPU has no bf16 units (AMX or AVX512-BF16), where bfloat16 is "
                     "emulated and slower: training in float32")
@@ -223,8 +219,6 @@ def check_bf16(config: TrainConfig, info: Distributed) -> None:
 
 def prepare_data(config: TrainConfig, info: Distributed) -> tuple[str, Dataset, ResumableSampler, StepPlan]:
     """Threads, determinism and seeds; the training set, its sampler and the run's step plan."""
-    from m3vsnet.training.datasets import build_dataset, detect_data_kind
-
     if config.threads > 0:
         torch.set_num_threads(config.threads)
     check_bf16(config, info)
@@ -260,8 +254,6 @@ def _show_progress(bar, config: TrainConfig, epoch: int, row: dict, names: list[
 
 def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train M3VSNet without ground truth; see the module docstring for what the run directory holds."""
-    from tqdm import tqdm
-
     config.validate_values()
     out_dir = Path(out_dir)
     if not config.data:
@@ -356,8 +348,6 @@ def ensure_synthetic_scenes(config: TrainConfig, info: Distributed) -> None:
     if info.is_main:
         existing = [p for p in root.iterdir() if p.is_dir() and (p / "cams").is_dir()] if root.is_dir() else []
         if not existing:
-            from m3vsnet.runtime.synthetic import make_synthetic_scene
-
             width, height = (config.synth_size + [512])[:2] if len(config.synth_size) == 1 else config.synth_size[:2]
             for index in range(config.synthesize):
                 make_synthetic_scene(root / f"synthetic_{index:03d}", seed=config.seed + index, width=width,

@@ -11,11 +11,14 @@ written by these checks (the writability probe removes its file at once).
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import os
 import tempfile
 from pathlib import Path
 from typing import Callable
+
+from m3vsnet.runtime.errors import InputError
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -222,8 +225,6 @@ def check_output_dir(path: Path, option: str) -> None:
 
     For outputs whose default is computed after parsing (e.g. ``reconstruct``'s ``./m3vsnet-out``).
     """
-    from m3vsnet.runtime.errors import InputError
-
     try:
         output_dir(str(path))
     except argparse.ArgumentTypeError as exc:
@@ -234,8 +235,6 @@ def check_output_dir(path: Path, option: str) -> None:
 def add_alias(parser: argparse.ArgumentParser, option: str, *old: str) -> None:
     """Old spellings of ``option`` that still work: the same action (dest, type, default) under ``old``
     option strings, hidden from ``--help`` (its errors name the spelling used)."""
-    import copy
-
     action = parser._option_string_actions[option]  # argparse keeps no public index of its options
     hidden = copy.copy(action)
     hidden.option_strings = list(old)

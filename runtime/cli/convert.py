@@ -6,13 +6,18 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_path, float_range, fraction, int_range,
+                                          new_output_dir, positive_int)
+from m3vsnet.runtime.cli.keyframe_options import add_keyframe_arguments
+from m3vsnet.runtime.cli.video_convert import convert_video
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
+from m3vsnet.runtime.layouts.mvsnet import load_scene
+from m3vsnet.runtime.sources.convert import convert_colmap
+from m3vsnet.runtime.sources.video import is_video_file
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_path, float_range, fraction,
-                                              int_range, new_output_dir, positive_int)
-    from m3vsnet.runtime.cli.keyframe_options import add_keyframe_arguments
-    from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
-
     parser.add_argument("colmap_dir", type=existing_path, metavar="INPUT",
                         help="COLMAP project (images/ and sparse/ or sparse/0/), a sparse model folder, or a video "
                              "(mp4, mov, m4v, avi, mkv, webm)")
@@ -37,16 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.layouts.mvsnet import load_scene
-    from m3vsnet.runtime.sources.convert import convert_colmap
-
-    from m3vsnet.runtime.sources.video import is_video_file
-
     rows = []
     if is_video_file(args.colmap_dir):
-        from m3vsnet.runtime.cli.video_convert import convert_video
-
         out, rows = convert_video(args)
     elif args.colmap_dir.is_dir():
         out = convert_colmap(args.colmap_dir, args.out, images_dir=args.images, max_sources=args.max_sources,

@@ -12,6 +12,12 @@ import sys
 
 from m3vsnet.runtime.cli.argtypes import existing_dir, int_range, odd_positive_int, output_dir, positive_int
 from m3vsnet.runtime.cli.options import add_inference_options, add_output_options
+from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
+from m3vsnet.runtime.engine.planesweep import DEFAULT_WINDOW, PlaneSweepEstimator
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
+from m3vsnet.runtime.runs.guard import check_output_folder, check_run_of_scene
+from m3vsnet.runtime.runs.ownership import RUN_KIND
 
 
 def view_list(text: str) -> list[int]:
@@ -60,11 +66,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.runs.guard import check_output_folder, check_run_of_scene
-    from m3vsnet.runtime.runs.ownership import RUN_KIND
-
     options = InferOptions(model=args.model, num_views=args.num_views, depth_num=args.depth_num,
                            max_side=args.max_side, inverse_depth=args.inverse_depth, resume=args.resume,
                            views=args.only, threads=args.threads, max_memory=args.max_memory, tile=args.tile,
@@ -73,9 +74,6 @@ def run(args: argparse.Namespace) -> int:
                            masks=not args.no_masks)
     estimator = None
     if args.method == "planesweep":
-        from m3vsnet.runtime.engine.planesweep import DEFAULT_WINDOW, PlaneSweepEstimator
-        from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
-
         if args.model is not None:
             raise InputError("--model is not used by --method planesweep", args.model)
         if args.tile is not None:

@@ -8,17 +8,27 @@ The description goes to stdout as aligned tables; each problem is one line on st
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections import Counter
 from pathlib import Path
+
+from m3vsnet.runtime.cli.argtypes import existing_file, positive_int
+from m3vsnet.runtime.cli.keyframe_options import add_keyframe_arguments, keyframe_rule
+from m3vsnet.runtime.cli.video_info import describe_video
+from m3vsnet.runtime.engine.model import GRAPH_IO, INT8_HEAD, DepthModel, describe_precision_error
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.images import stored_size
+from m3vsnet.runtime.layouts.colmap import find_images_dir, find_model_dir, is_colmap_project, read_model
+from m3vsnet.runtime.layouts.scenes import LAYOUT_NAMES, is_scene, read_scene, scene_layout
+from m3vsnet.runtime.sources.video import is_video_file
+from m3vsnet.runtime.sources.views import plan_views
 
 #: Source ids shown per view in the table.
 SHOWN_SOURCES = 6
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import existing_file, positive_int
-
     parser.add_argument("scene", type=Path, help="MVSNet-layout scene (images/, cams/, pair.txt), IDR / NeuS scene "
                         "(image/, cameras.npz), NeRF scene (transforms.json), COLMAP project, video file, or an exported .onnx model")
     parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
@@ -27,7 +37,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pair file (default: SCENE/pair.txt)")
     parser.add_argument("--sources", type=positive_int, default=10,
                         help="source views a run would use per view (default 10)")
-    from m3vsnet.runtime.cli.keyframe_options import add_keyframe_arguments
 
     add_keyframe_arguments(parser)
 
@@ -59,8 +68,6 @@ def _sizes(sizes: list[tuple[int, int]]) -> str:
 
 def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources: int) -> tuple[str, list]:
     """The description of a scene of any layout read as it is (MVSNet, IDR / NeuS, NeRF) and its problems."""
-    from m3vsnet.runtime.layouts.scenes import LAYOUT_NAMES, read_scene, scene_layout
-
     layout = LAYOUT_NAMES.get(scene_layout(root) or "mvsnet")
     scene = read_scene(root, depth_line=depth_line, strict=False, pair_path=pair)
     rows = []
@@ -108,11 +115,6 @@ def describe_mvsnet(root: Path, depth_line: str, pair: Path | None, num_sources:
 
 def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
     """The description of a COLMAP project (what ``convert`` would write) and its problems."""
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.formats.images import stored_size
-    from m3vsnet.runtime.layouts.colmap import find_images_dir, read_model
-    from m3vsnet.runtime.sources.views import plan_views
-
     model = read_model(root)
     views = plan_views(model)
     images_dir = find_images_dir(root, model.path)
@@ -159,10 +161,6 @@ def describe_colmap(root: Path, num_sources: int) -> tuple[str, list]:
 
 def describe_model(path: Path) -> str:
     """An exported model: D, views, network, fusion threshold, where it came from and its verification."""
-    import json
-
-    from m3vsnet.runtime.engine.model import INT8_HEAD, DepthModel, describe_precision_error
-
     model = DepthModel(path, threads=1)
     info = model.info
     lines = [info.describe()]
@@ -195,10 +193,6 @@ def _meaning(text: str) -> str:
 
 def describe_graph_io(session, info) -> str:
     """The whole graph's inputs and outputs: name, shape (D filled in), type, units and meaning."""
-    import json
-
-    from m3vsnet.runtime.engine.model import GRAPH_IO
-
     docs = {}
     for key in ("inputs", "outputs"):
         try:
@@ -221,19 +215,11 @@ def describe_graph_io(session, info) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.layouts.colmap import is_colmap_project
-    from m3vsnet.runtime.layouts.scenes import is_scene
-    from m3vsnet.runtime.sources.video import is_video_file
-
     root: Path = args.scene
     if root.suffix.lower() == ".onnx" and root.is_file():
         print(describe_model(root))
         return 0
     if is_video_file(root):
-        from m3vsnet.runtime.cli.keyframe_options import keyframe_rule
-        from m3vsnet.runtime.cli.video_info import describe_video
-
         fields, problems = describe_video(root, keyframe_rule(args))
         return print_description(format_fields(fields), problems)
     if not root.is_dir():
@@ -244,8 +230,6 @@ def run(args: argparse.Namespace) -> int:
     elif is_colmap_project(root):
         text, problems = describe_colmap(root, args.sources)
     else:
-        from m3vsnet.runtime.layouts.colmap import find_model_dir
-
         if (root / "sparse").is_dir():
             find_model_dir(root)  # says what the sparse model lacks (e.g. cameras.txt)
         raise InputError("neither an MVSNet-layout scene (images/, cams/), an IDR / NeuS scene (image/, cameras.npz), "

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 
+from m3vsnet.runtime.cli.argtypes import int_range, positive_int
 from m3vsnet.runtime.sources.keyframes import DEFAULT_MAX_FRAMES, MIN_KEYFRAMES, SelectionRule
 
 
 def add_keyframe_arguments(parser: argparse.ArgumentParser) -> None:
     """``--frames N`` and ``--every K``."""
-    from m3vsnet.runtime.cli.argtypes import int_range, positive_int
-
     parser.add_argument("--frames", type=int_range(MIN_KEYFRAMES), default=DEFAULT_MAX_FRAMES, metavar="N",
                         help=f"a video input: at most N keyframes (default {DEFAULT_MAX_FRAMES}), chosen by "
                              "sharpness and motion (docs/layouts.md)")

@@ -13,13 +13,14 @@ import sys
 import time
 from pathlib import Path
 
+from m3vsnet.runtime.cli.argtypes import add_alias, nonnegative_int, output_dir
+from m3vsnet.runtime.synthetic import make_synthetic_scene
+
 KINDS = ("object", "heightfield", "relief")  # kept equal to synthetic.KINDS by a test (no import here)
 DEFAULT_SIZE = (640, 512)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import add_alias, nonnegative_int, output_dir
-
     parser.add_argument("out", type=output_dir, help="output folder (new, empty, or a synthetic scene to replace)")
     parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed: the same seed gives the same scene "
                                                           "(default: 0)")
@@ -53,8 +54,6 @@ def chosen_size(args: argparse.Namespace) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.runtime.synthetic import make_synthetic_scene
-
     start = time.perf_counter()
     out = make_synthetic_scene(args.out, args.seed, args.kind, *chosen_size(args), args.views,
                                progress=sys.stderr.isatty())

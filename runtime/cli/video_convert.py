@@ -7,14 +7,14 @@ import os
 import shutil
 from pathlib import Path
 
+from m3vsnet.runtime.cli.keyframe_options import keyframe_rule
+from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.sources.video_scene import video_to_scene, write_strip
+
 
 def convert_video(args: argparse.Namespace) -> tuple[Path, list[tuple[str, str]]]:
     """The scene of the video ``args.colmap_dir`` at ``args.out`` (new or empty), built in a hidden folder beside
     it and renamed into place (a failure leaves nothing); the summary's rows about the video."""
-    from m3vsnet.runtime.cli.keyframe_options import keyframe_rule
-    from m3vsnet.runtime.errors import InputError
-    from m3vsnet.runtime.sources.video_scene import video_to_scene, write_strip
-
     if args.images is not None or args.alpha != 0.0:
         raise InputError("--images and --alpha are for COLMAP projects; a video's keyframes are undistorted by its "
                          "structure from motion", args.colmap_dir)

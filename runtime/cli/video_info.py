@@ -7,15 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.sources.keyframes import SelectionRule
+from m3vsnet.runtime.sources.keyframes import (SelectionRule, analyse_video, blurred_frames, choose_keyframes,
+                                               path_positions)
+from m3vsnet.runtime.sources.video import check_complete
 
 
 def describe_video(path: Path, rule: SelectionRule) -> tuple[list[tuple[str, str]], list[InputError]]:
     """The description of a video as ``(field, value)`` rows (every frame decoded once) and its problems:
     truncated, too few usable frames.  An unreadable video is an :class:`InputError` at once."""
-    from m3vsnet.runtime.sources.keyframes import analyse_video, blurred_frames, choose_keyframes, path_positions
-    from m3vsnet.runtime.sources.video import check_complete
-
     info, stats = analyse_video(path, progress=False, complete=False)
     problems: list[InputError] = []
     try:

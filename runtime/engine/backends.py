@@ -37,6 +37,7 @@ import subprocess
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
@@ -131,8 +132,6 @@ def openvino_installed() -> bool:
 
 def engine_version(backend: str) -> str:
     """The installed version of ``backend``'s package."""
-    from importlib.metadata import PackageNotFoundError, version
-
     for package in ((backend, "onnxruntime-gpu") if backend == "onnxruntime" else (backend,)):
         try:
             return version(package)

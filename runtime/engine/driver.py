@@ -18,7 +18,9 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from m3vsnet.runtime.engine.estimator import DEFAULT_NUM_VIEWS, DepthEstimator, Estimator
 from m3vsnet.runtime.engine.memory import GIB, memory_budget, peak_rss
@@ -413,8 +415,6 @@ def masked_result(result, mask: np.ndarray, estimator: Estimator, cam: Camera, s
     """``result`` with depth and confidence 0 (no depth) outside the view's object ``mask`` (RGB uint8 at the
     image's size): the mask brought to the input ``size`` as the image was, then to the depth map's size
     (a pixel is inside when at least half of the input pixels it covers are)."""
-    import cv2
-
     prepared, _ = estimator.prepare(mask, cam, size)
     height, width = result.depth.shape
     inside = cv2.resize(prepared[..., 0], (width, height), interpolation=cv2.INTER_AREA) >= 128
@@ -461,9 +461,5 @@ class _NoProgress:
 def _progress(total: int, enabled: bool, name: str):
     """A tqdm bar on stderr (views done, rate, ETA), or nothing."""
     if not enabled:
-        return _NoProgress()
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a base dependency
         return _NoProgress()
     return tqdm(total=total, desc=f"infer {name}", unit="view", file=sys.stderr, dynamic_ncols=True)

@@ -26,6 +26,8 @@ import resource
 import sys
 from dataclasses import dataclass
 
+import psutil
+
 from m3vsnet.runtime.engine.tiling import WINDOW_MULTIPLE, window_size
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.geometry.constants import DEPTH_SCALE, SIZE_MULTIPLE
@@ -159,21 +161,8 @@ def default_tile(width: int, height: int, depth_num: int, num_views: int, margin
 
 
 def available_memory() -> int:
-    """Bytes of memory available to a new allocation now (psutil, else /proc/meminfo)."""
-    try:
-        import psutil
-
-        return int(psutil.virtual_memory().available)
-    except ImportError:  # pragma: no cover - psutil is a base dependency
-        pass
-    try:
-        with open("/proc/meminfo", encoding="ascii") as handle:
-            for line in handle:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:  # pragma: no cover
-        pass
-    return 8 * GIB  # pragma: no cover - unknown platform: assume a modest machine
+    """Bytes of memory available to a new allocation now."""
+    return int(psutil.virtual_memory().available)
 
 
 def memory_budget(max_memory: float | None = None) -> int:

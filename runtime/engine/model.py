@@ -19,6 +19,7 @@ The model contract (written by :mod:`m3vsnet.export`, read here):
 
 from __future__ import annotations
 
+import base64
 import json
 import logging
 import os
@@ -27,9 +28,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import psutil
 
 from m3vsnet.runtime.engine import warpkernel
+from m3vsnet.runtime.engine.backends import (OnnxRuntimeGraph, engine_version, make_graph, measured_bf16_agreement,
+                                             select)
+from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN, run_tiled
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.runs.fingerprint import file_sha256
 
 log = logging.getLogger("m3vsnet")
 
@@ -120,14 +126,9 @@ def describe_precision_error(label: str, measured: dict) -> str:
 
 def physical_cores() -> int:
     """The number of physical CPU cores (logical cores share one FPU; more threads only contend)."""
-    try:
-        import psutil
-
-        count = psutil.cpu_count(logical=False)
-        if count:
-            return int(count)
-    except ImportError:  # pragma: no cover - psutil is a base dependency
-        pass
+    count = psutil.cpu_count(logical=False)
+    if count:
+        return int(count)
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not Linux
@@ -207,9 +208,6 @@ class DepthModel:
 
     def __init__(self, path: str | os.PathLike | None = None, threads: int | None = None,
                  backend: str = "auto", precision: str = "auto", cpu_only: bool = False):
-        from m3vsnet.runtime.engine.backends import OnnxRuntimeGraph, measured_bf16_agreement, select
-        from m3vsnet.runtime.runs.fingerprint import file_sha256
-
         self.path = resolve_model_path(path)
         self.threads = threads or physical_cores()
         # auto's bf16 needs this model's bf16 depth measured on real views for this CPU's kind of bf16 unit
@@ -238,10 +236,6 @@ class DepthModel:
     def _load_stages(self, props: dict[str, str]) -> dict | None:
         """The stage graphs carried in the metadata on the selected engine (None for a model exported
         without them, or with the head of the earliest layout)."""
-        import base64
-
-        from m3vsnet.runtime.engine.backends import make_graph
-
         if not all(f"stage_{name}" in props for name in ("features", "head")):
             return None
         precision = self.selection.precision
@@ -302,8 +296,6 @@ class DepthModel:
 
     def describe_run(self) -> str:
         """One line: the engine, device and each stage's precision, and any fallback."""
-        from m3vsnet.runtime.engine.backends import engine_version
-
         sel = self.selection
         engine = f"{sel.backend} {engine_version(sel.backend)}"
         if not self.has_stages:
@@ -423,8 +415,6 @@ class DepthModel:
         (a side or ``(w, h)``; None = one tile) with ``margin`` pixels of context (:mod:`m3vsnet.runtime.engine.tiling`); else the
         whole graph runs at once.
         """
-        from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN, run_tiled
-
         feeds = {"images": np.ascontiguousarray(images, dtype=np.float32),
                  "proj_matrices": np.ascontiguousarray(proj_matrices, dtype=np.float32),
                  "depth_values": np.ascontiguousarray(depth_values, dtype=np.float32),

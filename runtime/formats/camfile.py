@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 
@@ -143,6 +144,4 @@ def format_cam(cam: Camera) -> str:
 
 def write_cam(path: str | os.PathLike, cam: Camera) -> None:
     """Write an MVSNet cam file atomically."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-
     atomic_write_text(path, format_cam(cam))

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_bytes
 
 _HEADER = re.compile(rb"^\s*(\d+)\s*&\s*(\d+)\s*&\s*(\d+)\s*&")
 
@@ -55,8 +56,6 @@ def decode_array(data: bytes, path: str | os.PathLike | None = None) -> np.ndarr
 
 def write_array(path: str | os.PathLike, array: np.ndarray) -> None:
     """Write a COLMAP array file, atomically."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_bytes
-
     atomic_write_bytes(path, encode_array(array))
 
 
@@ -112,8 +111,6 @@ def decode_visibility(data: bytes, path: str | os.PathLike | None = None) -> tup
 
 def write_visibility(path: str | os.PathLike, offsets: np.ndarray, indices: np.ndarray) -> None:
     """Write ``fused.ply.vis``, atomically (:func:`encode_visibility`)."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_bytes
-
     atomic_write_bytes(path, encode_visibility(offsets, indices))
 
 

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_path
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 _READ_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
@@ -94,8 +95,6 @@ def stored_size(path: str | os.PathLike) -> tuple[int, int]:
 
 def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Write an RGB (or grayscale) uint8 image atomically; the format follows the suffix."""
-    from m3vsnet.runtime.formats.atomic import atomic_path
-
     rgb = np.asarray(rgb)
     bgr = rgb[..., ::-1] if rgb.ndim == 3 else rgb
     with atomic_path(path) as tmp:

@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 
 log = logging.getLogger("m3vsnet")
 
@@ -83,8 +84,6 @@ def format_pairs(pairs: Pairs) -> str:
 
 def write_pairs(path: str | os.PathLike, pairs: Pairs) -> None:
     """Write a pair.txt file atomically."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-
     atomic_write_text(path, format_pairs(pairs))
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_bytes
 
 _HEADER = re.compile(rb"^(P[Ff])\s+(\d+)\s+(\d+)\s+(\S+)\s", re.S)
 
@@ -70,6 +71,4 @@ def encode_pfm(array: np.ndarray, little_endian: bool = True) -> bytes:
 
 def write_pfm(path: str | os.PathLike, array: np.ndarray, little_endian: bool = True) -> None:
     """Write a PFM file atomically."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_bytes
-
     atomic_write_bytes(path, encode_pfm(array, little_endian))

@@ -14,8 +14,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from plyfile import PlyData, PlyElement
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_path
 
 
 @dataclass
@@ -104,10 +106,6 @@ def write_ply(path: str | os.PathLike, cloud: PointCloud, comments: list[str] | 
     plyfile writes the header; the records follow in blocks of :data:`_WRITE_BLOCK` points from one
     reused buffer (the same bytes as plyfile's own writer, without a second copy of the whole cloud).
     """
-    from plyfile import PlyData, PlyElement
-
-    from m3vsnet.runtime.formats.atomic import atomic_path
-
     dtype = _vertex_dtype(cloud)
     described = PlyElement.describe(np.empty(0, dtype), "vertex")
     element = PlyElement("vertex", described.properties, len(cloud))
@@ -124,8 +122,6 @@ def write_ply(path: str | os.PathLike, cloud: PointCloud, comments: list[str] | 
 
 def read_ply(path: str | os.PathLike) -> PointCloud:
     """Read the ``vertex`` element of a PLY file (points, and normals/colours when present)."""
-    from plyfile import PlyData
-
     path = Path(path)
     if not path.is_file():
         raise InputError("PLY file is missing", path)
@@ -159,8 +155,6 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
 def read_ply_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """The vertices ``(V, 3)``, triangles ``(F, 3)`` and vertex colours (``(V, 3)`` or None) of a PLY
     mesh, read with plyfile (the base install); plyfile's own errors when the file is no such mesh."""
-    from plyfile import PlyData
-
     data = PlyData.read(str(path))
     vertex = data["vertex"].data
     faces = np.stack(data["face"].data["vertex_indices"]) if len(data["face"].data) else np.zeros((0, 3))

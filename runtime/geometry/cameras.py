@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
@@ -300,8 +301,6 @@ def decompose_projection(projection: np.ndarray) -> tuple[np.ndarray, np.ndarray
     ``decomposeProjectionMatrix``): K with ``K[2, 2] = 1`` and a positive diagonal, R a proper rotation,
     ``t = -R C`` with C the camera centre, ``scale`` P's own factor (negative when P was written with the
     opposite sign).  :class:`InputError` for a singular or non-finite ``P``."""
-    import cv2
-
     p = np.asarray(projection, dtype=np.float64)[:3, :4]
     if not np.all(np.isfinite(p)) or abs(np.linalg.det(p[:, :3])) < 1e-300:
         raise InputError("the projection matrix is singular or has a non-finite number")

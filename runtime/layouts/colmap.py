@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_bytes
 
 #: COLMAP camera models: id -> (name, number of parameters).
 CAMERA_MODELS: dict[int, tuple[str, int]] = {
@@ -449,8 +450,6 @@ def write_model(folder: str | os.PathLike, cameras: dict[int, ColmapCamera], ima
                 points: ColmapPoints) -> Path:
     """Write a sparse model as ``cameras.bin``, ``images.bin`` and ``points3D.bin`` into ``folder``, atomically
     file by file; returns the folder.  :func:`read_model` (and COLMAP) read it back."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_bytes
-
     folder = Path(folder)
     for image in images.values():
         if image.camera_id not in cameras:

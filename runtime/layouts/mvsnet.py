@@ -24,7 +24,7 @@ import numpy as np
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.camfile import collected_depth_line_notes, read_cam
-from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, read_image
+from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, read_image, stored_size
 from m3vsnet.runtime.formats.pairfile import Pairs, read_pairs, select_sources
 from m3vsnet.runtime.geometry.cameras import Camera, principal_point_outliers
 
@@ -73,8 +73,6 @@ MASKS_FOLDER = "masks"
 def attach_masks(views: dict[int, "View"], masks: dict[int, Path], fault: "ProblemLog") -> None:
     """Give each view its mask file of ``masks`` (view id -> file); a mask of another size than its image
     is a problem for ``fault`` and the view keeps none."""
-    from m3vsnet.runtime.formats.images import stored_size
-
     for view_id, path in masks.items():
         view = views.get(view_id)
         if view is None:

@@ -36,6 +36,7 @@ import numpy as np
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, stored_size
+from m3vsnet.runtime.formats.ply import read_ply
 from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 from m3vsnet.runtime.geometry.distortion import PinholeUndistortion
@@ -182,7 +183,6 @@ def sparse_points(root: Path, data: dict) -> np.ndarray | None:
     name = data.get("ply_file_path")
     if not name:
         return None
-    from m3vsnet.runtime.formats.ply import read_ply
 
     path = root / str(name)
     if not path.is_file():

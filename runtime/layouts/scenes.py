@@ -13,7 +13,9 @@ import os
 from pathlib import Path
 
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.layouts.mvsnet import Scene
+from m3vsnet.runtime.layouts.idr import is_idr_scene, load_idr_scene
+from m3vsnet.runtime.layouts.mvsnet import Scene, is_mvsnet_scene, load_scene
+from m3vsnet.runtime.layouts.nerf import is_nerf_scene, load_nerf_scene
 
 #: The layouts :func:`scene_layout` tells apart, in the order they are tried.
 SCENE_LAYOUTS = ("mvsnet", "idr", "nerf")
@@ -23,10 +25,6 @@ LAYOUT_NAMES = {"mvsnet": "MVSNet layout", "idr": "IDR / NeuS layout", "nerf": "
 
 def scene_layout(path: str | os.PathLike) -> str | None:
     """The layout of the scene folder ``path`` (one of :data:`SCENE_LAYOUTS`), None when it is none of them."""
-    from m3vsnet.runtime.layouts.idr import is_idr_scene
-    from m3vsnet.runtime.layouts.mvsnet import is_mvsnet_scene
-    from m3vsnet.runtime.layouts.nerf import is_nerf_scene
-
     path = Path(path)
     if not path.is_dir():
         return None
@@ -50,14 +48,9 @@ def read_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
         raise InputError("scene folder does not exist", root)
     layout = scene_layout(root)
     if layout == "idr":
-        from m3vsnet.runtime.layouts.idr import load_idr_scene
-
         return load_idr_scene(root, strict=strict)
     if layout == "nerf":
-        from m3vsnet.runtime.layouts.nerf import load_nerf_scene
-
         return load_nerf_scene(root, strict=strict)
-    from m3vsnet.runtime.layouts.mvsnet import load_scene
 
     return load_scene(root, depth_line=depth_line, strict=strict, pair_path=pair_path)
 

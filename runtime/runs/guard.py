@@ -16,11 +16,14 @@ file is replaced only when the user says so (``--overwrite``).
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.runs.fingerprint import file_fingerprint, same_content
 from m3vsnet.runtime.runs.ownership import KIND_DESCRIPTIONS, MARKER_FILES, folder_kind, is_empty
+from m3vsnet.runtime.runs.records import read_run_record
 from m3vsnet.runtime.sources.inputs import KIND_NAMES, classify
 
 
@@ -35,8 +38,6 @@ def _within(inner: Path, outer: Path) -> bool:
 def package_folders() -> list[Path]:
     """The folders of the installed ``m3vsnet`` package (an editable install spreads its subpackages over
     several folders of the source tree), links resolved."""
-    import importlib.util
-
     folders = []
     for name in ("m3vsnet", "m3vsnet.runtime", "m3vsnet.training", "m3vsnet.export", "m3vsnet.fusion"):
         spec = importlib.util.find_spec(name)
@@ -126,9 +127,6 @@ def check_run_of_scene(path: Path, scene: Path, option: str = "--out") -> None:
     """:class:`InputError` when ``path`` is a run folder made from another scene: none of the input files its
     ``settings.json`` records is in ``scene`` with the recorded content.  Writing it would replace that
     scene's depth maps under its fused cloud and report.  Reads a few of the scene's files; writes nothing."""
-    from m3vsnet.runtime.runs.fingerprint import file_fingerprint, same_content
-    from m3vsnet.runtime.runs.records import read_run_record
-
     record = read_run_record(path) if path.is_dir() else None
     views = record.get("views") if record else None
     if not isinstance(views, dict):

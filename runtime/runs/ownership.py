@@ -18,7 +18,13 @@ import os
 import socket
 from pathlib import Path
 
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not a POSIX system: no locking
+    fcntl = None
+
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 
 #: ``settings.json``'s marker of a run folder (depth maps of one scene).
 RUN_KIND = "m3vsnet run"
@@ -69,8 +75,6 @@ def is_empty(path: Path) -> bool:
 def mark_folder(path: Path, kind: str) -> None:
     """Make ``path`` (created when absent) an output folder of ``kind``: its marker file is written
     unless it is there already.  A run folder's marker is its ``settings.json``, which the run completes."""
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-
     path.mkdir(parents=True, exist_ok=True)
     marker = path / MARKER_FILES[kind]
     if folder_kind(path) == kind and marker.is_file():
@@ -100,9 +104,7 @@ class RunLock:
         self._fd: int | None = None
 
     def acquire(self) -> "RunLock":
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - not a POSIX system: no locking
+        if fcntl is None:  # pragma: no cover - not a POSIX system: no locking
             return self
         self.folder.mkdir(parents=True, exist_ok=True)
         while True:

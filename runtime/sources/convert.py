@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from pathlib import Path
+
+from tqdm import tqdm
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
@@ -102,8 +105,6 @@ def _partial_folder(final: Path) -> Path:
     """The hidden folder beside ``final`` a scene is built in (a leftover of an earlier attempt removed)."""
     out = final.parent / f".{final.name}.partial"
     if out.exists():
-        import shutil
-
         shutil.rmtree(out)
     return out
 
@@ -117,7 +118,6 @@ def write_scene(out: Path, views: list[PlannedView], images_root: Path, depth_nu
     pairs = {}
     iterator = views
     if progress:
-        from tqdm import tqdm
         iterator = tqdm(views, desc="convert", unit="view", leave=False)
     for view in iterator:
         view_id = new_ids[view.view_id]

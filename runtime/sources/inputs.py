@@ -10,9 +10,17 @@ both take any of them.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, is_image_file
+from m3vsnet.runtime.layouts.colmap import is_colmap_project
+from m3vsnet.runtime.layouts.scenes import scene_layout
+from m3vsnet.runtime.sources.convert import convert_colmap
+from m3vsnet.runtime.sources.sfm import MIN_IMAGES, images_to_scene
+from m3vsnet.runtime.sources.video import is_video_file
+from m3vsnet.runtime.sources.video_scene import video_to_scene
 
 #: The kinds :func:`classify` tells apart.
 INPUT_KINDS = ("mvsnet", "idr", "nerf", "colmap", "images", "video")
@@ -26,11 +34,6 @@ KIND_NAMES = {"mvsnet": "an MVSNet-layout scene", "idr": "an IDR / NeuS scene", 
 
 def classify(path: Path) -> str | None:
     """What kind of scene ``path`` is: one of :data:`INPUT_KINDS` or ``None``."""
-    from m3vsnet.runtime.formats.images import is_image_file
-    from m3vsnet.runtime.layouts.colmap import is_colmap_project
-    from m3vsnet.runtime.layouts.scenes import scene_layout
-    from m3vsnet.runtime.sources.video import is_video_file
-
     if not path.is_dir():
         return "video" if is_video_file(path) else None
     layout = scene_layout(path)
@@ -56,22 +59,14 @@ def prepare_scene(path: Path, kind: str, scene_dir: Path, resume: bool = False, 
     if kind in DIRECT_KINDS:
         return path
     if kind == "colmap":
-        from m3vsnet.runtime.sources.convert import convert_colmap
-
         if not (resume and (scene_dir / "pair.txt").is_file()):
             if scene_dir.exists():  # our own conversion, left half-done or to be made again
-                import shutil
-
                 shutil.rmtree(scene_dir)
             convert_colmap(path, scene_dir, progress=progress)
         return scene_dir
     if kind == "images":
-        from m3vsnet.runtime.sources.sfm import images_to_scene
-
         return images_to_scene(path, scene_dir, resume=resume, progress=progress)
     if kind == "video":
-        from m3vsnet.runtime.sources.video_scene import video_to_scene
-
         return video_to_scene(path, scene_dir, resume=resume, progress=progress).scene_dir
     raise InputError(f"unknown input kind {kind!r} (one of {', '.join(INPUT_KINDS)})", path)
 
@@ -92,9 +87,6 @@ def input_scene(path: Path, scene_dir: Path, resume: bool = False, progress: boo
 def not_a_scene_reason(path: Path, otherwise: str) -> str:
     """Why a folder :func:`classify` finds no scene in is none: a folder of one photo is a folder of
     photos too few for structure from motion; else ``otherwise``."""
-    from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, is_image_file
-    from m3vsnet.runtime.sources.sfm import MIN_IMAGES
-
     images = sorted(p.name for p in path.iterdir() if is_image_file(p)) if path.is_dir() else []
     if len(images) == 1 and not any(p.is_dir() and not p.name.startswith(".") for p in path.iterdir()):
         return (f"a folder of photos: structure from motion needs at least {MIN_IMAGES} images, found 1 "

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.sources.video import VideoInfo, check_complete, iter_frames, probe_video
@@ -119,8 +120,6 @@ def analyse_video(path: str | os.PathLike, info: VideoInfo | None = None, progre
                   complete: bool = True) -> tuple[VideoInfo, FrameStats]:
     """Decode the whole video once and measure every frame (:class:`FrameStats`); :class:`InputError`
     when it is unreadable or (``complete``) truncated (:func:`check_complete`)."""
-    from tqdm import tqdm
-
     path = Path(path)
     info = info or probe_video(path)
     sharpness: list[float] = []

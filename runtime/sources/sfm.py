@@ -31,11 +31,13 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+from tqdm import tqdm
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.formats.images import IMAGE_SUFFIXES, exif_rotated, is_image_file, read_image
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
+from m3vsnet.runtime.sources.convert import convert_colmap
 
 log = logging.getLogger("m3vsnet")
 
@@ -96,8 +98,6 @@ def _colmap_log_level(pycolmap, verbose: bool) -> Iterator[None]:
 
 
 def _stage_bar(progress: bool, total: int):
-    from tqdm import tqdm
-
     return tqdm(total=total, desc="sfm", unit="stage", file=sys.stderr, disable=not progress,
                 bar_format="{desc}: {n_fmt}/{total_fmt} stages [{elapsed}] {postfix}")
 
@@ -378,8 +378,6 @@ def images_to_scene(
     ``resume=True`` reuses a finished SfM run and a finished conversion (``image_names.txt``,
     written last by the converter).
     """
-    from m3vsnet.runtime.sources.convert import convert_colmap
-
     out = Path(out_dir)
     work = Path(work_dir) if work_dir is not None else out / "sfm"
     sfm_done = (work / SUMMARY_NAME).is_file()

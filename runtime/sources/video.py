@@ -13,6 +13,7 @@ is imported before OpenCV first opens a video): what is wrong with a video is sa
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,8 +21,10 @@ from typing import Iterator
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.images import write_image
 
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
 
@@ -150,10 +153,6 @@ def write_frames(path: str | os.PathLike, indices: list[int], out_dir: Path, inf
                  progress: bool = True) -> list[Path]:
     """Decode the video again and write the frames ``indices`` (sorted) to ``out_dir/{index:06d}.png``
     (lossless: a video's frames are compressed once already), atomically, one at a time; returns the files.  :class:`InputError` when one of them no longer decodes."""
-    from tqdm import tqdm
-
-    from m3vsnet.runtime.formats.images import write_image
-
     wanted = sorted(set(indices))
     out_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
@@ -178,8 +177,6 @@ def write_frames(path: str | os.PathLike, indices: list[int], out_dir: Path, inf
 def video_fingerprint(path: str | os.PathLike) -> dict:
     """``{"size", "mtime_ns", "blake2b"}`` of the video file, in the form of the run records' input
     fingerprints (:mod:`m3vsnet.runtime.runs.fingerprint`, a room this one does not import)."""
-    import hashlib
-
     digest = hashlib.blake2b(digest_size=16)
     with open(path, "rb") as handle:
         info = os.fstat(handle.fileno())

@@ -30,7 +30,9 @@ import numpy as np
 
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
+from m3vsnet.runtime.formats.images import read_image, write_image
 from m3vsnet.runtime.sources.keyframes import SelectionRule, analyse_video, choose_keyframes
+from m3vsnet.runtime.sources.sfm import images_to_scene
 from m3vsnet.runtime.sources.video import frame_name, video_fingerprint, write_frames
 
 #: The scene's record of the video and its keyframes, and the keyframes' folder.
@@ -79,8 +81,6 @@ def video_to_scene(video: str | os.PathLike, scene_dir: str | os.PathLike, rule:
     Bad input is an :class:`InputError` naming the video: unreadable or truncated, too few usable frames,
     keyframes structure from motion cannot register.
     """
-    from m3vsnet.runtime.sources.sfm import images_to_scene
-
     video, scene_dir = Path(video), Path(scene_dir)
     fingerprint = video_fingerprint(video)
     record = read_record(scene_dir) if resume else None
@@ -166,8 +166,6 @@ def keyframe_names(scene_dir: Path) -> dict[int, int]:
 def write_strip(scene_dir: Path, out: Path, height: int = STRIP_HEIGHT) -> Path:
     """The keyframes side by side in one JPEG at ``out``, each ``height`` pixels high and labelled with its
     frame index (and time); frames structure from motion did not register are crossed out."""
-    from m3vsnet.runtime.formats.images import read_image, write_image
-
     record = read_record(scene_dir) or {}
     registered = set(record.get("registered", []))
     tiles = []

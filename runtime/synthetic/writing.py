@@ -6,14 +6,22 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
+from m3vsnet.runtime.formats.camfile import write_cam
+from m3vsnet.runtime.formats.images import read_image, write_image
+from m3vsnet.runtime.formats.pairfile import write_pairs
+from m3vsnet.runtime.formats.pfm import write_pfm
 from m3vsnet.runtime.formats.ply import PointCloud, write_ply
 from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
 from m3vsnet.runtime.layouts.bounded import point_view_selection
+from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.synthetic.rendering import MIN_SIZE, RAY_CHUNK, Rendering, SyntheticScene, check_size
 from m3vsnet.runtime.synthetic.rig import DEPTH_MAX, DEPTH_MIN, DEPTH_NUM
 
@@ -103,14 +111,6 @@ def make_synthetic_scene(out: str | os.PathLike, seed: int, kind: str | None = N
     is replaced).  The ground truth at 1/4 is rendered at ``depth_map_camera(cam)`` with
     ``width // 4 x height // 4`` pixels, whose pixel ``(u, v)`` is the full image's ``(4u, 4v)``.
     """
-    from tqdm import tqdm
-
-    from m3vsnet.runtime.formats.atomic import atomic_write_text
-    from m3vsnet.runtime.formats.camfile import write_cam
-    from m3vsnet.runtime.formats.images import write_image
-    from m3vsnet.runtime.formats.pairfile import write_pairs
-    from m3vsnet.runtime.formats.pfm import write_pfm
-
     out = Path(out)
     check_size(width, height, MIN_SIZE)
     scene = SyntheticScene.from_seed(seed, kind, num_views, aspect=height / width)
@@ -146,11 +146,6 @@ def synthetic_views(width: int, height: int, num_views: int, seed: int = 7) -> t
     """A synthetic scene's first view and its ``num_views - 1`` best sources at ``width x height``:
     (uint8 RGB images, Cameras), rendered in a temporary folder and read back as the runtime reads a
     scene (the export's verification and calibration views: real surfaces, textures, a DTU-like rig)."""
-    import tempfile
-
-    from m3vsnet.runtime.formats.images import read_image
-    from m3vsnet.runtime.layouts.mvsnet import load_scene
-
     with tempfile.TemporaryDirectory(prefix="m3vsnet-views-") as tmp:
         root = make_synthetic_scene(Path(tmp) / "scene", seed=seed, width=width, height=height,
                                     num_views=max(num_views, 3))
