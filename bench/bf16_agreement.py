@@ -25,7 +25,7 @@ from m3vsnet.runtime.engine.backends import MEASURED_AGREEMENT_FILE, cpu_flags  
 from m3vsnet.runtime.engine.estimator import DepthEstimator  # noqa: E402
 from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH  # noqa: E402
 from m3vsnet.runtime.layouts.scenes import read_scene  # noqa: E402
-from m3vsnet.runtime.runs.fingerprint import file_sha256  # noqa: E402
+from m3vsnet.runtime.hashing import file_sha256  # noqa: E402
 
 DEFAULT_SCENE = qr.DATA / "dtu" / "scan37_full"
 

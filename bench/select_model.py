@@ -40,7 +40,7 @@ import quality_report as qr  # noqa: E402  (the DTU sample, synthetic scenes, in
 
 from m3vsnet.runtime.errors import InputError  # noqa: E402
 from m3vsnet.runtime.formats.ply import read_ply  # noqa: E402
-from m3vsnet.runtime.runs.fingerprint import file_sha256  # noqa: E402
+from m3vsnet.runtime.hashing import file_sha256  # noqa: E402
 
 REPO = qr.REPO
 DEFAULT_BK = qr.DEFAULT_DTU_SAMPLE.parents[1] / "bk_building"

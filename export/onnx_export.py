@@ -55,7 +55,7 @@ from m3vsnet.runtime.engine.inputs import network_inputs
 from m3vsnet.runtime.engine.model import INPUT_NAMES, OUTPUT_NAMES, STAGES, DepthModel
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_path
-from m3vsnet.runtime.runs.fingerprint import file_sha256
+from m3vsnet.runtime.hashing import file_sha256
 from m3vsnet.runtime.synthetic import synthetic_views  # the verification views (also imported from here)
 from m3vsnet.training.checkpoint import build_model_from_checkpoint
 from m3vsnet.training.geometry import DEPTH_SCALE, IMAGE_MEAN, IMAGE_STD

@@ -43,7 +43,7 @@ from m3vsnet.runtime.engine.inputs import network_inputs
 from m3vsnet.runtime.engine.model import HEAD_VARIANCE_RANK, INT8_HEAD, DepthModel
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_path
-from m3vsnet.runtime.runs.fingerprint import file_sha256
+from m3vsnet.runtime.hashing import file_sha256
 from m3vsnet.runtime.synthetic import synthetic_views
 
 log = logging.getLogger("m3vsnet")

@@ -52,7 +52,8 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_bytes, atomic_write_text
 from m3vsnet.runtime.formats.runfolder import view_outputs
 from m3vsnet.runtime.layouts.mvsnet import load_scene
-from m3vsnet.runtime.runs.fingerprint import file_sha256, outputs_record
+from m3vsnet.runtime.hashing import file_sha256
+from m3vsnet.runtime.runs.fingerprint import outputs_record
 from m3vsnet.runtime.runs.ownership import BATCH_KIND, FolderClaims, mark_folder
 
 log = logging.getLogger("m3vsnet")

@@ -57,7 +57,7 @@ from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.formats.pairfile import select_sources
 from m3vsnet.runtime.formats.pfm import write_pfm
 from m3vsnet.runtime.layouts.scenes import find_scene_folders
-from m3vsnet.runtime.runs.fingerprint import file_sha256
+from m3vsnet.runtime.hashing import file_sha256
 from m3vsnet.runtime.runs.guard import check_output_folder
 from m3vsnet.runtime.runs.ownership import LABELS_KIND
 

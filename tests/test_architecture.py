@@ -15,7 +15,7 @@ Inside runtime, rooms depend downwards only::
     formats    -> geometry
     geometry   -> (nothing)
 
-The top-level modules (``errors``, ``cache``) may be imported from any room.  No two modules import each
+The top-level modules (``errors``, ``cache``, ``hashing``) may be imported from any room.  No two modules import each
 other, directly or through others (an import circle).  A failure names every offending ``file:line``.
 """
 
@@ -57,7 +57,7 @@ RUNTIME_ROOMS = {
     "cli": {"synthetic", "engine", "runs", "sources", "layouts", "formats", "geometry"},
 }
 #: runtime's top-level modules, importable from every room; they import no room themselves.
-RUNTIME_SHARED = {"errors", "cache"}
+RUNTIME_SHARED = {"errors", "cache", "hashing"}
 #: What runtime's own ``__init__`` (the public API) may import.
 RUNTIME_API = {"engine", "geometry"}
 

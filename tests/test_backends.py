@@ -95,7 +95,7 @@ def test_the_bundled_models_measures_are_read_and_name_their_results_files(tmp_p
     """The measured agreement of the bundled model: read per unit, each entry naming a committed
     results file; a missing or broken table measures nothing (auto then stays fp32)."""
     from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
-    from m3vsnet.runtime.runs.fingerprint import file_sha256
+    from m3vsnet.runtime.hashing import file_sha256
 
     table = json.loads(backends.MEASURED_AGREEMENT_FILE.read_text())
     for entry in table.values():

@@ -15,7 +15,7 @@ from m3vsnet.runtime.formats.camfile import write_cam
 from m3vsnet.runtime.formats.pfm import read_pfm, write_pfm
 from m3vsnet.runtime.geometry.cameras import depth_map_camera
 from m3vsnet.runtime.layouts.mvsnet import load_scene
-from m3vsnet.runtime.runs.fingerprint import file_sha256
+from m3vsnet.runtime.hashing import file_sha256
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
 torch = pytest.importorskip("torch")

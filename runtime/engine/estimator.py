@@ -27,7 +27,7 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, principal_point_outliers
 from m3vsnet.runtime.geometry.constants import DEPTH_SCALE
 from m3vsnet.runtime.geometry.preprocess import network_size, prepare_view
-from m3vsnet.runtime.runs.fingerprint import file_sha256
+from m3vsnet.runtime.hashing import file_sha256
 
 #: Number of views (reference included) used with a model whose number of views is dynamic.
 DEFAULT_NUM_VIEWS = 3

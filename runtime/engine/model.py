@@ -35,7 +35,7 @@ from m3vsnet.runtime.engine.backends import (OnnxRuntimeGraph, engine_version, m
                                              select)
 from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN, run_tiled
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.runs.fingerprint import file_sha256
+from m3vsnet.runtime.hashing import file_sha256
 
 log = logging.getLogger("m3vsnet")
 

@@ -13,31 +13,10 @@ line or outputs differ (a replaced image, a truncated depth map), saying which a
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file's content (a model of a few MB hashes in milliseconds)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-#: BLAKE2b digest size in bytes (128 bits: collisions are not a concern for change detection).
-DIGEST_SIZE = 16
-
-
-def file_fingerprint(path: str | os.PathLike) -> dict:
-    """``{"size", "mtime_ns", "blake2b"}`` of a file's current content."""
-    digest = hashlib.blake2b(digest_size=DIGEST_SIZE)
-    with open(path, "rb") as handle:
-        info = os.fstat(handle.fileno())
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return {"size": info.st_size, "mtime_ns": info.st_mtime_ns, "blake2b": digest.hexdigest()}
+from m3vsnet.runtime.hashing import file_fingerprint
 
 
 def same_content(recorded: dict | None, current: dict | None) -> bool:

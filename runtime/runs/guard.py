@@ -21,7 +21,8 @@ import os
 from pathlib import Path
 
 from m3vsnet.runtime.errors import InputError
-from m3vsnet.runtime.runs.fingerprint import file_fingerprint, same_content
+from m3vsnet.runtime.hashing import file_fingerprint
+from m3vsnet.runtime.runs.fingerprint import same_content
 from m3vsnet.runtime.runs.ownership import KIND_DESCRIPTIONS, MARKER_FILES, folder_kind, is_empty
 from m3vsnet.runtime.runs.records import read_run_record
 from m3vsnet.runtime.sources.inputs import KIND_NAMES, classify

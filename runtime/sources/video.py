@@ -13,7 +13,6 @@ is imported before OpenCV first opens a video): what is wrong with a video is sa
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -172,17 +171,6 @@ def write_frames(path: str | os.PathLike, indices: list[int], out_dir: Path, inf
         raise InputError(f"frame {wanted[len(written)]} decoded before but not now: the video changed or "
                          f"decodes unreliably", path)
     return written
-
-
-def video_fingerprint(path: str | os.PathLike) -> dict:
-    """``{"size", "mtime_ns", "blake2b"}`` of the video file, in the form of the run records' input
-    fingerprints (:mod:`m3vsnet.runtime.runs.fingerprint`, a room this one does not import)."""
-    digest = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as handle:
-        info = os.fstat(handle.fileno())
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return {"size": info.st_size, "mtime_ns": info.st_mtime_ns, "blake2b": digest.hexdigest()}
 
 
 def frame_name(index: int) -> str:

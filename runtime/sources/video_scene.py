@@ -31,9 +31,10 @@ import numpy as np
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.formats.images import read_image, write_image
+from m3vsnet.runtime.hashing import file_fingerprint
 from m3vsnet.runtime.sources.keyframes import SelectionRule, analyse_video, choose_keyframes
 from m3vsnet.runtime.sources.sfm import images_to_scene
-from m3vsnet.runtime.sources.video import frame_name, video_fingerprint, write_frames
+from m3vsnet.runtime.sources.video import frame_name, write_frames
 
 #: The scene's record of the video and its keyframes, and the keyframes' folder.
 RECORD_NAME = "video.json"
@@ -82,7 +83,7 @@ def video_to_scene(video: str | os.PathLike, scene_dir: str | os.PathLike, rule:
     keyframes structure from motion cannot register.
     """
     video, scene_dir = Path(video), Path(scene_dir)
-    fingerprint = video_fingerprint(video)
+    fingerprint = file_fingerprint(video)
     record = read_record(scene_dir) if resume else None
     reusable = _matches(record, fingerprint, rule, scene_dir)
     if reusable and record.get("complete") and (scene_dir / "pair.txt").is_file():
