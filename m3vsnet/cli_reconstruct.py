@@ -110,5 +110,4 @@ def run(args: argparse.Namespace) -> int:
         cluster = ClusterOptions(address=args.ray, cpus=args.ray_cpus, views_per_task=args.views_per_task,
                                  task_retries=args.task_retries, verbose=getattr(args, "verbose", False))
         return run_on_cluster(options, cluster)
-
     return reconstruct(options)

@@ -183,7 +183,6 @@ def sparse_points(root: Path, data: dict) -> np.ndarray | None:
     name = data.get("ply_file_path")
     if not name:
         return None
-
     path = root / str(name)
     if not path.is_file():
         raise InputError("the sparse points named by \"ply_file_path\" are missing", path)

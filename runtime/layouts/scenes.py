@@ -51,7 +51,6 @@ def read_scene(root: str | os.PathLike, depth_line: str = "auto", strict: bool =
         return load_idr_scene(root, strict=strict)
     if layout == "nerf":
         return load_nerf_scene(root, strict=strict)
-
     return load_scene(root, depth_line=depth_line, strict=strict, pair_path=pair_path)
 
 
