@@ -15,8 +15,10 @@ Inside runtime, rooms depend downwards only::
     formats    -> geometry
     geometry   -> (nothing)
 
-The top-level modules (``errors``, ``cache``, ``hashing``) may be imported from any room.  No two modules import each
-other, directly or through others (an import circle).  A failure names every offending ``file:line``.
+The top-level modules (``errors``, ``cache``, ``hashing``) may be imported from any room.  No two modules
+import each other, directly or through others (an import circle).  Imports sit at the top of their module;
+inside a function only an optional or slow package (``LAZY_THIRD_PARTY``) or a project module that imports
+one at its top (worked out from the import graph).  A failure names every offending ``file:line``.
 """
 
 from __future__ import annotations
@@ -303,7 +305,7 @@ SLOW_REQUIREMENTS = {"numba": "numba", "scipy.sparse": "scipy.sparse", "scipy.sp
 LAZY_THIRD_PARTY = OPTIONAL_THIRD_PARTY | SLOW_REQUIREMENTS
 
 
-def _optional_package(module: str) -> str | None:
+def _lazy_package(module: str) -> str | None:
     """The package of LAZY_THIRD_PARTY a third-party module needs, or None."""
     while module:
         if module in LAZY_THIRD_PARTY:
@@ -325,19 +327,18 @@ def _ancestors(module: str, files: dict[str, Path]) -> set[str]:
     return {name for name in (".".join(parts[:i]) for i in range(1, len(parts))) if name in files}
 
 
-def _optional_dependencies() -> dict[str, set[str]]:
-    """Module -> the packages of LAZY_THIRD_PARTY that importing it imports: by its own
-    top-level imports or through the project modules (and their packages) it imports at the top."""
+def _lazy_dependencies() -> dict[str, set[str]]:
+    """Module -> the packages of LAZY_THIRD_PARTY that importing it imports: by its own top-level imports or
+    through the project modules (and their packages) it imports at the top."""
     top, files = _import_graph("top")
     needs: dict[str, set[str]] = {name: set() for name in files}
     for package, folder in PACKAGES.items():
         for path in _sources(package):
             name = _module_name(path, package, folder)
             for _, module in _imports(path, package, folder, "top"):
-                if _package_of(module) is None and _optional_package(module) is not None:
-                    needs[name].add(_optional_package(module))
-    imported = {name: top[name] | _ancestors(name, files) | set().union(*(_ancestors(m, files) for m in top[name]))
-                for name in files}
+                if _package_of(module) is None and _lazy_package(module) is not None:
+                    needs[name].add(_lazy_package(module))
+    imported = {name: top[name] | _ancestors(name, files) for name in files}
     changed = True
     while changed:  # the closure over the import graph (a package's __init__ may import its own modules)
         changed = False
@@ -350,10 +351,10 @@ def _optional_dependencies() -> dict[str, set[str]]:
 
 
 def _inner_import_violations() -> list[str]:
-    """Every import inside a function that could sit at the top: of a requirement or the standard library,
-    of an optional package the module imports at the top anyway, or of a project module that needs no
-    optional package the importing module does not already import."""
-    needs = _optional_dependencies()
+    """Every import inside a function that could sit at the top: of the standard library or a requirement
+    (but SLOW_REQUIREMENTS), of a package of LAZY_THIRD_PARTY the module imports at the top anyway, or of a
+    project module that needs no such package the importing module does not already need."""
+    needs = _lazy_dependencies()
     _, files = _import_graph()
     problems: list[str] = []
     for package, folder in PACKAGES.items():
@@ -363,7 +364,7 @@ def _inner_import_violations() -> list[str]:
                 if problems and problems[-1].startswith(f"{where}:{line}: "):
                     continue  # one report per statement (``from a import b, c``)
                 if _package_of(module) is None:
-                    optional = _optional_package(module)
+                    optional = _lazy_package(module)
                     if optional is None:
                         problems.append(f"{where}:{line}: imports {module} inside a function (not optional: "
                                         "import it at the top)")
@@ -372,16 +373,16 @@ def _inner_import_violations() -> list[str]:
                                         f"needs {optional} at the top anyway")
                     continue
                 target = _project_module(module, files)
-                extra = (needs[target] | set().union(*(needs[a] for a in _ancestors(target, files)))) - needs[name]
-                if not extra:
+                if not needs[target] - needs[name]:
                     problems.append(f"{where}:{line}: imports {target} inside a function, but it needs no "
-                                    f"optional package that {name} lacks (import it at the top)")
+                                    f"optional or slow package that {name} lacks (import it at the top)")
     return problems
 
 
 def test_imports_sit_at_the_top():
-    """Imports sit at the top of their module; inside a function only what keeps an optional package
-    (torch, onnx, open3d, ...) out of a module that must work without it, decided by the import graph."""
+    """Imports sit at the top of their module; inside a function only what keeps an optional or slow package
+    (torch, onnx, open3d, SciPy's k-d trees, ...) out of a module that does without it, decided by the import
+    graph."""
     problems = _inner_import_violations()
     assert not problems, "imports inside functions that belong at the top:\n" + "\n".join(problems)
 
