@@ -42,6 +42,7 @@ from m3vsnet.runtime.runs.guard import check_output_folder
 from m3vsnet.runtime.runs.ownership import BATCH_KIND, LOCK_FILE, RUN_KIND, FolderClaims, mark_folder
 from m3vsnet.runtime.sources.inputs import classify, not_a_scene_reason, prepare_scene, scene_name
 from m3vsnet.runtime.synthetic import POINT_SPACING, SCENE_VERSION, make_synthetic_scene
+from m3vsnet.shards import shard_of, shard_record
 
 log = logging.getLogger("m3vsnet")
 
@@ -522,9 +523,10 @@ def check_scene_folder(scene: SceneInput, out_root: Path, options: ReconstructOp
                          f"the same name); give another --out, or --overwrite to replace them", run_dir)
 
 
-def plan_batch(options: ReconstructOptions) -> tuple[Path, list[SceneInput]]:
+def plan_batch(options: ReconstructOptions) -> tuple[Path, list[SceneInput], dict]:
     """The output folder and the scenes of the run, with every check that needs no scene's work done first:
-    options, inputs, and the output guards (:func:`m3vsnet.runtime.runs.guard.check_output_folder`)."""
+    options, inputs, and the output guards (:func:`m3vsnet.runtime.runs.guard.check_output_folder`); and what
+    the batch record says of the whole batch (:func:`m3vsnet.shards.shard_record`: every scene, the settings)."""
     check_adapt_options(options)
     if options.mesh:  # before any work: without the [mesh] extra, one line says what to install
         require_mesh_libs()
@@ -532,21 +534,22 @@ def plan_batch(options: ReconstructOptions) -> tuple[Path, list[SceneInput]]:
     out_root = options.out_root
     check_output_dir(out_root, "--out")
     options.fusion_options(options.demo)  # a bad combination of fusion options fails here, before any work
-    scenes = [SceneInput("demo", "demo", demo_scene())] if options.demo else find_scenes(list(options.inputs))
+    everyone = [SceneInput("demo", "demo", demo_scene())] if options.demo else find_scenes(list(options.inputs))
+    scenes = shard_of(everyone, options.shard)  # of the sorted scenes: the same whatever the inputs' order
     if options.shard is not None:
-        index, count = options.shard
-        scenes = [s for i, s in enumerate(scenes) if i % count == index]
-        log.info("shard %d/%d: %d scenes", index, count, len(scenes))
+        log.info("shard %d/%d: %d scenes", *options.shard, len(scenes))
     check_output_folder(out_root, BATCH_KIND, [s.path for s in scenes])
     for scene in scenes:
         check_scene_folder(scene, out_root, options)
-    return out_root, scenes
+    return out_root, scenes, shard_record(everyone, options)
 
 
-def write_batch_record(outcomes: list[SceneOutcome], out_root: Path, shard: tuple[int, int] | None = None) -> None:
-    """``OUT/batch.json``: the batch folder's marker, the shard it is (``[I, N]``, or null) and its scenes'
-    outcomes (one row each)."""
-    record = {"kind": BATCH_KIND, "shard": list(shard) if shard else None, "scenes": [asdict(o) for o in outcomes]}
+def write_batch_record(outcomes: list[SceneOutcome], out_root: Path, shard: tuple[int, int] | None = None,
+                       batch: dict | None = None) -> None:
+    """``OUT/batch.json``: the batch folder's marker, the shard it is (``[I, N]``, or null), its scenes'
+    outcomes (one row each) and ``batch``: the whole batch's scene list and settings (:func:`plan_batch`)."""
+    record = {"kind": BATCH_KIND, "shard": list(shard) if shard else None, **(batch or {}),
+              "scenes": [asdict(o) for o in outcomes]}
     atomic_write_text(out_root / "batch.json", json.dumps(record, indent=1, default=str) + "\n")
 
 

@@ -54,6 +54,7 @@ from m3vsnet.runtime.formats.runfolder import view_outputs
 from m3vsnet.runtime.layouts.mvsnet import load_scene
 from m3vsnet.runtime.runs.fingerprint import file_sha256, outputs_record
 from m3vsnet.runtime.runs.ownership import BATCH_KIND, FolderClaims, mark_folder
+from m3vsnet.shards import check_shard_records
 
 log = logging.getLogger("m3vsnet")
 
@@ -552,13 +553,13 @@ def run_on_cluster(options: ReconstructOptions, cluster: ClusterOptions) -> int:
     ray = require_ray()
     if options.demo:
         raise InputError("--ray reconstructs the INPUT scenes on a cluster; give them (the demo runs without --ray)")
-    out_root, scenes = plan_batch(options)
+    out_root, scenes, batch = plan_batch(options)
     connect(cluster)
     try:
         with FolderClaims() as claims:
             claims.take(out_root, BATCH_KIND, "batch folder")  # held by this process for the whole run
             outcomes = ClusterBatch(scenes, out_root, options, cluster, TaskClaims(out_root)).run()
-            write_batch_record(outcomes, out_root, options.shard)
+            write_batch_record(outcomes, out_root, options.shard, batch)
             write_batch_index(outcomes, out_root)
     finally:
         ray.shutdown()
@@ -572,14 +573,18 @@ def merge_shards(root: Path) -> int:
     ``I/N`` is missing."""
     if not root.is_dir():
         raise InputError("is not a folder; --merge takes the folder that holds the shards' batch folders", root)
-    outcomes, shards, counts = [], {}, set()
+    records = {}
     for folder in sorted(p for p in root.iterdir() if p.is_dir() and (p / "batch.json").is_file()):
         try:
             record = json.loads((folder / "batch.json").read_text(encoding="utf-8"))
         except (OSError, ValueError):
             raise InputError("unreadable batch record", folder / "batch.json") from None
-        if not isinstance(record, dict) or record.get("kind") != BATCH_KIND:
-            continue
+        if isinstance(record, dict) and record.get("kind") == BATCH_KIND:
+            records[folder / "batch.json"] = record
+    check_shard_records(records)  # shards of one run: the same scenes and settings, each scene run once
+    outcomes, shards, counts = [], {}, set()
+    for path, record in records.items():
+        folder = path.parent
         shard = record.get("shard")
         if shard:
             shards[tuple(shard)] = folder.name
@@ -590,7 +595,9 @@ def merge_shards(root: Path) -> int:
         raise InputError("holds no batch folders (OUT/NAME/batch.json, as reconstruct --shard I/N --out OUT/NAME "
                          "writes them) to merge", root)
     missing = sorted(f"{i}/{n}" for n in counts for i in range(n) if (i, n) not in shards)
+    common = next((r for r in records.values() if r.get("shard")), {})
     record = {"kind": BATCH_KIND, "shards": sorted(shards.values()), "missing_shards": missing,
+              **{key: common[key] for key in ("batch_scenes", "settings", "settings_sha256") if key in common},
               "scenes": [asdict(o) for o in outcomes]}
     atomic_write_text(root / "batch.json", json.dumps(record, indent=1, default=str) + "\n")
     write_batch_index(outcomes, root)

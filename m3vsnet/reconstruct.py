@@ -53,12 +53,12 @@ def run_batch(scenes: list[SceneInput], out_root: Path, options: ReconstructOpti
 
 def reconstruct(options: ReconstructOptions) -> int:
     """``reconstruct [INPUT...]`` on this machine: every check first, then the scenes; the exit status."""
-    out_root, scenes = plan_batch(options)
+    out_root, scenes, batch = plan_batch(options)
     with FolderClaims() as claims:
-        if out_root.is_dir():  # an existing batch folder is locked before any work (a second run stops here)
-            claims.take(out_root, BATCH_KIND, "batch folder")
+        if out_root.is_dir() or not scenes:  # an existing batch folder is locked before any work (a second
+            claims.take(out_root, BATCH_KIND, "batch folder")  # run stops here); a shard of no scene is recorded
         outcomes = run_batch(scenes, out_root, options, claims)
         if out_root.is_dir():  # a batch whose every scene failed its checks leaves nothing behind
-            write_batch_record(outcomes, out_root, options.shard)
+            write_batch_record(outcomes, out_root, options.shard, batch)
             write_batch_index(outcomes, out_root)
     return finish_batch(outcomes, out_root, options.demo)

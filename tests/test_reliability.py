@@ -1296,3 +1296,76 @@ def test_a_changed_mask_recomputes_its_view_on_resume(files, tmp_path, caplog):
     assert main(["infer", str(scene), "--out", str(run), "--model", MODEL, "--quiet", "--resume"]) == 0
     assert "1 view computed again: view 2 (input changed: masks/00000002.png)" in caplog.text, caplog.text
     assert read_pfm(run / "depth" / "00000002.pfm")[:, -4:].any()
+
+
+# --- the shards of a batch ------------------------------------------------------------------------------
+def _ran(shard: Path) -> list[str]:
+    return [row["name"] for row in json.loads((shard / "batch.json").read_text())["scenes"]]
+
+
+def test_shards_ignore_the_inputs_order_and_the_merge_refuses_shards_of_other_runs(files, tmp_path, capsys):
+    """Shards given their scenes in other orders still run each scene once; a merge of shards made with other
+    settings or of another scene set is one line naming both records and what differs, and writes nothing."""
+    small, obj = _copy(files.scene, tmp_path / "in" / "s_small"), _copy(files.scene, tmp_path / "in" / "s_obj")
+    out = tmp_path / "out"
+    assert reconstruct(str(small), str(obj), "--shard", "0/2", "--out", str(out / "shard-0-of-2"),
+                       "--photometric", "0.25") == 0
+    assert reconstruct(str(obj), str(small), "--shard", "1/2", "--out", str(out / "shard-1-of-2"),
+                       "--photometric", "0.25") == 0
+    ran = _ran(out / "shard-0-of-2") + _ran(out / "shard-1-of-2")
+    assert sorted(ran) == ["s_obj", "s_small"], ran
+    assert main(["reconstruct", "--merge", str(out)]) == 0
+    merged = json.loads((out / "batch.json").read_text())
+    assert merged["batch_scenes"] == ["s_obj", "s_small"] and len(merged["scenes"]) == 2
+    capsys.readouterr()
+
+    # The second shard again with another confidence threshold (fused again from its kept depth maps).
+    other = tmp_path / "other"
+    shutil.copytree(out / "shard-0-of-2", other / "shard-0-of-2")
+    shutil.copytree(out / "shard-1-of-2", other / "shard-1-of-2")
+    assert reconstruct(str(obj), str(small), "--shard", "1/2", "--out", str(other / "shard-1-of-2"),
+                       "--photometric", "0.1", "--resume") == 0
+    before = tree_digest(other)
+    capsys.readouterr()
+    assert main(["reconstruct", "--merge", str(other)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and f"{other / 'shard-0-of-2' / 'batch.json'} and " \
+        f"{other / 'shard-1-of-2' / 'batch.json'} were made with other settings (photometric 0.25 vs 0.1)" in err, err
+    assert tree_digest(other) == before and not (other / "batch.json").exists()
+
+    # A shard of a batch with one more scene: another scene set (shard 1 of [s_obj, s_small, s_zz] is s_small).
+    extra = _copy(files.scene, tmp_path / "in" / "s_zz")
+    shutil.rmtree(other / "shard-1-of-2")
+    shutil.copytree(out / "shard-1-of-2", other / "shard-1-of-2")
+    assert _ran(other / "shard-1-of-2") == ["s_small"]
+    assert reconstruct(str(small), str(obj), str(extra), "--shard", "1/2", "--out", str(other / "shard-1-of-2"),
+                       "--photometric", "0.25", "--resume") == 0
+    assert _ran(other / "shard-1-of-2") == ["s_small"]
+    capsys.readouterr()
+    assert main(["reconstruct", "--merge", str(other)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "are shards of other scene sets (s_zz only in the second)" in err, err
+    assert not (other / "batch.json").exists()
+
+
+def test_the_merge_refuses_a_scene_run_twice_and_shards_of_an_earlier_version(tmp_path):
+    from m3vsnet.runtime.errors import InputError
+    from m3vsnet.shards import check_shard_records, settings_fingerprint
+
+    settings = {"max_side": 320, "photometric": 0.25}
+    common = {"kind": "m3vsnet batch", "batch_scenes": ["s_obj", "s_small"], "settings": settings,
+              "settings_sha256": settings_fingerprint(settings)}
+    a, b = tmp_path / "shard-0-of-2" / "batch.json", tmp_path / "shard-1-of-2" / "batch.json"
+    twice = {a: {**common, "shard": [0, 2], "scenes": [{"name": "s_small"}]},
+             b: {**common, "shard": [1, 2], "scenes": [{"name": "s_small"}]}}
+    with pytest.raises(InputError, match=f"{a} and {b} both ran scene s_small"):
+        check_shard_records(twice)
+    halved = {"max_side": 160, "photometric": 0.1}
+    other = {**twice, b: {**common, "shard": [1, 2], "scenes": [{"name": "s_obj"}], "settings": halved,
+                          "settings_sha256": settings_fingerprint(halved)}}
+    with pytest.raises(InputError, match=r"other settings \(max_side 320 vs 160; photometric 0.25 vs 0.1\)"):
+        check_shard_records(other)
+    old = {a: twice[a], b: {"kind": "m3vsnet batch", "shard": [1, 2], "scenes": [{"name": "s_obj"}]}}
+    with pytest.raises(InputError, match=f"{b}: records neither the batch's scene list"):
+        check_shard_records(old)
+    check_shard_records({a: twice[a], b: {**common, "shard": [1, 2], "scenes": [{"name": "s_obj"}]}})
