@@ -9,6 +9,7 @@ from pathlib import Path
 from m3vsnet.fusion.cli_options import add_fusion_options
 from m3vsnet.runtime.cli.argtypes import existing_dir, output_dir, positive_int
 from m3vsnet.runtime.cli.options import add_output_options
+from m3vsnet.runtime.runs.ownership import is_inside, run_folder_lock
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,8 +51,10 @@ def run(args: argparse.Namespace) -> int:
     chosen.update(photometric=photometric, geo_views=args.geo_views if args.geo_views is not None
                   else chosen.get("geo_views"))
     options = preset_options(preset, **chosen).validate()
-    summary = export_workspace(args.run_dir, args.out, options, sparse_limit=args.sparse_points,
-                               progress=not args.quiet, explicit_geo_views=args.geo_views is not None)
+    inside = is_inside(args.out, args.run_dir)  # e.g. RUN/colmap: it writes the run folder
+    with run_folder_lock(args.run_dir, inside, "export-colmap"):  # no infer or reconstruct writes RUN meanwhile
+        summary = export_workspace(args.run_dir, args.out, options, sparse_limit=args.sparse_points,
+                                   progress=not args.quiet, explicit_geo_views=args.geo_views is not None)
     print(f"COLMAP workspace: {summary['views']} images, {summary['points']} fused points, "
           f"{summary['sparse_points']} sparse points -> {args.out}")
     return 0

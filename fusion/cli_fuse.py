@@ -7,6 +7,7 @@ import argparse
 from m3vsnet.fusion.cli_options import add_fusion_options
 from m3vsnet.runtime.cli.argtypes import existing_dir, output_file
 from m3vsnet.runtime.cli.options import add_output_options
+from m3vsnet.runtime.runs.ownership import is_inside, run_folder_lock
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.fusion.fuse import fuse_and_write
+    """``fuse``: the options checked, then the fusion under the run folder's lock (:func:`run_folder_lock`:
+    refused while an ``infer`` or ``reconstruct`` writes the folder, and keeping them out until it ends)."""
     from m3vsnet.fusion.options import run_options
     from m3vsnet.runtime.cli.argtypes import check_output_dir
 
@@ -36,6 +38,16 @@ def run(args: argparse.Namespace) -> int:
     if args.out is None:
         check_output_dir(args.run_dir, "RUN_DIR")  # the default PLY goes into it
     preview = False if args.no_preview else (args.preview or True)
+    writes = not args.no_report or any(path is True or path is None or (path and is_inside(path, args.run_dir))
+                                       for path in (args.out, preview))  # into RUN_DIR: report, PLY, preview
+    with run_folder_lock(args.run_dir, writes, "fuse"):
+        return fuse_run(args, options, preview)
+
+
+def fuse_run(args: argparse.Namespace, options, preview) -> int:
+    """The fusion of ``fuse``'s run folder, its preview and report; the exit status."""
+    from m3vsnet.fusion.fuse import fuse_and_write
+
     cloud, stats = fuse_and_write(args.run_dir, options, out=args.out, preview=preview, progress=not args.quiet,
                                   comment=f"preset={args.preset or 'dtu'}",
                                   explicit_geo_views=args.geo_views is not None)

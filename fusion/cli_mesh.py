@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from m3vsnet.runtime.runs.ownership import is_inside, run_folder_lock
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.mesh import MeshOptions
@@ -35,10 +37,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from m3vsnet.fusion.mesh import MeshOptions, mesh_run
+    from m3vsnet.fusion.mesh import MeshOptions
 
     options = MeshOptions(depth=args.depth, trim=args.trim, max_gap=args.max_gap, decimate=args.decimate,
                           max_points=args.max_points, threads=args.threads).validate()
+    writes = (args.out is None or is_inside(args.out, args.run_dir) or not args.no_preview
+              or not args.no_report)  # into RUN_DIR: the mesh, its preview, the report
+    with run_folder_lock(args.run_dir, writes, "mesh"):  # no infer or reconstruct writes the run meanwhile
+        return mesh_and_report(args, options)
+
+
+def mesh_and_report(args: argparse.Namespace, options) -> int:
+    """The mesh of ``mesh``'s run folder, its preview and report; the exit status."""
+    from m3vsnet.fusion.mesh import mesh_run
+
     mesh, out = mesh_run(args.run_dir, options, cloud_path=args.cloud, out=args.out, preview=not args.no_preview)
     stats = mesh.stats
     print(f"{stats['triangles']} triangles, {stats['vertices']} vertices from {stats['points']} points "

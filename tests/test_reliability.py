@@ -664,13 +664,13 @@ def test_a_second_run_into_a_locked_folder_is_one_line_and_touches_nothing(files
     with RunLock(run, "run folder"):
         assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress"]) == 2
         err = capsys.readouterr().err.strip()
-        assert err.count("\n") == 0 and f"{run}: another m3vsnet run is writing this run folder (pid " in err, err
+        assert err.count("\n") == 0 and f"{run}: another m3vsnet process is writing this run folder (pid " in err, err
         out = tmp_path / "batch"
         out.mkdir()
         with RunLock(out, "batch folder"):
             assert reconstruct(str(files.scene), "--out", str(out)) == 2
             err = capsys.readouterr().err.strip()
-            assert err.count("\n") == 0 and "another m3vsnet run is writing this batch folder" in err, err
+            assert err.count("\n") == 0 and "another m3vsnet process is writing this batch folder" in err, err
         assert not any(out.iterdir())
     digest = tree_digest(run)
     digest.pop(str(run / ".m3vsnet.lock"), None)
@@ -684,6 +684,88 @@ def test_the_lock_of_a_killed_run_is_taken_over(files, tmp_path):
     subprocess.run([sys.executable, "-c", code, str(run)], check=True, timeout=60)
     assert (run / ".m3vsnet.lock").is_file()
     assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress"]) == 0
+    assert not (run / ".m3vsnet.lock").exists()
+
+
+#: A process that takes a folder's lock as ``infer`` and ``reconstruct`` do, says so, and holds it until its
+#: standard input closes.
+HOLDER = ("import sys\nfrom pathlib import Path\nfrom m3vsnet.runtime.runs.ownership import RunLock\n"
+          "lock = RunLock(Path(sys.argv[1]), 'run folder').acquire()\nprint('locked', flush=True)\n"
+          "sys.stdin.read()\nlock.release()\n")
+
+
+def test_fuse_mesh_and_export_refuse_a_run_folder_another_process_writes(files, tmp_path, capsys):
+    """While an infer or reconstruct holds a run folder's lock, ``fuse``, ``mesh`` and ``export-colmap`` of it
+    are one line naming the folder, the writer and what to do, exit 2, and write nothing."""
+    pytest.importorskip("open3d")
+    run = _workspace_run(files, tmp_path)
+    before = tree_digest(run)
+    workspace = tmp_path / "workspace"
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(run)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        for command in (["fuse", str(run), "--quiet"], ["mesh", str(run)],
+                        ["export-colmap", str(run), str(workspace), "--quiet"]):
+            assert main(command) == 2
+            err = capsys.readouterr().err.strip()
+            assert err.count("\n") == 0 and "Traceback" not in err, err
+            assert (f"{run}: another m3vsnet process is writing this run folder (pid {holder.pid} on " in err
+                    and f"wait for it to finish, then run m3vsnet {command[0]} again" in err), err
+            digest = tree_digest(run)
+            digest.pop(str(run / ".m3vsnet.lock"))
+            assert digest == before and not workspace.exists()
+    finally:
+        holder.communicate("", timeout=60)
+    assert main(["fuse", str(run), "--quiet", "--no-preview", "--no-report", "--photometric", "0.05"]) == 0
+    assert not (run / ".m3vsnet.lock").exists()
+
+
+def test_a_fuse_keeps_writers_out_and_readers_share_a_run_folder(files, tmp_path, capsys, monkeypatch):
+    """A fuse holds the run folder's lock while it works: an infer into the folder, or an export of it, is
+    refused until it ends; two exports (readers) run together, and a fuse waits for neither."""
+    import threading
+
+    from m3vsnet.fusion import cli_fuse
+    from m3vsnet.runtime.runs.ownership import RunLock
+
+    run = _workspace_run(files, tmp_path)
+    started, go = threading.Event(), threading.Event()
+    real = cli_fuse.fuse_run
+
+    def held(*args):
+        started.set()
+        assert go.wait(timeout=120)
+        return real(*args)
+
+    monkeypatch.setattr(cli_fuse, "fuse_run", held)
+    status = []
+    fusing = threading.Thread(target=lambda: status.append(main(["fuse", str(run), "--quiet", "--no-preview",
+                                                                 "--photometric", "0.05"])))
+    fusing.start()
+    try:
+        assert started.wait(timeout=120)
+        stamp = (run / "settings.json").stat().st_mtime_ns
+        assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress",
+                     "--resume"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and f"{run}: another m3vsnet process is writing this run folder (pid " \
+            f"{os.getpid()} on " in err, err
+        assert (run / "settings.json").stat().st_mtime_ns == stamp
+        assert _export(run, tmp_path / "ws") == 2 and not (tmp_path / "ws").exists()
+    finally:
+        go.set()
+        fusing.join(timeout=300)
+    assert status == [0]
+    monkeypatch.setattr(cli_fuse, "fuse_run", real)
+
+    with RunLock(run, "run folder", shared=True):  # a reader, as export-colmap is
+        assert _export(run, tmp_path / "ws") == 0
+        capsys.readouterr()
+        assert main(["fuse", str(run), "--quiet", "--no-preview", "--photometric", "0.05"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and f"{run}: another m3vsnet process is reading this run folder; " in err, err
+        assert (run / ".m3vsnet.lock").is_file()  # the reader's, kept by the export that ended
     assert not (run / ".m3vsnet.lock").exists()
 
 

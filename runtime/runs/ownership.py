@@ -6,13 +6,15 @@ a batch folder (``reconstruct``'s folder above its scenes) a ``batch.json`` with
 batch"``, a pseudo-label folder (``m3vsnet pseudo-label``) a ``pseudo_labels.json`` with ``"kind":
 "m3vsnet pseudo-labels"``.  The output guard (:func:`m3vsnet.runtime.runs.guard.check_output_folder`) reads them.
 
-:class:`RunLock` holds an exclusive lock on a folder while a run writes it (``fcntl.flock`` on a lock file
-with the holder's pid): a second run into a locked folder stops with one line naming the holder; the lock
-of a process that died (``kill -9``) is released by the kernel and taken over by the next run.
+:class:`RunLock` holds a lock on a folder while a command uses it (``fcntl.flock`` on a lock file with the
+writer's pid): exclusive while one writes it, shared while commands only read it.  A second command that
+would write a locked folder, or read one being written, stops with one line naming the holder; the lock of a
+process that died (``kill -9``) is released by the kernel and taken over by the next command.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import socket
@@ -87,16 +89,21 @@ class FolderLocked(InputError):
 
 
 class RunLock:
-    """An exclusive lock on an output folder for the life of a run (a context manager).
+    """A lock on an output folder for the life of a command (a context manager): exclusive for a command that
+    writes the folder (``infer``, ``reconstruct``, ``fuse``, ``mesh``), shared (``shared=True``) for one that
+    only reads it (``export-colmap``): readers run together, a writer alone.
 
-    ``RunLock(folder).acquire()`` raises :class:`InputError` naming the process that holds it.  The lock
-    file is removed on release; one a killed process left behind is taken over.
+    ``RunLock(folder).acquire()`` raises :class:`FolderLocked` naming the process that writes the folder (or
+    that another reads it) and ``hint``, what to do.  The lock file is removed on release by its last holder;
+    one a killed process left behind is taken over.  A reader of a folder it cannot write (read-only
+    storage) reads it unlocked: no m3vsnet command can write there either.
     """
 
-    def __init__(self, folder: Path, what: str = "folder"):
+    def __init__(self, folder: Path, what: str = "folder", shared: bool = False,
+                 hint: str = "wait for it to finish or give another --out"):
         self.folder = Path(folder)
         self.path = self.folder / LOCK_FILE
-        self.what = what
+        self.what, self.shared, self.hint = what, shared, hint
         self._fd: int | None = None
 
     def acquire(self) -> "RunLock":
@@ -104,16 +111,23 @@ class RunLock:
             import fcntl
         except ImportError:  # pragma: no cover - not a POSIX system: no locking
             return self
-        self.folder.mkdir(parents=True, exist_ok=True)
+        if not self.shared:
+            self.folder.mkdir(parents=True, exist_ok=True)
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as err:
+                if self.shared and err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+                    return self  # a folder this user cannot write: nobody of ours writes it now
+                raise
+            try:
+                fcntl.flock(fd, (fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
             except BlockingIOError:
-                holder = self._holder(fd)
+                doing = "reading" if not self.shared and self._readers_only(fd) else "writing"
+                holder = "" if doing == "reading" else f" ({self._holder(fd)})"
                 os.close(fd)
-                raise FolderLocked(f"another m3vsnet run is writing this {self.what} ({holder}); wait for it to "
-                                   f"finish or give another --out", self.folder) from None
+                raise FolderLocked(f"another m3vsnet process is {doing} this {self.what}{holder}; {self.hint}",
+                                   self.folder) from None
             try:  # the file may have been removed by the previous holder between our open and lock: retry
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
             except FileNotFoundError:
@@ -121,10 +135,22 @@ class RunLock:
             if same:
                 break
             os.close(fd)
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
+        if not self.shared:  # the writer's pid, for the message of a command it stops
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
         self._fd = fd
         return self
+
+    @staticmethod
+    def _readers_only(fd: int) -> bool:
+        """Whether the lock that stops a writer is held by readers only (a shared lock can be had)."""
+        import fcntl
+
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # dropped with the descriptor, at once
+        except BlockingIOError:
+            return False
+        return True
 
     @staticmethod
     def _holder(fd: int) -> str:
@@ -137,6 +163,15 @@ class RunLock:
     def release(self) -> None:
         if self._fd is None:
             return
+        if self.shared:  # the last reader removes the file; another still reading keeps it
+            import fcntl
+
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(self._fd)
+                self._fd = None
+                return
         try:
             os.unlink(self.path)
         except FileNotFoundError:
@@ -149,6 +184,20 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def is_inside(path: str | os.PathLike, folder: str | os.PathLike) -> bool:
+    """Whether ``path`` is ``folder`` or lies inside it (links resolved)."""
+    inner, outer = os.path.realpath(path), os.path.realpath(folder)
+    return inner == outer or inner.startswith(outer.rstrip(os.sep) + os.sep)
+
+
+def run_folder_lock(run_dir: Path, writes: bool, command: str) -> RunLock:
+    """The lock a command working on a run folder it did not make (``fuse``, ``mesh``, ``export-colmap``)
+    holds while it works: exclusive where it writes into the folder, shared where it only reads it; either
+    way no ``infer`` or ``reconstruct`` writes the folder meanwhile, and it waits for none that does."""
+    return RunLock(run_dir, "run folder", shared=not writes,
+                   hint=f"wait for it to finish, then run m3vsnet {command} again")
 
 
 class FolderClaims:
