@@ -19,6 +19,7 @@ import sys
 import threading
 
 from m3vsnet import __version__
+from m3vsnet.runtime.engine.stopping import Terminated, request_stop
 
 #: name -> (module, one-line help).  Order is the order shown by ``--help``.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -79,14 +80,8 @@ def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.N
     return args
 
 
-class Terminated(BaseException):
-    """SIGTERM arrived (a scheduler or ``kill``): the command stops as it would on Ctrl-C.  A
-    ``BaseException``, like ``KeyboardInterrupt``, so that no handler of a scene's errors (a batch goes on past
-    a failed scene) takes it for that scene's fault: the whole command stops, with exit status 143."""
-
-
 def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
-    raise Terminated()
+    request_stop("SIGTERM")  # Terminated now, or after the view being computed
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -855,32 +855,75 @@ def test_sigterm_says_so_and_exits_143(files, tmp_path):
     assert proc.returncode == 143 and "m3vsnet infer: terminated (SIGTERM)" in err and "Traceback" not in err, err
 
 
-def test_sigterm_stops_a_batch_with_143_and_resume_completes_it_to_a_clean_runs_bytes(files, tmp_path):
-    """SIGTERM during a batch's first scene: exit 143, the next scene never starts (a scene's error handler
-    does not take the signal for that scene's fault), and ``--resume`` finishes both to a clean run's depth."""
+#: ``python -c SLOW_VIEW MARKER SECONDS ARGV...``: the m3vsnet command ARGV, whose second view, once its network
+#: starts, writes MARKER and takes SECONDS longer (a view in progress, for a signal to arrive in).
+SLOW_VIEW = ("import sys, time\nfrom pathlib import Path\n"
+             "from m3vsnet.runtime.engine.estimator import DepthEstimator\n"
+             "real, calls = DepthEstimator.estimate_prepared, []\n"
+             "def slow(self, *args, **kwargs):\n"
+             "    calls.append(1)\n"
+             "    if len(calls) == 2:\n"
+             "        Path(sys.argv[1]).write_text('computing')\n"
+             "        time.sleep(float(sys.argv[2]))\n"
+             "    return real(self, *args, **kwargs)\n"
+             "DepthEstimator.estimate_prepared = slow\n"
+             "from m3vsnet.cli import main\nsys.exit(main(sys.argv[3:]))\n")
+
+
+def _signal_mid_view(tmp_path: Path, argv: list[str], seconds: float, signals: int) -> subprocess.CompletedProcess:
+    """Run ``m3vsnet ARGV`` and send it ``signals`` SIGTERMs while its second view is being computed."""
+    marker = tmp_path / "computing"
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_VIEW, str(marker), str(seconds), *argv],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not marker.exists():
+        time.sleep(0.01)
+    assert marker.exists(), proc.communicate()[1]
+    for _ in range(signals):
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(0.2)
+    _, err = proc.communicate(timeout=120)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, "", err)
+
+
+def test_sigterm_finishes_the_view_in_progress_then_stops_the_batch_with_143(files, tmp_path):
+    """SIGTERM while a batch's first scene computes its second view: that view is finished (its depth map
+    complete, recorded in settings.json), the third never starts, nor the next scene; exit 143; and
+    ``--resume`` completes both scenes to a clean run's bytes."""
     second = _copy(files.scene, tmp_path / "inputs" / "b_scene")
     first = _copy(files.scene, tmp_path / "inputs" / "a_scene")
     out = tmp_path / "out"
-    command = [sys.executable, "-m", "m3vsnet", "reconstruct", str(first), str(second), "--out", str(out),
-               "--model", MODEL, "--quiet", "--threads", "1", "--backend", "onnxruntime"]
-    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and not any((out / "a_scene" / "depth").glob("*.pfm")):
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    if proc.returncode == 0:
-        pytest.skip("the batch finished before the signal")
-    assert proc.returncode == 143 and "terminated (SIGTERM)" in err and "Traceback" not in err, err
-    assert not (out / "b_scene" / "depth").is_dir() or not any((out / "b_scene" / "depth").iterdir())
-    assert reconstruct(str(first), str(second), "--out", str(out), "--model", MODEL, "--threads", "1",
-                       "--backend", "onnxruntime", "--resume") == 0
+    options = ["--model", MODEL, "--threads", "1", "--backend", "onnxruntime"]
+    done = _signal_mid_view(tmp_path, ["reconstruct", str(first), str(second), "--out", str(out), "--quiet",
+                                       *options], seconds=3, signals=1)
+    assert done.returncode == 143, done.stderr
+    assert "stopping after the current view" in done.stderr and "terminated (SIGTERM)" in done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
     clean = tmp_path / "clean"
-    assert reconstruct(str(first), str(second), "--out", str(clean), "--model", MODEL, "--threads", "1",
-                       "--backend", "onnxruntime") == 0
+    assert reconstruct(str(first), str(second), "--out", str(clean), *options) == 0
+    run = out / "a_scene"
+    assert sorted(p.name for p in (run / "depth").iterdir()) == ["00000000.pfm", "00000001.pfm"]
+    assert sorted(json.loads((run / "settings.json").read_text())["views"]) == ["0", "1"]
+    for kind in ("depth", "confidence"):
+        for name in ("00000000.pfm", "00000001.pfm"):
+            assert (run / kind / name).read_bytes() == (clean / "a_scene" / kind / name).read_bytes()
+    assert not (out / "b_scene" / "depth").is_dir() or not any((out / "b_scene" / "depth").iterdir())
+    assert not [p for p in out.rglob(".*") if p.name != ".m3vsnet.lock"]
+    assert reconstruct(str(first), str(second), "--out", str(out), *options, "--resume") == 0
     for name in ("a_scene", "b_scene"):
-        assert tree_digest(out / name / "depth") and (
-            _relative_digest(out / name / "depth") == _relative_digest(clean / name / "depth"))
+        for kind in ("depth", "confidence"):
+            assert tree_digest(out / name / kind) and (
+                _relative_digest(out / name / kind) == _relative_digest(clean / name / kind))
+
+
+def test_a_second_sigterm_stops_at_once(files, tmp_path):
+    """A second SIGTERM while the view still runs does not wait for it: exit 143, that view not written."""
+    run = tmp_path / "run"
+    done = _signal_mid_view(tmp_path, ["infer", str(files.scene), "--out", str(run), "--model", MODEL,
+                                       "--no-progress", "--threads", "1"], seconds=600, signals=2)
+    assert done.returncode == 143 and "terminated (SIGTERM)" in done.stderr, done.stderr
+    assert sorted(p.name for p in (run / "depth").iterdir()) == ["00000000.pfm"]
+    assert sorted(json.loads((run / "settings.json").read_text())["views"]) == ["0"]
 
 
 # --- defaults that just work, and what they say ------------------------------------------------------

@@ -22,6 +22,7 @@ import numpy as np
 
 from m3vsnet.runtime.engine.estimator import DEFAULT_NUM_VIEWS, DepthEstimator, Estimator
 from m3vsnet.runtime.engine.memory import GIB, memory_budget, peak_rss
+from m3vsnet.runtime.engine.stopping import finishing_view
 from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
@@ -430,22 +431,23 @@ def run_views(scene: Scene, estimator: Estimator, plan: dict[int, list[int]], to
     bar = _progress(len(todo), progress and bool(todo), scene.name)
     try:
         for ref in todo:
-            t0 = time.perf_counter()
-            views = [prepared(v) for v in [ref] + plan[ref]]
-            t1 = time.perf_counter()
-            result = estimator.estimate_prepared([v[0] for v in views], [v[1] for v in views])
-            view = scene.views[ref]
-            if masks and view.mask_path is not None:
-                result = masked_result(result, view.read_mask(), estimator, view.cam, summary.input_size)
-            t2 = time.perf_counter()
-            write_view(summary.out_dir, ref, result)
-            records.written(ref)
-            t3 = time.perf_counter()
-            summary.seconds_read += t1 - t0
-            summary.seconds_network += t2 - t1
-            summary.seconds_write += t3 - t2
-            summary.views_done.append(ref)
-            bar.update(1)
+            with finishing_view():  # a SIGTERM meanwhile stops the run once this view is written and recorded
+                t0 = time.perf_counter()
+                views = [prepared(v) for v in [ref] + plan[ref]]
+                t1 = time.perf_counter()
+                result = estimator.estimate_prepared([v[0] for v in views], [v[1] for v in views])
+                view = scene.views[ref]
+                if masks and view.mask_path is not None:
+                    result = masked_result(result, view.read_mask(), estimator, view.cam, summary.input_size)
+                t2 = time.perf_counter()
+                write_view(summary.out_dir, ref, result)
+                records.written(ref)
+                t3 = time.perf_counter()
+                summary.seconds_read += t1 - t0
+                summary.seconds_network += t2 - t1
+                summary.seconds_write += t3 - t2
+                summary.views_done.append(ref)
+                bar.update(1)
     finally:
         bar.close()
 
