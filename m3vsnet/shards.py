@@ -5,7 +5,7 @@ the batch, then its input's resolved path), so the shards of one run agree on wh
 each was given its inputs in.  Each shard's ``batch.json`` carries the batch's whole scene list and the
 settings its outputs depend on (:func:`settings_record`, with a fingerprint); :func:`check_shard_records`
 refuses a merge of shards that are not of one run: another scene set, other settings, another ``N``, a
-shard twice, or a scene run by two shards.
+shard twice, a scene run by two shards or, every shard there, by none.
 """
 
 from __future__ import annotations
@@ -123,5 +123,5 @@ def check_shard_records(records: dict[Path, dict]) -> None:
             runs[row.get("name")] = path
     uncovered = [name for name in first["batch_scenes"] if name not in runs]
     if len(taken) == count and uncovered:
-        raise InputError(f"{first_path} and the other shards' records run no scene {', '.join(uncovered[:5])} of "
-                         f"the batch: run the shards again with --resume, then merge")
+        raise InputError(f"no shard ran {', '.join(uncovered[:5])} of the batch this record lists: run the shards "
+                         f"again with --resume, then merge", first_path)

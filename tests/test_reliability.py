@@ -1493,4 +1493,16 @@ def test_the_merge_refuses_a_scene_run_twice_and_shards_of_an_earlier_version(tm
     old = {a: twice[a], b: {"kind": "m3vsnet batch", "shard": [1, 2], "scenes": [{"name": "s_obj"}]}}
     with pytest.raises(InputError, match=f"{b}: records neither the batch's scene list"):
         check_shard_records(old)
+    with pytest.raises(InputError, match=f"{a}: no shard ran s_obj of the batch"):
+        check_shard_records({a: twice[a], b: {**common, "shard": [1, 2], "scenes": []}})
     check_shard_records({a: twice[a], b: {**common, "shard": [1, 2], "scenes": [{"name": "s_obj"}]}})
+
+
+def test_a_shard_of_no_scene_is_recorded_for_the_merge(files, tmp_path):
+    """More shards than scenes: the empty shard still writes its batch record, so the merge finds every shard."""
+    scene = _copy(files.scene, tmp_path / "in" / "s_only")
+    out = tmp_path / "out"
+    assert reconstruct(str(scene), "--shard", "1/2", "--out", str(out / "shard-1-of-2")) == 0
+    record = json.loads((out / "shard-1-of-2" / "batch.json").read_text())
+    assert record["shard"] == [1, 2] and record["scenes"] == [] and record["batch_scenes"] == ["s_only"]
+    assert not [p for p in (out / "shard-1-of-2").iterdir() if p.name != "batch.json" and p.name != "index.html"]
