@@ -94,8 +94,9 @@ class RunLock:
     only reads it (``export-colmap``): readers run together, a writer alone.
 
     ``RunLock(folder).acquire()`` raises :class:`FolderLocked` naming the process that writes the folder (or
-    that another reads it) and ``hint``, what to do.  The lock file is removed on release by its last holder;
-    one a killed process left behind is taken over.  A reader of a folder it cannot write (read-only
+    that another reads it) and ``hint``, what to do.  The lock file is removed on release by its last holder
+    (and the folder's times put back when nothing else changed in it: a command that failed leaves the folder
+    as it was); one a killed process left behind is taken over.  A reader of a folder it cannot write (read-only
     storage) reads it unlocked: no m3vsnet command can write there either.
     """
 
@@ -105,6 +106,7 @@ class RunLock:
         self.path = self.folder / LOCK_FILE
         self.what, self.shared, self.hint = what, shared, hint
         self._fd: int | None = None
+        self._created: tuple[int, int, int] | None = None  # (atime, mtime) before it made the file, mtime after
 
     def acquire(self) -> "RunLock":
         try:
@@ -115,6 +117,7 @@ class RunLock:
             self.folder.mkdir(parents=True, exist_ok=True)
         while True:
             try:
+                before = None if self.path.exists() else os.stat(self.folder)
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             except OSError as err:
                 if self.shared and err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
@@ -135,6 +138,8 @@ class RunLock:
             if same:
                 break
             os.close(fd)
+        if before is not None:  # the folder's times before the lock file came, and its mtime just after
+            self._created = (before.st_atime_ns, before.st_mtime_ns, os.stat(self.folder).st_mtime_ns)
         if not self.shared:  # the writer's pid, for the message of a command it stops
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
@@ -173,9 +178,13 @@ class RunLock:
                 self._fd = None
                 return
         try:
+            changed = os.stat(self.folder).st_mtime_ns
             os.unlink(self.path)
         except FileNotFoundError:
-            pass
+            changed = None
+        else:
+            if self._created is not None and changed == self._created[2]:  # nothing but the lock file came
+                os.utime(self.folder, ns=self._created[:2])  # and went: the folder is left as it was
         os.close(self._fd)  # closing drops the flock
         self._fd = None
 
