@@ -879,11 +879,14 @@ def _signal_mid_view(tmp_path: Path, argv: list[str], seconds: float, signals: i
     while time.monotonic() < deadline and proc.poll() is None and not marker.exists():
         time.sleep(0.01)
     assert marker.exists(), proc.communicate()[1]
-    for _ in range(signals):
+    proc.send_signal(signal.SIGTERM)
+    seen = []
+    if signals == 2:  # the second once the first is noted (two signals before the handler runs count as one)
+        while proc.poll() is None and not (seen and "stopping after the current view" in seen[-1]):
+            seen.append(proc.stderr.readline())
         proc.send_signal(signal.SIGTERM)
-        time.sleep(0.2)
     _, err = proc.communicate(timeout=120)
-    return subprocess.CompletedProcess(proc.args, proc.returncode, "", err)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, "", "".join(seen) + err)
 
 
 def test_sigterm_finishes_the_view_in_progress_then_stops_the_batch_with_143(files, tmp_path):
