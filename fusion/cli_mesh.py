@@ -9,6 +9,7 @@ from m3vsnet.fusion.mesh import MeshOptions, mesh_run
 from m3vsnet.fusion.report import write_run_report
 from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, float_range, int_range,
                                           nonnegative_float, nonnegative_int, output_file, positive_int)
+from m3vsnet.runtime.runs.ownership import is_inside, run_folder_lock
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     options = MeshOptions(depth=args.depth, trim=args.trim, max_gap=args.max_gap, decimate=args.decimate,
                           max_points=args.max_points, threads=args.threads).validate()
+    writes = (args.out is None or is_inside(args.out, args.run_dir) or not args.no_preview
+              or not args.no_report)  # into RUN_DIR: the mesh, its preview, the report
+    with run_folder_lock(args.run_dir, writes, "mesh"):  # no infer or reconstruct writes the run meanwhile
+        return mesh_and_report(args, options)
+
+
+def mesh_and_report(args: argparse.Namespace, options) -> int:
+    """The mesh of ``mesh``'s run folder, its preview and report; the exit status."""
     mesh, out = mesh_run(args.run_dir, options, cloud_path=args.cloud, out=args.out, preview=not args.no_preview)
     stats = mesh.stats
     print(f"{stats['triangles']} triangles, {stats['vertices']} vertices from {stats['points']} points "

@@ -664,13 +664,13 @@ def test_a_second_run_into_a_locked_folder_is_one_line_and_touches_nothing(files
     with RunLock(run, "run folder"):
         assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress"]) == 2
         err = capsys.readouterr().err.strip()
-        assert err.count("\n") == 0 and f"{run}: another m3vsnet run is writing this run folder (pid " in err, err
+        assert err.count("\n") == 0 and f"{run}: another m3vsnet process is writing this run folder (pid " in err, err
         out = tmp_path / "batch"
         out.mkdir()
         with RunLock(out, "batch folder"):
             assert reconstruct(str(files.scene), "--out", str(out)) == 2
             err = capsys.readouterr().err.strip()
-            assert err.count("\n") == 0 and "another m3vsnet run is writing this batch folder" in err, err
+            assert err.count("\n") == 0 and "another m3vsnet process is writing this batch folder" in err, err
         assert not any(out.iterdir())
     digest = tree_digest(run)
     digest.pop(str(run / ".m3vsnet.lock"), None)
@@ -684,6 +684,88 @@ def test_the_lock_of_a_killed_run_is_taken_over(files, tmp_path):
     subprocess.run([sys.executable, "-c", code, str(run)], check=True, timeout=60)
     assert (run / ".m3vsnet.lock").is_file()
     assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress"]) == 0
+    assert not (run / ".m3vsnet.lock").exists()
+
+
+#: A process that takes a folder's lock as ``infer`` and ``reconstruct`` do, says so, and holds it until its
+#: standard input closes.
+HOLDER = ("import sys\nfrom pathlib import Path\nfrom m3vsnet.runtime.runs.ownership import RunLock\n"
+          "lock = RunLock(Path(sys.argv[1]), 'run folder').acquire()\nprint('locked', flush=True)\n"
+          "sys.stdin.read()\nlock.release()\n")
+
+
+def test_fuse_mesh_and_export_refuse_a_run_folder_another_process_writes(files, tmp_path, capsys):
+    """While an infer or reconstruct holds a run folder's lock, ``fuse``, ``mesh`` and ``export-colmap`` of it
+    are one line naming the folder, the writer and what to do, exit 2, and write nothing."""
+    pytest.importorskip("open3d")
+    run = _workspace_run(files, tmp_path)
+    before = tree_digest(run)
+    workspace = tmp_path / "workspace"
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(run)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        for command in (["fuse", str(run), "--quiet"], ["mesh", str(run)],
+                        ["export-colmap", str(run), str(workspace), "--quiet"]):
+            assert main(command) == 2
+            err = capsys.readouterr().err.strip()
+            assert err.count("\n") == 0 and "Traceback" not in err, err
+            assert (f"{run}: another m3vsnet process is writing this run folder (pid {holder.pid} on " in err
+                    and f"wait for it to finish, then run m3vsnet {command[0]} again" in err), err
+            digest = tree_digest(run)
+            digest.pop(str(run / ".m3vsnet.lock"))
+            assert digest == before and not workspace.exists()
+    finally:
+        holder.communicate("", timeout=60)
+    assert main(["fuse", str(run), "--quiet", "--no-preview", "--no-report", "--photometric", "0.05"]) == 0
+    assert not (run / ".m3vsnet.lock").exists()
+
+
+def test_a_fuse_keeps_writers_out_and_readers_share_a_run_folder(files, tmp_path, capsys, monkeypatch):
+    """A fuse holds the run folder's lock while it works: an infer into the folder, or an export of it, is
+    refused until it ends; two exports (readers) run together, and a fuse waits for neither."""
+    import threading
+
+    from m3vsnet.fusion import cli_fuse
+    from m3vsnet.runtime.runs.ownership import RunLock
+
+    run = _workspace_run(files, tmp_path)
+    started, go = threading.Event(), threading.Event()
+    real = cli_fuse.fuse_run
+
+    def held(*args):
+        started.set()
+        assert go.wait(timeout=120)
+        return real(*args)
+
+    monkeypatch.setattr(cli_fuse, "fuse_run", held)
+    status = []
+    fusing = threading.Thread(target=lambda: status.append(main(["fuse", str(run), "--quiet", "--no-preview",
+                                                                 "--photometric", "0.05"])))
+    fusing.start()
+    try:
+        assert started.wait(timeout=120)
+        stamp = (run / "settings.json").stat().st_mtime_ns
+        assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress",
+                     "--resume"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and f"{run}: another m3vsnet process is writing this run folder (pid " \
+            f"{os.getpid()} on " in err, err
+        assert (run / "settings.json").stat().st_mtime_ns == stamp
+        assert _export(run, tmp_path / "ws") == 2 and not (tmp_path / "ws").exists()
+    finally:
+        go.set()
+        fusing.join(timeout=300)
+    assert status == [0]
+    monkeypatch.setattr(cli_fuse, "fuse_run", real)
+
+    with RunLock(run, "run folder", shared=True):  # a reader, as export-colmap is
+        assert _export(run, tmp_path / "ws") == 0
+        capsys.readouterr()
+        assert main(["fuse", str(run), "--quiet", "--no-preview", "--photometric", "0.05"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and f"{run}: another m3vsnet process is reading this run folder; " in err, err
+        assert (run / ".m3vsnet.lock").is_file()  # the reader's, kept by the export that ended
     assert not (run / ".m3vsnet.lock").exists()
 
 
@@ -773,32 +855,78 @@ def test_sigterm_says_so_and_exits_143(files, tmp_path):
     assert proc.returncode == 143 and "m3vsnet infer: terminated (SIGTERM)" in err and "Traceback" not in err, err
 
 
-def test_sigterm_stops_a_batch_with_143_and_resume_completes_it_to_a_clean_runs_bytes(files, tmp_path):
-    """SIGTERM during a batch's first scene: exit 143, the next scene never starts (a scene's error handler
-    does not take the signal for that scene's fault), and ``--resume`` finishes both to a clean run's depth."""
+#: ``python -c SLOW_VIEW MARKER SECONDS ARGV...``: the m3vsnet command ARGV, whose second view, once its network
+#: starts, writes MARKER and takes SECONDS longer (a view in progress, for a signal to arrive in).
+SLOW_VIEW = ("import sys, time\nfrom pathlib import Path\n"
+             "from m3vsnet.runtime.engine.estimator import DepthEstimator\n"
+             "real, calls = DepthEstimator.estimate_prepared, []\n"
+             "def slow(self, *args, **kwargs):\n"
+             "    calls.append(1)\n"
+             "    if len(calls) == 2:\n"
+             "        Path(sys.argv[1]).write_text('computing')\n"
+             "        time.sleep(float(sys.argv[2]))\n"
+             "    return real(self, *args, **kwargs)\n"
+             "DepthEstimator.estimate_prepared = slow\n"
+             "from m3vsnet.cli import main\nsys.exit(main(sys.argv[3:]))\n")
+
+
+def _signal_mid_view(tmp_path: Path, argv: list[str], seconds: float, signals: int) -> subprocess.CompletedProcess:
+    """Run ``m3vsnet ARGV`` and send it ``signals`` SIGTERMs while its second view is being computed."""
+    marker = tmp_path / "computing"
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_VIEW, str(marker), str(seconds), *argv],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not marker.exists():
+        time.sleep(0.01)
+    assert marker.exists(), proc.communicate()[1]
+    proc.send_signal(signal.SIGTERM)
+    seen = []
+    if signals == 2:  # the second once the first is noted (two signals before the handler runs count as one)
+        while proc.poll() is None and not (seen and "stopping after the current view" in seen[-1]):
+            seen.append(proc.stderr.readline())
+        proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, "", "".join(seen) + err)
+
+
+def test_sigterm_finishes_the_view_in_progress_then_stops_the_batch_with_143(files, tmp_path):
+    """SIGTERM while a batch's first scene computes its second view: that view is finished (its depth map
+    complete, recorded in settings.json), the third never starts, nor the next scene; exit 143; and
+    ``--resume`` completes both scenes to a clean run's bytes."""
     second = _copy(files.scene, tmp_path / "inputs" / "b_scene")
     first = _copy(files.scene, tmp_path / "inputs" / "a_scene")
     out = tmp_path / "out"
-    command = [sys.executable, "-m", "m3vsnet", "reconstruct", str(first), str(second), "--out", str(out),
-               "--model", MODEL, "--quiet", "--threads", "1", "--backend", "onnxruntime"]
-    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and not any((out / "a_scene" / "depth").glob("*.pfm")):
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    if proc.returncode == 0:
-        pytest.skip("the batch finished before the signal")
-    assert proc.returncode == 143 and "terminated (SIGTERM)" in err and "Traceback" not in err, err
-    assert not (out / "b_scene" / "depth").is_dir() or not any((out / "b_scene" / "depth").iterdir())
-    assert reconstruct(str(first), str(second), "--out", str(out), "--model", MODEL, "--threads", "1",
-                       "--backend", "onnxruntime", "--resume") == 0
+    options = ["--model", MODEL, "--threads", "1", "--backend", "onnxruntime"]
+    done = _signal_mid_view(tmp_path, ["reconstruct", str(first), str(second), "--out", str(out), "--quiet",
+                                       *options], seconds=3, signals=1)
+    assert done.returncode == 143, done.stderr
+    assert "stopping after the current view" in done.stderr and "terminated (SIGTERM)" in done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
     clean = tmp_path / "clean"
-    assert reconstruct(str(first), str(second), "--out", str(clean), "--model", MODEL, "--threads", "1",
-                       "--backend", "onnxruntime") == 0
+    assert reconstruct(str(first), str(second), "--out", str(clean), *options) == 0
+    run = out / "a_scene"
+    assert sorted(p.name for p in (run / "depth").iterdir()) == ["00000000.pfm", "00000001.pfm"]
+    assert sorted(json.loads((run / "settings.json").read_text())["views"]) == ["0", "1"]
+    for kind in ("depth", "confidence"):
+        for name in ("00000000.pfm", "00000001.pfm"):
+            assert (run / kind / name).read_bytes() == (clean / "a_scene" / kind / name).read_bytes()
+    assert not (out / "b_scene" / "depth").is_dir() or not any((out / "b_scene" / "depth").iterdir())
+    assert not [p for p in out.rglob(".*") if p.name != ".m3vsnet.lock"]
+    assert reconstruct(str(first), str(second), "--out", str(out), *options, "--resume") == 0
     for name in ("a_scene", "b_scene"):
-        assert tree_digest(out / name / "depth") and (
-            _relative_digest(out / name / "depth") == _relative_digest(clean / name / "depth"))
+        for kind in ("depth", "confidence"):
+            assert tree_digest(out / name / kind) and (
+                _relative_digest(out / name / kind) == _relative_digest(clean / name / kind))
+
+
+def test_a_second_sigterm_stops_at_once(files, tmp_path):
+    """A second SIGTERM while the view still runs does not wait for it: exit 143, that view not written."""
+    run = tmp_path / "run"
+    done = _signal_mid_view(tmp_path, ["infer", str(files.scene), "--out", str(run), "--model", MODEL,
+                                       "--no-progress", "--threads", "1"], seconds=600, signals=2)
+    assert done.returncode == 143 and "terminated (SIGTERM)" in done.stderr, done.stderr
+    assert sorted(p.name for p in (run / "depth").iterdir()) == ["00000000.pfm"]
+    assert sorted(json.loads((run / "settings.json").read_text())["views"]) == ["0"]
 
 
 # --- defaults that just work, and what they say ------------------------------------------------------
@@ -1296,3 +1424,88 @@ def test_a_changed_mask_recomputes_its_view_on_resume(files, tmp_path, caplog):
     assert main(["infer", str(scene), "--out", str(run), "--model", MODEL, "--quiet", "--resume"]) == 0
     assert "1 view computed again: view 2 (input changed: masks/00000002.png)" in caplog.text, caplog.text
     assert read_pfm(run / "depth" / "00000002.pfm")[:, -4:].any()
+
+
+# --- the shards of a batch ------------------------------------------------------------------------------
+def _ran(shard: Path) -> list[str]:
+    return [row["name"] for row in json.loads((shard / "batch.json").read_text())["scenes"]]
+
+
+def test_shards_ignore_the_inputs_order_and_the_merge_refuses_shards_of_other_runs(files, tmp_path, capsys):
+    """Shards given their scenes in other orders still run each scene once; a merge of shards made with other
+    settings or of another scene set is one line naming both records and what differs, and writes nothing."""
+    small, obj = _copy(files.scene, tmp_path / "in" / "s_small"), _copy(files.scene, tmp_path / "in" / "s_obj")
+    out = tmp_path / "out"
+    assert reconstruct(str(small), str(obj), "--shard", "0/2", "--out", str(out / "shard-0-of-2"),
+                       "--photometric", "0.25") == 0
+    assert reconstruct(str(obj), str(small), "--shard", "1/2", "--out", str(out / "shard-1-of-2"),
+                       "--photometric", "0.25") == 0
+    ran = _ran(out / "shard-0-of-2") + _ran(out / "shard-1-of-2")
+    assert sorted(ran) == ["s_obj", "s_small"], ran
+    assert main(["reconstruct", "--merge", str(out)]) == 0
+    merged = json.loads((out / "batch.json").read_text())
+    assert merged["batch_scenes"] == ["s_obj", "s_small"] and len(merged["scenes"]) == 2
+    capsys.readouterr()
+
+    # The second shard again with another confidence threshold (fused again from its kept depth maps).
+    other = tmp_path / "other"
+    shutil.copytree(out / "shard-0-of-2", other / "shard-0-of-2")
+    shutil.copytree(out / "shard-1-of-2", other / "shard-1-of-2")
+    assert reconstruct(str(obj), str(small), "--shard", "1/2", "--out", str(other / "shard-1-of-2"),
+                       "--photometric", "0.1", "--resume") == 0
+    before = tree_digest(other)
+    capsys.readouterr()
+    assert main(["reconstruct", "--merge", str(other)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and f"{other / 'shard-0-of-2' / 'batch.json'} and " \
+        f"{other / 'shard-1-of-2' / 'batch.json'} were made with other settings (photometric 0.25 vs 0.1)" in err, err
+    assert tree_digest(other) == before and not (other / "batch.json").exists()
+
+    # A shard of a batch with one more scene: another scene set (shard 1 of [s_obj, s_small, s_zz] is s_small).
+    extra = _copy(files.scene, tmp_path / "in" / "s_zz")
+    shutil.rmtree(other / "shard-1-of-2")
+    shutil.copytree(out / "shard-1-of-2", other / "shard-1-of-2")
+    assert _ran(other / "shard-1-of-2") == ["s_small"]
+    assert reconstruct(str(small), str(obj), str(extra), "--shard", "1/2", "--out", str(other / "shard-1-of-2"),
+                       "--photometric", "0.25", "--resume") == 0
+    assert _ran(other / "shard-1-of-2") == ["s_small"]
+    capsys.readouterr()
+    assert main(["reconstruct", "--merge", str(other)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "are shards of other scene sets (s_zz only in the second)" in err, err
+    assert not (other / "batch.json").exists()
+
+
+def test_the_merge_refuses_a_scene_run_twice_and_shards_of_an_earlier_version(tmp_path):
+    from m3vsnet.runtime.errors import InputError
+    from m3vsnet.shards import check_shard_records, settings_fingerprint
+
+    settings = {"max_side": 320, "photometric": 0.25}
+    common = {"kind": "m3vsnet batch", "batch_scenes": ["s_obj", "s_small"], "settings": settings,
+              "settings_sha256": settings_fingerprint(settings)}
+    a, b = tmp_path / "shard-0-of-2" / "batch.json", tmp_path / "shard-1-of-2" / "batch.json"
+    twice = {a: {**common, "shard": [0, 2], "scenes": [{"name": "s_small"}]},
+             b: {**common, "shard": [1, 2], "scenes": [{"name": "s_small"}]}}
+    with pytest.raises(InputError, match=f"{a} and {b} both ran scene s_small"):
+        check_shard_records(twice)
+    halved = {"max_side": 160, "photometric": 0.1}
+    other = {**twice, b: {**common, "shard": [1, 2], "scenes": [{"name": "s_obj"}], "settings": halved,
+                          "settings_sha256": settings_fingerprint(halved)}}
+    with pytest.raises(InputError, match=r"other settings \(max_side 320 vs 160; photometric 0.25 vs 0.1\)"):
+        check_shard_records(other)
+    old = {a: twice[a], b: {"kind": "m3vsnet batch", "shard": [1, 2], "scenes": [{"name": "s_obj"}]}}
+    with pytest.raises(InputError, match=f"{b}: records neither the batch's scene list"):
+        check_shard_records(old)
+    with pytest.raises(InputError, match=f"{a}: no shard ran s_obj of the batch"):
+        check_shard_records({a: twice[a], b: {**common, "shard": [1, 2], "scenes": []}})
+    check_shard_records({a: twice[a], b: {**common, "shard": [1, 2], "scenes": [{"name": "s_obj"}]}})
+
+
+def test_a_shard_of_no_scene_is_recorded_for_the_merge(files, tmp_path):
+    """More shards than scenes: the empty shard still writes its batch record, so the merge finds every shard."""
+    scene = _copy(files.scene, tmp_path / "in" / "s_only")
+    out = tmp_path / "out"
+    assert reconstruct(str(scene), "--shard", "1/2", "--out", str(out / "shard-1-of-2")) == 0
+    record = json.loads((out / "shard-1-of-2" / "batch.json").read_text())
+    assert record["shard"] == [1, 2] and record["scenes"] == [] and record["batch_scenes"] == ["s_only"]
+    assert not [p for p in (out / "shard-1-of-2").iterdir() if p.name != "batch.json" and p.name != "index.html"]
