@@ -160,7 +160,8 @@ def _shipped_estimator_class():
             model = DepthModel(shipped.local_copy(), options.threads, backend=options.backend,
                                precision=options.precision)
             super().__init__(model, options.threads, options.inverse_depth, options.max_side, options.max_memory,
-                             options.resize_mode, options.tile, options.backend, options.precision)
+                             options.resize_mode, options.tile, options.backend, options.precision,
+                             options.depth_sampling)
             self.shipped = shipped
             self.info = replace(self.info, path=Path(shipped.path))
 
@@ -176,8 +177,8 @@ _ESTIMATORS: dict[tuple, Any] = {}
 
 def shipped_estimator(shipped: ShippedModel, options):
     """The estimator of ``shipped`` with ``options`` (:class:`InferOptions`), made once per worker process."""
-    key = (shipped.sha256, options.threads, options.inverse_depth, options.max_side, options.max_memory,
-           options.resize_mode, options.tile, options.backend, options.precision)
+    key = (shipped.sha256, options.threads, options.inverse_depth, options.depth_sampling, options.max_side,
+           options.max_memory, options.resize_mode, options.tile, options.backend, options.precision)
     if key not in _ESTIMATORS:
         _ESTIMATORS.clear()  # one model at a time per process
         _ESTIMATORS[key] = _shipped_estimator_class()(shipped, options)

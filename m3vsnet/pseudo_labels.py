@@ -72,6 +72,7 @@ class LabelOptions:
     #: ``both``: the model's and the plane sweep's labels within this relative depth (None: ``geo_depth``)
     agree_depth: float | None = None
     max_side: int | None = None  #: shrink the images to this longer side first (None: their own scale)
+    depth_sampling: str = "auto"  #: spacing of the hypotheses (runtime.geometry.cameras.depth_sampling_of)
     label: str = "fused"         #: fused (mean of the consistent views' depths) | reference (the view's own)
     confidence_weight: bool = True  #: the weight also times the confidence where a confidence map exists
 
@@ -256,12 +257,13 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
     estimators = {}
     if options.method in ("model", "both"):
         estimators["model"] = DepthEstimator(model_path, threads, max_side=options.max_side, backend=backend,
-                                             precision=precision)
+                                             precision=precision, depth_sampling=options.depth_sampling)
         log.info("labelling with %s", estimators["model"].describe_run())
     if options.method in ("planesweep", "both"):
         from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
 
-        estimators["planesweep"] = PlaneSweepEstimator(depth_num=options.depth_num, max_side=options.max_side)
+        estimators["planesweep"] = PlaneSweepEstimator(depth_num=options.depth_num, max_side=options.max_side,
+                                                       depth_sampling=options.depth_sampling)
     summary: dict = {"scenes": {}}
     started = time.perf_counter()
     for scene in scenes:
@@ -305,6 +307,7 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
 # --- command line ------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.engine.backends import add_backend_arguments
+    from m3vsnet.runtime.cli.argtypes import add_depth_sampling_arguments
     from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, float_range, int_range,
                                               multiple_of, output_dir, positive_float, positive_int)
 
@@ -340,6 +343,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weights from the agreeing share alone, not times the confidence")
     parser.add_argument("--max-side", type=int_range(32), default=None, metavar="S",
                         help="shrink images to this longer side first (default: their own scale, the training scale)")
+    add_depth_sampling_arguments(parser)
     parser.add_argument("--threads", type=positive_int, default=None, help="inference threads")
     add_backend_arguments(parser)
     parser.add_argument("--resume", action="store_true", help="continue labels made with the same settings")
@@ -351,7 +355,8 @@ def run(args: argparse.Namespace) -> int:
     options = LabelOptions(method=args.method, num_views=args.num_views, depth_num=args.depth_num,
                            photometric=args.photometric, geo_pixel=args.geo_pixel, geo_depth=args.geo_depth,
                            geo_views=args.geo_views, num_sources=args.num_sources, agree_depth=args.agree_depth,
-                           max_side=args.max_side, label=args.label, confidence_weight=args.confidence_weight)
+                           max_side=args.max_side, label=args.label, confidence_weight=args.confidence_weight,
+                           depth_sampling=args.depth_sampling)
     summary = make_pseudo_labels(args.data, args.out, args.model, options, resume=args.resume,
                                  progress=not args.no_progress, threads=args.threads, backend=args.backend,
                                  precision=args.precision)

@@ -243,6 +243,19 @@ def add_alias(parser: argparse.ArgumentParser, option: str, *old: str) -> None:
     parser._add_action(hidden)
 
 
+def add_depth_sampling_arguments(parser: argparse.ArgumentParser, default: str = "auto") -> None:
+    """``--depth-sampling {auto,linear,inverse}`` (dest ``depth_sampling``) and its older, hidden spelling
+    ``--inverse-depth`` (= ``--depth-sampling inverse``)."""
+    from m3vsnet.runtime.geometry.cameras import DEPTH_SAMPLINGS, INVERSE_DEPTH_RATIO
+
+    parser.add_argument("--depth-sampling", choices=DEPTH_SAMPLINGS, default=default,
+                        help="spacing of the depth hypotheses over each view's range: linear, uniform in inverse "
+                             f"depth, or auto (default): inverse where DEPTH_MAX / DEPTH_MIN is above "
+                             f"{INVERSE_DEPTH_RATIO:g} (open, deep scenes), else linear")
+    parser.add_argument("--inverse-depth", dest="depth_sampling", action="store_const", const="inverse",
+                        help=argparse.SUPPRESS)
+
+
 def add_common_options(parser: argparse.ArgumentParser) -> None:
     """``-v/--verbose`` and ``-q/--quiet`` after any subcommand: ``-v`` as before it (debug messages),
     ``-q`` the command's own ``--quiet`` (no progress bars), hidden where the command shows none."""

@@ -29,8 +29,8 @@ def view_list(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, int_range, odd_positive_int,
-                                              output_dir, positive_float, positive_int)
+    from m3vsnet.runtime.cli.argtypes import (add_alias, add_depth_sampling_arguments, existing_dir, existing_file,
+                                              int_range, odd_positive_int, output_dir, positive_float, positive_int)
     from m3vsnet.runtime.engine.backends import add_backend_arguments
 
     parser.add_argument("scene", type=existing_dir("scene folder"),
@@ -51,8 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "with --method planesweep: the number of planes (default 192)")
     parser.add_argument("--max-side", type=int_range(32), default=None, metavar="S",
                         help="shrink images so that their longer side is at most S pixels (at least 32)")
-    parser.add_argument("--inverse-depth", action="store_true",
-                        help="sample the depth range uniformly in inverse depth (open scenes)")
+    add_depth_sampling_arguments(parser)
     parser.add_argument("--resize", action="store_true",
                         help="resize to a multiple of 32 instead of cropping the remainder")
     parser.add_argument("--depth-line", choices=("auto", "interval", "minmax"), default="auto",
@@ -86,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from m3vsnet.runtime.sources.guard import check_output_folder
 
     options = InferOptions(model=args.model, num_views=args.views, depth_num=args.depth_num,
-                           max_side=args.max_side, inverse_depth=args.inverse_depth, resume=args.resume,
+                           max_side=args.max_side, depth_sampling=args.depth_sampling, resume=args.resume,
                            views=args.only, threads=args.threads, max_memory=args.max_memory, tile=args.tile,
                            depth_line=args.depth_line, resize_mode="resize" if args.resize else "crop",
                            progress=not args.no_progress, backend=args.backend, precision=args.precision)
@@ -102,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         if (args.backend, args.precision) != ("auto", "auto"):
             raise InputError("--backend and --precision belong to the network (--method model)")
         estimator = PlaneSweepEstimator(depth_num=args.depth_num or DEFAULT_DEPTH_NUM, window=args.window or DEFAULT_WINDOW,
-                                        best_k=args.best_k, inverse_depth=args.inverse_depth,
+                                        best_k=args.best_k, depth_sampling=args.depth_sampling,
                                         max_side=args.max_side, max_memory=args.max_memory,
                                         resize_mode=options.resize_mode)
     elif args.window is not None or args.best_k is not None:

@@ -31,7 +31,7 @@ from m3vsnet.runtime.formats.ownership import RUN_KIND, FolderClaims
 from m3vsnet.runtime.formats.runfolder import (SETTINGS_FILE, read_run_record, remove_stale_temporaries,
                                                settings_differences, view_outputs, views_on_disk, write_model_record,
                                                write_view)
-from m3vsnet.runtime.geometry.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import Camera, describe_sampling
 from m3vsnet.runtime.layouts.mvsnet import Scene
 from m3vsnet.runtime.layouts.scenes import read_scene
 
@@ -46,7 +46,8 @@ class InferOptions:
     num_views: int | None = None        # reference + sources; None = the model's, or 3 when dynamic
     depth_num: int | None = None        # checked against the model's D when given
     max_side: int | None = None
-    inverse_depth: bool = False
+    depth_sampling: str = "auto"        # auto | linear | inverse (runtime.geometry.cameras.depth_sampling_of)
+    inverse_depth: bool = False         # the older spelling of depth_sampling="inverse"
     resume: bool = False
     views: list[int] | None = None      # reference views to run (default: all with sources)
     threads: int | None = None
@@ -164,7 +165,7 @@ def make_estimator(options: InferOptions, model=None) -> DepthEstimator:
     loading ``options.model``)."""
     return DepthEstimator(options.model if model is None else model, options.threads, options.inverse_depth,
                           options.max_side, options.max_memory, options.resize_mode, options.tile, options.backend,
-                          options.precision)
+                          options.precision, options.depth_sampling)
 
 
 def run_inference(plan: InferencePlan, claims: FolderClaims | None = None) -> InferSummary:
@@ -225,6 +226,7 @@ def plan_scene(scene: Scene, estimator: Estimator, options: InferOptions, out_di
     # What the depth maps are made with; views on disk made otherwise are never kept as they are.
     summary.settings = {**estimator.settings(), "num_views": num_views, "input_size": [width, height],
                         "depth_line": options.depth_line}
+    log.info("%s: %s", scene.name, describe_sampling(estimator.depth_sampling, [scene.views[r].cam for r in plan]))
     return summary, plan
 
 

@@ -25,7 +25,7 @@ from m3vsnet.runtime.engine.model import DepthModel, ModelInfo
 from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.runfolder import file_sha256
-from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
+from m3vsnet.runtime.geometry.cameras import DEPTH_SAMPLINGS, INVERSE_DEPTH_RATIO, Camera, depth_map_camera
 from m3vsnet.runtime.geometry.constants import DEPTH_SCALE
 from m3vsnet.runtime.geometry.preprocess import network_size, prepare_view
 
@@ -59,6 +59,16 @@ def output_camera(cam: Camera, depth_values: np.ndarray, depth_scale: int = DEPT
 
 
 
+def checked_sampling(depth_sampling: str, inverse_depth: bool = False) -> str:
+    """An estimator's depth sampling: ``inverse`` when the older ``inverse_depth`` flag is set, else
+    ``depth_sampling`` (:class:`InputError` when it is none of :data:`DEPTH_SAMPLINGS`)."""
+    if inverse_depth:
+        return "inverse"
+    if depth_sampling not in DEPTH_SAMPLINGS:
+        raise InputError(f"depth sampling must be one of {', '.join(DEPTH_SAMPLINGS)}, not {depth_sampling!r}")
+    return depth_sampling
+
+
 class Estimator(abc.ABC):
     """What :func:`~m3vsnet.runtime.engine.driver.infer_scene` needs of an estimator: its ``info`` (D,
     views, size multiple, depth scale), the request and memory checks, the settings a run records,
@@ -67,7 +77,8 @@ class Estimator(abc.ABC):
 
     #: D, the number of views, the size multiple and the depth map's scale
     info: ModelInfo
-    inverse_depth: bool = False
+    #: how the hypotheses are spaced (:data:`~m3vsnet.runtime.geometry.cameras.DEPTH_SAMPLINGS`; auto: by the range)
+    depth_sampling: str = "auto"
     max_side: int | None = None
     resize_mode: str = "crop"
     #: the budget the last default plan was made in (:func:`default_tile`); None when it plans none
@@ -106,9 +117,20 @@ class Estimator(abc.ABC):
             raise InputError(f"images must be uint8 RGB (H, W, 3) arrays, not {image.dtype} {image.shape}")
         return prepare_view(image, cam, size[0], size[1], self.resize_mode)
 
+    @property
+    def inverse_depth(self) -> bool:
+        """Whether every view is sampled in inverse depth (``depth_sampling`` ``inverse``)."""
+        return self.depth_sampling == "inverse"
+
+    def sampling_settings(self) -> dict:
+        """The depth sampling a run records: the mode and, for ``auto``, the rule's range ratio."""
+        if self.depth_sampling != "auto":
+            return {"depth_sampling": self.depth_sampling}
+        return {"depth_sampling": "auto", "inverse_depth_ratio": INVERSE_DEPTH_RATIO}
+
     def depth_values(self, ref_cam: Camera) -> np.ndarray:
-        """The model's D hypotheses over the reference camera's depth range."""
-        return ref_cam.depth_hypotheses(self.info.depth_num, self.inverse_depth)
+        """The model's D hypotheses over the reference camera's depth range, spaced by ``depth_sampling``."""
+        return ref_cam.depth_hypotheses(self.info.depth_num, self.depth_sampling)
 
     def estimate(self, images: list[np.ndarray], cams: list[Camera], depth_values: np.ndarray | None = None,
                  size: tuple[int, int] | None = None) -> DepthResult:
@@ -137,11 +159,11 @@ class DepthEstimator(Estimator):
     def __init__(self, model: str | os.PathLike | DepthModel | None = None, threads: int | None = None,
                  inverse_depth: bool = False, max_side: int | None = None, max_memory: float | None = None,
                  resize_mode: str = "crop", tile: int | None = None, backend: str = "auto",
-                 precision: str = "auto"):
+                 precision: str = "auto", depth_sampling: str = "auto"):
+        self.depth_sampling = checked_sampling(depth_sampling, inverse_depth)
         self.model = (model if isinstance(model, DepthModel)
                       else DepthModel(model, threads, backend=backend, precision=precision))
         self.info = self.model.info
-        self.inverse_depth = inverse_depth
         self.max_side = max_side
         self.max_memory = max_memory
         self.resize_mode = resize_mode
@@ -163,8 +185,7 @@ class DepthEstimator(Estimator):
         """What decides this estimator's depth maps (a run records it; a resumed run compares it):
         the model file by path and content hash, D, the depth sampling and the resize mode."""
         return {"method": "model", "model": str(self.model.path), "model_sha256": file_sha256(self.model.path),
-                "depth_num": self.info.depth_num, "inverse_depth": self.inverse_depth,
-                "resize_mode": self.resize_mode}
+                "depth_num": self.info.depth_num, **self.sampling_settings(), "resize_mode": self.resize_mode}
 
     def plan_tile(self, width: int, height: int, num_views: int, path=None) -> tuple[int, int] | None:
         """The tile ``(w, h)`` (depth-map pixels) a ``width x height`` input runs in: the ``tile`` asked

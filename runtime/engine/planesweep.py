@@ -44,7 +44,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from m3vsnet.runtime.engine.estimator import DepthResult, Estimator, output_camera
+from m3vsnet.runtime.engine.estimator import DepthResult, Estimator, checked_sampling, output_camera
 from m3vsnet.runtime.engine.memory import GIB, memory_budget
 from m3vsnet.runtime.engine.model import ModelInfo
 from m3vsnet.runtime.errors import InputError
@@ -239,7 +239,7 @@ class PlaneSweepEstimator(Estimator):
                  refine: bool = True, confidence: str = "ncc", temperature: float = DEFAULT_TEMPERATURE,
                  scale: int = DEPTH_SCALE,
                  inverse_depth: bool = False, max_side: int | None = None, max_memory: float | None = None,
-                 resize_mode: str = "crop", size_multiple: int = SIZE_MULTIPLE):
+                 resize_mode: str = "crop", size_multiple: int = SIZE_MULTIPLE, depth_sampling: str = "auto"):
         if depth_num < 2:
             raise InputError(f"the number of depth hypotheses must be at least 2, not {depth_num}")
         if window < 1 or window % 2 == 0:
@@ -262,7 +262,7 @@ class PlaneSweepEstimator(Estimator):
         self.refine = refine
         self.confidence = confidence
         self.temperature = temperature
-        self.inverse_depth = inverse_depth
+        self.depth_sampling = checked_sampling(depth_sampling, inverse_depth)
         self.max_side = max_side
         self.max_memory = max_memory
         self.resize_mode = resize_mode
@@ -272,7 +272,7 @@ class PlaneSweepEstimator(Estimator):
         return {"method": "planesweep", "depth_num": self.info.depth_num, "window": self.window,
                 "best_k": self.best_k, "refine": self.refine, "confidence": self.confidence,
                 "temperature": self.temperature, "scale": self.info.depth_scale,
-                "inverse_depth": self.inverse_depth, "resize_mode": self.resize_mode}
+                **self.sampling_settings(), "resize_mode": self.resize_mode}
 
     def check_request(self, depth_num: int | None = None, num_views: int | None = None) -> None:
         """:class:`InputError` when fewer than 2 views are asked for (any ``depth_num`` is set at construction)."""

@@ -17,7 +17,8 @@ Conventions (every module of the project refers to these):
   preprocessing uses it, so a world point stays on the same image content after a resize.
 * Cropping at ``(x0, y0)`` subtracts ``x0`` from ``cx`` and ``y0`` from ``cy``.
 * Depth hypotheses come from ``depth_min``, ``depth_interval``, ``depth_num`` and ``depth_max``
-  (the cam file's last line); see :meth:`Camera.depth_hypotheses`.
+  (the cam file's last line), spaced linearly or uniformly in inverse depth by one rule for training
+  and inference (:func:`depth_sampling_of`); see :meth:`Camera.depth_hypotheses`.
 """
 
 from __future__ import annotations
@@ -45,6 +46,43 @@ ORTHONORMAL_TOLERANCE = 1e-3
 #: Plane count a ``DEPTH_MIN DEPTH_INTERVAL`` cam line refers to when it gives no DEPTH_NUM (MVSNet's D):
 #: the range it describes is ``min .. min + interval * (192 - 1)``.
 REFERENCE_DEPTH_NUM = DEFAULT_DEPTH_NUM
+#: How depth hypotheses are spaced over a view's range: ``auto`` = by :func:`depth_sampling_of`'s rule.
+DEPTH_SAMPLINGS = ("auto", "linear", "inverse")
+#: ``auto`` samples a view uniformly in inverse depth when its DEPTH_MAX / DEPTH_MIN is above this, linearly
+#: otherwise (measured on real scenes with the bundled model and the plane sweep: docs/benchmarks.md,
+#: "Depth sampling"; DTU's 425..935 mm, a ratio of 2.2, stays linear).
+INVERSE_DEPTH_RATIO = 3.0
+
+
+def depth_sampling_of(sampling: str | bool, near: float, far: float) -> str:
+    """``"linear"`` or ``"inverse"``: how a view with the depth range ``near .. far`` is sampled under
+    ``sampling`` (one of :data:`DEPTH_SAMPLINGS`; ``True`` / ``False`` are ``inverse`` / ``linear``).
+
+    ``auto`` is the rule every part of the project follows (training, inference, pseudo-labels, adaptation):
+    inverse depth when ``far / near`` exceeds :data:`INVERSE_DEPTH_RATIO`.  A wide range sampled linearly
+    spends most planes far away, where a plane's step moves a pixel least, and leaves the near part coarse.
+    """
+    if isinstance(sampling, bool):
+        return "inverse" if sampling else "linear"
+    if sampling not in DEPTH_SAMPLINGS:
+        raise InputError(f"depth sampling must be one of {', '.join(DEPTH_SAMPLINGS)}, not {sampling!r}")
+    if sampling != "auto":
+        return sampling
+    return "inverse" if near > 0 and far / near > INVERSE_DEPTH_RATIO else "linear"
+
+
+def describe_sampling(sampling: str | bool, cams: list["Camera"]) -> str:
+    """One line on how ``sampling`` spaces the hypotheses of views with these cameras (for the log), e.g.
+    ``depth sampling auto (inverse above a range ratio of 3): inverse for 30 views (ratios 4.1-9.2)``."""
+    ratios = {"linear": [], "inverse": []}
+    for cam in cams:
+        ratios[cam.depth_sampling(sampling)].append(cam.resolved_depth_max() / float(cam.depth_min))
+    mode = depth_sampling_of(sampling, 1.0, 1.0) if isinstance(sampling, bool) else sampling
+    rule = f" (inverse above a range ratio of {INVERSE_DEPTH_RATIO:g})" if mode == "auto" else ""
+    parts = [f"{kind} for {len(found)} view{'s' if len(found) != 1 else ''} (DEPTH_MAX/DEPTH_MIN "
+             + (f"{min(found):.2f}" if min(found) == max(found) else f"{min(found):.2f}-{max(found):.2f}") + ")"
+             for kind, found in ratios.items() if found]
+    return f"depth sampling {mode}{rule}: " + ", ".join(parts)
 
 
 @dataclass(frozen=True)
@@ -114,17 +152,23 @@ class Camera:
         planes = self.depth_num or REFERENCE_DEPTH_NUM
         return float(self.depth_min + self.depth_interval * (planes - 1))
 
-    def depth_hypotheses(self, depth_num: int, inverse: bool = False) -> np.ndarray:
+    def depth_sampling(self, sampling: str | bool = "auto") -> str:
+        """``"linear"`` or ``"inverse"``: how :meth:`depth_hypotheses` spaces this camera's range under
+        ``sampling`` (:func:`depth_sampling_of`)."""
+        return depth_sampling_of(sampling, float(self.depth_min), self.resolved_depth_max())
+
+    def depth_hypotheses(self, depth_num: int, sampling: str | bool = "auto") -> np.ndarray:
         """``depth_num`` depth hypotheses over this camera's range (float32, increasing).
 
         The range is ``DEPTH_MIN .. resolved_depth_max()``, whatever the model's D: a D=48 model on
         DTU's ``425 2.5`` cams spans 425..902.5 mm with 10 mm steps, as a D=192 one does with 2.5 mm.
-        ``inverse=True`` samples uniformly in inverse depth (for open scenes).
+        ``sampling`` (:data:`DEPTH_SAMPLINGS`; a bool: inverse or not) spaces them linearly or uniformly in
+        inverse depth; ``auto`` picks by the range (:func:`depth_sampling_of`: inverse for wide, open scenes).
         """
         if depth_num < 2:
             raise InputError(f"the number of depth hypotheses must be at least 2, not {depth_num}")
         near, far = float(self.depth_min), self.resolved_depth_max()
-        if inverse:
+        if self.depth_sampling(sampling) == "inverse":
             return (1.0 / np.linspace(1.0 / near, 1.0 / far, depth_num)).astype(np.float32)
         return np.linspace(near, far, depth_num).astype(np.float32)
 
