@@ -9,7 +9,11 @@ plane-sweep baseline, and the minutes it took.
   and the share of each view's object mask covered by the fused cloud (DTU fusion with the model's
   threshold), before and after a ``--scan65-minutes`` adaptation.
 
-    python bench/adapt_report.py --datasets dtu synthetic scan65 [--steps 400] [--out DIR]
+    python bench/adapt_report.py --datasets dtu synthetic scan65 [--steps 400] [--out DIR] \
+        [--pseudo-rounds R --pseudo-method both] [--also-last]
+
+The adapted model is the one ``adapt`` exports (the lowest scene loss); ``--also-last`` scores the last
+step's weights too.
 """
 
 from __future__ import annotations
@@ -67,12 +71,24 @@ def mask_coverage(run_dir: Path, scene: Path, cloud_points: np.ndarray) -> float
 
 
 def adapt_scene(scene: Path, out: Path, steps: int, minutes: float, num_views: int, size,
-                bf16: bool = False) -> tuple[Path, dict]:
+                bf16: bool = False, **options) -> tuple[Path, dict]:
+    """Adapt (``options``: more of :func:`m3vsnet.adaptation.adapt`'s, e.g. ``pseudo_rounds``); the exported
+    model (the lowest scene loss) and the adaptation's record."""
     from m3vsnet.adaptation import adapt
 
     result = adapt(scene, out / "adapted.onnx", steps=steps, minutes=minutes, num_views=num_views, size=size,
-                   resume=True, bf16=bf16, progress=False)
+                   resume=True, bf16=bf16, progress=False, **options)
     return result.model, result.as_dict()
+
+
+def export_last(work: Path, depth_num: int) -> Path:
+    """The adaptation's last checkpoint exported too (TorchScript, verified), to score it beside the best."""
+    from m3vsnet.export.onnx_export import export_checkpoint
+
+    out = work / "last.onnx"
+    if not out.is_file():
+        export_checkpoint(work / "adapted.adapt" / "last.pt", out, depth_num, exporter="torchscript")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scan65", type=Path, default=DEFAULT_SCAN65)
     parser.add_argument("--scan65-minutes", type=float, default=10.0)
     parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast while adapting")
+    parser.add_argument("--pseudo-rounds", type=int, default=0, help="adapt's --pseudo-rounds (default 0)")
+    parser.add_argument("--pseudo-method", default="model", help="adapt's --pseudo-method (default model)")
+    parser.add_argument("--also-last", action="store_true",
+                        help="also score the last step's weights (the export is the lowest scene loss's)")
     parser.add_argument("--out", type=Path, default=Path("adapt_report"))
     args = parser.parse_args(argv)
     bf16 = args.bf16
@@ -99,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     bundled = DepthEstimator(model_path)
     depth_num = bundled.info.depth_num
     baseline = PlaneSweepEstimator(depth_num=depth_num, window=5)
-    report: dict = {"model": str(model_path), "steps": args.steps, "window": list(args.window), "datasets": {}}
+    report: dict = {"model": str(model_path), "steps": args.steps, "window": list(args.window),
+                    "pseudo_rounds": args.pseudo_rounds, "pseudo_method": args.pseudo_method, "datasets": {}}
     path = args.out / "adapt_report.json"
     args.out.mkdir(parents=True, exist_ok=True)
 
@@ -113,10 +134,17 @@ def main(argv: list[str] | None = None) -> int:
             qr.run_method(estimator, scene, run, num_views, depth_line)
             rows[label] = score(run, truths)
         started = time.perf_counter()
-        adapted, record = adapt_scene(scene, args.out / "adapt" / name, args.steps, 0.0, num_views, args.window, bf16)
+        adapted, record = adapt_scene(scene, args.out / "adapt" / name, args.steps, 0.0, num_views, args.window, bf16,
+                                      exporter="torchscript", pseudo_rounds=args.pseudo_rounds,
+                                      pseudo_method=args.pseudo_method)
         run = args.out / "runs" / name / "adapted"
         qr.run_method(DepthEstimator(adapted), scene, run, num_views, depth_line)
         rows["adapted"] = score(run, truths)
+        if args.also_last and record["best_step"] != record["steps"]:
+            run = args.out / "runs" / name / "adapted_last"
+            last = export_last(args.out / "adapt" / name, depth_num)
+            qr.run_method(DepthEstimator(last), scene, run, num_views, depth_line)
+            rows["adapted, last step"] = score(run, truths)
         report["datasets"][name] = {"rows": rows, "adaptation": record,
                                     "wall_minutes": round((time.perf_counter() - started) / 60, 2)}
         qr.log(f"{name}: " + "; ".join(f"{k} {within(v)}" for k, v in rows.items())

@@ -7,14 +7,19 @@ views with the full multi-metric loss of the recipe, on windows cut at the image
 given D with the usual verification against PyTorch.
 
 The run folder (``WORK``, by default ``OUT`` with the suffix ``.adapt``) holds the training run
-(``last.pt`` every few minutes, ``train_log.csv``, ``validation.csv``) and ``adapt.json``, the
-summary; ``resume=True`` continues it.  The loss "before" and "after" is the mean loss over fixed
-centre windows of the scene, evaluated with the starting and the adapted weights.
+(``last.pt`` every few minutes, ``best.pt``, ``train_log.csv``, ``validation.csv``) and ``adapt.json``,
+the summary; ``resume=True`` continues it.  The learning rate decays along a cosine over the steps, with
+fresh Adam moments (not the starting checkpoint's).  Every ``eval_every`` steps (and at the start and the
+end) the scene loss is measured on fixed windows that cover the whole of each of :data:`LOSS_VIEWS`
+views' images; the checkpoint with the lowest such loss (``best.pt``, the starting weights included) is
+the one exported, not the last.  The report gives the loss before, the best step and its loss, the last
+step's loss and the curve.  The scene loss is not a safe judge of depth on its own (docs/model-card.md,
+"Adaptation"): it may fall while depth gets worse.
 
 With ``pseudo_rounds`` R > 0 the steps are split into R rounds of self-training: each round first
 makes pseudo-labels of every view of the scene with the current model (:mod:`m3vsnet.pseudo_labels`:
 its depth where geometrically consistent with the scene's other views; round 1 uses the starting
-model, round r the checkpoint round r-1 ended with, ``WORK/round_{r}.pt``), then trains its share of
+model, round r the lowest-loss checkpoint by the end of round r-1, ``WORK/round_{r}.pt``), then trains its share of
 the steps with the pseudo-label term (``pseudo_label_weight``) beside the multi-metric loss.  The loss
 "before" and "after" stays the multi-metric loss alone.
 """
@@ -43,8 +48,14 @@ DEFAULT_STEPS = 400
 #: Window size (at the images' own scale) and learning rate of the adaptation.
 DEFAULT_SIZE = (160, 128)
 DEFAULT_LR = 1e-4
-#: Windows of the scene the before/after loss is measured on.
-LOSS_WINDOWS = 8
+#: Views of the scene (spread over it) whose whole images the scene loss is measured on, in windows.
+LOSS_VIEWS = 4
+#: Scene-loss measurements over a run of ``steps`` (every ``steps // DEFAULT_EVALUATIONS`` steps) and, for a
+#: run bounded by minutes only, every this many steps.
+DEFAULT_EVALUATIONS = 8
+MINUTES_EVAL_EVERY = 50
+#: The rate at the last step, as a share of the first (cosine decay).
+FINAL_LR_RATIO = 0.05
 SUMMARY_NAME = "adapt.json"
 #: Weight of the pseudo-label term in the rounds of ``pseudo_rounds`` (training.loss.pseudo_label_term).
 DEFAULT_PSEUDO_WEIGHT = 0.5
@@ -71,6 +82,11 @@ class AdaptResult:
     export_error: float
     pseudo_rounds: int = 0
     labelled: list[float] | None = None   #: per round, the share of the scene's pixels that got a label
+    best_step: int = 0                    #: the step of the exported weights (0: the starting weights)
+    last_loss: float = float("nan")       #: the scene loss at the last step (``loss_after`` is the exported one's)
+    curve: list[list[float]] | None = None  #: ``[step, scene loss]`` of every measurement
+    depth_sampling: str = "auto"
+    max_side: int | None = None
 
     def as_dict(self) -> dict:
         values = asdict(self)
@@ -79,8 +95,11 @@ class AdaptResult:
         return values
 
     def format(self) -> str:
-        return (f"adapted {self.steps} steps in {self.minutes:.1f} min: loss on the scene "
-                f"{self.loss_before:.4f} -> {self.loss_after:.4f}; model {self.model} (D={self.depth_num})")
+        kept = ("the last" if self.best_step == self.steps else
+                "the starting weights" if self.best_step == 0 else f"step {self.best_step}")
+        return (f"adapted {self.steps} steps in {self.minutes:.1f} min: loss on the scene {self.loss_before:.4f} "
+                f"at the start, {self.loss_after:.4f} at the best step ({self.best_step}), {self.last_loss:.4f} at "
+                f"the last; exported {kept}: model {self.model} (D={self.depth_num})")
 
 
 def _check_options(out: Path, steps: int, minutes: float, size: tuple[int, int], depth_num: int,
@@ -117,16 +136,20 @@ def _log_column(path: Path, column: str) -> list[float]:
     return [float(row[column]) for row in csv.DictReader(path.open(newline="")) if row.get(column)]
 
 
-def _check_same_run(work: Path, size: tuple[int, int], depth_num: int, num_views: int) -> None:
+def _check_same_run(work: Path, size: tuple[int, int], depth_num: int, num_views: int,
+                    settings: dict | None = None) -> None:
     """:class:`InputError` when ``--resume`` asks for another window size, D or number of views than the
     run in ``work`` was made with (its ``config.json``): a resumed run goes on as it started."""
     try:
         before = json.loads((work / "config.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return
-    asked = {"--size": f"{size[0]}x{size[1]}", "--depth-num": depth_num, "--views": num_views}
+    settings = settings or {}
+    asked = {"--size": f"{size[0]}x{size[1]}", "--depth-num": depth_num, "--views": num_views,
+             "--max-side": settings.get("max_side") or 0, "--depth-sampling": settings.get("depth_sampling", "auto")}
     made = {"--size": f"{before.get('width')}x{before.get('height')}", "--depth-num": before.get("depth_num"),
-            "--views": before.get("num_views")}
+            "--views": before.get("num_views"), "--max-side": before.get("max_side", 0),
+            "--depth-sampling": before.get("depth_sampling", "auto")}
     changed = [f"{name} {made[name]} (asked {asked[name]})" for name in asked if made[name] != asked[name]]
     if changed:
         raise InputError(f"--resume continues the adaptation run here, made with {', '.join(changed)}; give the "
@@ -155,42 +178,43 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
           threads: int = 0, bf16: bool = False, int8: bool = False, progress: bool = True,
           pseudo_rounds: int = 0, pseudo_label_weight: float = DEFAULT_PSEUDO_WEIGHT,
           pseudo_method: str = "model", pseudo_geo_depth: float | None = None,
-          exporter: str | None = None) -> AdaptResult:
-    """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export it to ``out``.
+          exporter: str | None = None, max_side: int | None = None, depth_sampling: str = "auto",
+          eval_every: int = 0) -> AdaptResult:
+    """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export its best weights to ``out``.
 
     ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first). ``steps`` and/or
     ``minutes`` bound the training (neither: :data:`DEFAULT_STEPS`); ``size`` is the training window (W, H)
-    at the images' own scale; ``depth_num`` the D of training and export; ``bf16``: bfloat16 autocast where
-    the CPU has bf16 units (off by default: it adapted less on the DTU sample); ``int8``: the export also
-    carries an int8 head; ``pseudo_rounds``: rounds of self-training on the scene's own pseudo-labels
-    (module docstring), the term weighted ``pseudo_label_weight``, labels made by ``pseudo_method``
-    (``model``, ``planesweep`` or ``both``) within the relative depth ``pseudo_geo_depth`` (None: the label
-    maker's default); ``exporter``: the torch.onnx exporter (None: :data:`DEFAULT_EXPORTER`; every export
-    is verified against PyTorch either way).  Bad input raises :class:`InputError` before any training starts.
+    at the images' own scale, or at the scale of ``max_side`` (the views shrunk to that longer side first, as
+    inference with ``--max-side`` sees them); ``depth_num`` the D of training and export; ``depth_sampling``
+    the spacing of the hypotheses (:func:`m3vsnet.runtime.geometry.cameras.depth_sampling_of`); ``eval_every``
+    the steps between scene-loss measurements (0: :data:`DEFAULT_EVALUATIONS` in the run); ``bf16``: bfloat16
+    autocast where the CPU has bf16 units (off by default: it adapted less on the DTU sample); ``int8``: the
+    export also carries an int8 head; ``pseudo_rounds``: rounds of self-training on the scene's own
+    pseudo-labels (module docstring), the term weighted ``pseudo_label_weight``, labels made by
+    ``pseudo_method`` (``model``, ``planesweep`` or ``both``) within the relative depth ``pseudo_geo_depth``
+    (None: the label maker's default); ``exporter``: the torch.onnx exporter (None: :data:`DEFAULT_EXPORTER`;
+    every export is verified against PyTorch either way).  Bad input raises :class:`InputError` before any
+    training starts.
     """
-    import torch
-
-    from m3vsnet.export.onnx_export import export_checkpoint
-    from m3vsnet.runtime.engine.backends import cpu_has_bf16
     from m3vsnet.runtime.sources.inputs import input_scene
     from m3vsnet.training.checkpoint import load_checkpoint
     from m3vsnet.training.datasets import build_dataset
     from m3vsnet.training.train import load_feature_vgg, train
 
     out = Path(out)
-    exporter = exporter or DEFAULT_EXPORTER
-    steps = int(steps)
-    minutes = float(minutes)
+    steps, minutes = int(steps), float(minutes)
     if not steps and not minutes:
         steps = DEFAULT_STEPS
     size = (int(size[0]), int(size[1]))
     _check_options(out, steps, minutes, size, depth_num, num_views, lr)
     _check_pseudo_options(steps, minutes, pseudo_rounds, pseudo_label_weight)
+    _check_schedule_options(max_side, depth_sampling, eval_every)
     work = Path(work_dir) if work_dir is not None else out.with_suffix(".adapt")
     source = Path(checkpoint) if checkpoint is not None else BUNDLED_CHECKPOINT
     state = load_checkpoint(source)                 # a clear error for a missing or foreign file
-    summary_path = work / SUMMARY_NAME
-    done = _completed_run(summary_path, out, steps, minutes, source, depth_num, pseudo_rounds) if resume else None
+    settings = {"max_side": max_side, "depth_sampling": depth_sampling}
+    done = (_completed_run(work / SUMMARY_NAME, out, steps, minutes, source, depth_num, pseudo_rounds, settings)
+            if resume else None)
     if done is not None:
         log.info("adaptation already complete: %s", out)
         return done
@@ -198,10 +222,9 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     if not continuing and (work / "last.pt").is_file():
         raise InputError("holds an earlier adaptation run: pass --resume to continue it, or remove the folder", work)
     if continuing:
-        _check_same_run(work, size, depth_num, num_views)
-
-    config = _adaptation_config(state, source, size, depth_num, num_views, lr, steps, minutes, threads,
-                                bool(bf16) and (cpu_has_bf16() or torch.cuda.is_available()))
+        _check_same_run(work, size, depth_num, num_views, settings)
+    config = _adaptation_config(state, source, size, depth_num, num_views, lr, steps, minutes, threads, bf16,
+                                max_side or 0, depth_sampling, eval_every)
     if continuing and minutes:  # the time limit counts the minutes of the earlier runs too
         config.max_minutes = max(minutes - _training_minutes(work), 1e-6)
     config.validate_values()
@@ -209,63 +232,112 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
 
     scene_dir = input_scene(Path(scene), work / "scene", resume=resume, progress=progress)
     config.data = str(scene_dir)
-    build_dataset(config.data, "mvsnet", config)    # the scene loads and has sources (before any training)
+    log.info("%s", build_dataset(config.data, "mvsnet", config).describe_sampling())  # it loads, has sources
 
     labelled = None
     if pseudo_rounds:
         label_choice = {"method": pseudo_method, **({"geo_depth": pseudo_geo_depth} if pseudo_geo_depth else {})}
         result, labelled = _pseudo_rounds(config, work, scene_dir, source, checkpoint is None, pseudo_rounds,
                                           pseudo_label_weight, steps, continuing, threads, progress, label_choice,
-                                          exporter)
+                                          exporter or DEFAULT_EXPORTER)
     else:
         result = train(config, work, resume=continuing, progress=progress)
     if result.checkpoint is None:
         raise InputError("the adaptation wrote no checkpoint", work)
-    losses = _log_column(work / "validation.csv", "loss")
-    # starting from the bundled model: its measured fusion threshold is the adapted model's default too
-    threshold = bundled_confidence_threshold() if checkpoint is None else None
-    report = export_checkpoint(result.checkpoint, out, depth_num, exporter=exporter, confidence_threshold=threshold,
-                               int8=int8)
-    adapted = AdaptResult(out, result.checkpoint, scene_dir, str(source), result.step, round(_training_minutes(work), 3),
-                          losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"),
-                          depth_num, size, report.max_depth_error, pseudo_rounds, labelled)
-    atomic_write_text(summary_path, json.dumps({**adapted.as_dict(), "complete": True, "target_steps": steps,
-                                                "target_minutes": minutes, "bf16": config.bf16}, indent=1) + "\n")
+    adapted = _export_best(work, out, result.step, scene_dir, source, checkpoint is None, depth_num, size, int8,
+                           exporter or DEFAULT_EXPORTER, pseudo_rounds, labelled, settings)
+    atomic_write_text(work / SUMMARY_NAME, json.dumps({**adapted.as_dict(), "complete": True, "target_steps": steps,
+                                                       "target_minutes": minutes, "bf16": config.bf16}, indent=1)
+                      + "\n")
     log.info("%s", adapted.format())
     return adapted
 
 
+def _check_schedule_options(max_side: int | None, depth_sampling: str, eval_every: int) -> None:
+    from m3vsnet.runtime.geometry.cameras import DEPTH_SAMPLINGS
+
+    if max_side is not None and max_side < 32:
+        raise InputError(f"--max-side must be at least 32, not {max_side}")
+    if depth_sampling not in DEPTH_SAMPLINGS:
+        raise InputError(f"--depth-sampling must be one of {', '.join(DEPTH_SAMPLINGS)}, not {depth_sampling!r}")
+    if eval_every < 0:
+        raise InputError(f"--eval-every must not be negative, not {eval_every}")
+
+
+def scene_loss_curve(work: Path) -> list[list[float]]:
+    """``[step, scene loss]`` of every measurement of the run in ``work`` (``validation.csv``)."""
+    path = work / "validation.csv"
+    if not path.is_file():
+        return []
+    return [[int(float(row["step"])), float(row["loss"])] for row in csv.DictReader(path.open(newline=""))
+            if row.get("loss")]
+
+
+def _export_best(work: Path, out: Path, steps: int, scene_dir: Path, source: Path, bundled: bool, depth_num: int,
+                 size: tuple[int, int], int8: bool, exporter: str, pseudo_rounds: int, labelled,
+                 settings: dict) -> AdaptResult:
+    """Export the run's lowest-loss checkpoint (``best.pt``; ``last.pt`` where there is none) to ``out``."""
+    from m3vsnet.export.onnx_export import export_checkpoint
+    from m3vsnet.training.checkpoint import load_checkpoint
+    from m3vsnet.training.train import BEST_NAME
+
+    curve = scene_loss_curve(work)
+    best_path = work / BEST_NAME if (work / BEST_NAME).is_file() else work / "last.pt"
+    best_step = int(load_checkpoint(best_path)["step"])
+    best_loss = next((loss for step, loss in reversed(curve) if step == best_step), float("nan"))
+    # starting from the bundled model: its measured fusion threshold is the adapted model's default too
+    threshold = bundled_confidence_threshold() if bundled else None
+    report = export_checkpoint(best_path, out, depth_num, exporter=exporter, confidence_threshold=threshold,
+                               int8=int8)
+    nan = float("nan")
+    return AdaptResult(out, best_path, scene_dir, str(source), steps, round(_training_minutes(work), 3),
+                       curve[0][1] if curve else nan, best_loss, depth_num, size, report.max_depth_error,
+                       pseudo_rounds, labelled, best_step, curve[-1][1] if curve else nan, curve, **settings)
+
+
 def _completed_run(summary_path: Path, out: Path, steps: int, minutes: float, source: Path, depth_num: int,
-                   pseudo_rounds: int) -> "AdaptResult | None":
+                   pseudo_rounds: int, settings: dict) -> "AdaptResult | None":
     """The result of an adaptation in this work folder that completed with the same settings, or None."""
     if not (summary_path.is_file() and out.is_file()):
         return None
     done = json.loads(summary_path.read_text())
     same = (done.get("complete") and done.get("target_steps") == steps and done.get("target_minutes") == minutes
             and done.get("source_checkpoint") == str(source) and done.get("depth_num") == depth_num
-            and done.get("pseudo_rounds", 0) == pseudo_rounds)
+            and done.get("pseudo_rounds", 0) == pseudo_rounds and "best_step" in done
+            and all(done.get(key) == value for key, value in settings.items()))
     if not same:
         return None
     return AdaptResult(out, Path(done["checkpoint"]), Path(done["scene"]), done["source_checkpoint"],
                        done["steps"], done["minutes"], done["loss_before"], done["loss_after"],
                        done["depth_num"], tuple(done["size"]), done["export_error"],
-                       done.get("pseudo_rounds", 0), done.get("labelled"))
+                       done.get("pseudo_rounds", 0), done.get("labelled"), done["best_step"], done["last_loss"],
+                       done["curve"], **settings)
 
 
 def _adaptation_config(state: dict, source: Path, size: tuple[int, int], depth_num: int, num_views: int, lr: float,
-                       steps: int, minutes: float, threads: int, bf16: bool):
-    """The recipe's loss and network settings with the adaptation's data, size and schedule."""
+                       steps: int, minutes: float, threads: int, bf16: bool, max_side: int = 0,
+                       depth_sampling: str = "auto", eval_every: int = 0):
+    """The recipe's loss and network settings with the adaptation's data, size and schedule: a cosine decay
+    from ``lr``, fresh Adam moments, the scene loss on whole views every ``eval_every`` steps, best.pt kept."""
+    import torch
+
+    from m3vsnet.runtime.engine.backends import cpu_has_bf16
     from m3vsnet.training.config import TrainConfig
 
     config = TrainConfig.load(RECIPE_CONFIG)
+    eval_every = eval_every or (max(1, steps // DEFAULT_EVALUATIONS) if steps else MINUTES_EVAL_EVERY)
     return TrainConfig.from_dict({
         **config.to_dict(), **state["model_config"],
         "width": size[0], "height": size[1], "depth_num": depth_num, "num_views": num_views, "native_crop": True,
-        "lr": lr, "lr_decay": 1.0, "epochs": 10 ** 6, "max_steps": steps, "max_minutes": minutes,
+        "max_side": max_side, "depth_sampling": depth_sampling,
+        "lr": lr, "lr_decay": 1.0, "lr_schedule": "cosine", "lr_final_ratio": FINAL_LR_RATIO, "lr_total_steps": steps,
+        "init_optimizer": False,
+        "epochs": 10 ** 6, "max_steps": steps, "max_minutes": minutes,
         "init_from": str(source), "checkpoint_every": 10 ** 9, "checkpoint_minutes": 2.0,
-        "epoch_checkpoints": False, "validate": True, "val_every_epochs": 10 ** 6, "val_max_samples": LOSS_WINDOWS,
-        "val_data": "", "data_kind": "mvsnet", "workers": 0, "threads": threads, "bf16": bf16,
-        "synthesize": 0, "seed": 0,
+        "epoch_checkpoints": False, "validate": True, "val_every_epochs": 10 ** 6, "val_max_samples": LOSS_VIEWS,
+        "val_windows": "grid", "val_every_steps": eval_every, "keep_best": True,
+        "val_data": "", "data_kind": "mvsnet", "workers": 0, "threads": threads,
+        "bf16": bool(bf16) and (cpu_has_bf16() or torch.cuda.is_available()), "synthesize": 0, "seed": 0,
         # the loss of the bundled model's last stage (the pixel-wise terms at the input resolution)
         "pixel_loss_resolution": "input"})
 
@@ -281,10 +353,11 @@ def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: b
     from m3vsnet.pseudo_labels import LabelOptions, make_pseudo_labels
     from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH, DepthModel
     from m3vsnet.runtime.layouts.scenes import read_scene
-    from m3vsnet.training.train import train
+    from m3vsnet.training.train import BEST_NAME, train
 
     views = len(read_scene(scene_dir).views)
     options = LabelOptions(num_views=min(config.num_views, views), depth_num=config.depth_num,
+                           max_side=config.max_side or None, depth_sampling=config.depth_sampling,
                            geo_views=min(LabelOptions.geo_views, views - 1),
                            num_sources=min(LabelOptions.num_sources, views - 1), **label_choice).validate()
     labelled = []
@@ -307,7 +380,8 @@ def _pseudo_rounds(config, work: Path, scene_dir: Path, source: Path, bundled: b
         resume = continuing or (work / "last.pt").is_file()
         round_config = replace(config, max_steps=target, pseudo_labels=str(labels), pseudo_label_weight=weight)
         result = train(round_config, work, resume=resume, progress=progress)
-        shutil.copyfile(work / "last.pt", done)
+        # the next round's labels come from the lowest scene loss so far, not from wherever this round ended
+        shutil.copyfile(work / BEST_NAME if (work / BEST_NAME).is_file() else work / "last.pt", done)
     if result is None:  # every round was done before: the run's state as it stands
         result = train(replace(config, max_steps=steps, pseudo_labels=str(labels), pseudo_label_weight=weight), work,
                        resume=True, progress=progress)

@@ -9,7 +9,9 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.runtime.cli.argtypes import (add_alias, existing_file, existing_path, int_range, multiple_of, nonnegative_float,
                                               nonnegative_int, output_file, positive_float, positive_int, size_wxh)
-    from m3vsnet.adaptation import DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS
+    from m3vsnet.adaptation import (DEFAULT_EVALUATIONS, DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS,
+                                    FINAL_LR_RATIO, LOSS_VIEWS)
+    from m3vsnet.runtime.cli.argtypes import add_depth_sampling_arguments
 
     parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")
     parser.add_argument("--out", type=output_file, required=True, metavar="MODEL.onnx", help="the adapted, exported model")
@@ -24,7 +26,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-num", type=multiple_of(8, 8), default=192, help="D of the training and the export (default 192)")
     parser.add_argument("--views", type=int_range(2), default=3, dest="num_views",
                         help="views per sample, reference included (default 3)")
-    parser.add_argument("--lr", type=positive_float, default=DEFAULT_LR, help=f"learning rate (default {DEFAULT_LR:g})")
+    parser.add_argument("--lr", type=positive_float, default=DEFAULT_LR,
+                        help=f"first learning rate, decayed along a cosine to {FINAL_LR_RATIO:g}x of it at the last "
+                             f"step, with fresh Adam moments (default {DEFAULT_LR:g})")
+    parser.add_argument("--max-side", type=int_range(32), default=None, metavar="S",
+                        help="shrink the views to this longer side before cutting the training windows: the scale "
+                             "of inference with --max-side S (default: the images' own scale)")
+    add_depth_sampling_arguments(parser)
+    parser.add_argument("--eval-every", type=positive_int, default=0, metavar="K",
+                        help=f"measure the scene loss every K steps on windows covering the whole of {LOSS_VIEWS} "
+                             f"views' images, and export the lowest-loss weights, not the last (default: "
+                             f"{DEFAULT_EVALUATIONS} measurements in the run)")
     parser.add_argument("--work", type=Path, help="run folder (default: OUT with the suffix .adapt)")
     parser.add_argument("--threads", type=positive_int, default=0, help="torch threads (default: torch's choice)")
     parser.add_argument("--bf16", action="store_true",
@@ -55,5 +67,6 @@ def run(args: argparse.Namespace) -> int:
           size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
           resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16, int8=args.int8,
           progress=not args.no_progress, pseudo_rounds=args.pseudo_rounds, pseudo_label_weight=args.pseudo_label_weight,
-          pseudo_method=args.pseudo_method, exporter=args.exporter)
+          pseudo_method=args.pseudo_method, exporter=args.exporter, max_side=args.max_side,
+          depth_sampling=args.depth_sampling, eval_every=args.eval_every)
     return 0

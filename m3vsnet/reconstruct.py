@@ -130,8 +130,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from m3vsnet.fusion.fuse import PRESETS, FusionOptions
     from m3vsnet.runtime.engine.backends import add_backend_arguments
     from m3vsnet.runtime.cli.infer import view_list
-    from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, nonnegative_float,
-                                              nonnegative_int, output_dir, positive_float, positive_int)
+    from m3vsnet.runtime.cli.argtypes import (add_depth_sampling_arguments, existing_file, existing_path, int_range,
+                                              nonnegative_float, nonnegative_int, output_dir, positive_float,
+                                              positive_int)
 
     dtu = FusionOptions(**PRESETS["dtu"])
     parser.add_argument("inputs", nargs="*", type=existing_path, metavar="INPUT",
@@ -153,7 +154,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "4 GiB); the cost volume is processed in tiles that fit it")
     parser.add_argument("--tile", type=int_range(8), metavar="PIXELS",
                         help="tile side in depth-map pixels (default: the largest that fits the memory budget)")
-    parser.add_argument("--inverse-depth", action="store_true", help="sample depth hypotheses in inverse depth")
+    add_depth_sampling_arguments(parser)
     parser.add_argument("--threads", type=positive_int, help="onnxruntime threads (default: physical cores)")
     add_backend_arguments(parser)
     add_threshold_arguments(parser)
@@ -327,6 +328,7 @@ class SceneJob:
             self.claim()
             self.adaptation = self.timed("adapt", adapt, scene_dir, self.run_dir / "adapted" / "model.onnx",
                                          checkpoint=args.adapt_from, steps=args.adapt, minutes=args.adapt_minutes,
+                                         max_side=args.max_side, depth_sampling=args.depth_sampling,
                                          resume=args.resume, progress=not args.quiet)
             return self.adaptation.model
         if args.model is None and self.scene.kind == "demo":
@@ -341,7 +343,7 @@ class SceneJob:
 
         args = self.args
         return InferOptions(model=model, num_views=args.num_views, max_side=args.max_side,
-                            inverse_depth=args.inverse_depth, resume=args.resume, views=args.only,
+                            depth_sampling=args.depth_sampling, resume=args.resume, views=args.only,
                             threads=args.threads, max_memory=args.max_memory, tile=args.tile,
                             progress=not args.quiet, backend=args.backend, precision=args.precision)
 

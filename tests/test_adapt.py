@@ -63,6 +63,66 @@ def test_adapting_lowers_the_scene_loss_writes_a_verified_model_and_resumes(scen
         adapt(scene, out, steps=8, **SMALL)
 
 
+
+def test_adapt_exports_its_lowest_loss_weights_when_the_last_steps_diverge(scene, tmp_path, monkeypatch):
+    """A learning rate that blows up over the second half: the export is best.pt's weights (the lowest
+    scene loss), not the last step's; the report and adapt.json give the best step, both losses and the curve."""
+    from m3vsnet.export.onnx_export import load_network, verify_onnx
+    from m3vsnet.training import train as train_module
+
+    schedule = train_module.learning_rate
+    rates = []
+
+    def diverging(config, epoch, progress=0.0):
+        rate = 0.5 if progress >= 0.5 else schedule(config, epoch, progress)
+        rates.append(rate)
+        return rate
+
+    monkeypatch.setattr(train_module, "learning_rate", diverging)
+    out = tmp_path / "model.onnx"
+    work = out.with_suffix(".adapt")
+    result = adapt(scene, out, steps=8, eval_every=2, **SMALL)
+
+    losses = dict(result.curve)
+    assert sorted(losses) == [0, 2, 4, 6, 8]                  # the start, every 2 steps, the end
+    assert rates[:4] == sorted(rates[:4], reverse=True) and rates[0] == pytest.approx(SMALL["lr"])  # cosine decay
+    assert losses[8] > min(losses.values())                   # the late steps made it worse (the premise)
+    best_step = min(losses, key=losses.get)
+    assert result.best_step == best_step < 8 and result.checkpoint == work / "best.pt"
+    assert result.loss_after == losses[best_step] and result.last_loss == losses[8]
+    assert result.loss_before == losses[0]
+    assert load_checkpoint(work / "best.pt")["step"] == best_step and load_checkpoint(work / "last.pt")["step"] == 8
+    # the exported model computes what best.pt computes, not what last.pt does
+    case = [(64, 64, 3)]
+    assert verify_onnx(out, load_network(work / "best.pt"), 16, case)[0]["depth_rel_error"] < 1e-4
+    assert verify_onnx(out, load_network(work / "last.pt"), 16, case)[0]["depth_rel_error"] > 1e-3
+    summary = json.loads((work / "adapt.json").read_text())
+    assert summary["best_step"] == best_step and summary["curve"] == [list(point) for point in result.curve]
+    assert f"best step ({best_step})" in result.format() and f"{losses[8]:.4f} at the last" in result.format()
+    config = json.loads((work / "config.json").read_text())
+    assert config["init_optimizer"] is False and config["lr_schedule"] == "cosine"
+    assert config["val_windows"] == "grid" and config["depth_sampling"] == "auto"
+
+
+def test_the_scene_loss_windows_cover_each_scored_view(scene):
+    """The scene loss is measured on windows that tile the whole of each scored image (on the 1/4 grid)."""
+    from m3vsnet.training.datasets import MVSNetScenesDataset, WindowGrid, window_origins
+
+    assert window_origins((128, 96), (64, 64)) == [(0, 0), (64, 0), (0, 32), (64, 32)]
+    assert window_origins((50, 40), (64, 64)) == [(0, 0)]
+    dataset = MVSNetScenesDataset(scene, num_views=3, depth_num=16, width=64, height=64)
+    dataset.set_crop("centre")
+    grid = WindowGrid(dataset, [0, 2])
+    assert len(grid) == 8
+    covered = np.zeros((96, 128), bool)
+    centre_cx = float(dataset[0]["intrinsics"][0, 0, 2])          # the centre window's origin is x = 32
+    for item, (index, (x, y)) in enumerate(grid.items[:4]):
+        assert index == 0
+        covered[y:y + 64, x:x + 64] = True
+        assert float(grid[item]["intrinsics"][0, 0, 2]) == pytest.approx(centre_cx + 32 - x, abs=1e-3)
+    assert covered.all()
+
+
 def test_reconstruct_with_adapt_records_the_adaptation(scene, tmp_path, monkeypatch):
     monkeypatch.setattr("m3vsnet.adaptation.DEFAULT_EXPORTER", "torchscript")  # see SMALL
     assert main(["reconstruct", str(scene), "--out", str(tmp_path / "out"), "--adapt", "2", "--quiet",

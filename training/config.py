@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.geometry.cameras import DEPTH_SAMPLINGS
 
 DATA_KINDS = ("auto", "dtu", "mvsnet", "synthetic")
 FEATURES = ("pyramid", "plain")
@@ -26,6 +27,9 @@ FEATURES = ("pyramid", "plain")
 PIXEL_RESOLUTIONS = ("depth", "input")
 #: How the loss combines the source views (training.loss.LossConfig.source_aggregation).
 SOURCE_AGGREGATIONS = ("sum", "min")
+#: Learning-rate schedules (training.train.learning_rate) and validation windows (training.evaluation).
+LR_SCHEDULES = ("step", "cosine")
+VAL_WINDOWS = ("centre", "grid")
 
 @dataclass
 class TrainConfig:
@@ -41,7 +45,11 @@ class TrainConfig:
     depth_num: int = 192                 #: D, the number of depth hypotheses
     depth_min: float = 0.0               #: > 0: override the near end of every view's range
     depth_max: float = 0.0               #: > 0: override the far end (DTU default: the paper's 425..935)
+    #: spacing of the hypotheses: auto (inverse depth where a view's DEPTH_MAX / DEPTH_MIN is above
+    #: runtime.geometry.cameras.INVERSE_DEPTH_RATIO, as in inference) | linear | inverse
+    depth_sampling: str = "auto"
     native_crop: bool = False            #: train on width x height windows of the images at their own scale
+    max_side: int = 0                    #: > 0: first shrink the views to this longer side (inference's --max-side)
     lightings: list[int] = field(default_factory=lambda: list(range(7)))  #: DTU lightings used
     scans: list[int] = field(default_factory=list)       #: DTU scans (empty: MVSNet's train split present)
     val_scans: list[int] = field(default_factory=list)   #: DTU validation scans (empty: MVSNet's val split present)
@@ -86,6 +94,9 @@ class TrainConfig:
     weight_decay: float = 0.0
     max_steps: int = 0                   #: > 0: stop after this many steps in total
     max_minutes: float = 0.0             #: > 0: stop (with a checkpoint) after this many minutes of this process
+    lr_schedule: str = "step"            #: step (lr_decay every lr_decay_epochs) | cosine (over the run's steps)
+    lr_final_ratio: float = 0.05         #: cosine: the last step's rate, as a share of lr
+    lr_total_steps: int = 0              #: cosine: the steps the decay spans (0: the run's; runs in parts)
     init_from: str = ""                  #: start from this checkpoint's weights (a fresh schedule and step)
     init_optimizer: bool = True          #: with init_from: also take its optimiser state (Adam's moments)
     steps_per_epoch: int = 0             #: > 0: cap the steps of an epoch (small machines)
@@ -99,6 +110,11 @@ class TrainConfig:
     log_every: int = 1                   #: CSV row every this many steps
     validate: bool = True
     val_every_epochs: int = 1            #: validate after every this many epochs (and at the end)
+    val_every_steps: int = 0             #: > 0: also validate every this many steps
+    #: validation windows: at the centre of each validation view (centre), or a grid of them covering the whole
+    #: of each validation view's image (grid; with native_crop)
+    val_windows: str = "centre"
+    keep_best: bool = False              #: write best.pt at every validation with the lowest loss so far
     deterministic: bool = False          #: torch.use_deterministic_algorithms (slower on GPU)
     device: str = "auto"                 #: auto | cpu | cuda
     threads: int = 0                     #: > 0: torch.set_num_threads
@@ -116,12 +132,18 @@ class TrainConfig:
             problems.append(f"num_views must be at least 2 (a reference and a source), not {self.num_views}")
         if self.depth_num < 2:
             problems.append(f"depth_num must be at least 2, not {self.depth_num}")
+        if self.depth_sampling not in DEPTH_SAMPLINGS:
+            problems.append(f"depth_sampling must be one of {DEPTH_SAMPLINGS}, not {self.depth_sampling!r}")
         if self.depth_min > 0 and self.depth_max > 0 and self.depth_min >= self.depth_max:
             problems.append(f"depth_min {self.depth_min} must be below depth_max {self.depth_max}")
         if self.batch_size < 1 or self.epochs < 1 or self.lr <= 0:
             problems.append("batch_size and epochs must be at least 1 and lr positive")
         if self.lr_decay_epochs < 1 or not 0 < self.lr_decay <= 1:
             problems.append("lr_decay_epochs must be >= 1 and lr_decay in (0, 1]")
+        if self.lr_schedule not in LR_SCHEDULES or not 0 < self.lr_final_ratio <= 1:
+            problems.append(f"lr_schedule must be one of {LR_SCHEDULES} and lr_final_ratio in (0, 1]")
+        if self.val_windows not in VAL_WINDOWS or self.val_every_steps < 0:
+            problems.append(f"val_windows must be one of {VAL_WINDOWS} and val_every_steps not negative")
         if any(light not in range(7) for light in self.lightings) or not self.lightings:
             problems.append(f"lightings must be DTU lights 0..6, not {self.lightings}")
         if not any((self.photometric_loss, self.gradient_loss, self.ssim_loss, self.smooth_loss, self.feature_loss)):
@@ -138,6 +160,8 @@ class TrainConfig:
             problems.append(f"pseudo_label_cap must not be negative, not {self.pseudo_label_cap}")
         if self.pseudo_label_weight > 0 and not self.pseudo_labels:
             problems.append("pseudo_label_weight > 0 needs the labels' folder (--pseudo-labels DIR)")
+        if self.max_side < 0 or 0 < self.max_side < 32:
+            problems.append(f"max_side must be 0 (off) or at least 32, not {self.max_side}")
         if self.max_minutes < 0 or self.checkpoint_minutes < 0:
             problems.append("max_minutes and checkpoint_minutes must not be negative")
         if self.checkpoint_every < 1 or self.log_every < 1 or self.val_every_epochs < 1:

@@ -4,7 +4,8 @@ Every dataset yields the contract dict (``../shared/docs`` contracts, :mod:`m3vs
 
 * ``images`` ``(N, 3, H, W)`` float32 RGB in [0, 1], view 0 is the reference;
 * ``intrinsics`` ``(N, 3, 3)`` of the ``H x W`` input images; ``extrinsics`` ``(N, 4, 4)`` world-to-camera;
-* ``depth_values`` ``(D,)`` the reference's depth hypotheses;
+* ``depth_values`` ``(D,)`` the reference's depth hypotheses, spaced by the inference's rule
+  (``depth_sampling``: :func:`m3vsnet.runtime.geometry.cameras.depth_sampling_of`);
 * ``depth_gt`` ``(H/4, W/4)`` only where ground truth exists (0 = invalid).  It is for validation
   metrics only: the training loss never sees it.
 
@@ -34,12 +35,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera
+from m3vsnet.runtime.geometry.cameras import Camera, depth_map_camera, describe_sampling
 from m3vsnet.runtime.layouts.dtu import DTU_DEPTH_RANGE, DTU_TRAIN_SCANS, DTUTrainingLayout, is_dtu_training_layout, \
     load_dtu_training
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.pfm import read_pfm
-from m3vsnet.runtime.geometry.preprocess import cover_view, crop_view, prepare_view
+from m3vsnet.runtime.geometry.preprocess import cover_view, crop_view, fit_max_side, prepare_view
 from m3vsnet.runtime.layouts.mvsnet import Scene
 from m3vsnet.runtime.layouts.scenes import find_scene_folders, read_scene
 
@@ -83,16 +84,23 @@ def read_pseudo_label(labels: str | os.PathLike, scene: str, view: int) -> tuple
     return (np.where(valid, depth, 0).astype(np.float32), np.where(valid, weight, 0).astype(np.float32), cam)
 
 
-def depth_hypotheses(cam: Camera, depth_num: int, depth_min: float = 0.0, depth_max: float = 0.0) -> np.ndarray:
+def ranged_camera(cam: Camera, depth_min: float = 0.0, depth_max: float = 0.0) -> Camera:
+    """``cam`` with ``depth_min`` / ``depth_max`` > 0 in place of its cam file's ends."""
+    if depth_min <= 0 and depth_max <= 0:
+        return cam
+    near = float(depth_min) if depth_min > 0 else float(cam.depth_min)
+    far = float(depth_max) if depth_max > 0 else cam.resolved_depth_max()
+    if far <= near:
+        raise InputError(f"depth range {near:g}..{far:g} is empty")
+    return replace(cam, depth_min=near, depth_max=far)
+
+
+def depth_hypotheses(cam: Camera, depth_num: int, depth_min: float = 0.0, depth_max: float = 0.0,
+                     sampling: str = "auto") -> np.ndarray:
     """``depth_num`` hypotheses over the camera's range, by the same rule as inference
-    (:meth:`Camera.depth_hypotheses`); ``depth_min`` / ``depth_max`` > 0 override the cam file's ends."""
-    if depth_min > 0 or depth_max > 0:
-        near = float(depth_min) if depth_min > 0 else float(cam.depth_min)
-        far = float(depth_max) if depth_max > 0 else cam.resolved_depth_max()
-        if far <= near:
-            raise InputError(f"depth range {near:g}..{far:g} is empty")
-        cam = replace(cam, depth_min=near, depth_max=far)
-    return cam.depth_hypotheses(depth_num)
+    (:meth:`Camera.depth_hypotheses`: ``sampling`` auto is inverse depth for wide ranges); ``depth_min`` /
+    ``depth_max`` > 0 override the cam file's ends."""
+    return ranged_camera(cam, depth_min, depth_max).depth_hypotheses(depth_num, sampling)
 
 
 def resample_depth(depth: np.ndarray, cam_from: Camera, cam_to: Camera, size_to: tuple[int, int]) -> np.ndarray:
@@ -172,7 +180,9 @@ def make_sample(images: list[np.ndarray], cams: list[Camera], width: int, height
                 depth_min: float = 0.0, depth_max: float = 0.0,
                 depth_gt: tuple[np.ndarray, Camera] | None = None, crop: str | None = None,
                 rng: np.random.Generator | None = None,
-                labels: tuple[np.ndarray, np.ndarray, Camera] | tuple[()] | None = None) -> dict[str, torch.Tensor]:
+                labels: tuple[np.ndarray, np.ndarray, Camera] | tuple[()] | None = None,
+                sampling: str = "auto", origin: tuple[int, int] | None = None,
+                max_side: int = 0) -> dict[str, torch.Tensor]:
     """The contract dict of one sample from RGB uint8 images and their cameras (reference first).
 
     ``depth_gt`` = (depth map, the camera of that depth map) of the reference, if known.
@@ -180,14 +190,17 @@ def make_sample(images: list[np.ndarray], cams: list[Camera], width: int, height
     ``labels`` = (pseudo-label depth, weight, the camera of their grid) of the reference: cut like
     ``depth_gt`` into ``label_depth`` / ``label_weight`` (labels that no source window sees are dropped,
     :func:`seen_by_a_source`); ``()``: both all zero (a view without
-    labels in a labelled dataset); None: no label keys.
+    labels in a labelled dataset); None: no label keys.  ``sampling`` spaces the hypotheses
+    (:func:`depth_hypotheses`); ``origin`` (with a ``crop``) places the reference window's top-left pixel there;
+    ``max_side`` > 0 first shrinks the views to that longer side (the scale of inference with ``--max-side``).
     """
-    hypotheses = depth_hypotheses(cams[0], depth_num, depth_min, depth_max)
+    hypotheses = depth_hypotheses(cams[0], depth_num, depth_min, depth_max, sampling)
+    if max_side > 0:
+        images, cams = zip(*[fit_max_side(image, cam, max_side) for image, cam in zip(images, cams)])
     if crop is None:
         prepared = [prepare_view(image, cam, width, height) for image, cam in zip(images, cams)]
     else:
-        origin = None
-        if crop == "random":
+        if origin is None and crop == "random":
             h, w = images[0].shape[:2]
             rng = rng if rng is not None else np.random.default_rng()
             origin = (int(rng.integers(0, max(w - width, 0) + 1)), int(rng.integers(0, max(h - height, 0) + 1)))
@@ -232,6 +245,15 @@ class CroppingMixin:
     crop: str | None = None
     crop_seed: int = 0
     epoch: int = 0
+    depth_sampling: str = "auto"
+
+    def reference_cameras(self) -> list[Camera]:
+        """The reference camera of every sample, its depth range as the hypotheses span it."""
+        raise NotImplementedError
+
+    def describe_sampling(self) -> str:
+        """How the hypotheses of the samples are spaced, in one line (:func:`describe_sampling`)."""
+        return describe_sampling(self.depth_sampling, self.reference_cameras())
 
     def set_crop(self, crop: str | None, seed: int = 0) -> None:
         if crop not in CROP_MODES:
@@ -255,8 +277,10 @@ class DTUTrainingDataset(CroppingMixin, Dataset):
 
     def __init__(self, root: str | os.PathLike, num_views: int = 3, depth_num: int = 192, width: int = 640,
                  height: int = 512, scans: list[int] | None = None, lightings: list[int] | tuple[int, ...] = range(7),
-                 depth_min: float = 0.0, depth_max: float = 0.0, layout: DTUTrainingLayout | None = None):
+                 depth_min: float = 0.0, depth_max: float = 0.0, layout: DTUTrainingLayout | None = None,
+                 depth_sampling: str = "auto", max_side: int = 0):
         self.layout = layout or load_dtu_training(root, scans, tuple(lightings))
+        self.depth_sampling, self.max_side = depth_sampling, max_side
         self.num_views, self.depth_num, self.width, self.height = num_views, depth_num, width, height
         self.depth_min = depth_min if depth_min > 0 else DTU_DEPTH_RANGE[0]
         self.depth_max = depth_max if depth_max > 0 else DTU_DEPTH_RANGE[1]
@@ -279,7 +303,21 @@ class DTUTrainingDataset(CroppingMixin, Dataset):
         scan, ref, light, sources = self.samples[index]
         return f"scan{scan} view {ref} light {light} sources {sources}"
 
+    def reference_cameras(self) -> list[Camera]:
+        return [ranged_camera(self.layout.cameras[ref], self.depth_min, self.depth_max)
+                for _, ref, _, _ in self.samples]
+
+    def reference_size(self, index: int) -> tuple[int, int]:
+        """``(width, height)`` of the reference image of sample ``index``."""
+        scan, ref, light, _ = self.samples[index]
+        height, width = self.layout.read_image(scan, ref, light).shape[:2]
+        return shrunk_size((width, height), self.max_side)
+
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return self.sample(index)
+
+    def sample(self, index: int, origin: tuple[int, int] | None = None) -> dict[str, torch.Tensor]:
+        """Sample ``index``, its reference window at ``origin`` (None: by the crop mode)."""
         scan, ref, light, sources = self.samples[index]
         views = [ref] + sources
         images = [self.layout.read_image(scan, view, light) for view in views]
@@ -287,7 +325,8 @@ class DTUTrainingDataset(CroppingMixin, Dataset):
         depth = self.layout.read_depth(scan, ref)
         gt = None if depth is None else (depth, depth_map_camera(cams[0], DEPTH_SCALE))
         return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt,
-                           self.crop, self.crop_rng(index))
+                           self.crop, self.crop_rng(index), sampling=self.depth_sampling, origin=origin,
+                           max_side=self.max_side)
 
 
 def find_scenes(path: str | os.PathLike) -> list[Path]:
@@ -310,9 +349,10 @@ class MVSNetScenesDataset(CroppingMixin, Dataset):
 
     def __init__(self, path: str | os.PathLike, num_views: int = 3, depth_num: int = 192, width: int = 640,
                  height: int = 512, depth_min: float = 0.0, depth_max: float = 0.0, require_gt: bool = False,
-                 labels: str | os.PathLike | None = None):
+                 labels: str | os.PathLike | None = None, depth_sampling: str = "auto", max_side: int = 0):
         self.num_views, self.depth_num, self.width, self.height = num_views, depth_num, width, height
         self.depth_min, self.depth_max = depth_min, depth_max
+        self.depth_sampling, self.max_side = depth_sampling, max_side
         self.labels = Path(labels) if labels else None
         if self.labels is not None and not self.labels.is_dir():
             raise InputError("pseudo-label folder does not exist", self.labels)
@@ -341,10 +381,23 @@ class MVSNetScenesDataset(CroppingMixin, Dataset):
         scene, ref, sources = self.samples[index]
         return f"{self.scenes[scene].name} view {ref} sources {sources}"
 
+    def reference_cameras(self) -> list[Camera]:
+        return [ranged_camera(self.scenes[scene].views[ref].cam, self.depth_min, self.depth_max)
+                for scene, ref, _ in self.samples]
+
     def gt_path(self, scene: Scene, view: int) -> Path:
         return scene.root / "gt" / "depth_4" / f"{view:08d}.pfm"
 
+    def reference_size(self, index: int) -> tuple[int, int]:
+        """``(width, height)`` of the reference image of sample ``index``."""
+        scene_index, ref, _ = self.samples[index]
+        return shrunk_size(tuple(self.scenes[scene_index].views[ref].size), self.max_side)
+
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return self.sample(index)
+
+    def sample(self, index: int, origin: tuple[int, int] | None = None) -> dict[str, torch.Tensor]:
+        """Sample ``index``, its reference window at ``origin`` (None: by the crop mode)."""
         scene_index, ref, sources = self.samples[index]
         scene = self.scenes[scene_index]
         views = [scene.views[v] for v in [ref] + sources]
@@ -365,7 +418,45 @@ class MVSNetScenesDataset(CroppingMixin, Dataset):
         if self.labels is not None:
             labels = read_pseudo_label(self.labels, scene.name, ref) or ()
         return make_sample(images, cams, self.width, self.height, self.depth_num, self.depth_min, self.depth_max, gt,
-                           self.crop, self.crop_rng(index), labels)
+                           self.crop, self.crop_rng(index), labels, self.depth_sampling, origin, self.max_side)
+
+
+def shrunk_size(size: tuple[int, int], max_side: int) -> tuple[int, int]:
+    """``(width, height)`` of an image of ``size`` after :func:`fit_max_side` (``max_side`` 0: as it is)."""
+    width, height = size
+    scale = max_side / max(width, height) if max_side > 0 else 1.0
+    return (width, height) if scale >= 1 else (max(1, round(width * scale)), max(1, round(height * scale)))
+
+
+def window_origins(size: tuple[int, int], window: tuple[int, int]) -> list[tuple[int, int]]:
+    """Top-left pixels of the fewest ``window`` = ``(w, h)`` windows, evenly spread on the 1/4 grid, that
+    cover an image of ``size`` = ``(width, height)`` (one window where the image is no larger)."""
+    def starts(length: int, extent: int) -> list[int]:
+        count = max(1, -(-length // extent))  # ceil
+        last = max(length - extent, 0)
+        spread = np.linspace(0, last, count) if count > 1 else np.zeros(1)
+        return sorted({int(round(v)) - int(round(v)) % DEPTH_SCALE for v in spread} | {last - last % DEPTH_SCALE})
+
+    return [(x, y) for y in starts(size[1], window[1]) for x in starts(size[0], window[0])]
+
+
+class WindowGrid(Dataset):
+    """Fixed windows that cover the whole of each reference image of the samples ``indices`` of a dataset
+    cut at the images' own scale (:meth:`MVSNetScenesDataset.sample` at each of :func:`window_origins`):
+    a validation that scores every part of the views, not only their centres or the training windows."""
+
+    def __init__(self, dataset, indices: list[int]):
+        self.dataset = dataset
+        window = (dataset.width, dataset.height)
+        self.items = [(index, origin) for index in indices
+                      for origin in window_origins(dataset.reference_size(index), window)]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        index, origin = self.items[item]
+        return self.dataset.sample(index, origin)
 
 
 def detect_data_kind(path: str | os.PathLike) -> str:
@@ -393,7 +484,8 @@ def build_dataset(path: str | os.PathLike, kind: str, config, validation: bool =
     if kind == "auto":
         kind = detect_data_kind(path)
     common = dict(num_views=config.num_views, depth_num=config.depth_num, width=config.width,
-                  height=config.height, depth_min=config.depth_min, depth_max=config.depth_max)
+                  height=config.height, depth_min=config.depth_min, depth_max=config.depth_max,
+                  depth_sampling=getattr(config, "depth_sampling", "auto"), max_side=getattr(config, "max_side", 0))
     labels = None if validation else (getattr(config, "pseudo_labels", "") or None)
     if kind == "dtu":
         present = find_scans(path)

@@ -91,7 +91,9 @@ def validate(model, loss_fn, dataset: Dataset, batch_size: int, device: torch.de
 
 
 def validation_dataset(config: TrainConfig, train_set: Dataset, kind: str) -> Dataset:
-    """``val_data`` if given; on DTU the validation scans present; else a spread subset of ``train_set``.
+    """``val_data`` if given; on DTU the validation scans present; else ``train_set``: at most
+    ``val_max_samples`` samples of it, spread; with ``val_windows`` ``grid`` (and windows cut at the images'
+    own scale), each as a grid of windows that covers its whole reference image.
 
     Evaluating on training scenes is sound here: the training never saw their ground truth.
     """
@@ -109,7 +111,11 @@ def validation_dataset(config: TrainConfig, train_set: Dataset, kind: str) -> Da
                 dataset = build_dataset(config.data, "dtu", config, validation=True)
             except InputError:
                 dataset = train_set
+    picks = list(range(len(dataset)))
     if config.val_max_samples and len(dataset) > config.val_max_samples:
-        picks = np.linspace(0, len(dataset) - 1, config.val_max_samples).round().astype(int)
-        dataset = Subset(dataset, sorted(set(picks.tolist())))
-    return dataset
+        picks = sorted(set(np.linspace(0, len(dataset) - 1, config.val_max_samples).round().astype(int).tolist()))
+    if config.val_windows == "grid" and getattr(dataset, "crop", None) and hasattr(dataset, "sample"):
+        from m3vsnet.training.datasets import WindowGrid
+
+        return WindowGrid(dataset, picks)  # every part of each picked view's image
+    return Subset(dataset, picks) if len(picks) < len(dataset) else dataset

@@ -50,6 +50,13 @@ class CsvLog:
                 {key: _fmt(row.get(key, "")) for key in self.columns})
 
 
+def _column(path: Path, column: str) -> list[float]:
+    """A numeric column of a CSV log (empty when there is none)."""
+    if not path.is_file():
+        return []
+    return [float(row[column]) for row in csv.DictReader(path.open(newline="")) if row.get(column)]
+
+
 def _fmt(value):
     return f"{value:.6g}" if isinstance(value, float) else value
 
@@ -75,27 +82,38 @@ class RunRecords:
         self.validations: list[dict] = []
         self.train_log = self.val_log = self.board = None
         self.last_saved = time.monotonic()
+        #: the step of the last validation (None: none yet in this process) and the lowest loss so far
+        self.validated_step: int | None = None
+        self.best_loss = float("inf")
         if info.is_main:
             out_dir.mkdir(parents=True, exist_ok=True)
             config.save(out_dir / "config.json")
             self.train_log = CsvLog(out_dir / "train_log.csv", resume_step)
             self.val_log = CsvLog(out_dir / "validation.csv", resume_step)
             self.board = _tensorboard(out_dir)
+            if resume_step is not None:  # the resumed run's validations so far (rows past its step were dropped)
+                self.best_loss = min(_column(out_dir / "validation.csv", "loss"), default=float("inf"))
 
-    def validation(self, model, loss_fn, step: int, at_epoch: float, batch_size: int) -> None:
-        """Validate now (when there is a validation set) and log the result."""
+    def validation(self, model, loss_fn, step: int, at_epoch: float, batch_size: int) -> bool:
+        """Validate now (when there is a validation set) and log the result; True when its loss is the
+        lowest of the run so far (its resumed parts included)."""
+        self.validated_step = step
         if self.val_set is None or not self.info.is_main:
-            return
+            return False
         result = {"step": step, "epoch": at_epoch,
                   **validate(model, loss_fn, self.val_set, batch_size, self.info.device)}
         self.validations.append(result)
         self.val_log.write(result)
+        best = result.get("loss", float("inf")) < self.best_loss
+        if best:
+            self.best_loss = result["loss"]
         if self.board is not None:
             for key, value in result.items():
                 if key not in ("step", "epoch", "samples"):
                     self.board.add_scalar(f"val/{key}", value, step)
         metrics = "".join(f", {k} {result[k]:.4g}" for k in ("mae", "within_2", "within_4", "within_8") if k in result)
         log.info("validation at step %d: loss %.4f%s", step, result.get("loss", float("nan")), metrics)
+        return best
 
     def step_row(self, row: dict, step: int) -> None:
         """Keep one step's row; every ``log_every``-th goes to the CSV log and TensorBoard."""

@@ -7,13 +7,15 @@ checkpoints and the validation results.  A run directory holds::
     RUN/config.json          the TrainConfig of the run
     RUN/last.pt              the newest checkpoint (every ``checkpoint_every`` steps and each epoch end)
     RUN/epoch_{e:03d}.pt     the checkpoint at the end of epoch e (1-based), kept
+    RUN/best.pt              with ``keep_best``: the checkpoint of the lowest validation loss so far
     RUN/train_log.csv        every loss term of every ``log_every``-th step
     RUN/validation.csv       depth metrics (where ground truth exists) and losses per validation
     RUN/tensorboard/         the same scalars, only when the tensorboard package is installed
 
 ``resume=True`` continues from ``RUN/last.pt`` at exactly the step it holds: model, optimiser,
 random states and the position in the epoch's (seeded) data order; the learning rate is a function
-of the epoch (:func:`learning_rate`).  ``init_from`` starts a new run (step 0, a fresh schedule) from
+of the epoch or of the run's progress (:func:`learning_rate`, set before every step).  Validation runs at
+the start, at epoch ends (``val_every_epochs``), every ``val_every_steps`` steps and at the end.  ``init_from`` starts a new run (step 0, a fresh schedule) from
 another checkpoint's weights and, with ``init_optimizer``, its optimiser moments (fine-tuning,
 :mod:`m3vsnet.adaptation`).  The ground truth
 of a dataset is never given to the loss; it only feeds the validation metrics.
@@ -22,6 +24,7 @@ of a dataset is never given to the loss; it only feeds the validation metrics.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 import time
@@ -46,6 +49,8 @@ log = logging.getLogger("m3vsnet")
 MODEL_FIELDS = ("feature", "normal_depth", "alpha1")
 #: Terms shown on the progress bar (the CSV log has all of them).
 PROGRESS_TERMS = ("photo", "gradient", "ssim", "smooth", "feature", "pseudo", "depth_mae")
+#: The checkpoint of the lowest validation loss so far (``keep_best``).
+BEST_NAME = "best.pt"
 
 
 # --- the run's parts ----------------------------------------------------------------------------
@@ -88,9 +93,16 @@ def load_feature_vgg(config: TrainConfig):
     return vgg_module.VGG16Features.from_file(path)
 
 
-def learning_rate(config: TrainConfig, epoch: int) -> float:
-    """The paper's schedule: ``lr`` for the first epoch, then multiplied by ``lr_decay`` at epoch 1 and
-    every ``lr_decay_epochs`` after it (1e-3; 5e-4 for epochs 2-3; 2.5e-4 for epochs 4-5; ...)."""
+def learning_rate(config: TrainConfig, epoch: int, progress: float = 0.0) -> float:
+    """The learning rate of a step in ``epoch``, ``progress`` (0..1) of the way through the run.
+
+    ``lr_schedule`` ``step``, the paper's: ``lr`` for the first epoch, then multiplied by ``lr_decay`` at
+    epoch 1 and every ``lr_decay_epochs`` after it (1e-3; 5e-4 for epochs 2-3; 2.5e-4 for epochs 4-5; ...).
+    ``cosine``: from ``lr`` down to ``lr * lr_final_ratio`` along half a cosine over the run (adaptation's:
+    its steps are few and an epoch is a handful of views)."""
+    if config.lr_schedule == "cosine":
+        final = config.lr * config.lr_final_ratio
+        return final + 0.5 * (config.lr - final) * (1.0 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
     decays = -(-epoch // config.lr_decay_epochs)  # ceil(epoch / lr_decay_epochs)
     return config.lr * config.lr_decay ** decays
 
@@ -258,6 +270,32 @@ def _show_progress(bar, config: TrainConfig, epoch: int, row: dict, names: list[
         bar.total = max(step, step + int((60.0 * config.max_minutes - (time.monotonic() - began)) / pace))
 
 
+def _log_start(config: TrainConfig, train_set: Dataset, kind: str, plan: StepPlan, out_dir: Path) -> None:
+    budget = (f"{plan.total_steps} steps in all" if config.max_steps or not config.max_minutes
+              else f"for {config.max_minutes:g} minutes")
+    log.info("training on %d samples (%s), %d steps per epoch, %s; run folder %s",
+             len(train_set), kind, plan.steps_per_epoch, budget, out_dir)
+    if hasattr(train_set, "describe_sampling"):
+        log.info("%s", train_set.describe_sampling())
+
+
+def run_progress(config: TrainConfig, step: int, plan: StepPlan, began: float) -> float:
+    """How far the run is, in [0, 1]: its share of the steps (of ``lr_total_steps`` when given), or with a
+    time limit the share of the time if that is further (the cosine schedule's clock)."""
+    done = step / max(config.lr_total_steps or plan.total_steps, 1)
+    if config.max_minutes > 0:
+        done = max(done if config.max_steps else 0.0, (time.monotonic() - began) / (60.0 * config.max_minutes))
+    return min(max(done, 0.0), 1.0)
+
+
+def _time_is_up(config: TrainConfig, began: float, info: Distributed) -> bool:
+    """Whether ``max_minutes`` have passed since ``began`` (on every rank alike)."""
+    stop = config.max_minutes > 0 and time.monotonic() - began >= 60.0 * config.max_minutes
+    if info.active:  # every rank stops at the same step
+        stop = bool(all_mean(torch.tensor(float(stop), device=info.device), info) > 0)
+    return stop
+
+
 def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train M3VSNet without ground truth; see the module docstring for what the run directory holds."""
     from tqdm import tqdm
@@ -269,34 +307,35 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
     info = setup_distributed(config.device)
     try:
         kind, train_set, sampler, plan = prepare_data(config, info)
-        batch_per_rank = plan.batch_per_rank
-
         last_path = out_dir / "last.pt"
         model, loss_fn, optimizer, (step, epoch, epoch_step) = build_training(config, last_path, resume, info)
         val_set = validation_dataset(config, train_set, kind) if info.is_main and config.validate else None
         records = RunRecords(config, out_dir, step if resume else None, val_set, info)
         if info.is_main:
-            budget = (f"{plan.total_steps} steps in all" if config.max_steps or not config.max_minutes
-                      else f"for {config.max_minutes:g} minutes")
-            log.info("training on %d samples (%s), %d steps per epoch, %s; run folder %s",
-                     len(train_set), kind, plan.steps_per_epoch, budget, out_dir)
+            _log_start(config, train_set, kind, plan, out_dir)
 
         def save(path: Path) -> None:
             records.checkpoint(path, model, optimizer, step, epoch, epoch_step, plan.steps_per_epoch)
 
+        def validation(at_epoch: float) -> None:  # once per step; best.pt follows the lowest loss (keep_best)
+            lowest = records.validated_step != step and records.validation(model, loss_fn, step, at_epoch,
+                                                                            plan.batch_per_rank)
+            if lowest and config.keep_best:
+                save(out_dir / BEST_NAME)
+
         began = time.monotonic()
         if not resume:
-            records.validation(model, loss_fn, step, 0.0, batch_per_rank)
+            validation(0.0)
         if info.active:
             dist.barrier()
-
         bar = tqdm(total=plan.total_steps, initial=step, file=sys.stderr, disable=not (progress and info.is_main),
                    dynamic_ncols=True, desc="train", unit="step")
         finished = step >= plan.total_steps
         while not finished and epoch < config.epochs:
-            loader = _epoch_loader(config, optimizer, sampler, train_set, epoch, epoch_step, plan, info)
+            loader = _epoch_loader(config, sampler, train_set, epoch, epoch_step, plan, info)
             started = time.perf_counter()
             for batch in loader:
+                _set_learning_rate(optimizer, learning_rate(config, epoch, run_progress(config, step, plan, began)))
                 _terms, names, values = optimisation_step(model, loss_fn, optimizer, batch, config, info, step)
                 step += 1
                 epoch_step += 1
@@ -310,11 +349,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
                     _show_progress(bar, config, epoch, row, names, values, began, len(records.history))
                     if records.checkpoint_due(step):
                         save(last_path)
-                stop = config.max_minutes > 0 and time.monotonic() - began >= 60.0 * config.max_minutes
-                if info.active:  # every rank stops at the same step
-                    stop = bool(all_mean(torch.tensor(float(stop), device=info.device), info) > 0)
-                if step >= plan.total_steps or stop:
-                    finished = True
+                finished = step >= plan.total_steps or _time_is_up(config, began, info)
+                if config.val_every_steps and step % config.val_every_steps == 0 and not finished:
+                    validation(row["epoch"])
+                if finished:
                     break
             if epoch_step >= plan.steps_per_epoch:  # the epoch is complete
                 epoch += 1
@@ -323,10 +361,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
                 if config.epoch_checkpoints:
                     save(out_dir / f"epoch_{epoch:03d}.pt")
                 if config.validate and (epoch % config.val_every_epochs == 0 or epoch == config.epochs or finished):
-                    records.validation(model, loss_fn, step, float(epoch), batch_per_rank)
+                    validation(float(epoch))
             elif finished:
                 save(last_path)
-                records.validation(model, loss_fn, step, epoch + epoch_step / plan.steps_per_epoch, batch_per_rank)
+                validation(epoch + epoch_step / plan.steps_per_epoch)
             if info.active:
                 dist.barrier()
         bar.close()
@@ -338,10 +376,9 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
             dist.destroy_process_group()
 
 
-def _epoch_loader(config: TrainConfig, optimizer, sampler: ResumableSampler, train_set: Dataset, epoch: int,
+def _epoch_loader(config: TrainConfig, sampler: ResumableSampler, train_set: Dataset, epoch: int,
                   epoch_step: int, plan: StepPlan, info: Distributed) -> DataLoader:
-    """The epoch's learning rate, data order (from ``epoch_step`` on) and crop windows, and its loader."""
-    _set_learning_rate(optimizer, learning_rate(config, epoch))
+    """The epoch's data order (from ``epoch_step`` on) and crop windows, and its loader."""
     sampler.set_epoch(epoch, epoch_step, plan.steps_per_epoch)
     if hasattr(train_set, "set_epoch"):  # the epoch's crop windows
         train_set.set_epoch(epoch)
