@@ -13,14 +13,14 @@ fresh Adam moments (not the starting checkpoint's).  Every ``eval_every`` steps 
 end) the scene loss is measured on fixed windows that cover the whole of each of :data:`LOSS_VIEWS`
 views' images; the checkpoint with the lowest such loss (``best.pt``, the starting weights included) is
 the one exported, not the last.  The report gives the loss before, the best step and its loss, the last
-step's loss and the curve.  The scene loss is not a safe judge of depth on its own (docs/model-card.md,
-"Adaptation"): it may fall while depth gets worse.
+step's loss and the curve.  The scene loss is not a safe judge of depth on its own (docs/benchmarks.md,
+"Adapting to a scene"): it may fall while depth gets worse.
 
 With ``pseudo_rounds`` R > 0 the steps are split into R rounds of self-training: each round first
 makes pseudo-labels of every view of the scene with the current model (:mod:`m3vsnet.pseudo_labels`:
 its depth where geometrically consistent with the scene's other views; round 1 uses the starting
-model, round r the lowest-loss checkpoint by the end of round r-1, ``WORK/round_{r}.pt``), then trains its share of
-the steps with the pseudo-label term (``pseudo_label_weight``) beside the multi-metric loss.  The loss
+model, round r the lowest-loss checkpoint by the end of round r-1, ``WORK/round_{r}.pt``), then trains its
+share of the steps with the pseudo-label term (``pseudo_label_weight``) beside the multi-metric loss.  The loss
 "before" and "after" stays the multi-metric loss alone.
 """
 
@@ -138,8 +138,9 @@ def _log_column(path: Path, column: str) -> list[float]:
 
 def _check_same_run(work: Path, size: tuple[int, int], depth_num: int, num_views: int,
                     settings: dict | None = None) -> None:
-    """:class:`InputError` when ``--resume`` asks for another window size, D or number of views than the
-    run in ``work`` was made with (its ``config.json``): a resumed run goes on as it started."""
+    """:class:`InputError` when ``--resume`` asks for another window size, D, number of views, ``--max-side`` or
+    depth sampling than the run in ``work`` was made with (its ``config.json``): a resumed run goes on as it
+    started."""
     try:
         before = json.loads((work / "config.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):

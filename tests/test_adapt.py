@@ -131,6 +131,10 @@ def test_reconstruct_with_adapt_records_the_adaptation(scene, tmp_path, monkeypa
     adaptation = report["adaptation"]
     assert adaptation["steps"] == 2 and np.isfinite(adaptation["loss_before"]) and np.isfinite(adaptation["loss_after"])
     assert adaptation["model"] == str(tmp_path / "out" / scene.name / "adapted" / "model.onnx")
+    # the adaptation trains at the scale and with the depth sampling the inference runs with
+    assert adaptation["max_side"] == 128 and adaptation["depth_sampling"] == "auto"
+    config = json.loads((tmp_path / "out" / scene.name / "adapted" / "model.adapt" / "config.json").read_text())
+    assert config["max_side"] == 128 and config["depth_sampling"] == "auto"
     assert report["points"] > 0 and "adapt" in report["seconds"]
 
 

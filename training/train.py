@@ -270,6 +270,13 @@ def _show_progress(bar, config: TrainConfig, epoch: int, row: dict, names: list[
         bar.total = max(step, step + int((60.0 * config.max_minutes - (time.monotonic() - began)) / pace))
 
 
+def _drop_stale_best(best: Path, step: int) -> None:
+    """Remove a best.pt from past the step a run resumes at: a trajectory it no longer follows (its
+    validation rows are dropped too)."""
+    if best.is_file() and int(load_checkpoint(best)["step"]) > step:
+        best.unlink()
+
+
 def _log_start(config: TrainConfig, train_set: Dataset, kind: str, plan: StepPlan, out_dir: Path) -> None:
     budget = (f"{plan.total_steps} steps in all" if config.max_steps or not config.max_minutes
               else f"for {config.max_minutes:g} minutes")
@@ -313,6 +320,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
         records = RunRecords(config, out_dir, step if resume else None, val_set, info)
         if info.is_main:
             _log_start(config, train_set, kind, plan, out_dir)
+            if resume:
+                _drop_stale_best(out_dir / BEST_NAME, step)
 
         def save(path: Path) -> None:
             records.checkpoint(path, model, optimizer, step, epoch, epoch_step, plan.steps_per_epoch)
