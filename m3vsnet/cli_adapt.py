@@ -13,6 +13,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                     FINAL_LR_RATIO, LOSS_VIEWS)
     from m3vsnet.runtime.cli.argtypes import add_depth_sampling_arguments
 
+    parser.epilog = (
+        "What it is worth (docs/benchmarks.md, 'Self-training ablation'): on the real DTU two-view sample 60 steps "
+        "of the unsupervised loss lifted the bundled model past the plane sweep, and rounds with --pseudo-method "
+        "both added a little within 4 and 8 mm (but lost within 2 mm on a synthetic scene), while 400 steps at a "
+        "constant rate drifted below the start. The scene loss that picks the exported step is not a safe judge "
+        "of depth on its own: on a wide indoor walk with sensor depth the loss fell while the depth got worse, "
+        "and self-training rounds only held it level. There adaptation is not known to help: check the depth of "
+        "the adapted model (or keep the bundled one) before relying on it.")
     parser.add_argument("scene", type=existing_path, help="MVSNet-layout scene, COLMAP project or folder of photos")
     parser.add_argument("--out", type=output_file, required=True, metavar="MODEL.onnx", help="the adapted, exported model")
     parser.add_argument("--from", dest="checkpoint", type=existing_file("checkpoint file"), metavar="CKPT",
