@@ -28,8 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import quality_report as qr  # noqa: E402  (the same scenes, inference driver and depth scores)
+from record import DATA  # noqa: E402  (the data sets' folder: $M3VSNET_DATA, docs/data.md)
 
-DEFAULT_SCAN65 = qr.REPO.parent / "shared" / "data" / "dtu" / "scan65_640"
+DEFAULT_SCAN65 = DATA / "dtu" / "scan65_640"
 
 
 def score(run_dir: Path, truths: dict[int, Path]) -> dict:
@@ -110,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     bf16 = args.bf16
 
-    from m3vsnet.fusion.fuse import fuse_and_write, preset_options
+    from m3vsnet.fusion.fuse import fuse_and_write
+    from m3vsnet.fusion.options import preset_options
     from m3vsnet.runtime.engine.estimator import DepthEstimator
     from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
     from m3vsnet.runtime.engine.planesweep import PlaneSweepEstimator
@@ -160,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             truths = {int(p.stem): p for p in sorted((scene / "gt" / "depth_4").glob("[0-9]*.pfm"))}
             compare(f"synthetic_{seed}", scene, truths, 3)
     if "scan65" in args.datasets and args.scan65.is_dir():
-        from m3vsnet.runtime.formats.runfolder import model_confidence_threshold
+        from m3vsnet.runtime.runs.records import model_confidence_threshold
 
         block = {}
         adapted, record = adapt_scene(args.scan65, args.out / "adapt" / "scan65", 0, args.scan65_minutes, 3,

@@ -28,8 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import quality_report as qr  # noqa: E402  (the DTU sample's scene and its depth scores)
+from record import DATA  # noqa: E402  (the data sets' folder: $M3VSNET_DATA, docs/data.md)
 
-DATA = qr.REPO.parent / "shared" / "data"
 DEFAULT_SCENES = ("dtu/scan37_640", "strecha/entry_768", "strecha/herzjesu_768", "llff/fern_1008",
                   "bk_building", "strecha/castle_768")
 SAMPLINGS = ("linear", "inverse")
@@ -60,7 +60,8 @@ def run(scene: Path, run_dir: Path, estimator, views: list[int] | None, num_view
 def agreement(run_dir: Path, geo_views: int) -> dict[int, int]:
     """Per view: how many of its depth-map pixels pass DTU fusion's geometric checks against
     ``geo_views`` sources (no confidence threshold)."""
-    from m3vsnet.fusion.fuse import fuse_run, preset_options
+    from m3vsnet.fusion.fuse import fuse_run
+    from m3vsnet.fusion.options import preset_options
 
     options = preset_options("dtu", photometric=0.0, geo_views=geo_views, normals=False)
     cloud = fuse_run(run_dir, options, progress=False, allow_empty=True)
@@ -131,7 +132,7 @@ def pooled(rows: list[dict]) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", nargs="+", default=list(DEFAULT_SCENES),
-                        help="scenes under ../shared/data (default: the real scenes)")
+                        help="scenes under $M3VSNET_DATA (docs/data.md; default: the real scenes)")
     parser.add_argument("--methods", nargs="+", choices=("model", "planesweep"), default=["model", "planesweep"])
     parser.add_argument("--max-side", type=int, default=384, help="longer image side of the runs (default 384)")
     parser.add_argument("--views", type=int, default=0, help="score this many views per scene, spread (0: all)")
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
-    from m3vsnet.runtime.formats.runfolder import file_sha256
+    from m3vsnet.runtime.runs.fingerprint import file_sha256
     from m3vsnet.runtime.geometry.cameras import INVERSE_DEPTH_RATIO
 
     args.out.mkdir(parents=True, exist_ok=True)

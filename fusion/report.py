@@ -191,7 +191,7 @@ def _previews(run_dir: Path) -> str:
     preview = run_dir / "preview"
     if not preview.is_dir():
         return ""
-    parts = []
+    parts = [_keyframe_strip(preview / "keyframes.jpg")]
     renders = [_figure(preview / name, caption, 2 * THUMBNAIL_WIDTH)
                for name, caption in (("points.png", "fused cloud from the first view"),
                                      ("mesh.png", "mesh from the first view")) if (preview / name).is_file()]
@@ -209,6 +209,16 @@ def _previews(run_dir: Path) -> str:
                 figures.append(_figure(preview / f"{name}_confidence.png", f"view {name}: confidence"))
         parts.append(f"<h2>{html.escape(title)}</h2><div class=\"previews\">" + "".join(figures) + "</div>")
     return "\n".join(parts)
+
+
+def _keyframe_strip(path: Path) -> str:
+    """A video's keyframes side by side (``preview/keyframes.jpg``, written with its scene), scrolling
+    sideways; empty when the run is not of a video."""
+    if not path.is_file():
+        return ""
+    uri = "data:image/jpeg;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+    return ("<h2>Keyframes chosen from the video</h2><div style=\"overflow-x: auto\"><img src=\"" + uri
+            + "\" alt=\"keyframes, labelled with their frame index and time\" style=\"max-width: none\"></div>")
 
 
 #: Rows of the cloud / mesh comparison table: (key, label).
@@ -337,6 +347,11 @@ def _read_ply_mesh(path: Path):
         return None
 
 
+def _index_cell(value) -> str:
+    """A cell of the batch index: a dash where there is no value (a failed scene's score), never "None"."""
+    return "&ndash;" if value is None else _fmt(value)
+
+
 def write_index(out_root: str | Path, rows: list[dict]) -> Path:
     """``OUT/index.html``: one row per scene (name, status, views, points, seconds, overall, note)
     with a link to its report."""
@@ -349,8 +364,8 @@ def write_index(out_root: str | Path, rows: list[dict]) -> Path:
         name = html.escape(str(row["name"]))
         link = f"<a href=\"{html.escape(row['name'])}/report.html\">{name}</a>" if row.get("report") else name
         lines.append("<tr>" + "".join(f"<td>{cell}</td>" for cell in (
-            link, _fmt(row.get("kind")), _fmt(row.get("status")), _fmt(row.get("views")), _fmt(row.get("points")),
-            _fmt(row.get("seconds")), _fmt(row.get("overall")), _fmt(row.get("note") or ""))) + "</tr>")
+            link, *(_index_cell(row.get(key)) for key in ("kind", "status", "views", "points", "seconds", "overall")),
+            _fmt(row.get("note") or ""))) + "</tr>")
     page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>m3vsnet batch</title>"
             "<style>body{font:14px system-ui,sans-serif;margin:20px}td,th{border-bottom:1px solid #ddd;"
             "padding:3px 10px 3px 0;text-align:left}</style></head><body>"

@@ -34,8 +34,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from m3vsnet import training
+from m3vsnet.runtime.engine.backends import cpu_has_bf16
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.sources.inputs import input_scene
 
 log = logging.getLogger("m3vsnet")
 
@@ -60,8 +62,9 @@ SUMMARY_NAME = "adapt.json"
 #: Weight of the pseudo-label term in the rounds of ``pseudo_rounds`` (training.loss.pseudo_label_term).
 DEFAULT_PSEUDO_WEIGHT = 0.5
 #: The torch.onnx exporter of the adapted model and of the rounds' label models (``exporter=None``):
-#: ``auto`` is dynamo, falling back to TorchScript (:func:`m3vsnet.export.onnx_export.export_model`).
-DEFAULT_EXPORTER = "auto"
+#: TorchScript, which exported the bundled checkpoint at D=192 in a fifth of dynamo's time with the same
+#: verified depth (docs/benchmarks.md, "Exporters"); ``auto`` is dynamo, falling back to TorchScript.
+DEFAULT_EXPORTER = "torchscript"
 
 
 @dataclass
@@ -103,11 +106,12 @@ class AdaptResult:
 
 
 def _check_options(out: Path, steps: int, minutes: float, size: tuple[int, int], depth_num: int,
-                   num_views: int, lr: float) -> None:
+                   num_views: int, lr: float, scene: Path, work: Path, overwrite: bool) -> None:
     if out.suffix.lower() != ".onnx":
         raise InputError("the adapted model's file must end in .onnx", out)
     if out.is_dir():
         raise InputError("is a folder; give the adapted model's .onnx file", out)
+    _check_outputs(out, scene, work, overwrite)
     if steps < 0 or minutes < 0 or minutes != minutes:
         raise InputError(f"steps and minutes must not be negative (steps {steps}, minutes {minutes})")
     width, height = size
@@ -119,6 +123,18 @@ def _check_options(out: Path, steps: int, minutes: float, size: tuple[int, int],
         raise InputError(f"views per sample must be at least 2 (a reference and a source), not {num_views}")
     if not lr > 0:
         raise InputError(f"the learning rate must be positive, not {lr}")
+
+
+def _check_outputs(out: Path, scene: Path, work: Path, overwrite: bool) -> None:
+    """The model and the work folder go neither into the scene nor into the installed package; an existing
+    model file is replaced only with ``overwrite``, or by the adaptation whose work folder is ``work`` (which
+    asks for ``resume`` itself)."""
+    from m3vsnet.runtime.runs.guard import check_output_file, check_placement
+
+    ours = (work / SUMMARY_NAME).is_file()
+    check_output_file(out, [scene], "--out", replace=overwrite or ours, replace_option="--overwrite")
+    check_placement(work, [scene], "--work" if work != out.with_suffix(".adapt") else "--out's work folder",
+                    hint="; give another --out or --work")
 
 
 def _check_pseudo_options(steps: int, minutes: float, pseudo_rounds: int, weight: float) -> None:
@@ -173,14 +189,27 @@ def bundled_confidence_threshold() -> float | None:
     return float(props["confidence_threshold"]) if props.get("confidence_threshold") else None
 
 
+def _continuing(work: Path, resume: bool, size: tuple[int, int], depth_num: int, num_views: int,
+                settings: dict) -> bool:
+    """Whether the adaptation continues the run in ``work`` (``resume`` and a checkpoint there, made with the
+    same window, D, N, ``max_side`` and depth sampling); :class:`InputError` for a run there that ``resume``
+    does not ask to continue."""
+    continuing = resume and (work / "last.pt").is_file()
+    if not continuing and (work / "last.pt").is_file():
+        raise InputError("holds an earlier adaptation run: pass --resume to continue it, or remove the folder", work)
+    if continuing:
+        _check_same_run(work, size, depth_num, num_views, settings)
+    return continuing
+
+
 def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str | os.PathLike | None = None,
           steps: int = 0, minutes: float = 0.0, size: tuple[int, int] = DEFAULT_SIZE, depth_num: int = 192,
           num_views: int = 3, lr: float = DEFAULT_LR, resume: bool = False, work_dir: str | os.PathLike | None = None,
           threads: int = 0, bf16: bool = False, int8: bool = False, progress: bool = True,
           pseudo_rounds: int = 0, pseudo_label_weight: float = DEFAULT_PSEUDO_WEIGHT,
           pseudo_method: str = "model", pseudo_geo_depth: float | None = None,
-          exporter: str | None = None, max_side: int | None = None, depth_sampling: str = "auto",
-          eval_every: int = 0) -> AdaptResult:
+          exporter: str | None = None, overwrite: bool = False, max_side: int | None = None,
+          depth_sampling: str = "auto", eval_every: int = 0) -> AdaptResult:
     """Fine-tune ``checkpoint`` (default: the bundled model's) on ``scene`` and export its best weights to ``out``.
 
     ``scene``: an MVSNet-layout scene, a COLMAP project or a folder of photos (SfM first). ``steps`` and/or
@@ -194,10 +223,10 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     pseudo-labels (module docstring), the term weighted ``pseudo_label_weight``, labels made by
     ``pseudo_method`` (``model``, ``planesweep`` or ``both``) within the relative depth ``pseudo_geo_depth``
     (None: the label maker's default); ``exporter``: the torch.onnx exporter (None: :data:`DEFAULT_EXPORTER`;
-    every export is verified against PyTorch either way).  Bad input raises :class:`InputError` before any
-    training starts.
+    every export is verified against PyTorch either way); ``overwrite``: replace an existing ``out`` (else
+    refused, unless ``resume`` finds the adaptation that wrote it).  Bad input raises :class:`InputError`
+    before any training starts.
     """
-    from m3vsnet.runtime.sources.inputs import input_scene
     from m3vsnet.training.checkpoint import load_checkpoint
     from m3vsnet.training.datasets import build_dataset
     from m3vsnet.training.train import load_feature_vgg, train
@@ -207,10 +236,10 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     if not steps and not minutes:
         steps = DEFAULT_STEPS
     size = (int(size[0]), int(size[1]))
-    _check_options(out, steps, minutes, size, depth_num, num_views, lr)
+    work = Path(work_dir) if work_dir is not None else out.with_suffix(".adapt")
+    _check_options(out, steps, minutes, size, depth_num, num_views, lr, Path(scene), work, overwrite)
     _check_pseudo_options(steps, minutes, pseudo_rounds, pseudo_label_weight)
     _check_schedule_options(max_side, depth_sampling, eval_every)
-    work = Path(work_dir) if work_dir is not None else out.with_suffix(".adapt")
     source = Path(checkpoint) if checkpoint is not None else BUNDLED_CHECKPOINT
     state = load_checkpoint(source)                 # a clear error for a missing or foreign file
     settings = {"max_side": max_side, "depth_sampling": depth_sampling}
@@ -219,11 +248,7 @@ def adapt(scene: str | os.PathLike, out: str | os.PathLike, *, checkpoint: str |
     if done is not None:
         log.info("adaptation already complete: %s", out)
         return done
-    continuing = resume and (work / "last.pt").is_file()
-    if not continuing and (work / "last.pt").is_file():
-        raise InputError("holds an earlier adaptation run: pass --resume to continue it, or remove the folder", work)
-    if continuing:
-        _check_same_run(work, size, depth_num, num_views, settings)
+    continuing = _continuing(work, resume, size, depth_num, num_views, settings)
     config = _adaptation_config(state, source, size, depth_num, num_views, lr, steps, minutes, threads, bf16,
                                 max_side or 0, depth_sampling, eval_every)
     if continuing and minutes:  # the time limit counts the minutes of the earlier runs too
@@ -322,7 +347,6 @@ def _adaptation_config(state: dict, source: Path, size: tuple[int, int], depth_n
     from ``lr``, fresh Adam moments, the scene loss on whole views every ``eval_every`` steps, best.pt kept."""
     import torch
 
-    from m3vsnet.runtime.engine.backends import cpu_has_bf16
     from m3vsnet.training.config import TrainConfig
 
     config = TrainConfig.load(RECIPE_CONFIG)

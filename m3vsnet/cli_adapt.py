@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from m3vsnet.runtime.cli.options import add_inference_options, add_output_options
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_file, existing_path, int_range, multiple_of, nonnegative_float,
+    from m3vsnet.runtime.cli.argtypes import (existing_file, existing_path, int_range, multiple_of, nonnegative_float,
                                               nonnegative_int, output_file, positive_float, positive_int, size_wxh)
     from m3vsnet.adaptation import (DEFAULT_EVALUATIONS, DEFAULT_LR, DEFAULT_PSEUDO_WEIGHT, DEFAULT_STEPS,
                                     FINAL_LR_RATIO, LOSS_VIEWS)
-    from m3vsnet.runtime.cli.argtypes import add_depth_sampling_arguments
 
     parser.epilog = (
         "What it is worth (docs/benchmarks.md, 'Self-training ablation'): on the real DTU two-view sample 60 steps "
@@ -37,10 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=positive_float, default=DEFAULT_LR,
                         help=f"first learning rate, decayed along a cosine to {FINAL_LR_RATIO:g}x of it at the last "
                              f"step, with fresh Adam moments (default {DEFAULT_LR:g})")
-    parser.add_argument("--max-side", type=int_range(32), default=None, metavar="S",
-                        help="shrink the views to this longer side before cutting the training windows: the scale "
-                             "of inference with --max-side S (default: the images' own scale)")
-    add_depth_sampling_arguments(parser)
+    add_inference_options(parser, "max_side", "depth_sampling", helps={
+        "max_side": "shrink the views to this longer side before cutting the training windows: the scale of "
+                    "inference with --max-side S (default: the images' own scale)"})
     parser.add_argument("--eval-every", type=positive_int, default=0, metavar="K",
                         help=f"measure the scene loss every K steps on windows covering the whole of {LOSS_VIEWS} "
                              f"views' images, and export the lowest-loss weights, not the last (default: "
@@ -61,11 +61,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="what makes the labels of those rounds: the current model, the plane sweep, or both "
                              "where they agree (default model)")
     parser.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default=None,
-                        help="torch.onnx exporter of the adapted model (default auto: dynamo, falling back to "
-                             "TorchScript; TorchScript exports in about a tenth of the time; both are verified)")
+                        help="torch.onnx exporter of the adapted model (default torchscript: a fifth of dynamo's "
+                             "time, measured; auto: dynamo, falling back to TorchScript; both are verified)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the work folder")
-    parser.add_argument("-q", "--quiet", action="store_true", dest="no_progress", help="no progress bar")
-    add_alias(parser, "--quiet", "--no-progress")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    add_output_options(parser, "quiet")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     adapt(args.scene, args.out, checkpoint=args.checkpoint, steps=args.steps, minutes=args.minutes,
           size=args.size, depth_num=args.depth_num, num_views=args.num_views, lr=args.lr,
           resume=args.resume, work_dir=args.work, threads=args.threads, bf16=args.bf16, int8=args.int8,
-          progress=not args.no_progress, pseudo_rounds=args.pseudo_rounds, pseudo_label_weight=args.pseudo_label_weight,
-          pseudo_method=args.pseudo_method, exporter=args.exporter, max_side=args.max_side,
+          progress=not args.quiet, pseudo_rounds=args.pseudo_rounds, pseudo_label_weight=args.pseudo_label_weight,
+          pseudo_method=args.pseudo_method, exporter=args.exporter, overwrite=args.overwrite, max_side=args.max_side,
           depth_sampling=args.depth_sampling, eval_every=args.eval_every)
     return 0

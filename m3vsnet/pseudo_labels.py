@@ -1,4 +1,4 @@
-"""``m3vsnet pseudo-label DATA --model M --out LABELS``: multi-view-consistent pseudo-labels for self-training.
+"""Multi-view-consistent pseudo-labels for self-training (``m3vsnet pseudo-label``, :mod:`m3vsnet.cli_pseudo_label`).
 
 For every view of every scene of ``DATA`` (an MVSNet-layout scene or a folder of them, the training
 data of ``m3vsnet train``), the depth map is computed at the training scale (the images at their own
@@ -34,19 +34,19 @@ labels scene by scene).  Nothing here reads ground truth.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.formats.atomic import atomic_write_text
+from m3vsnet import __version__
+from m3vsnet.fusion.options import check_consistency_thresholds
 from m3vsnet.runtime.errors import InputError
+from m3vsnet.runtime.formats.atomic import atomic_write_text
 
 log = logging.getLogger("m3vsnet")
 
@@ -84,12 +84,7 @@ class LabelOptions:
     def validate(self) -> "LabelOptions":
         if self.method not in METHODS:
             raise InputError(f"--method must be one of {', '.join(METHODS)}, not {self.method!r}")
-        if not 0 <= self.photometric < 1:
-            raise InputError(f"--photometric must be in [0, 1), not {self.photometric:g}")
-        if not (self.geo_pixel > 0 and np.isfinite(self.geo_pixel)):
-            raise InputError(f"--geo-pixel must be positive, not {self.geo_pixel:g}")
-        if not (self.geo_depth > 0 and np.isfinite(self.geo_depth)):
-            raise InputError(f"--geo-depth must be positive, not {self.geo_depth:g}")
+        check_consistency_thresholds(self.photometric, self.geo_pixel, self.geo_depth)
         if self.label not in LABEL_KINDS:
             raise InputError(f"--label must be one of {', '.join(LABEL_KINDS)}, not {self.label!r}")
         if self.agree_depth is not None and not (self.agree_depth > 0 and np.isfinite(self.agree_depth)):
@@ -140,7 +135,8 @@ def labels_from_run(run_dir: str | os.PathLike, scene_out: str | os.PathLike, op
     """Labels of every view of an inference run folder (``depth/``, ``cams/``, ``pair.txt``,
     ``confidence/``): ``{view id: (label depth, weight, camera of the depth map)}``."""
     from m3vsnet.fusion.consistency import FilterWorkspace, ProjectedCamera
-    from m3vsnet.fusion.fuse import FusionOptions, load_run
+    from m3vsnet.fusion.loading import load_run
+    from m3vsnet.fusion.options import FusionOptions
     from m3vsnet.runtime.formats.pairfile import select_sources
 
     views, pairs = load_run(run_dir, FusionOptions(photometric=options.photometric, geo_views=0))
@@ -195,8 +191,8 @@ def find_label_scenes(data: Path) -> list[Path]:
 
 def resolve_model(model: Path | None, out: Path, depth_num: int, exporter: str = "auto") -> tuple[Path, dict]:
     """The ONNX model to label with (a checkpoint is exported first, by ``exporter``) and what to record of it."""
-    from m3vsnet.runtime.formats.runfolder import file_sha256
     from m3vsnet.runtime.engine.model import resolve_model_path
+    from m3vsnet.runtime.runs.fingerprint import file_sha256
 
     record: dict = {}
     if model is not None and model.suffix.lower() in (".pt", ".pth", ".ckpt"):
@@ -228,8 +224,8 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
     the summary (also written to ``out/summary.json``).  A checkpoint ``model`` is exported by ``exporter``."""
     from m3vsnet.runtime.engine.driver import InferOptions, infer_scene
     from m3vsnet.runtime.engine.estimator import DepthEstimator
-    from m3vsnet.runtime.formats.ownership import LABELS_KIND
-    from m3vsnet.runtime.sources.guard import check_output_folder
+    from m3vsnet.runtime.runs.guard import check_output_folder
+    from m3vsnet.runtime.runs.ownership import LABELS_KIND
 
     options = (options or LabelOptions()).validate()
     data, out = Path(data), Path(out)
@@ -248,8 +244,6 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
         if recorded.get("settings") != settings:
             raise InputError("holds pseudo-labels made with other settings or another model; give another --out", out)
     out.mkdir(parents=True, exist_ok=True)
-    from m3vsnet import __version__
-
     atomic_write_text(record_path, json.dumps({
         "kind": LABELS_KIND, "settings": settings, **model_record, "data": str(data), "scenes": [s.name for s in scenes],
         "created": time.strftime("%Y-%m-%d %H:%M:%S"), "m3vsnet": __version__}, indent=1) + "\n")
@@ -302,64 +296,3 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
                    seconds=round(time.perf_counter() - started, 1), **model_record, options=asdict(options))
     atomic_write_text(out / SUMMARY_NAME, json.dumps(summary, indent=1) + "\n")
     return summary
-
-
-# --- command line ------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from m3vsnet.runtime.engine.backends import add_backend_arguments
-    from m3vsnet.runtime.cli.argtypes import add_depth_sampling_arguments
-    from m3vsnet.runtime.cli.argtypes import (add_alias, existing_dir, existing_file, float_range, int_range,
-                                              multiple_of, output_dir, positive_float, positive_int)
-
-    defaults = LabelOptions()
-    parser.add_argument("data", type=existing_dir("data folder"),
-                        help="an MVSNet-layout scene or a folder of them (the training data)")
-    parser.add_argument("--model", type=existing_file("model file"), default=None,
-                        help="exported ONNX model or training checkpoint (.pt, exported first; default: the bundled model)")
-    parser.add_argument("--out", required=True, type=output_dir, metavar="LABELS", help="labels folder")
-    parser.add_argument("--method", choices=METHODS, default=defaults.method,
-                        help="depth from the model (default), the plane sweep, or both (kept where they agree)")
-    parser.add_argument("--views", dest="num_views", type=int_range(2), default=defaults.num_views,
-                        help=f"views per depth map, reference included (default {defaults.num_views})")
-    parser.add_argument("--depth-num", type=multiple_of(8, 8), default=defaults.depth_num,
-                        help=f"D of a checkpoint's export and of the plane sweep (default {defaults.depth_num})")
-    parser.add_argument("--photometric", type=float_range(0.0, 1.0, high_open=True), default=defaults.photometric,
-                        help="keep pixels whose confidence is above this (default 0: geometric consistency only)")
-    parser.add_argument("--geo-pixel", type=positive_float, default=defaults.geo_pixel,
-                        help=f"reprojection error limit in depth-map pixels (default {defaults.geo_pixel:g})")
-    parser.add_argument("--geo-depth", type=positive_float, default=defaults.geo_depth,
-                        help=f"relative depth error limit (default {defaults.geo_depth:g})")
-    parser.add_argument("--geo-views", type=int_range(1), default=defaults.geo_views, metavar="K",
-                        help=f"sources that must agree (default {defaults.geo_views})")
-    parser.add_argument("--sources", type=int_range(1), default=defaults.num_sources, dest="num_sources", metavar="N",
-                        help=f"sources checked per view, best first (default {defaults.num_sources})")
-    add_alias(parser, "--sources", "--num-sources")
-    parser.add_argument("--agree-depth", type=positive_float, default=defaults.agree_depth,
-                        help="--method both: relative depth within which the two labels agree "
-                             "(default: --geo-depth)")
-    parser.add_argument("--label", choices=LABEL_KINDS, default=defaults.label,
-                        help="the label: the fused depth of the consistent views (default) or the view's own")
-    parser.add_argument("--no-confidence-weight", dest="confidence_weight", action="store_false",
-                        help="weights from the agreeing share alone, not times the confidence")
-    parser.add_argument("--max-side", type=int_range(32), default=None, metavar="S",
-                        help="shrink images to this longer side first (default: their own scale, the training scale)")
-    add_depth_sampling_arguments(parser)
-    parser.add_argument("--threads", type=positive_int, default=None, help="inference threads")
-    add_backend_arguments(parser)
-    parser.add_argument("--resume", action="store_true", help="continue labels made with the same settings")
-    parser.add_argument("-q", "--quiet", action="store_true", dest="no_progress", help="no progress bars")
-    add_alias(parser, "--quiet", "--no-progress")
-
-
-def run(args: argparse.Namespace) -> int:
-    options = LabelOptions(method=args.method, num_views=args.num_views, depth_num=args.depth_num,
-                           photometric=args.photometric, geo_pixel=args.geo_pixel, geo_depth=args.geo_depth,
-                           geo_views=args.geo_views, num_sources=args.num_sources, agree_depth=args.agree_depth,
-                           max_side=args.max_side, label=args.label, confidence_weight=args.confidence_weight,
-                           depth_sampling=args.depth_sampling)
-    summary = make_pseudo_labels(args.data, args.out, args.model, options, resume=args.resume,
-                                 progress=not args.no_progress, threads=args.threads, backend=args.backend,
-                                 precision=args.precision)
-    print(f"{summary['views']} views of {len(summary['scenes'])} scenes: {100 * summary['fraction']:.1f} % of the "
-          f"pixels labelled -> {args.out}", file=sys.stdout)
-    return 0

@@ -95,14 +95,15 @@ def test_the_bundled_models_measures_are_read_and_name_their_results_files(tmp_p
     """The measured agreement of the bundled model: read per unit, each entry naming a committed
     results file; a missing or broken table measures nothing (auto then stays fp32)."""
     from m3vsnet.runtime.engine.model import DEFAULT_MODEL_PATH
-    from m3vsnet.runtime.formats.runfolder import file_sha256
+    from m3vsnet.runtime.runs.fingerprint import file_sha256
 
     table = json.loads(backends.MEASURED_AGREEMENT_FILE.read_text())
     for entry in table.values():
         for measured in entry["bf16"].values():
             assert (backends.MEASURED_AGREEMENT_FILE.parents[2] / measured["results"]).is_file()
     measured = backends.measured_bf16_agreement(file_sha256(DEFAULT_MODEL_PATH))
-    assert set(measured) == {"amx_bf16", "avx512_bf16"} and all(0 < v <= 1 for v in measured.values())
+    # every kind of unit is measured on a CPU that has it: the bundled model's entry names at least one
+    assert measured and set(measured) <= {"amx_bf16", "avx512_bf16"} and all(0 < v <= 1 for v in measured.values())
     broken = tmp_path / "broken.json"
     broken.write_text("{not json")
     assert backends.measured_bf16_agreement("0" * 64, broken) == {}
@@ -211,8 +212,6 @@ def test_bf16_depth_agrees_with_fp32(feeds, fp32):
     nearly every pixel (measured 100 % at D=192 on DTU), and the export's measurement is in the
     model and printed."""
     model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="openvino", precision="bf16")
-    if "refine" not in model.stages:
-        pytest.skip("the bundled model is an earlier export without the refinement stage")
     assert model.stage_precision == {"features": "fp32", "head": "bf16", "refine": "fp32"}
     out = model.run(**feeds)
     relative = np.abs(out["depth"].astype(np.float64) - fp32["depth"]) / fp32["depth"]
@@ -312,8 +311,6 @@ def test_an_export_with_the_refinement_in_its_head_runs_that_head_in_fp32(tmp_pa
 def test_non_finite_refined_pixels_keep_their_initial_depth(feeds, fp32):
     """A NaN out of the refinement stage (seen at a real view's corner) never reaches the depth map."""
     model = DepthModel(DEMO_MODEL_PATH, threads=1, backend="onnxruntime", precision="fp32")
-    if "refine" not in model.stages:
-        pytest.skip("the bundled model is an earlier export without the refinement stage")
     refine = model.stages["refine"]
     exact_run = refine.run
 

@@ -42,7 +42,6 @@ VARYING_INFERENCE = {"out_dir", "network", "seconds_total", "seconds_network", "
 #: The test clusters' token (Ray's token authentication; one per test process, which Ray reads once).
 TOKEN = secrets.token_hex(16)
 
-needs_model = pytest.mark.skipif(not DEMO_MODEL_PATH.is_file(), reason="no bundled model in this checkout")
 try:
     import ray  # noqa: F401
     HAS_RAY = True
@@ -209,7 +208,6 @@ def cluster():
 
 
 # --- tests -------------------------------------------------------------------------------------------
-@needs_model
 @needs_ray
 @pytest.mark.slow
 def test_a_batch_on_a_two_node_cluster_is_byte_identical_to_one_machine(batch, serial, cluster, tmp_path, capsys):
@@ -235,7 +233,6 @@ def test_a_batch_on_a_two_node_cluster_is_byte_identical_to_one_machine(batch, s
     assert_same_as_serial(out, serial, resumed=True)
 
 
-@needs_model
 @needs_ray
 @pytest.mark.slow
 def test_a_task_no_node_can_take_fails_its_scene_at_once(batch, cluster, tmp_path, capsys):
@@ -247,7 +244,6 @@ def test_a_task_no_node_can_take_fails_its_scene_at_once(batch, cluster, tmp_pat
     assert "2 of 2 scenes failed" in captured.err
 
 
-@needs_model
 @needs_ray
 @pytest.mark.slow
 def test_a_node_killed_mid_run_loses_nothing(batch, serial, cluster, tmp_path, caplog):
@@ -312,7 +308,6 @@ def run_array_task(task_id: int, count: int, out: Path, batch: Path) -> subproce
                           capture_output=True, text=True, env=env, timeout=600)
 
 
-@needs_model
 @pytest.mark.slow
 def test_the_slurm_array_script_shards_the_batch_and_the_merge_joins_them(batch, serial, tmp_path, capsys):
     out = tmp_path / "out"
@@ -383,3 +378,26 @@ def test_the_ray_extra_exists_and_ci_installs_it():
     extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     assert any(d.startswith("ray") for d in extras["ray"])
     assert "ray" in extras["test"][0].split("[", 1)[1].rstrip("]").split(",")
+
+
+@needs_ray
+def test_an_address_where_something_else_listens_says_no_ray_cluster_answers(batch, tmp_path, capsys):
+    import http.server
+    import threading
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args):  # the server's own lines are not the command's
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Quiet)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        address = f"127.0.0.1:{server.server_address[1]}"
+        out = tmp_path / "out"
+        assert reconstruct(str(batch / "s0"), "--out", str(out), "--ray", address) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"--ray {address}: no Ray cluster answers at that address" in err[0], err
+        assert "token" not in err[0] and not out.exists()
+    finally:
+        server.shutdown()
+        server.server_close()

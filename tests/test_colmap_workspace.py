@@ -5,6 +5,7 @@ meshing it (skipped where the ``colmap`` program is absent)."""
 from __future__ import annotations
 
 import os
+import shlex
 import shutil
 import subprocess
 from dataclasses import replace
@@ -17,7 +18,10 @@ from conftest_fusion import ray_cast, write_analytic_run
 from m3vsnet.cli import main
 from m3vsnet.fusion.colmap_workspace import WORKSPACE_MARKER, export_workspace, image_camera, upsample_depth
 from m3vsnet.fusion.consistency import filter_depth_map
-from m3vsnet.fusion.fuse import PointViews, fuse_run, load_run, preset_options, voxel_thin
+from m3vsnet.fusion.cloud import PointViews, voxel_thin
+from m3vsnet.fusion.fuse import fuse_run
+from m3vsnet.fusion.loading import load_run
+from m3vsnet.fusion.options import preset_options
 from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.colmap_dense import (decode_array, decode_visibility, encode_array, encode_visibility,
@@ -32,6 +36,7 @@ COLMAP = shutil.which("colmap")
 needs_colmap = pytest.mark.skipif(COLMAP is None, reason="needs the colmap program (apt-get install colmap)")
 #: The synthetic scene's fusion threshold (the D=48 demo model's own).
 PHOTOMETRIC = 0.7
+REPO = Path(__file__).resolve().parents[1]
 
 
 # --- formats ------------------------------------------------------------------------------------
@@ -281,14 +286,21 @@ def test_colmap_meshes_its_fused_cloud(reconstruction):
     if not (workspace / "colmap_fused.ply").is_file():
         colmap_run("stereo_fusion", "--workspace_path", str(workspace), "--input_type", "geometric",
                    "--output_path", str(workspace / "colmap_fused.ply"))
-    colmap_run("poisson_mesher", "--input_path", str(workspace / "colmap_fused.ply"), "--output_path",
-               str(workspace / "meshed-poisson.ply"), "--PoissonMeshing.depth", "7", "--PoissonMeshing.trim", "4")
+    command = next(line for line in (REPO / "docs" / "colmap.md").read_text().splitlines()
+                   if line.startswith("colmap poisson_mesher "))  # the docs' command, as written there
+    arguments = [part.replace("W/", f"{workspace}/") for part in shlex.split(command.split("#")[0])[1:]]
+    colmap_run(*arguments)
     from plyfile import PlyData
 
     mesh = PlyData.read(str(workspace / "meshed-poisson.ply"))
     vertices = np.stack([mesh["vertex"][axis] for axis in "xyz"], axis=1)
     assert mesh["face"].count > 1000
     assert cloud_errors(vertices, scene)["accuracy"] < 4.0
+    # what the docs say of COLMAP's default trim (10): nothing is left
+    default = arguments[:arguments.index("--PoissonMeshing.trim")]
+    default[default.index(str(workspace / "meshed-poisson.ply"))] = str(workspace / "meshed-default-trim.ply")
+    colmap_run(*default)
+    assert PlyData.read(str(workspace / "meshed-default-trim.ply"))["vertex"].count == 0
 
 
 @needs_colmap

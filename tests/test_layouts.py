@@ -3,7 +3,7 @@
 A synthetic scene written in each layout gives the cameras of its MVSNet layout (to 1e-9), depth ranges
 that hold every depth its views see, and the depth maps its MVSNet layout gives with the same ranges and
 sources; ``info``, ``reconstruct`` and training read the layouts with no conversion.  The real BK building
-(``../shared/data/bk_building``, IDR) decomposes into the cameras its README states.
+(``$M3VSNET_DATA/bk_building``, IDR) decomposes into the cameras its README states.
 """
 
 from __future__ import annotations
@@ -264,8 +264,9 @@ def test_reconstruct_runs_on_the_real_bk_building(tmp_path):
         seen = (depth > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] < view.size[0] - 0.5) & (pixels[:, 1] >= 0) & \
             (pixels[:, 1] < view.size[1] - 0.5)
         cols, rows = np.rint(pixels[seen]).astype(int).T
-        # the mask (dilated) covers 55-60 % of the image; a few depth-edge and sky points fall outside it
-        assert seen.mean() > 0.5 and mask[rows, cols].mean() >= 0.85
+        # the mask (dilated) covers 55-60 % of the image; the depth kept inside each view's mask keeps the
+        # blanked background out of the cloud
+        assert seen.mean() > 0.5 and mask[rows, cols].mean() >= 0.99, mask[rows, cols].mean()
 
 
 def test_bk_building_depth_ranges_hold_its_visual_hull():
@@ -429,6 +430,129 @@ def test_reconstruct_and_info_run_on_the_nerf_layout(nerf_scene, tmp_path, capsy
     capsys.readouterr()
     assert main(["info", str(nerf_scene)]) == 0
     assert "NeRF transforms.json" in capsys.readouterr().out
+
+
+def test_idr_a_nan_in_a_world_matrix_is_named_as_such(idr_scene, tmp_path, capsys):
+    broken = tmp_path / "nan"
+    shutil.copytree(idr_scene, broken)
+    arrays = dict(np.load(broken / "cameras.npz"))
+    arrays["world_mat_1"][0, 1] = np.nan
+    np.savez(broken / "cameras.npz", **arrays)
+    from m3vsnet.cli import main
+
+    assert main(["infer", str(broken), "--out", str(tmp_path / "run"), "--model", str(DEMO_MODEL_PATH), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(broken / "cameras.npz") in err, err
+    assert "world_mat_1 must be a finite matrix: 1 of its entries are not finite (NaN or infinite)" in err, err
+    assert "not of shape" not in err
+
+
+def test_idr_masks_keep_the_depth_inside_them(idr_scene, tmp_path):
+    """IDR's DTU names its masks apart from its images (mask/000.png beside image/000000.png): the i-th each."""
+    import cv2
+
+    masked = tmp_path / "masked"
+    shutil.copytree(idr_scene, masked)
+    (masked / "mask").mkdir()
+    for index, image in enumerate(sorted((masked / "image").iterdir())):
+        mask = np.zeros((SIZE[1], SIZE[0], 3), np.uint8)
+        mask[: SIZE[1] // 2] = 255  # the top half is the object
+        cv2.imwrite(str(masked / "mask" / f"{index:03d}.png"), mask)
+    scene = load_idr_scene(masked)
+    assert [view.mask_path.name for view in scene.views.values()] == [f"{i:03d}.png" for i in range(5)]
+    out = tmp_path / "run"
+    infer_scene(masked, out, InferOptions(model=DEMO_MODEL_PATH, progress=False))
+    for view_id in scene.views:
+        depth = read_pfm(out / "depth" / f"{view_id:08d}.pfm")
+        assert not depth[depth.shape[0] // 2:].any() and (depth[: depth.shape[0] // 2 - 1] > 0).mean() > 0.9
+
+
+@pytest.mark.shared
+def test_the_bk_building_carries_a_mask_for_every_view():
+    scene = load_idr_scene(shared_path("bk_building"))
+    assert scene.views and all(view.mask_path is not None for view in scene.views.values())
+
+
+def _edited_nerf(nerf_scene: Path, out: Path, edit) -> Path:
+    shutil.copytree(nerf_scene, out)
+    data = json.loads((out / "transforms.json").read_text())
+    edit(data, out)
+    (out / "transforms.json").write_text(json.dumps(data))
+    return out
+
+
+def _infer_error(scene: Path, tmp_path: Path, capsys) -> str:
+    from m3vsnet.cli import main
+
+    assert main(["infer", str(scene), "--out", str(tmp_path / "run"), "--model", str(DEMO_MODEL_PATH), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(scene / "transforms.json") in err, err
+    assert not (tmp_path / "run").exists()
+    return err
+
+
+def test_nerf_a_focal_length_of_zero_is_named(nerf_scene, tmp_path, capsys):
+    def zero_focal(data, root):
+        data["frames"][2]["fl_x"] = 0
+
+    err = _infer_error(_edited_nerf(nerf_scene, tmp_path / "zero", zero_focal), tmp_path, capsys)
+    assert "frame 2 (images/frame_00002.png): the focal length must be positive, not fl_x=0" in err, err
+
+
+def test_nerf_a_path_without_suffix_finds_any_image_suffix_and_says_which_it_tried(nerf_scene, tmp_path, capsys):
+    import cv2
+
+    def jpeg_without_suffix(data, root):
+        for frame in data["frames"]:
+            png = root / frame["file_path"]
+            cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)))
+            png.unlink()
+            frame["file_path"] = "./" + frame["file_path"][:-4]
+
+    root = _edited_nerf(nerf_scene, tmp_path / "jpeg", jpeg_without_suffix)
+    scene = read_scene(root)
+    assert [view.image_path.name for view in scene.views.values()] == [f"frame_{i:05d}.jpg" for i in range(5)]
+    (root / "images" / "frame_00003.jpg").unlink()
+    err = _infer_error(root, tmp_path, capsys)
+    assert "frame 3: its image ./images/frame_00003 is missing (tried ./images/frame_00003 and ./images/frame_00003 " \
+           "with .jpg, .jpeg, .png, .bmp, .tif, .tiff, .webp, in either case)" in err, err
+
+
+def test_nerf_two_frames_naming_one_image_with_other_poses_are_refused(nerf_scene, tmp_path, capsys):
+    def twice(data, root):
+        data["frames"][3]["file_path"] = data["frames"][1]["file_path"]
+
+    err = _infer_error(_edited_nerf(nerf_scene, tmp_path / "twice", twice), tmp_path, capsys)
+    assert "frames 1 and 3 name the same image images/frame_00001.png with different cameras" in err, err
+
+    def repeated(data, root):  # the same frame listed twice: read once
+        data["frames"].append(dict(data["frames"][1]))
+
+    scene = read_scene(_edited_nerf(nerf_scene, tmp_path / "repeated", repeated))
+    assert sorted(scene.views) == [0, 1, 2, 3, 4]
+
+
+def test_nerf_frames_all_on_one_pose_are_refused_as_such(nerf_scene, tmp_path, capsys):
+    def one_pose(data, root):
+        for frame in data["frames"]:
+            frame["transform_matrix"] = data["frames"][0]["transform_matrix"]
+
+    err = _infer_error(_edited_nerf(nerf_scene, tmp_path / "one_pose", one_pose), tmp_path, capsys)
+    assert "all 5 frames have their camera at one place" in err and "no depth can be triangulated" in err, err
+
+
+@pytest.mark.parametrize("box", ["default", "aabb-elsewhere"])
+def test_nerf_a_box_the_cameras_do_not_look_at_is_refused_naming_the_keys(nerf_scene, tmp_path, capsys, box):
+    def unnormalised(data, root):  # the synthetic scene is in mm, its cameras ~600 units from the origin
+        for key in ("scale", "offset", "aabb_scale"):
+            data.pop(key)
+        if box == "aabb-elsewhere":
+            data["aabb"] = [[-20, -20, -5], [-10, -10, 5]]  # 10 units wide, ~600 away: a sliver of each view
+
+    err = _infer_error(_edited_nerf(nerf_scene, tmp_path / box, unnormalised), tmp_path, capsys)
+    source = "instant-ngp's box (no \"aabb\"; \"scale\" 0.33" if box == "default" else "the \"aabb\" box"
+    assert source in err and "not what they look at" in err and "\"ply_file_path\"" in err, err
+    assert "\"aabb\": [[xmin, ymin, zmin], [xmax, ymax, zmax]]" in err
 
 
 def test_adapt_and_pseudo_labels_take_the_layouts_as_they_are(idr_scene, nerf_scene, tmp_path):

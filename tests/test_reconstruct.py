@@ -17,8 +17,6 @@ from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH
 from m3vsnet.runtime.formats.ply import read_ply
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
-pytestmark = pytest.mark.skipif(not DEMO_MODEL_PATH.is_file(), reason="no bundled model in this checkout")
-
 SIZE = (160, 128)
 
 
@@ -103,7 +101,6 @@ def test_bad_shard_is_a_clean_error(scene_dir, capsys):
 
 def test_the_demo_reconstructs_and_prints_its_accuracy(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("M3VSNET_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr("m3vsnet.reconstruct.DEMO_SIZE", SIZE)
     assert main(["reconstruct", "--quiet", "--out", str(tmp_path / "demo"), "--photometric", "0.3",
                  "--mesh", "--mesh-depth", "7"]) == 0
     out = capsys.readouterr().out

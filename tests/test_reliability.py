@@ -27,8 +27,6 @@ from m3vsnet.runtime.formats.pfm import read_pfm
 from m3vsnet.runtime.formats.ply import read_ply
 from m3vsnet.runtime.synthetic import make_synthetic_scene
 
-pytestmark = pytest.mark.skipif(not DEMO_MODEL_PATH.is_file(), reason="no bundled model in this checkout")
-
 SIZE = (160, 128)
 MODEL = str(DEMO_MODEL_PATH)
 
@@ -175,13 +173,14 @@ CASES: list[tuple[str, list[str], list[str]]] = [
      ["--photometric", "must be in [0, 1)"]),
     ("reconstruct-voxel", ["reconstruct", "{scene}", "--out", "{out}", "--voxel", "-1"], ["--voxel", "positive"]),
     ("reconstruct-geo-views", ["reconstruct", "{scene}", "--out", "{out}", "--geo-views", "100"],
-     ["--geo-views", "must be in 0..10"]),
+     ["--geo-views 100", "cannot exceed --sources 10"]),
     ("reconstruct-max-memory-nan", ["reconstruct", "{scene}", "--out", "{out}", "--max-memory", "nan"],
      ["--max-memory", "finite"]),
     ("reconstruct-max-memory-inf", ["reconstruct", "{scene}", "--out", "{out}", "--max-memory", "inf"],
      ["--max-memory", "finite"]),
     ("reconstruct-max-memory-zero", ["reconstruct", "{scene}", "--out", "{out}", "--max-memory", "0"],
      ["--max-memory", "positive"]),
+    ("reconstruct-frames", ["reconstruct", "{scene}", "--out", "{out}", "--frames", "2"], ["--frames", "at least 3"]),
     ("reconstruct-max-side", ["reconstruct", "{scene}", "--out", "{out}", "--max-side", "0"],
      ["--max-side", "at least 32"]),
     ("reconstruct-threads", ["reconstruct", "{scene}", "--out", "{out}", "--threads", "-3"],
@@ -195,7 +194,7 @@ CASES: list[tuple[str, list[str], list[str]]] = [
     ("reconstruct-tile", ["reconstruct", "{scene}", "--out", "{out}", "--tile", "4"], ["--tile", "at least 8"]),
     ("reconstruct-shard", ["reconstruct", "{scene}", "--out", "{out}", "--shard", "2/2"], ["--shard", "0 <= I < N"]),
     ("reconstruct-model-is-a-folder", ["reconstruct", "{scene}", "--out", "{out}", "--model", "{root}"],
-     ["--model", "is a folder, not an ONNX model file"]),
+     ["--model", "is a folder, not a model file"]),
     ("reconstruct-model-missing", ["reconstruct", "{scene}", "--out", "{out}", "--model", "{root}/no.onnx"],
      ["--model", "no.onnx", "model file is missing"]),
     ("reconstruct-resized-image", ["reconstruct", "{resized}", "--out", "{out}", "--model", MODEL],
@@ -324,6 +323,7 @@ CASES: list[tuple[str, list[str], list[str]]] = [
     ("convert-out-not-empty", ["convert", "{colmap_no_cameras}", "{scene}"], ["{scene}", "not empty"]),
     ("convert-alpha", ["convert", "{colmap_no_cameras}", "{out}", "--alpha", "2"], ["--alpha", "must be in [0, 1]"]),
     ("convert-margin", ["convert", "{colmap_no_cameras}", "{out}", "--margin", "1"], ["--margin", "[0, 1)"]),
+    ("convert-every", ["convert", "{colmap_no_cameras}", "{out}", "--every", "0"], ["--every", "positive"]),
     ("convert-project-missing", ["convert", "{root}/noproject", "{out}"], ["noproject", "does not exist"]),
     ("convert-no-cameras", ["convert", "{colmap_no_cameras}", "{out}"], ["no cameras.bin or cameras.txt"]),
     # synth, export, train, fetch-weights
@@ -525,7 +525,6 @@ def test_a_changed_size_for_some_views_only_is_refused_in_one_line(files, tmp_pa
     assert snapshot(run) == before
 
 
-@pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no bundled D=192 model")
 def test_a_changed_model_redoes_inference_and_a_moved_one_does_not(files, tmp_path):
     run = tmp_path / "run"
     assert main(["infer", str(files.scene), "--out", str(run), "--model", MODEL, "--no-progress"]) == 0
@@ -658,7 +657,7 @@ def test_a_reconstruct_resumed_after_its_input_changed_serves_no_stale_cloud(fil
 
 # --- one run per folder -------------------------------------------------------------------------------
 def test_a_second_run_into_a_locked_folder_is_one_line_and_touches_nothing(files, tmp_path, capsys):
-    from m3vsnet.runtime.formats.ownership import RunLock
+    from m3vsnet.runtime.runs.ownership import RunLock
 
     run = _copy(files.run, tmp_path / "run")
     before = tree_digest(run)
@@ -680,7 +679,7 @@ def test_a_second_run_into_a_locked_folder_is_one_line_and_touches_nothing(files
 
 def test_the_lock_of_a_killed_run_is_taken_over(files, tmp_path):
     run = tmp_path / "run"
-    code = ("import os, sys\nfrom pathlib import Path\nfrom m3vsnet.runtime.formats.ownership import RunLock\n"
+    code = ("import os, sys\nfrom pathlib import Path\nfrom m3vsnet.runtime.runs.ownership import RunLock\n"
             "RunLock(Path(sys.argv[1])).acquire()\nos._exit(0)\n")  # dies holding it: no release
     subprocess.run([sys.executable, "-c", code, str(run)], check=True, timeout=60)
     assert (run / ".m3vsnet.lock").is_file()
@@ -774,6 +773,34 @@ def test_sigterm_says_so_and_exits_143(files, tmp_path):
     assert proc.returncode == 143 and "m3vsnet infer: terminated (SIGTERM)" in err and "Traceback" not in err, err
 
 
+def test_sigterm_stops_a_batch_with_143_and_resume_completes_it_to_a_clean_runs_bytes(files, tmp_path):
+    """SIGTERM during a batch's first scene: exit 143, the next scene never starts (a scene's error handler
+    does not take the signal for that scene's fault), and ``--resume`` finishes both to a clean run's depth."""
+    second = _copy(files.scene, tmp_path / "inputs" / "b_scene")
+    first = _copy(files.scene, tmp_path / "inputs" / "a_scene")
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "m3vsnet", "reconstruct", str(first), str(second), "--out", str(out),
+               "--model", MODEL, "--quiet", "--threads", "1", "--backend", "onnxruntime"]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not any((out / "a_scene" / "depth").glob("*.pfm")):
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the batch finished before the signal")
+    assert proc.returncode == 143 and "terminated (SIGTERM)" in err and "Traceback" not in err, err
+    assert not (out / "b_scene" / "depth").is_dir() or not any((out / "b_scene" / "depth").iterdir())
+    assert reconstruct(str(first), str(second), "--out", str(out), "--model", MODEL, "--threads", "1",
+                       "--backend", "onnxruntime", "--resume") == 0
+    clean = tmp_path / "clean"
+    assert reconstruct(str(first), str(second), "--out", str(clean), "--model", MODEL, "--threads", "1",
+                       "--backend", "onnxruntime") == 0
+    for name in ("a_scene", "b_scene"):
+        assert tree_digest(out / name / "depth") and (
+            _relative_digest(out / name / "depth") == _relative_digest(clean / name / "depth"))
+
+
 # --- defaults that just work, and what they say ------------------------------------------------------
 def test_a_two_view_scene_reconstructs_with_the_defaults_and_says_how(tmp_path, capsys, caplog):
     scene = make_synthetic_scene(tmp_path / "two", seed=2005, kind="heightfield", width=SIZE[0], height=SIZE[1],
@@ -838,3 +865,434 @@ def test_photos_with_an_exif_rotation_are_found(tmp_path):
     cv2.imwrite(str(tmp_path / "plain.png"), image)
     assert not exif_rotated(tmp_path / "plain.jpg") and not exif_rotated(tmp_path / "plain.png")
     assert exif_rotated(tmp_path / "turned.jpg")
+
+
+# --- inputs of the same name ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def namesakes(files) -> tuple[Path, Path]:
+    """Two different scenes in folders of the same name: ``x1/scan`` (the module's scene) and ``x2/scan``."""
+    first = _copy(files.scene, files.root / "x1" / "scan")
+    second = make_synthetic_scene(files.root / "x2" / "scan", seed=2002, kind="heightfield", width=SIZE[0],
+                                  height=SIZE[1], num_views=6)
+    return first, second
+
+
+def _relative_digest(folder: Path) -> dict[str, str]:
+    return {str(Path(path).relative_to(folder)): digest for path, digest in tree_digest(folder).items()}
+
+
+def test_another_input_of_the_same_name_is_refused_and_the_results_stay(files, namesakes, tmp_path, capsys):
+    """``reconstruct x1/scan --out OUT`` then ``reconstruct x2/scan --out OUT``: the second is refused in one
+    line naming both inputs (with or without --resume), OUT/scan untouched; --overwrite replaces it whole."""
+    first, second = namesakes
+    out = tmp_path / "out"
+    assert reconstruct(str(first), "--out", str(out)) == 0
+    inputs, results = tree_digest(first, second), tree_digest(out)
+    capsys.readouterr()
+    for extra in ([], ["--resume"]):
+        assert reconstruct(str(second), "--out", str(out), *extra) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and str(first.absolute()) in err[0] and str(second.absolute()) in err[0], err
+        assert "--overwrite" in err[0] and str(out / "scan") in err[0]
+        assert tree_digest(out) == results and tree_digest(first, second) == inputs
+    assert reconstruct(str(second), "--out", str(out), "--overwrite") == 0
+    assert json.loads((out / "scan" / "input.json").read_text())["input"] == str(second.absolute())
+    alone = tmp_path / "alone"
+    assert reconstruct(str(second), "--out", str(alone)) == 0
+    replaced, fresh = _relative_digest(out / "scan"), _relative_digest(alone / "scan")
+    assert replaced.keys() == fresh.keys()  # nothing of x1/scan's results is left beside x2/scan's
+    assert {k: v for k, v in replaced.items() if k.startswith(("depth/", "confidence/"))} == \
+           {k: v for k, v in fresh.items() if k.startswith(("depth/", "confidence/"))}
+    # a copy of x1/scan elsewhere, --overwrite --resume: nothing of x2/scan's is kept as "complete"
+    copy = _copy(first, tmp_path / "x3" / "scan")
+    assert reconstruct(str(copy), "--out", str(out), "--overwrite", "--resume") == 0
+    assert json.loads((out / "scan" / "input.json").read_text())["input"] == str(copy.absolute())
+    report = json.loads((out / "scan" / "report.json").read_text())
+    assert report["inference"]["views_skipped"] == [] and len(report["inference"]["views_done"]) == 6
+    assert _relative_digest(out / "scan").keys() == fresh.keys()
+    assert tree_digest(first, second) == inputs
+
+
+def test_inputs_of_the_same_name_in_one_command_get_folders_of_their_own(files, namesakes, tmp_path):
+    first, second = namesakes
+    out = tmp_path / "out"
+    inputs = tree_digest(first, second)
+    assert reconstruct(str(first), str(second), "--out", str(out)) == 0
+    for name, scene in (("x1_scan", first), ("x2_scan", second)):
+        assert json.loads((out / name / "input.json").read_text())["input"] == str(scene.absolute())
+        assert json.loads((out / name / "report.json").read_text())["status"] == "done"
+    assert tree_digest(out / "x1_scan" / "depth") != tree_digest(out / "x2_scan" / "depth")
+    assert not (out / "scan").exists() and tree_digest(first, second) == inputs
+
+
+def test_distinct_names_tell_every_scene_apart():
+    from m3vsnet.batch import distinct_names
+
+    assert distinct_names([Path("a/s1"), Path("a/s2")]) == ["s1", "s2"]
+    assert distinct_names([Path("x1/scan"), Path("x2/scan"), Path("y/other")]) == ["x1_scan", "x2_scan", "other"]
+    assert distinct_names([Path("a/x/scan"), Path("b/x/scan"), Path("c/scan")]) == ["a_x_scan", "b_x_scan", "c_scan"]
+    names = distinct_names([Path("x1/scan"), Path("x2/scan"), Path("z/x1_scan")])
+    assert len(set(names)) == 3 and names[1] == "x2_scan"
+
+
+# --- adapt's model goes neither into a scene nor into the package ------------------------------------
+def _package_models() -> dict[str, str]:
+    digest = tree_digest(DEFAULT_MODEL_PATH.parent)
+    assert any(path.endswith(".onnx") for path in digest)
+    return digest
+
+
+ADAPT_OUT_CASES = [
+    ("bundled-default", lambda f, t: [str(DEFAULT_MODEL_PATH)], "--out is a bundled model of m3vsnet"),
+    ("bundled-demo", lambda f, t: [str(DEMO_MODEL_PATH)], "--out is a bundled model of m3vsnet"),
+    ("models-folder", lambda f, t: [str(DEFAULT_MODEL_PATH.parent / "mine.onnx")], "bundled models' folder"),
+    ("package", lambda f, t: [str(DEFAULT_MODEL_PATH.parents[1] / "mine.onnx")],
+     "lies inside the installed m3vsnet package"),
+    ("in-scene", lambda f, t: [str(t / "scene" / "model.onnx")], "lies inside the input"),
+    ("over-scene", lambda f, t: [str(t / "scene" / "images" / "00000000.onnx")], "lies inside the input"),
+    ("existing", lambda f, t: [str(f.file.parent / "existing.onnx")], "--out exists: give --overwrite to replace it"),
+    ("work-in-scene", lambda f, t: [str(t / "model.onnx"), "--work", str(t / "scene" / "work")],
+     "--work lies inside the input"),
+    ("work-in-package", lambda f, t: [str(t / "model.onnx"), "--work", str(DEFAULT_MODEL_PATH.parents[1] / "w")],
+     "--work lies inside the installed m3vsnet package"),
+]
+
+
+@pytest.mark.parametrize("name, out, words", ADAPT_OUT_CASES, ids=[c[0] for c in ADAPT_OUT_CASES])
+def test_adapt_refuses_an_out_in_the_package_or_the_scene_or_over_a_file(files, tmp_path, capsys, name, out,
+                                                                          words):
+    pytest.importorskip("torch")
+    scene = _copy(files.scene, tmp_path / "scene")
+    existing = files.file.parent / "existing.onnx"
+    existing.write_bytes(b"an earlier model")
+    models, inputs = _package_models(), tree_digest(scene, existing)
+    package = snapshot(DEFAULT_MODEL_PATH.parents[1])
+    argv = ["adapt", str(scene), "--out", *out(files, tmp_path), "--steps", "1", "--quiet"]
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and words in err and "Traceback" not in err, err
+    assert _package_models() == models and tree_digest(scene, existing) == inputs
+    assert snapshot(DEFAULT_MODEL_PATH.parents[1]) == package  # no model, no .adapt folder in the package
+    assert not list(tmp_path.glob("*.adapt")) and not list(scene.rglob("*.adapt"))
+
+
+def test_adapt_replaces_an_existing_model_only_when_forced_or_by_its_own_run(files, tmp_path):
+    from m3vsnet.adaptation import SUMMARY_NAME, _check_outputs
+    from m3vsnet.runtime.errors import InputError
+
+    out = tmp_path / "model.onnx"
+    out.write_bytes(b"an earlier model")
+    work = out.with_suffix(".adapt")
+    with pytest.raises(InputError, match="--overwrite"):
+        _check_outputs(out, files.scene, work, overwrite=False)  # not this adaptation's model
+    _check_outputs(out, files.scene, work, overwrite=True)
+    work.mkdir()
+    (work / SUMMARY_NAME).write_text("{}")
+    _check_outputs(out, files.scene, work, overwrite=False)
+
+
+# --- a run folder belongs to its scene ----------------------------------------------------------------
+@pytest.mark.parametrize("resume", [False, True])
+def test_infer_into_another_scenes_run_folder_is_refused_and_touches_nothing(files, tmp_path, capsys, resume):
+    run = _copy(files.run, tmp_path / "run")
+    assert main(["fuse", str(run), "--quiet", "--no-preview"]) == 0
+    assert (run / "points.ply").is_file()
+    other = make_synthetic_scene(tmp_path / "other", seed=2002, kind="heightfield", width=SIZE[0], height=SIZE[1],
+                                 num_views=6)
+    capsys.readouterr()
+    before = tree_digest(run, other)
+
+    assert main(["infer", str(other), "--out", str(run), "--model", MODEL, "--quiet",
+                 *(["--resume"] if resume else [])]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{run}: --out is the run folder of another scene" in err, err
+    assert "points.ply" in err and str(other) in err
+    assert tree_digest(run, other) == before
+
+    # its own scene, moved: still its run folder (the files' content decides, not their place)
+    moved = _copy(files.scene, tmp_path / "moved")
+    depth = tree_digest(run / "depth")
+    assert main(["infer", str(moved), "--out", str(run), "--model", MODEL, "--quiet", "--resume"]) == 0
+    assert tree_digest(run / "depth") == depth
+
+
+# --- export-colmap on a full disk ---------------------------------------------------------------------
+def _workspace_run(files, tmp_path) -> Path:
+    run = _copy(files.run, tmp_path / "run")
+    assert main(["fuse", str(run), "--quiet", "--no-preview", "--no-report", "--photometric", "0.05"]) == 0
+    return run
+
+
+def _export(run: Path, out: Path) -> int:
+    return main(["export-colmap", str(run), str(out), "--quiet", "--photometric", "0.05"])
+
+
+@pytest.mark.parametrize("earlier", [False, True])
+def test_a_full_disk_in_export_colmap_names_the_file_and_leaves_out_as_it_was(files, tmp_path, monkeypatch, capsys,
+                                                                            earlier):
+    import errno
+
+    run, out = _workspace_run(files, tmp_path), tmp_path / "ws"
+    if earlier:
+        assert _export(run, out) == 0
+        (out / "stereo" / "depth_maps" / "a-file-of-an-earlier-export.bin").write_bytes(b"old")
+    before = tree_digest(out) if earlier else None
+    real, writes = Path.write_bytes, []
+
+    def full_after_four(self, data):
+        if str(out) in str(self):
+            writes.append(self)
+            if len(writes) > 4:
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full_after_four)
+    capsys.readouterr()
+    assert _export(run, out) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{out}/" in err and ": No space left on device" in err, err
+    assert ".m3vsnet-partial" not in err and f"{out}/." not in err  # the file's own name, not a temporary one
+    if earlier:
+        assert tree_digest(out) == before  # the earlier workspace whole
+    else:
+        assert not out.exists()             # no partial workspace
+
+    monkeypatch.setattr(Path, "write_bytes", real)  # space freed: the retry writes the workspace
+    assert _export(run, out) == 0
+    assert json.loads((out / "m3vsnet-workspace.json").read_text())["views"] == 6
+    assert not list(out.glob(".*")) and not (out / "stereo" / "depth_maps" / "a-file-of-an-earlier-export.bin").exists()
+
+
+def test_export_colmap_onto_a_real_full_disk_then_the_retry(files, tmp_path, capsys):
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("mounting a small tmpfs needs root")
+    run, full = _workspace_run(files, tmp_path), tmp_path / "full"
+    full.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=400k", "tmpfs", str(full)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("this machine does not let the test mount a tmpfs")
+    try:
+        capsys.readouterr()
+        assert _export(run, full / "ws") == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"{full / 'ws'}/" in err and "No space left on device" in err, err
+        assert not any(full.iterdir())
+        subprocess.run(["mount", "-o", "remount,size=64m", str(full)], check=True)
+        assert _export(run, full / "ws") == 0
+        assert (full / "ws" / "m3vsnet-workspace.json").is_file()
+    finally:
+        subprocess.run(["umount", str(full)], check=True)
+
+
+# --- the library checks what the commands check -------------------------------------------------------
+def _views(scene: Path, ids=(0, 1, 2)):
+    from m3vsnet.runtime.formats.camfile import read_cam
+    from m3vsnet.runtime.formats.images import read_image
+
+    return ([read_image(scene / "images" / f"{i:08d}.png") for i in ids],
+            [read_cam(scene / "cams" / f"{i:08d}_cam.txt") for i in ids])
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    from m3vsnet.runtime.engine.estimator import DepthEstimator
+
+    return DepthEstimator(MODEL, threads=1)
+
+
+def test_the_library_refuses_an_image_resized_after_calibration(files, estimator):
+    from m3vsnet.runtime.errors import InputError
+
+    images, cams = _views(files.scene)
+    images[2] = cv2.resize(images[2], (SIZE[0] // 2, SIZE[1] // 2))
+    with pytest.raises(InputError, match=r"^view 2 \(images\[2\], cams\[2\]\): the principal point .* not of this "
+                                         r"image's size"):
+        estimator.estimate(images, cams)
+
+
+def test_the_library_refuses_cameras_of_another_size_than_the_images(files, estimator):
+    from m3vsnet.runtime.errors import InputError
+    from m3vsnet.runtime.geometry.cameras import scale_camera
+
+    images, cams = _views(files.scene)
+    with pytest.raises(InputError, match=r"^view 0 .*the camera is not of this image's size"):
+        estimator.estimate(images, [scale_camera(cam, 2.0) for cam in cams])  # full-size cams, half-size images
+    small = [cv2.resize(image, (SIZE[0] // 2, SIZE[1] // 2)) for image in images]
+    with pytest.raises(InputError, match=r"not of this image's size"):
+        estimator.estimate(small, cams)
+    assert estimator.estimate(small, [scale_camera(cam, 0.5) for cam in cams]).depth.shape == (16, 16)  # 64x64 in
+
+
+@pytest.mark.parametrize("break_views, words", [
+    (lambda images, cams, scene: ([str(scene / "images" / f"{i:08d}.png") for i in range(3)], cams),
+     r"images\[0\] is the path '.*00000000.png', not an image: give uint8 RGB \(H, W, 3\) arrays"),
+    (lambda images, cams, scene: (images, [None] * 3), r"cams\[0\] is NoneType, not a Camera"),
+    (lambda images, cams, scene: ([image.astype(np.float32) for image in images], cams),
+     r"images\[0\] must be a uint8 RGB \(H, W, 3\) array, not float32"),
+    (lambda images, cams, scene: (images, cams[:2]), r"3 images but 2 cameras"),
+], ids=["paths", "no-cameras", "float-images", "fewer-cameras"])
+def test_the_library_says_what_is_wrong_with_its_arguments(files, estimator, break_views, words):
+    from m3vsnet.runtime.errors import InputError
+
+    images, cams = break_views(*_views(files.scene), files.scene)
+    with pytest.raises(InputError, match=words):
+        estimator.estimate(images, cams)
+
+
+# --- one estimator, many threads --------------------------------------------------------------------------
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
+def test_one_estimator_called_from_four_threads_gives_the_serial_bytes(tmp_path, backend):
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from m3vsnet.runtime.engine.backends import openvino_installed
+    from m3vsnet.runtime.engine.estimator import DepthEstimator
+
+    if backend == "openvino" and not openvino_installed():
+        pytest.skip("OpenVINO is not installed")
+    scene = make_synthetic_scene(tmp_path / "scene", seed=2007, kind="heightfield", width=256, height=192,
+                                 num_views=6)
+    requests = [_views(scene, (ref, (ref + 1) % 6, (ref + 2) % 6)) for ref in range(4)]
+    estimator = DepthEstimator(MODEL, threads=1, backend=backend, precision="fp32")
+    serial = [estimator.estimate(images, cams) for images, cams in requests]
+    assert serial[0].depth.tobytes() == estimator.estimate(*requests[0]).depth.tobytes()  # serial repeats exactly
+    start = threading.Barrier(4)
+
+    def call(index: int):
+        start.wait()
+        return estimator.estimate(*requests[index])
+
+    for _ in range(3):
+        with ThreadPoolExecutor(4) as pool:
+            concurrent = list(pool.map(call, range(4)))
+        for alone, together in zip(serial, concurrent):
+            for name in ("depth", "confidence", "depth_initial"):
+                assert getattr(together, name).tobytes() == getattr(alone, name).tobytes(), name
+
+
+# --- reports hold numbers as numbers ----------------------------------------------------------------------
+def test_report_counts_are_integers_and_the_index_shows_no_none(files, tmp_path, capsys):
+    failing = _copy(files.huge, tmp_path / "a_failing")
+    good = _copy(files.scene, tmp_path / "b_good")
+    out = tmp_path / "out"
+    assert reconstruct(str(failing), str(good), "--out", str(out)) == 2
+    capsys.readouterr()
+    report = json.loads((out / "b_good" / "report.json").read_text())
+    per_view = report["fusion"]["per_view"]
+    assert per_view and all(isinstance(v[key], int) and not isinstance(v[key], bool)
+                            for v in per_view.values() for key in ("valid", "photometric", "kept")), per_view
+    page = (out / "index.html").read_text()
+    assert "None" not in page
+    failed_row = next(row for row in page.split("<tr>") if "a_failing" in row)
+    assert "failed" in failed_row and "&ndash;" in failed_row
+
+
+# --- messages that say the real fault ---------------------------------------------------------------------
+@pytest.mark.parametrize("photos", [1, 2])
+def test_a_folder_of_too_few_photos_says_so(files, tmp_path, capsys, photos):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for i in range(photos):
+        shutil.copyfile(files.scene / "images" / f"{i:08d}.png", folder / f"IMG_{i}.png")
+    assert reconstruct(str(folder), "--out", str(tmp_path / "out")) == 2
+    captured = capsys.readouterr()
+    text = captured.out + captured.err
+    assert "Traceback" not in text
+    assert f"structure from motion needs at least 3 images, found {photos}" in text, text
+    if photos == 1:
+        assert captured.err.count("\n") == 1 and f"{folder}: a folder of photos" in captured.err, captured.err
+        assert "IMG_0.png" in captured.err and not (tmp_path / "out").exists()
+
+
+def test_a_portrait_view_among_landscape_views_is_not_cropped_silently(files, tmp_path, caplog):
+    scene = _copy(files.scene, tmp_path / "mixed")
+    portrait = make_synthetic_scene(tmp_path / "portrait", seed=2001, kind="heightfield", width=SIZE[1],
+                                    height=SIZE[0], num_views=6)
+    for name in ("images/00000005.png", "cams/00000005_cam.txt"):
+        shutil.copyfile(portrait / name, scene / name)
+    assert main(["infer", str(scene), "--out", str(tmp_path / "run"), "--model", MODEL, "--quiet", "--only", "0"]) == 0
+    lines = [r.getMessage() for r in caplog.records if "cropped to a central band" in r.getMessage()]
+    assert len(lines) == 1 and "1 view of another shape than the scene's 160x128 input is cropped" in lines[0], lines
+    assert "view 5 (00000005.png, 128x160): 64 %" in lines[0] and "--resize" in lines[0]
+    caplog.clear()
+    assert main(["infer", str(scene), "--out", str(tmp_path / "whole"), "--model", MODEL, "--quiet", "--only", "0",
+                 "--resize"]) == 0
+    assert "cropped" not in caplog.text
+
+
+def test_adapt_without_the_vgg_weights_says_the_command_that_fetches_them(files, tmp_path, capsys, monkeypatch):
+    pytest.importorskip("torch")
+    monkeypatch.setattr("m3vsnet.training.vgg.default_vgg16_path", lambda: tmp_path / "cache" / "vgg16.pth")
+    out = tmp_path / "model.onnx"
+    assert main(["adapt", str(files.scene), "--out", str(out), "--steps", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs ImageNet VGG16 weights" in err and "`m3vsnet fetch-weights vgg16`" in err
+    assert not out.exists() and not out.with_suffix(".adapt").exists()
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    row = next(line for line in readme.splitlines() if line.startswith("| `m3vsnet adapt "))
+    assert "m3vsnet fetch-weights vgg16" in row
+
+
+# --- the layouts' object masks -------------------------------------------------------------------------
+def _masked_copy(scene: Path, target: Path) -> Path:
+    """The scene with masks/ marking the left half of each image as the object."""
+    masked = _copy(scene, target)
+    (masked / "masks").mkdir()
+    for image in sorted((masked / "images").glob("*.png")):
+        mask = np.zeros((SIZE[1], SIZE[0]), np.uint8)
+        mask[:, : SIZE[0] // 2] = 255
+        cv2.imwrite(str(masked / "masks" / image.name), mask)
+    return masked
+
+
+def test_depth_and_fusion_are_kept_inside_the_layouts_masks_unless_no_masks(files, tmp_path, caplog):
+    scene = _masked_copy(files.scene, tmp_path / "masked")
+    run, whole = tmp_path / "run", tmp_path / "whole"
+    assert main(["infer", str(scene), "--out", str(run), "--model", MODEL, "--quiet"]) == 0
+    assert "6 of 6 views carry an object mask: depth is kept inside it" in caplog.text
+    assert main(["infer", str(scene), "--out", str(whole), "--model", MODEL, "--quiet", "--no-masks"]) == 0
+    for view in range(6):
+        depth, unmasked = read_pfm(run / "depth" / f"{view:08d}.pfm"), read_pfm(whole / "depth" / f"{view:08d}.pfm")
+        half = depth.shape[1] // 2
+        assert not depth[:, half:].any() and not read_pfm(run / "confidence" / f"{view:08d}.pfm")[:, half:].any()
+        assert np.array_equal(depth[:, : half - 1], unmasked[:, : half - 1])  # inside: the same depth
+        assert (unmasked[:, half + 1:] > 0).mean() > 0.9
+    assert json.loads((run / "settings.json").read_text())["inference"]["masks"] == "used"
+    assert json.loads((whole / "settings.json").read_text())["inference"]["masks"] == "ignored"
+    assert "masks" not in json.loads((files.run / "settings.json").read_text())["inference"]  # no masks: no key
+
+    assert main(["fuse", str(run), "--quiet", "--no-preview", "--no-report"]) == 0
+    assert main(["fuse", str(whole), "--quiet", "--no-preview", "--no-report"]) == 0
+    from m3vsnet.runtime.formats.camfile import read_cam
+
+    points = read_ply(run / "points.ply").points.astype(np.float64)
+    cam = read_cam(run / "cams" / "00000000_cam.txt")
+    pixels, _ = cam.project(points)
+    seen = (pixels[:, 0] >= 0) & (pixels[:, 0] < cam.intrinsic[0, 2] * 2)
+    assert seen.mean() > 0.5 and (pixels[seen, 0] < cam.intrinsic[0, 2] + 2).mean() > 0.95  # the left half
+    assert len(points) < len(read_ply(whole / "points.ply").points)
+
+    caplog.clear()  # a changed choice recomputes the views on --resume
+    assert main(["infer", str(scene), "--out", str(run), "--model", MODEL, "--quiet", "--resume", "--no-masks"]) == 0
+    assert "masks used -> ignored" in caplog.text
+    assert read_pfm(run / "depth" / "00000000.pfm")[:, -4:].any()
+
+
+def test_a_mask_of_another_size_than_its_image_is_named(files, tmp_path, capsys):
+    scene = _masked_copy(files.scene, tmp_path / "masked")
+    cv2.imwrite(str(scene / "masks" / "00000003.png"), np.zeros((10, 10), np.uint8))
+    assert main(["infer", str(scene), "--out", str(tmp_path / "run"), "--model", MODEL, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "masks/00000003.png: the mask of view 3 is 10x10, its image 160x128" in err, err
+
+
+def test_a_changed_mask_recomputes_its_view_on_resume(files, tmp_path, caplog):
+    scene = _masked_copy(files.scene, tmp_path / "masked")
+    run = tmp_path / "run"
+    assert main(["infer", str(scene), "--out", str(run), "--model", MODEL, "--quiet"]) == 0
+    cv2.imwrite(str(scene / "masks" / "00000002.png"), np.full((SIZE[1], SIZE[0]), 255, np.uint8))
+    caplog.clear()
+    assert main(["infer", str(scene), "--out", str(run), "--model", MODEL, "--quiet", "--resume"]) == 0
+    assert "1 view computed again: view 2 (input changed: masks/00000002.png)" in caplog.text, caplog.text
+    assert read_pfm(run / "depth" / "00000002.pfm")[:, -4:].any()

@@ -15,7 +15,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +26,13 @@ from m3vsnet.runtime.engine.tiling import DEFAULT_MARGIN
 from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.formats.pairfile import format_pairs
-from m3vsnet.runtime.formats.fingerprint import SceneFingerprints, outputs_record, view_changes
-from m3vsnet.runtime.formats.ownership import RUN_KIND, FolderClaims
-from m3vsnet.runtime.formats.runfolder import (SETTINGS_FILE, read_run_record, remove_stale_temporaries,
-                                               settings_differences, view_outputs, views_on_disk, write_model_record,
-                                               write_view)
+from m3vsnet.runtime.formats.runfolder import remove_stale_temporaries, view_outputs, views_on_disk, write_view
 from m3vsnet.runtime.geometry.cameras import Camera, describe_sampling
 from m3vsnet.runtime.layouts.mvsnet import Scene
 from m3vsnet.runtime.layouts.scenes import read_scene
+from m3vsnet.runtime.runs.fingerprint import SceneFingerprints, outputs_record, view_changes
+from m3vsnet.runtime.runs.ownership import RUN_KIND, FolderClaims
+from m3vsnet.runtime.runs.records import SETTINGS_FILE, read_run_record, settings_differences, write_model_record
 
 log = logging.getLogger("m3vsnet")
 
@@ -58,6 +57,7 @@ class InferOptions:
     progress: bool = True
     backend: str = "auto"               # see m3vsnet.runtime.engine.backends
     precision: str = "auto"
+    masks: bool = True                  # keep depth inside the object masks a layout carries
 
 
 @dataclass
@@ -176,7 +176,7 @@ def run_inference(plan: InferencePlan, claims: FolderClaims | None = None) -> In
         if claims is None:
             claims = stack.enter_context(FolderClaims())
         records, todo = open_run_folder(plan, claims)
-        run_views(plan.scene, plan.estimator, plan.sources, todo, summary, options.progress, records)
+        run_views(plan.scene, plan.estimator, plan.sources, todo, summary, options.progress, records, options.masks)
     summary.seconds_total = time.perf_counter() - plan.started
     summary.peak_memory = peak_rss()
     return summary
@@ -212,6 +212,8 @@ def plan_scene(scene: Scene, estimator: Estimator, options: InferOptions, out_di
                  len(scene.views), num_views)
         num_views = len(scene.views)
     width, height = estimator.input_size(*_common_size([v.size for v in scene.views.values()]))
+    if estimator.resize_mode == "crop":
+        warn_cropped_views(scene, (width, height))
     summary = InferSummary(out_dir=out_dir, input_size=(width, height), depth_num=info.depth_num,
                            num_views=num_views, memory_budget=memory_budget(options.max_memory))
     summary.network = estimator.describe_run()
@@ -227,7 +229,35 @@ def plan_scene(scene: Scene, estimator: Estimator, options: InferOptions, out_di
     summary.settings = {**estimator.settings(), "num_views": num_views, "input_size": [width, height],
                         "depth_line": options.depth_line}
     log.info("%s: %s", scene.name, describe_sampling(estimator.depth_sampling, [scene.views[r].cam for r in plan]))
+    masked = sum(1 for ref in plan if scene.views[ref].mask_path is not None)
+    if masked:  # recorded only for scenes with masks: the runs of other scenes keep their settings
+        summary.settings["masks"] = "used" if options.masks else "ignored"
+        use = "depth is kept inside it (--no-masks to ignore the masks)" if options.masks else "ignored (--no-masks)"
+        log.info("%s: %d of %d views carry an object mask: %s", scene.name, masked, len(plan), use)
     return summary, plan
+
+
+#: The least share of a view's width and height the crop to the scene's input size keeps without a warning.
+MIN_KEPT_SHARE = 0.9
+
+
+def warn_cropped_views(scene: Scene, size: tuple[int, int]) -> list[int]:
+    """Warn of the views that the crop to the scene's input ``size`` cuts down to a band (a portrait photo
+    among landscape ones): their depth maps cover only that band.  Returns their ids."""
+    cut = {}
+    for view_id, view in scene.views.items():
+        scale = max(size[0] / view.size[0], size[1] / view.size[1])
+        kept = min(size[0] / (view.size[0] * scale), size[1] / (view.size[1] * scale))
+        if kept < MIN_KEPT_SHARE:
+            cut[view_id] = (view, kept)
+    if cut:
+        shown = "; ".join(f"view {i} ({view.image_path.name}, {view.size[0]}x{view.size[1]}): {100 * kept:.0f} %"
+                          for i, (view, kept) in sorted(cut.items())[:5])
+        log.warning("%s: %d view%s of another shape than the scene's %dx%d input %s cropped to a central band "
+                    "(a depth map then covers only that band): %s%s; m3vsnet infer --resize keeps every view whole "
+                    "(each axis scaled on its own)", scene.root, len(cut), "s" if len(cut) > 1 else "", *size,
+                    "are" if len(cut) > 1 else "is", shown, "; ..." if len(cut) > 5 else "")
+    return sorted(cut)
 
 
 def reference_sources(scene: Scene, views: list[int] | None, num_views: int, fixed_views: bool,
@@ -259,13 +289,15 @@ def reference_sources(scene: Scene, views: list[int] | None, num_views: int, fix
 # --- reconcile with the run folder ----------------------------------------------------------------
 def view_inputs(plan: InferencePlan) -> dict[int, dict]:
     """Each reference view's inputs as they are now: the fingerprints of the image and cam files of the view
-    and of the sources the network reads, and its line of the run's pair.txt (:mod:`..formats.fingerprint`)."""
+    and of the sources the network reads, and its line of the run's pair.txt (:mod:`..runs.fingerprint`)."""
     scene, fingerprints = plan.scene, SceneFingerprints(plan.scene.root)
     pairs = plan.run_pairs()
     inputs = {}
     for ref, sources in plan.sources.items():
         views = [scene.views[v] for v in [ref, *sources]]
         files = [path for view in views for path in (view.image_path, view.cam_path) if path is not None]
+        if plan.options.masks and views[0].mask_path is not None:  # the mask its depth is kept inside
+            files.append(views[0].mask_path)
         inputs[ref] = {"inputs": fingerprints.view_inputs(files), "pair": [list(entry) for entry in pairs[ref]]}
     return inputs
 
@@ -279,6 +311,8 @@ class RunRecords:
         recorded = read_run_record(out_dir)
         self.recorded_settings = recorded.get("inference") if recorded else None
         self.recorded_views = {int(k): v for k, v in (recorded or {}).get("views", {}).items() if k.isdigit()}
+        #: what else the folder's record holds (e.g. the ``source`` of a video's scene), kept as it is
+        self.kept = {k: v for k, v in (recorded or {}).items() if k not in ("kind", "inference", "views")}
         self.views: dict[int, dict] = {}
 
     def keep(self, view_ids: list[int]) -> None:
@@ -294,7 +328,7 @@ class RunRecords:
         self.save()
 
     def save(self) -> None:
-        record = {"kind": RUN_KIND, "inference": self.settings,
+        record = {**self.kept, "kind": RUN_KIND, "inference": self.settings,
                   "views": {str(v): self.views[v] for v in sorted(self.views)}}
         atomic_write_text(self.out_dir / SETTINGS_FILE, json.dumps(record, indent=1) + "\n")
 
@@ -377,9 +411,23 @@ class _PreparedViews:
         return item
 
 
+def masked_result(result, mask: np.ndarray, estimator: Estimator, cam: Camera, size: tuple[int, int]):
+    """``result`` with depth and confidence 0 (no depth) outside the view's object ``mask`` (RGB uint8 at the
+    image's size): the mask brought to the input ``size`` as the image was, then to the depth map's size
+    (a pixel is inside when at least half of the input pixels it covers are)."""
+    import cv2
+
+    prepared, _ = estimator.prepare(mask, cam, size)
+    height, width = result.depth.shape
+    inside = cv2.resize(prepared[..., 0], (width, height), interpolation=cv2.INTER_AREA) >= 128
+    return replace(result, depth=np.where(inside, result.depth, 0.0).astype(result.depth.dtype),
+                   confidence=np.where(inside, result.confidence, 0.0).astype(result.confidence.dtype))
+
+
 def run_views(scene: Scene, estimator: Estimator, plan: dict[int, list[int]], todo: list[int],
-              summary: InferSummary, progress: bool, records: RunRecords) -> None:
-    """Estimate, write and record each view of ``todo`` with its planned sources; timings go to ``summary``."""
+              summary: InferSummary, progress: bool, records: RunRecords, masks: bool = True) -> None:
+    """Estimate, write and record each view of ``todo`` with its planned sources; timings go to ``summary``;
+    ``masks``: depth kept inside the object mask of a view that has one (:func:`masked_result`)."""
     prepared = _PreparedViews(scene, estimator, summary.input_size, 2 * summary.num_views + 4)
     bar = _progress(len(todo), progress and bool(todo), scene.name)
     try:
@@ -388,6 +436,9 @@ def run_views(scene: Scene, estimator: Estimator, plan: dict[int, list[int]], to
             views = [prepared(v) for v in [ref] + plan[ref]]
             t1 = time.perf_counter()
             result = estimator.estimate_prepared([v[0] for v in views], [v[1] for v in views])
+            view = scene.views[ref]
+            if masks and view.mask_path is not None:
+                result = masked_result(result, view.read_mask(), estimator, view.cam, summary.input_size)
             t2 = time.perf_counter()
             write_view(summary.out_dir, ref, result)
             records.written(ref)

@@ -22,13 +22,14 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.engine import warpkernel
+from m3vsnet.runtime.errors import InputError
 
 log = logging.getLogger("m3vsnet")
 
@@ -207,7 +208,7 @@ class DepthModel:
     def __init__(self, path: str | os.PathLike | None = None, threads: int | None = None,
                  backend: str = "auto", precision: str = "auto", cpu_only: bool = False):
         from m3vsnet.runtime.engine.backends import OnnxRuntimeGraph, measured_bf16_agreement, select
-        from m3vsnet.runtime.formats.runfolder import file_sha256
+        from m3vsnet.runtime.runs.fingerprint import file_sha256
 
         self.path = resolve_model_path(path)
         self.threads = threads or physical_cores()
@@ -230,7 +231,9 @@ class DepthModel:
         self.stage_precision: dict[str, str] = {}
         self.notes: list[str] = []
         self.stages = None if self.selection.device == "cuda" else self._load_stages(props)
-        self._buffers: dict = {}  # the staged path's volume memory, reused from view to view
+        # the staged path's volume memory, reused from view to view: one per thread, so that threads
+        # sharing the model never write one volume at once
+        self._local = threading.local()
 
     def _load_stages(self, props: dict[str, str]) -> dict | None:
         """The stage graphs carried in the metadata on the selected engine (None for a model exported
@@ -259,8 +262,8 @@ class DepthModel:
                     raise InputError(f"the model's {name} stage cannot be loaded ({str(exc)[:200]})", self.path) from None
         stages = {}
         for name, graph in blobs.items():
-            # bf16 in the head only: in the features it tripled the depth error (DTU scan37 at 640x512, D=192:
-            # within 0.1 % of fp32 on 93.5 % of pixels against 99.6 % with fp32 features) for 0.08 s per view
+            # bf16 in the head only: in the features it multiplies the depth error for little time saved
+            # (docs/benchmarks.md, backends)
             stage_precision = precision if name == "head" else "fp32"
             try:
                 stage = make_graph(graph, self.selection, self.threads, stage_precision, arena=name == "head",
@@ -435,9 +438,17 @@ class DepthModel:
         if self.has_stages and not whole:
             intrinsic = np.linalg.inv(feeds["inv_intrinsics"][0].astype(np.float64))
             return run_tiled(self, feeds["images"], feeds["proj_matrices"], feeds["depth_values"], intrinsic, tile,
-                             DEFAULT_MARGIN if margin is None else margin, self.threads, self._buffers)
+                             DEFAULT_MARGIN if margin is None else margin, self.threads, self._thread_buffers())
         values = self.whole.run({name: feeds[name] for name in self.input_names})
         return dict(zip(OUTPUT_NAMES, values))
+
+
+    def _thread_buffers(self) -> dict:
+        """This thread's reusable volume memory (:func:`~m3vsnet.runtime.engine.tiling.run_tiled`)."""
+        buffers = getattr(self._local, "buffers", None)
+        if buffers is None:
+            buffers = self._local.buffers = {}
+        return buffers
 
 
 def load_model(path: str | os.PathLike | None = None, threads: int | None = None, backend: str = "auto",
