@@ -110,8 +110,12 @@ def mvsnet_twin(scene, scene_dir: Path, out: Path) -> Path:
 
 def assert_same_depth_maps(layout_dir: Path, twin_dir: Path, tmp_path: Path) -> None:
     options = InferOptions(model=DEMO_MODEL_PATH, progress=False, num_views=3)
+    # A cam file cannot say that a layout's range is a bound of the scene (Camera.range_bound), which auto
+    # samples linearly: the twin gets the spacing the layout's views get by default.
+    chosen = {view.cam.depth_sampling() for view in read_scene(layout_dir).views.values()}
+    assert len(chosen) == 1
     a = infer_scene(layout_dir, tmp_path / "run_layout", options)
-    b = infer_scene(twin_dir, tmp_path / "run_twin", options)
+    b = infer_scene(twin_dir, tmp_path / "run_twin", replace(options, depth_sampling=chosen.pop()))
     assert a.views_done == b.views_done and len(a.views_done) >= 3
     for view_id in a.views_done:
         depth_a = read_pfm(tmp_path / "run_layout" / "depth" / f"{view_id:08d}.pfm")
@@ -352,6 +356,57 @@ def test_nerf_sparse_points_give_the_depth_ranges(synthetic, tmp_path):
 def test_nerf_layout_gives_the_mvsnet_depth_maps(nerf_scene, synthetic, tmp_path):
     scene = read_scene(nerf_scene)
     assert_same_depth_maps(nerf_scene, mvsnet_twin(scene, synthetic, tmp_path / "twin"), tmp_path)
+
+
+def test_a_bound_range_is_sampled_linearly_and_sparse_points_by_their_ratio(nerf_scene, idr_scene, synthetic,
+                                                                            tmp_path):
+    """A NeRF box and an IDR sphere give ranges wider than the rule's ratio because the cameras stand near the
+    bound, not because the object is deep: auto samples them linearly; nerfstudio's sparse points give the
+    surfaces' range, read by the ratio as a cam file's is."""
+    from m3vsnet.runtime.geometry.cameras import INVERSE_DEPTH_RATIO
+
+    box = read_scene(nerf_scene)
+    ratios = [view.cam.resolved_depth_max() / view.cam.depth_min for view in box.views.values()]
+    assert min(ratios) > INVERSE_DEPTH_RATIO  # the box's corners come close to the cameras
+    for view in box.views.values():
+        assert view.cam.range_bound == "box" and view.cam.depth_sampling() == "linear"
+        assert view.cam.depth_sampling("inverse") == "inverse"
+        assert replace(view.cam, range_bound=None).depth_sampling() == "inverse"  # as its twin's cam file reads
+    assert all(view.cam.range_bound == "sphere" for view in read_scene(idr_scene).views.values())
+    points = read_scene(write_nerf(synthetic, tmp_path / "points", points=True))
+    assert all(view.cam.range_bound is None for view in points.views.values())
+    # a box the cameras stand inside (an unbounded scene's) is as deep as the scene around them: the ratio rules
+    around = tmp_path / "around"
+    shutil.copytree(nerf_scene, around)
+    data = json.loads((around / "transforms.json").read_text())
+    centres = np.array([view.cam.center for view in box.views.values()])
+    data["aabb"] = [(centres.min(axis=0) - 2000).tolist(), (centres.max(axis=0) + 2000).tolist()]
+    (around / "transforms.json").write_text(json.dumps(data))
+    for view in read_scene(around).views.values():
+        assert view.cam.range_bound is None and view.cam.depth_sampling() == "inverse"
+
+
+def test_nerf_box_linear_depth_is_closer_to_the_truth_than_inverse(nerf_scene, synthetic, tmp_path, caplog):
+    """Why a bound is sampled linearly, on the exact geometry: over the same box ranges the default (auto:
+    linear) depth maps are closer to the true depth than inverse-depth ones, which spend the planes on the
+    empty space between the cameras and the object."""
+    import logging
+
+    caplog.set_level(logging.INFO, logger="m3vsnet")
+    errors = {}
+    for sampling in ("auto", "inverse"):
+        run = tmp_path / sampling
+        infer_scene(nerf_scene, run, InferOptions(model=DEMO_MODEL_PATH, progress=False, num_views=3,
+                                                  depth_sampling=sampling))
+        relative = []
+        for view_id in read_scene(nerf_scene).view_ids:
+            depth = read_pfm(run / "depth" / f"{view_id:08d}.pfm")
+            truth = read_pfm(synthetic / "gt" / "depth" / f"{view_id:08d}.pfm")[2::4, 2::4][:depth.shape[0], :depth.shape[1]]
+            seen = truth > 0
+            relative.append(np.abs(depth[seen] - truth[seen]) / truth[seen])
+        errors[sampling] = float(np.median(np.concatenate(relative)))
+    assert "linear for 5 views" in caplog.text and "ranges from the scene's box, not its surfaces" in caplog.text
+    assert errors["auto"] < 0.02 and errors["auto"] < errors["inverse"], errors
 
 
 def test_nerf_distortion_is_undone_as_for_a_colmap_camera(synthetic, tmp_path):

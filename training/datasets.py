@@ -92,7 +92,7 @@ def ranged_camera(cam: Camera, depth_min: float = 0.0, depth_max: float = 0.0) -
     far = float(depth_max) if depth_max > 0 else cam.resolved_depth_max()
     if far <= near:
         raise InputError(f"depth range {near:g}..{far:g} is empty")
-    return replace(cam, depth_min=near, depth_max=far)
+    return replace(cam, depth_min=near, depth_max=far, range_bound=None)  # the range given, not the layout's
 
 
 def depth_hypotheses(cam: Camera, depth_num: int, depth_min: float = 0.0, depth_max: float = 0.0,

@@ -33,7 +33,8 @@ INFERENCE_OPTIONS: dict[str, tuple[tuple[str, ...], dict]] = {
         choices=DEPTH_SAMPLINGS, default="auto",
         help="spacing of the depth hypotheses over each view's range: linear, uniform in inverse depth, or auto "
              f"(default): inverse where the view's DEPTH_MAX / DEPTH_MIN is above {INVERSE_DEPTH_RATIO:g} (open, "
-             "deep scenes), else linear")),
+             "deep scenes), else linear; linear also where the range is a NeRF box or IDR sphere the camera "
+             "looks at from outside (an object's bound, not its depth)")),
     "no_masks": (("--no-masks",), dict(action="store_true",
                                        help="ignore the object masks a scene carries (IDR / NeuS mask/, MVSNet-layout "
                                             "masks/); by default depth, and so the cloud, is kept inside them")),

@@ -52,15 +52,21 @@ DEPTH_SAMPLINGS = ("auto", "linear", "inverse")
 #: otherwise (measured on real scenes with the bundled model and the plane sweep: docs/benchmarks.md,
 #: "Depth sampling"; DTU's 425..935 mm, a ratio of 2.2, stays linear).
 INVERSE_DEPTH_RATIO = 3.0
+#: What a layout's depth range may enclose instead of the scene's surfaces (:attr:`Camera.range_bound`).
+RANGE_BOUNDS = ("box", "sphere")
 
 
-def depth_sampling_of(sampling: str | bool, near: float, far: float) -> str:
+def depth_sampling_of(sampling: str | bool, near: float, far: float, bound: str | None = None) -> str:
     """``"linear"`` or ``"inverse"``: how a view with the depth range ``near .. far`` is sampled under
     ``sampling`` (one of :data:`DEPTH_SAMPLINGS`; ``True`` / ``False`` are ``inverse`` / ``linear``).
 
     ``auto`` is the rule every part of the project follows (training, inference, pseudo-labels, adaptation):
     inverse depth when ``far / near`` exceeds :data:`INVERSE_DEPTH_RATIO`.  A wide range sampled linearly
     spends most planes far away, where a plane's step moves a pixel least, and leaves the near part coarse.
+    The ratio must be that of the scene's surfaces (a cam file's range, sparse points' depths): the range
+    of a ``bound`` (:data:`RANGE_BOUNDS`: a NeRF box, an IDR sphere) around an object seen from outside is
+    wide because the camera stands near the bound, not because the scene is deep, and is sampled linearly
+    (measured: docs/benchmarks.md, "Depth sampling").
     """
     if isinstance(sampling, bool):
         return "inverse" if sampling else "linear"
@@ -68,20 +74,27 @@ def depth_sampling_of(sampling: str | bool, near: float, far: float) -> str:
         raise InputError(f"depth sampling must be one of {', '.join(DEPTH_SAMPLINGS)}, not {sampling!r}")
     if sampling != "auto":
         return sampling
+    if bound is not None:
+        return "linear"
     return "inverse" if near > 0 and far / near > INVERSE_DEPTH_RATIO else "linear"
 
 
 def describe_sampling(sampling: str | bool, cams: list["Camera"]) -> str:
     """One line on how ``sampling`` spaces the hypotheses of views with these cameras (for the log), e.g.
-    ``depth sampling auto (inverse above a range ratio of 3): inverse for 30 views (ratios 4.1-9.2)``."""
-    ratios = {"linear": [], "inverse": []}
+    ``depth sampling auto (inverse above a range ratio of 3): inverse for 30 views (DEPTH_MAX/DEPTH_MIN
+    4.10-9.20)``; views whose range is a bound of the scene are named as such."""
+    groups: dict[tuple[str, str | None], list[float]] = {}
     for cam in cams:
-        ratios[cam.depth_sampling(sampling)].append(cam.resolved_depth_max() / float(cam.depth_min))
+        bound = cam.range_bound if sampling == "auto" else None
+        groups.setdefault((cam.depth_sampling(sampling), bound), []).append(cam.resolved_depth_max()
+                                                                           / float(cam.depth_min))
     mode = depth_sampling_of(sampling, 1.0, 1.0) if isinstance(sampling, bool) else sampling
     rule = f" (inverse above a range ratio of {INVERSE_DEPTH_RATIO:g})" if mode == "auto" else ""
-    parts = [f"{kind} for {len(found)} view{'s' if len(found) != 1 else ''} (DEPTH_MAX/DEPTH_MIN "
-             + (f"{min(found):.2f}" if min(found) == max(found) else f"{min(found):.2f}-{max(found):.2f}") + ")"
-             for kind, found in ratios.items() if found]
+    parts = []
+    for (kind, bound), found in sorted(groups.items(), key=lambda item: (item[0][0], item[0][1] or "")):
+        span = f"{min(found):.2f}" if min(found) == max(found) else f"{min(found):.2f}-{max(found):.2f}"
+        why = f"; ranges from the scene's {bound}, not its surfaces" if bound else ""
+        parts.append(f"{kind} for {len(found)} view{'s' if len(found) != 1 else ''} (DEPTH_MAX/DEPTH_MIN {span}{why})")
     return f"depth sampling {mode}{rule}: " + ", ".join(parts)
 
 
@@ -99,6 +112,11 @@ class Camera:
     depth_num: int | None = None
     depth_max: float | None = None
     extras: dict = field(default_factory=dict, compare=False)
+    #: ``box`` or ``sphere`` (:data:`RANGE_BOUNDS`) when the layout took the depth range from a bound around
+    #: the object that the camera looks at from outside, not from the surfaces (``auto`` samples it linearly,
+    #: :func:`depth_sampling_of`); None: a cam file's range, sparse points' depths, or a bound the camera
+    #: stands inside (the scene around it).  Cam files do not carry it.
+    range_bound: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "extrinsic", np.asarray(self.extrinsic, dtype=np.float64).reshape(4, 4))
@@ -155,7 +173,7 @@ class Camera:
     def depth_sampling(self, sampling: str | bool = "auto") -> str:
         """``"linear"`` or ``"inverse"``: how :meth:`depth_hypotheses` spaces this camera's range under
         ``sampling`` (:func:`depth_sampling_of`)."""
-        return depth_sampling_of(sampling, float(self.depth_min), self.resolved_depth_max())
+        return depth_sampling_of(sampling, float(self.depth_min), self.resolved_depth_max(), self.range_bound)
 
     def depth_hypotheses(self, depth_num: int, sampling: str | bool = "auto") -> np.ndarray:
         """``depth_num`` depth hypotheses over this camera's range (float32, increasing).
@@ -163,7 +181,8 @@ class Camera:
         The range is ``DEPTH_MIN .. resolved_depth_max()``, whatever the model's D: a D=48 model on
         DTU's ``425 2.5`` cams spans 425..902.5 mm with 10 mm steps, as a D=192 one does with 2.5 mm.
         ``sampling`` (:data:`DEPTH_SAMPLINGS`; a bool: inverse or not) spaces them linearly or uniformly in
-        inverse depth; ``auto`` picks by the range (:func:`depth_sampling_of`: inverse for wide, open scenes).
+        inverse depth; ``auto`` picks by the range (:func:`depth_sampling_of`: inverse for wide, open scenes,
+        linear where the range is a bound of the scene, :attr:`range_bound`).
         """
         if depth_num < 2:
             raise InputError(f"the number of depth hypotheses must be at least 2, not {depth_num}")

@@ -4,6 +4,9 @@ scene (a sphere or a box that holds what the cameras look at) and, where the lay
 * **Depth range** of a view from a bound: the distances along the view's axis (camera z) to the bound's
   near and far sides, the near one clipped positive (:data:`NEAR_FRACTION` of the far one) when the camera
   sits inside the bound (:func:`sphere_depth_range`, :func:`box_depth_range`).
+* A bound that a camera looks at from outside (:func:`outside_bound`) is an object's: its range is wide
+  because the camera stands near the bound, not because the scene is deep, and the views' cameras say so
+  (``Camera.range_bound``: ``--depth-sampling auto`` samples them linearly).
 * **Sources**: MVSNet's triangulation-angle score (:mod:`m3vsnet.runtime.geometry.selection`) summed over
   sample points of the bound (a regular grid inside it, :func:`sphere_samples`, :func:`box_samples`) or
   over the layout's sparse points, each point counted for a pair of views when it projects inside both
@@ -39,6 +42,18 @@ def box_depth_range(cam: Camera, low: np.ndarray, high: np.ndarray) -> tuple[flo
     corners = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])])
     depths = (corners @ cam.rotation.T + cam.translation)[:, 2]
     return _clipped(float(depths.min()), float(depths.max()))
+
+
+def outside_bound(point: np.ndarray, box: tuple[np.ndarray, np.ndarray] | None = None,
+                  sphere: tuple[np.ndarray, float] | None = None) -> bool:
+    """Whether ``point`` (a camera centre) lies outside the ``box`` ``(low, high)`` or the ``sphere``
+    ``(centre, radius)``: a camera that looks at the bound from outside (an object inside it), not one the
+    bounded scene surrounds."""
+    point = np.asarray(point, np.float64)
+    if box is not None:
+        return bool(np.any(point < np.asarray(box[0])) or np.any(point > np.asarray(box[1])))
+    centre, radius = sphere
+    return float(np.linalg.norm(point - np.asarray(centre, np.float64))) > radius
 
 
 def box_coverage(cam: Camera, size: tuple[int, int], low: np.ndarray, high: np.ndarray) -> float:

@@ -17,7 +17,8 @@
 * ``scale_mat_i``: the world-from-unit-sphere transform; the object lies inside the sphere it maps the unit
   sphere to (centre ``scale_mat[:3, 3]``, radius its largest singular value).  Each view's depth range is
   that sphere's along the view's axis (:func:`m3vsnet.runtime.layouts.bounded.sphere_depth_range`), over
-  :data:`~m3vsnet.runtime.geometry.constants.DEFAULT_DEPTH_NUM` planes.
+  :data:`~m3vsnet.runtime.geometry.constants.DEFAULT_DEPTH_NUM` planes: seen from outside, a bound of the
+  object, not the surfaces' range (``Camera.range_bound``), which ``--depth-sampling auto`` samples linearly.
 * Sources: MVSNet's triangulation-angle score over sample points of the sphere
   (:func:`m3vsnet.runtime.layouts.bounded.point_view_selection`).
 """
@@ -33,7 +34,7 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.images import is_image_file, stored_size
 from m3vsnet.runtime.geometry.cameras import Camera, decompose_projection
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
-from m3vsnet.runtime.layouts.bounded import point_view_selection, sphere_depth_range, sphere_samples
+from m3vsnet.runtime.layouts.bounded import outside_bound, point_view_selection, sphere_depth_range, sphere_samples
 from m3vsnet.runtime.layouts.mvsnet import (ProblemLog, Scene, View, attach_masks, check_camera,
                                             drop_principal_point_outliers)
 
@@ -117,7 +118,9 @@ def idr_camera(arrays: dict[str, np.ndarray], index: int, depth_num: int = DEFAU
     if depth_range is None:
         raise InputError(f"view {index}: the bounding sphere of scale_mat_{index} lies behind the camera")
     near, far = depth_range
-    return Camera(extrinsic, intrinsic, near, (far - near) / (depth_num - 1), depth_num, far), centre, radius
+    bound = "sphere" if outside_bound(probe.center, sphere=(centre, radius)) else None
+    return (Camera(extrinsic, intrinsic, near, (far - near) / (depth_num - 1), depth_num, far, range_bound=bound),
+            centre, radius)
 
 
 def load_idr_scene(root: str | os.PathLike, strict: bool = True) -> Scene:

@@ -19,7 +19,9 @@
 * **Depth range**: from the file's sparse points when it names them (nerfstudio's ``ply_file_path``):
   the 1st..99th percentile of the depths of the points a view sees, widened by 25 % (the rule of COLMAP
   projects); else from the scene's box (:func:`scene_box`) along the view's axis
-  (:func:`m3vsnet.runtime.layouts.bounded.box_depth_range`), over 192 planes.
+  (:func:`m3vsnet.runtime.layouts.bounded.box_depth_range`), over 192 planes.  A box seen from outside
+  bounds an object, its range is not the surfaces' (``Camera.range_bound``): ``--depth-sampling auto``
+  samples it linearly.
 * **Sources**: MVSNet's triangulation-angle score over the sparse points, else over a grid inside the box
   (:func:`m3vsnet.runtime.layouts.bounded.point_view_selection`).
 """
@@ -40,8 +42,8 @@ from m3vsnet.runtime.geometry.cameras import Camera
 from m3vsnet.runtime.geometry.constants import DEFAULT_DEPTH_NUM
 from m3vsnet.runtime.geometry.distortion import PinholeUndistortion
 from m3vsnet.runtime.geometry.selection import percentile_depth_range
-from m3vsnet.runtime.layouts.bounded import (box_coverage, box_depth_range, box_samples, point_view_selection,
-                                             visible)
+from m3vsnet.runtime.layouts.bounded import (box_coverage, box_depth_range, box_samples, outside_bound,
+                                             point_view_selection, visible)
 from m3vsnet.runtime.layouts.mvsnet import ProblemLog, Scene, View, check_camera, drop_principal_point_outliers
 
 log = logging.getLogger("m3vsnet")
@@ -301,15 +303,16 @@ def _frame_view(root: Path, path: Path, index: int, frame: dict, data: dict, poi
     except InputError as err:
         raise InputError(f"frame {index} ({frame.get('file_path')}): {err.message}", path) from None
     probe = Camera(extrinsic, correction.new_intrinsic, 1.0, 1.0)
-    depth_range = None
+    depth_range, bound = None, None
     if points is not None:
         seen = points[visible(probe, (width, height), points)]
         depth_range = percentile_depth_range((seen @ probe.rotation.T + probe.translation)[:, 2])
     if depth_range is None:
-        depth_range = box_depth_range(probe, *box)
+        depth_range, bound = box_depth_range(probe, *box), "box" if outside_bound(probe.center, box=box) else None
     if depth_range is None:
         raise InputError(f"frame {index} ({frame.get('file_path')}): the scene's box lies behind the camera", path)
     near, far = depth_range
-    cam = Camera(extrinsic, correction.new_intrinsic, near, (far - near) / (depth_num - 1), depth_num, far)
+    cam = Camera(extrinsic, correction.new_intrinsic, near, (far - near) / (depth_num - 1), depth_num, far,
+                 range_bound=bound)
     check_camera(cam, (width, height), path, image_path, f"frame {index}")
     return View(index, image_path, cam, (width, height), path, None if correction.identity else correction)
