@@ -130,3 +130,24 @@ def test_a_resumed_run_with_another_sampling_is_redone(scenes, tmp_path):
     assert summary.redone and "depth_sampling auto -> linear" in summary.redone
     with pytest.raises(InputError, match="depth sampling must be one of"):
         PlaneSweepEstimator(depth_num=D, depth_sampling="log")
+
+
+def test_a_training_run_records_its_sampling_and_earlier_configs_stay_linear(tmp_path):
+    """New runs follow the rule (auto) and config.json says so; a config file written before the rule (an
+    earlier run's, resumed) and the recipe's files (the bundled model's training) sample linearly."""
+    from pathlib import Path
+
+    from m3vsnet.training.config import TrainConfig
+
+    config = TrainConfig()
+    assert config.depth_sampling == "auto"
+    config.save(tmp_path / "config.json")
+    assert json.loads((tmp_path / "config.json").read_text())["depth_sampling"] == "auto"
+    assert TrainConfig.load(tmp_path / "config.json").depth_sampling == "auto"
+    earlier = config.to_dict()
+    del earlier["depth_sampling"]
+    (tmp_path / "earlier.json").write_text(json.dumps(earlier))
+    assert TrainConfig.load(tmp_path / "earlier.json").depth_sampling == "linear"
+    recipe = Path(__file__).resolve().parents[1] / "training" / "configs"
+    for name in ("default_model.json", "default_model_crops.json", "default_model_mixed.json"):
+        assert TrainConfig.load(recipe / name).depth_sampling == "linear", name

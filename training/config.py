@@ -30,6 +30,10 @@ SOURCE_AGGREGATIONS = ("sum", "min")
 #: Learning-rate schedules (training.train.learning_rate) and validation windows (training.evaluation).
 LR_SCHEDULES = ("step", "cosine")
 VAL_WINDOWS = ("centre", "grid")
+#: Fields whose default changed, and the value a config file written without them was trained with: a run
+#: made before the depth-sampling rule (and the recipe's files, the bundled model's) sampled linearly, and a
+#: resumed run goes on as it started.
+EARLIER_VALUES = {"depth_sampling": "linear"}
 
 @dataclass
 class TrainConfig:
@@ -191,7 +195,7 @@ class TrainConfig:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TrainConfig":
-        """Read a JSON config file."""
+        """Read a JSON config file (a field it lacks: :data:`EARLIER_VALUES`, else the default)."""
         try:
             values = json.loads(Path(path).read_text(encoding="utf-8"))
         except FileNotFoundError:
@@ -200,7 +204,7 @@ class TrainConfig:
             raise InputError(f"config file is not valid JSON ({exc})", path) from None
         if not isinstance(values, dict):
             raise InputError("config file must hold a JSON object", path)
-        return cls.from_dict(values, path)
+        return cls.from_dict({**EARLIER_VALUES, **values}, path)
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the config as JSON, atomically."""
