@@ -151,3 +151,28 @@ def test_a_training_run_records_its_sampling_and_earlier_configs_stay_linear(tmp
     recipe = Path(__file__).resolve().parents[1] / "training" / "configs"
     for name in ("default_model.json", "default_model_crops.json", "default_model_mixed.json"):
         assert TrainConfig.load(recipe / name).depth_sampling == "linear", name
+
+
+@pytest.mark.parametrize("flags,expected", [([], "auto"), (["--depth-sampling", "linear"], "linear"),
+                                            (["--inverse-depth"], "inverse")])
+def test_reconstruct_gives_the_sampling_to_both_runners(tmp_path, monkeypatch, flags, expected):
+    """reconstruct's options (made once, given as they are to every scene's job and to Ray's tasks) carry
+    the sampling into this machine's inference options and into the estimator a Ray task builds."""
+    import tempfile
+
+    from m3vsnet.cli import build_parser, parse
+    from m3vsnet.cli_reconstruct import reconstruct_options
+    from m3vsnet.cluster import ShippedEstimator, ShippedModel
+    from m3vsnet.runtime.engine.model import DEMO_MODEL_PATH
+    from m3vsnet.runtime.runs.fingerprint import file_sha256
+
+    options = reconstruct_options(parse(build_parser(), ["reconstruct", *flags]))
+    assert options.depth_sampling == expected
+    infer = options.infer_options(DEMO_MODEL_PATH)
+    assert infer.depth_sampling == expected
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # the node's copy of the shipped model, made here
+    sha = file_sha256(DEMO_MODEL_PATH)
+    (tmp_path / "m3vsnet-models").mkdir()
+    (tmp_path / "m3vsnet-models" / f"{sha}.onnx").write_bytes(DEMO_MODEL_PATH.read_bytes())
+    estimator = ShippedEstimator(ShippedModel(str(DEMO_MODEL_PATH), sha, None), infer)
+    assert estimator.depth_sampling == expected and estimator.settings()["depth_sampling"] == expected
