@@ -15,10 +15,10 @@ checkpoints and the validation results.  A run directory holds::
 ``resume=True`` continues from ``RUN/last.pt`` at exactly the step it holds: model, optimiser,
 random states and the position in the epoch's (seeded) data order; the learning rate is a function
 of the epoch or of the run's progress (:func:`learning_rate`, set before every step).  Validation runs at
-the start, at epoch ends (``val_every_epochs``), every ``val_every_steps`` steps and at the end.  ``init_from`` starts a new run (step 0, a fresh schedule) from
-another checkpoint's weights and, with ``init_optimizer``, its optimiser moments (fine-tuning,
-:mod:`m3vsnet.adaptation`).  The ground truth
-of a dataset is never given to the loss; it only feeds the validation metrics.
+the start, at epoch ends (``val_every_epochs``), every ``val_every_steps`` steps and at the end.
+``init_from`` starts a new run (step 0, a fresh schedule) from another checkpoint's weights and, with
+``init_optimizer``, its optimiser moments (fine-tuning, :mod:`m3vsnet.adaptation`).  The ground truth of a
+dataset is never given to the loss; it only feeds the validation metrics.
 """
 
 from __future__ import annotations
