@@ -75,7 +75,7 @@ class ReconstructOptions:
     max_side: int | None = None
     max_memory: float | None = None          #: GiB per view
     tile: int | None = None
-    inverse_depth: bool = False
+    depth_sampling: str = "auto"             #: auto | linear | inverse (runtime.geometry.cameras.depth_sampling_of)
     no_masks: bool = False                   #: ignore the object masks a scene carries
     threads: int | None = None
     backend: str = "auto"
@@ -125,7 +125,7 @@ class ReconstructOptions:
     def infer_options(self, model) -> InferOptions:
         """The inference's options (:class:`InferOptions`) with ``model``."""
         return InferOptions(model=model, num_views=self.num_views, max_side=self.max_side,
-                            inverse_depth=self.inverse_depth, resume=self.resume, views=self.only,
+                            depth_sampling=self.depth_sampling, resume=self.resume, views=self.only,
                             threads=self.threads, max_memory=self.max_memory, tile=self.tile,
                             progress=not self.quiet, backend=self.backend, precision=self.precision,
                             masks=not self.no_masks)
@@ -372,7 +372,8 @@ class SceneJob:
             self.claim()
             self.adaptation = self.timed("adapt", adapt, scene_dir, self.run_dir / "adapted" / "model.onnx",
                                          checkpoint=options.adapt_from, steps=options.adapt,
-                                         minutes=options.adapt_minutes, resume=options.resume,
+                                         minutes=options.adapt_minutes, max_side=options.max_side,
+                                         depth_sampling=options.depth_sampling, resume=options.resume,
                                          progress=not options.quiet)
             return self.adaptation.model
         if options.model is None and self.scene.kind == "demo":

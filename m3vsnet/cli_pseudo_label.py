@@ -19,10 +19,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="depth from the model (default), the plane sweep, or both (kept where they agree)")
     parser.add_argument("--depth-num", type=multiple_of(8, 8), default=defaults.depth_num,
                         help=f"D of a checkpoint's export and of the plane sweep (default {defaults.depth_num})")
-    add_inference_options(parser, "model", "views", "max_side", "threads", "backend", "precision", helps={
-        "model": "exported ONNX model or training checkpoint (.pt, exported first; default: the bundled model)",
-        "views": f"views per depth map, reference included (default {defaults.num_views})",
-        "max_side": "shrink images to this longer side first (default: their own scale, the training scale)"})
+    add_inference_options(parser, "model", "views", "max_side", "depth_sampling", "threads", "backend", "precision",
+                          helps={"model": "exported ONNX model or training checkpoint (.pt, exported first; default: "
+                                          "the bundled model)",
+                                 "views": f"views per depth map, reference included (default {defaults.num_views})",
+                                 "max_side": "shrink images to this longer side first (default: their own scale, the "
+                                             "training scale)"})
     add_fusion_options(parser, "photometric", "geo_pixel", "geo_depth", "geo_views", "sources", helps={
         "photometric": "keep pixels whose confidence is above this (default 0: geometric consistency only)",
         "geo_pixel": f"reprojection error limit in depth-map pixels (default {defaults.geo_pixel:g})",
@@ -43,7 +45,7 @@ def label_options(args: argparse.Namespace) -> LabelOptions:
     given = dict(method=args.method, num_views=args.num_views, depth_num=args.depth_num, photometric=args.photometric,
                  geo_pixel=args.geo_pixel, geo_depth=args.geo_depth, geo_views=args.geo_views,
                  num_sources=args.num_sources, agree_depth=args.agree_depth, max_side=args.max_side,
-                 label=args.label, confidence_weight=args.confidence_weight)
+                 depth_sampling=args.depth_sampling, label=args.label, confidence_weight=args.confidence_weight)
     return LabelOptions(**{k: v for k, v in given.items() if v is not None})
 
 

@@ -85,6 +85,7 @@ class LabelOptions:
     #: ``both``: the model's and the plane sweep's labels within this relative depth (None: ``geo_depth``)
     agree_depth: float | None = None
     max_side: int | None = None  #: shrink the images to this longer side first (None: their own scale)
+    depth_sampling: str = "auto"  #: spacing of the hypotheses (runtime.geometry.cameras.depth_sampling_of)
     label: str = "fused"         #: fused (mean of the consistent views' depths) | reference (the view's own)
     confidence_weight: bool = True  #: the weight also times the confidence where a confidence map exists
 
@@ -243,10 +244,11 @@ def make_pseudo_labels(data: str | os.PathLike, out: str | os.PathLike, model: s
     estimators = {}
     if options.method in ("model", "both"):
         estimators["model"] = DepthEstimator(model_path, threads, max_side=options.max_side, backend=backend,
-                                             precision=precision)
+                                             precision=precision, depth_sampling=options.depth_sampling)
         log.info("labelling with %s", estimators["model"].describe_run())
     if options.method in ("planesweep", "both"):
-        estimators["planesweep"] = PlaneSweepEstimator(depth_num=options.depth_num, max_side=options.max_side)
+        estimators["planesweep"] = PlaneSweepEstimator(depth_num=options.depth_num, max_side=options.max_side,
+                                                       depth_sampling=options.depth_sampling)
     summary: dict = {"scenes": {}}
     started = time.perf_counter()
     for scene in scenes:

@@ -17,7 +17,9 @@ from m3vsnet.runtime.cli.options import GROUPS
 #: The commands that take each group's options, and which (None: all of them).
 GROUP_USERS = {
     "inference": {"infer": None, "reconstruct": None,
-                  "pseudo-label": {"--model", "--views", "--max-side", "--threads", "--backend", "--precision"}},
+                  "pseudo-label": {"--model", "--views", "--max-side", "--depth-sampling", "--threads", "--backend",
+                                   "--precision"},
+                  "adapt": {"--max-side", "--depth-sampling"}},
     "fusion": {"fuse": None, "reconstruct": {"--preset", "--photometric", "--geo-views", "--voxel"},
                "export-colmap": {"--preset", "--photometric", "--geo-views"},
                "pseudo-label": {"--photometric", "--geo-pixel", "--geo-depth", "--geo-views", "--sources"}},
@@ -32,6 +34,8 @@ OWN_MEANING = {
     ("train", "--views"): "views of a training sample", ("adapt", "--views"): "views of a training sample",
     ("train", "--threads"): "torch threads", ("adapt", "--threads"): "torch threads",
     ("train", "--resume"): "continue a training run", ("adapt", "--resume"): "continue an adaptation run",
+    ("train", "--max-side"): "a TrainConfig field (0: off; overrides the config file)",
+    ("train", "--depth-sampling"): "a TrainConfig field (overrides the config file)",
 }
 
 #: concept -> (its one spelling, the spellings it must not have in any command's help); the groups'
@@ -50,6 +54,8 @@ ALIASES = [
      ["--data", "D", "--out", "O", "--rendered-views", "7"]),
     ("train", ["--data", "D", "--out", "O", "--no-progress"], ["--data", "D", "--out", "O", "--quiet"]),
     ("infer", ["SCENE", "--out", "R", "--no-progress"], ["SCENE", "--out", "R", "--quiet"]),
+    ("infer", ["SCENE", "--out", "R", "--inverse-depth"], ["SCENE", "--out", "R", "--depth-sampling", "inverse"]),
+    ("reconstruct", ["--inverse-depth"], ["--depth-sampling", "inverse"]),
     ("adapt", ["SCENE", "--out", "A.onnx", "--no-progress"], ["SCENE", "--out", "A.onnx", "-q"]),
     ("pseudo-label", ["DATA", "--out", "L", "--num-sources", "4", "--no-progress"],
      ["DATA", "--out", "L", "--sources", "4", "--quiet"]),

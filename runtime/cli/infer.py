@@ -67,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     options = InferOptions(model=args.model, num_views=args.num_views, depth_num=args.depth_num,
-                           max_side=args.max_side, inverse_depth=args.inverse_depth, resume=args.resume,
+                           max_side=args.max_side, depth_sampling=args.depth_sampling, resume=args.resume,
                            views=args.only, threads=args.threads, max_memory=args.max_memory, tile=args.tile,
                            depth_line=args.depth_line, resize_mode="resize" if args.resize else "crop",
                            progress=not args.quiet, backend=args.backend, precision=args.precision,
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         if (args.backend, args.precision) != ("auto", "auto"):
             raise InputError("--backend and --precision belong to the network (--method model)")
         estimator = PlaneSweepEstimator(depth_num=args.depth_num or DEFAULT_DEPTH_NUM, window=args.window or DEFAULT_WINDOW,
-                                        best_k=args.best_k, inverse_depth=args.inverse_depth,
+                                        best_k=args.best_k, depth_sampling=args.depth_sampling,
                                         max_side=args.max_side, max_memory=args.max_memory,
                                         resize_mode=options.resize_mode)
     elif args.window is not None or args.best_k is not None:

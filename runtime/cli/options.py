@@ -12,6 +12,7 @@ import argparse
 
 from m3vsnet.runtime.cli.argtypes import add_alias, existing_file, int_range, positive_float, positive_int
 from m3vsnet.runtime.engine.backends import BACKENDS, PRECISIONS
+from m3vsnet.runtime.geometry.cameras import DEPTH_SAMPLINGS, INVERSE_DEPTH_RATIO
 
 #: The inference options: name -> (option strings, ``add_argument`` keywords).
 INFERENCE_OPTIONS: dict[str, tuple[tuple[str, ...], dict]] = {
@@ -28,8 +29,12 @@ INFERENCE_OPTIONS: dict[str, tuple[tuple[str, ...], dict]] = {
     "tile": (("--tile",), dict(type=int_range(8), default=None, metavar="PIXELS",
                                help="tile side in depth-map pixels (1/4 of the input, at least 8; default: the "
                                     "largest that fits --max-memory, untiled when the whole view fits)")),
-    "inverse_depth": (("--inverse-depth",), dict(action="store_true",
-                                                 help="sample the depth range uniformly in inverse depth (open scenes)")),
+    "depth_sampling": (("--depth-sampling",), dict(
+        choices=DEPTH_SAMPLINGS, default="auto",
+        help="spacing of the depth hypotheses over each view's range: linear, uniform in inverse depth, or auto "
+             f"(default): inverse where the view's DEPTH_MAX / DEPTH_MIN is above {INVERSE_DEPTH_RATIO:g} (open, "
+             "deep scenes), else linear; linear also where the range is a NeRF box or IDR sphere the camera "
+             "looks at from outside (an object's bound, not its depth)")),
     "no_masks": (("--no-masks",), dict(action="store_true",
                                        help="ignore the object masks a scene carries (IDR / NeuS mask/, MVSNet-layout "
                                             "masks/); by default depth, and so the cloud, is kept inside them")),
@@ -55,6 +60,8 @@ OUTPUT_OPTIONS: dict[str, tuple[tuple[str, ...], dict]] = {
 }
 #: Hidden older spellings of the groups' options (they still work).
 ALIASES = {"--quiet": ("--no-progress",), "--sources": ("--num-sources",)}
+#: Hidden older flags that stand for one value of a group's option: option -> (flag, the value it sets).
+VALUE_FLAGS = {"--depth-sampling": ("--inverse-depth", "inverse")}
 #: Every group, by name (what the option-names test checks the commands against); fusion's joins it when
 #: :mod:`m3vsnet.fusion.cli_options` is imported.
 GROUPS: dict[str, dict[str, tuple[tuple[str, ...], dict]]] = {"inference": INFERENCE_OPTIONS, "output": OUTPUT_OPTIONS}
@@ -73,11 +80,14 @@ def add_group_options(parser: argparse.ArgumentParser, group: str, names: tuple[
         for flag in flags:
             if flag in ALIASES:
                 add_alias(parser, flag, *ALIASES[flag])
+            if flag in VALUE_FLAGS:
+                older, value = VALUE_FLAGS[flag]
+                parser.add_argument(older, dest=action.dest, action="store_const", const=value, help=argparse.SUPPRESS)
 
 
 def add_inference_options(parser: argparse.ArgumentParser, *names: str, helps: dict[str, str] | None = None) -> None:
     """Inference options (:data:`INFERENCE_OPTIONS`): ``--model``, ``--views``, ``--max-side``, ``--max-memory``,
-    ``--tile``, ``--inverse-depth``, ``--threads``, ``--backend``, ``--precision``, or those named."""
+    ``--tile``, ``--depth-sampling``, ``--no-masks``, ``--threads``, ``--backend``, ``--precision``, or those named."""
     add_group_options(parser, "inference", names, helps)
 
 

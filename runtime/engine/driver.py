@@ -30,7 +30,7 @@ from m3vsnet.runtime.errors import InputError
 from m3vsnet.runtime.formats.atomic import atomic_write_text
 from m3vsnet.runtime.formats.pairfile import format_pairs
 from m3vsnet.runtime.formats.runfolder import remove_stale_temporaries, view_outputs, views_on_disk, write_view
-from m3vsnet.runtime.geometry.cameras import Camera
+from m3vsnet.runtime.geometry.cameras import Camera, describe_sampling
 from m3vsnet.runtime.layouts.mvsnet import Scene
 from m3vsnet.runtime.layouts.scenes import read_scene
 from m3vsnet.runtime.runs.fingerprint import SceneFingerprints, outputs_record, view_changes
@@ -48,7 +48,8 @@ class InferOptions:
     num_views: int | None = None        # reference + sources; None = the model's, or 3 when dynamic
     depth_num: int | None = None        # checked against the model's D when given
     max_side: int | None = None
-    inverse_depth: bool = False
+    depth_sampling: str = "auto"        # auto | linear | inverse (runtime.geometry.cameras.depth_sampling_of)
+    inverse_depth: bool = False         # the older spelling of depth_sampling="inverse"
     resume: bool = False
     views: list[int] | None = None      # reference views to run (default: all with sources)
     threads: int | None = None
@@ -167,7 +168,7 @@ def make_estimator(options: InferOptions, model=None) -> DepthEstimator:
     loading ``options.model``)."""
     return DepthEstimator(options.model if model is None else model, options.threads, options.inverse_depth,
                           options.max_side, options.max_memory, options.resize_mode, options.tile, options.backend,
-                          options.precision)
+                          options.precision, options.depth_sampling)
 
 
 def run_inference(plan: InferencePlan, claims: FolderClaims | None = None) -> InferSummary:
@@ -230,6 +231,7 @@ def plan_scene(scene: Scene, estimator: Estimator, options: InferOptions, out_di
     # What the depth maps are made with; views on disk made otherwise are never kept as they are.
     summary.settings = {**estimator.settings(), "num_views": num_views, "input_size": [width, height],
                         "depth_line": options.depth_line}
+    log.info("%s: %s", scene.name, describe_sampling(estimator.depth_sampling, [scene.views[r].cam for r in plan]))
     masked = sum(1 for ref in plan if scene.views[ref].mask_path is not None)
     if masked:  # recorded only for scenes with masks: the runs of other scenes keep their settings
         summary.settings["masks"] = "used" if options.masks else "ignored"

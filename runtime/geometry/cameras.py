@@ -17,7 +17,8 @@ Conventions (every module of the project refers to these):
   preprocessing uses it, so a world point stays on the same image content after a resize.
 * Cropping at ``(x0, y0)`` subtracts ``x0`` from ``cx`` and ``y0`` from ``cy``.
 * Depth hypotheses come from ``depth_min``, ``depth_interval``, ``depth_num`` and ``depth_max``
-  (the cam file's last line); see :meth:`Camera.depth_hypotheses`.
+  (the cam file's last line), spaced linearly or uniformly in inverse depth by one rule for training
+  and inference (:func:`depth_sampling_of`); see :meth:`Camera.depth_hypotheses`.
 """
 
 from __future__ import annotations
@@ -46,6 +47,56 @@ ORTHONORMAL_TOLERANCE = 1e-3
 #: Plane count a ``DEPTH_MIN DEPTH_INTERVAL`` cam line refers to when it gives no DEPTH_NUM (MVSNet's D):
 #: the range it describes is ``min .. min + interval * (192 - 1)``.
 REFERENCE_DEPTH_NUM = DEFAULT_DEPTH_NUM
+#: How depth hypotheses are spaced over a view's range: ``auto`` = by :func:`depth_sampling_of`'s rule.
+DEPTH_SAMPLINGS = ("auto", "linear", "inverse")
+#: ``auto`` samples a view uniformly in inverse depth when its DEPTH_MAX / DEPTH_MIN is above this, linearly
+#: otherwise (measured on real scenes with the bundled model and the plane sweep: docs/benchmarks.md,
+#: "Depth sampling"; DTU's 425..935 mm, a ratio of 2.2, stays linear).
+INVERSE_DEPTH_RATIO = 3.0
+#: What a layout's depth range may enclose instead of the scene's surfaces (:attr:`Camera.range_bound`).
+RANGE_BOUNDS = ("box", "sphere")
+
+
+def depth_sampling_of(sampling: str | bool, near: float, far: float, bound: str | None = None) -> str:
+    """``"linear"`` or ``"inverse"``: how a view with the depth range ``near .. far`` is sampled under
+    ``sampling`` (one of :data:`DEPTH_SAMPLINGS`; ``True`` / ``False`` are ``inverse`` / ``linear``).
+
+    ``auto`` is the rule every part of the project follows (training, inference, pseudo-labels, adaptation):
+    inverse depth when ``far / near`` exceeds :data:`INVERSE_DEPTH_RATIO`.  A wide range sampled linearly
+    spends most planes far away, where a plane's step moves a pixel least, and leaves the near part coarse.
+    The ratio must be that of the scene's surfaces (a cam file's range, sparse points' depths): the range
+    of a ``bound`` (:data:`RANGE_BOUNDS`: a NeRF box, an IDR sphere) around an object seen from outside is
+    wide because the camera stands near the bound, not because the scene is deep, and is sampled linearly
+    (measured: docs/benchmarks.md, "Depth sampling").
+    """
+    if isinstance(sampling, bool):
+        return "inverse" if sampling else "linear"
+    if sampling not in DEPTH_SAMPLINGS:
+        raise InputError(f"depth sampling must be one of {', '.join(DEPTH_SAMPLINGS)}, not {sampling!r}")
+    if sampling != "auto":
+        return sampling
+    if bound is not None:
+        return "linear"
+    return "inverse" if near > 0 and far / near > INVERSE_DEPTH_RATIO else "linear"
+
+
+def describe_sampling(sampling: str | bool, cams: list["Camera"]) -> str:
+    """One line on how ``sampling`` spaces the hypotheses of views with these cameras (for the log), e.g.
+    ``depth sampling auto (inverse above a range ratio of 3): inverse for 30 views (DEPTH_MAX/DEPTH_MIN
+    4.10-9.20)``; views whose range is a bound of the scene are named as such."""
+    groups: dict[tuple[str, str | None], list[float]] = {}
+    for cam in cams:
+        bound = cam.range_bound if sampling == "auto" else None
+        groups.setdefault((cam.depth_sampling(sampling), bound), []).append(cam.resolved_depth_max()
+                                                                           / float(cam.depth_min))
+    mode = depth_sampling_of(sampling, 1.0, 1.0) if isinstance(sampling, bool) else sampling
+    rule = f" (inverse above a range ratio of {INVERSE_DEPTH_RATIO:g})" if mode == "auto" else ""
+    parts = []
+    for (kind, bound), found in sorted(groups.items(), key=lambda item: (item[0][0], item[0][1] or "")):
+        span = f"{min(found):.2f}" if min(found) == max(found) else f"{min(found):.2f}-{max(found):.2f}"
+        why = f"; ranges from the scene's {bound}, not its surfaces" if bound else ""
+        parts.append(f"{kind} for {len(found)} view{'s' if len(found) != 1 else ''} (DEPTH_MAX/DEPTH_MIN {span}{why})")
+    return f"depth sampling {mode}{rule}: " + ", ".join(parts)
 
 
 @dataclass(frozen=True)
@@ -62,6 +113,11 @@ class Camera:
     depth_num: int | None = None
     depth_max: float | None = None
     extras: dict = field(default_factory=dict, compare=False)
+    #: ``box`` or ``sphere`` (:data:`RANGE_BOUNDS`) when the layout took the depth range from a bound around
+    #: the object that the camera looks at from outside, not from the surfaces (``auto`` samples it linearly,
+    #: :func:`depth_sampling_of`); None: a cam file's range, sparse points' depths, or a bound the camera
+    #: stands inside (the scene around it).  Cam files do not carry it.
+    range_bound: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "extrinsic", np.asarray(self.extrinsic, dtype=np.float64).reshape(4, 4))
@@ -115,17 +171,24 @@ class Camera:
         planes = self.depth_num or REFERENCE_DEPTH_NUM
         return float(self.depth_min + self.depth_interval * (planes - 1))
 
-    def depth_hypotheses(self, depth_num: int, inverse: bool = False) -> np.ndarray:
+    def depth_sampling(self, sampling: str | bool = "auto") -> str:
+        """``"linear"`` or ``"inverse"``: how :meth:`depth_hypotheses` spaces this camera's range under
+        ``sampling`` (:func:`depth_sampling_of`)."""
+        return depth_sampling_of(sampling, float(self.depth_min), self.resolved_depth_max(), self.range_bound)
+
+    def depth_hypotheses(self, depth_num: int, sampling: str | bool = "auto") -> np.ndarray:
         """``depth_num`` depth hypotheses over this camera's range (float32, increasing).
 
         The range is ``DEPTH_MIN .. resolved_depth_max()``, whatever the model's D: a D=48 model on
         DTU's ``425 2.5`` cams spans 425..902.5 mm with 10 mm steps, as a D=192 one does with 2.5 mm.
-        ``inverse=True`` samples uniformly in inverse depth (for open scenes).
+        ``sampling`` (:data:`DEPTH_SAMPLINGS`; a bool: inverse or not) spaces them linearly or uniformly in
+        inverse depth; ``auto`` picks by the range (:func:`depth_sampling_of`: inverse for wide, open scenes,
+        linear where the range is a bound of the scene, :attr:`range_bound`).
         """
         if depth_num < 2:
             raise InputError(f"the number of depth hypotheses must be at least 2, not {depth_num}")
         near, far = float(self.depth_min), self.resolved_depth_max()
-        if inverse:
+        if self.depth_sampling(sampling) == "inverse":
             return (1.0 / np.linspace(1.0 / near, 1.0 / far, depth_num)).astype(np.float32)
         return np.linspace(near, far, depth_num).astype(np.float32)
 
