@@ -17,7 +17,6 @@ import hashlib
 import json
 import re
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -103,19 +102,31 @@ def test_the_refinement_has_no_nan_anywhere_at_a_border_depth_edge(model_path):
 
 
 # --- the whole graph on views ------------------------------------------------------------------
-def synthetic_view_inputs(depth_num: int, mean, std) -> dict[str, np.ndarray]:
-    """A synthetic object scene's view with border pixels beside depth edges (seed 0, 320x256, view 6, N=3)."""
+def synthetic_view_inputs(scene_dir: Path, view: int, depth_num: int, mean, std) -> dict[str, np.ndarray]:
+    """A view of a synthetic scene and its 2 best sources (N=3)."""
     from m3vsnet.runtime.engine.inputs import network_inputs
     from m3vsnet.runtime.formats.images import read_image
     from m3vsnet.runtime.layouts.mvsnet import load_scene
-    from m3vsnet.runtime.synthetic import make_synthetic_scene
 
-    with tempfile.TemporaryDirectory(prefix="m3vsnet-standalone-") as tmp:
-        scene = load_scene(make_synthetic_scene(Path(tmp) / "scene", seed=0, width=320, height=256, num_views=12))
-        ids = [6] + scene.sources(6, 2)
-        images = [read_image(scene.views[i].image_path) for i in ids]
-        cams = [scene.views[i].cam for i in ids]
+    scene = load_scene(scene_dir)
+    ids = [view] + scene.sources(view, 2)
+    images = [read_image(scene.views[i].image_path) for i in ids]
+    cams = [scene.views[i].cam for i in ids]
     return network_inputs(images, cams, cams[0].depth_hypotheses(depth_num), mean, std)
+
+
+def degenerate_pixels(model_path: Path, feeds: dict[str, np.ndarray]) -> int:
+    """How many pixels of the model's initial depth on ``feeds`` get the zero normal (no neighbour pair on
+    their surface spans a plane): the refinement's degenerate case."""
+    torch = pytest.importorskip("torch")
+    from m3vsnet.export.onnx_export import load_network
+    from m3vsnet.training.network import normals_from_depth, same_surface
+
+    with torch.inference_mode():
+        depth = load_network(checkpoint_of(model_path))(*(torch.from_numpy(feeds[name]) for name in INPUT_NAMES))
+        depth = depth["depth_initial"]
+        normals = normals_from_depth(depth, torch.from_numpy(feeds["inv_intrinsics"]), same_surface(depth))
+    return int((normals == 0).all(dim=1).sum())
 
 
 def dtu_view_inputs(scene_dir: Path, view: int, scale: float, depth_num: int, mean, std) -> dict[str, np.ndarray]:
@@ -183,9 +194,20 @@ def check_whole_graph(model_path: Path, feeds: dict[str, np.ndarray]) -> None:
 
 
 @pytest.mark.parametrize("model_path", [DEMO_MODEL_PATH, DEFAULT_MODEL_PATH], ids=["d48", "d192"])
-def test_the_whole_graph_on_a_synthetic_view_is_finite_and_equals_pytorch(model_path):
+def test_the_whole_graph_on_a_synthetic_view_is_finite_and_equals_pytorch(model_path, tmp_path):
+    from m3vsnet.runtime.synthetic import make_synthetic_scene
+
+    # an object scene (seed 0, 320x256): its first view whose depth, by this model, has pixels with the zero
+    # normal beside depth edges (which views do depends on the weights), so that the case is exercised
     info = metadata(model_path)
-    feeds = synthetic_view_inputs(int(info["depth_num"]), json.loads(info["image_mean"]), json.loads(info["image_std"]))
+    scene = make_synthetic_scene(tmp_path / "scene", seed=0, width=320, height=256, num_views=12)
+    mean, std = json.loads(info["image_mean"]), json.loads(info["image_std"])
+    for view in range(12):
+        feeds = synthetic_view_inputs(scene, view, int(info["depth_num"]), mean, std)
+        if degenerate_pixels(model_path, feeds):
+            break
+    else:
+        pytest.fail(f"no view of the scene gives {model_path.name}'s depth a degenerate pixel: the case is untested")
     check_whole_graph(model_path, feeds)
 
 
