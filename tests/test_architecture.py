@@ -268,17 +268,24 @@ def test_no_import_circles():
     assert not circles, "import circles:\n" + "\n".join(shown)
 
 
-def test_the_checker_catches_an_import_circle(tmp_path, monkeypatch):
-    """The circle check itself works: two app modules importing each other, one inside a function."""
+def _fake_app(tmp_path: Path, monkeypatch, modules: dict[str, str]) -> Path:
+    """A made-up ``m3vsnet`` package of ``modules`` (file name -> source) in place of the project's packages."""
     app = tmp_path / "m3vsnet"
     app.mkdir()
     (app / "__init__.py").write_text("")
-    (app / "one.py").write_text("from m3vsnet.two import helper\n")
-    (app / "two.py").write_text("def helper():\n    from m3vsnet import one\n    return one\n")
-    (app / "three.py").write_text("from m3vsnet.two import helper\n")
+    for name, source in modules.items():
+        (app / name).write_text(source)
     monkeypatch.setitem(PACKAGES, "m3vsnet", app)
     for package in ("m3vsnet.runtime", "m3vsnet.fusion", "m3vsnet.training", "m3vsnet.export"):
         monkeypatch.setitem(PACKAGES, package, tmp_path / "absent")
+    return app
+
+
+def test_the_checker_catches_an_import_circle(tmp_path, monkeypatch):
+    """The circle check itself works: two app modules importing each other, one inside a function."""
+    _fake_app(tmp_path, monkeypatch, {"one.py": "from m3vsnet.two import helper\n",
+                                      "two.py": "def helper():\n    from m3vsnet import one\n    return one\n",
+                                      "three.py": "from m3vsnet.two import helper\n"})
     graph, _ = _import_graph()
     assert _circles(graph) == [["m3vsnet.one", "m3vsnet.two"]]
 
@@ -408,19 +415,13 @@ def test_the_optional_packages_cover_the_extras():
 def test_the_checker_catches_an_import_inside_a_function(tmp_path, monkeypatch):
     """The check itself works: a light project module and a requirement imported inside functions are
     reported; a module that imports torch, imported inside a function, is not."""
-    app = tmp_path / "m3vsnet"
-    app.mkdir()
-    (app / "__init__.py").write_text("")
-    (app / "light.py").write_text("import numpy\n")
-    (app / "heavy.py").write_text("import numpy\n\nimport torch\n")
-    (app / "through.py").write_text("from m3vsnet.heavy import numpy\n")
-    (app / "user.py").write_text("def f():\n    from m3vsnet import light\n\n\ndef g():\n    from . import through\n"
-                                 "    import json\n    import open3d\n")
-    (app / "trained.py").write_text("import torch\n\n\ndef f():\n    from m3vsnet.heavy import numpy\n"
-                                    "    import torch.nn\n")
-    monkeypatch.setitem(PACKAGES, "m3vsnet", app)
-    for package in ("m3vsnet.runtime", "m3vsnet.fusion", "m3vsnet.training", "m3vsnet.export"):
-        monkeypatch.setitem(PACKAGES, package, tmp_path / "absent")
+    _fake_app(tmp_path, monkeypatch, {
+        "light.py": "import numpy\n",
+        "heavy.py": "import numpy\n\nimport torch\n",
+        "through.py": "from m3vsnet.heavy import numpy\n",
+        "user.py": "def f():\n    from m3vsnet import light\n\n\ndef g():\n    from . import through\n"
+                   "    import json\n    import open3d\n",
+        "trained.py": "import torch\n\n\ndef f():\n    from m3vsnet.heavy import numpy\n    import torch.nn\n"})
     problems = sorted(_inner_import_violations())
     assert [p.split(": ")[0] for p in problems] == [
         f"{tmp_path}/m3vsnet/trained.py:5", f"{tmp_path}/m3vsnet/trained.py:6",
